@@ -1,0 +1,46 @@
+//! The error type of the `maq` crate.
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in `maq`; each variant names the thing at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+
+    /// A configuration value is out of range or inconsistent.
+    #[error("invalid config: {0}")]
+    Config(String),
+
+    /// A tensor handed to a module has the wrong shape.
+    #[error("shape mismatch for {what}: expected {expected}, got {got:?}")]
+    Shape { what: String, expected: String, got: Vec<usize> },
+
+    /// The query context lacks what a provider or router needs.
+    #[error("query context: {0}")]
+    Context(String),
+
+    /// A file could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+
+    /// A file was read but its content is not what was expected.
+    #[error("{}: {message}", path.display())]
+    File { path: PathBuf, message: String },
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    pub(crate) fn shape(what: impl Into<String>, expected: impl Into<String>, got: &[usize]) -> Self {
+        Error::Shape { what: what.into(), expected: expected.into(), got: got.to_vec() }
+    }
+
+    pub fn file(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {
+        Error::File { path: path.into(), message: message.into() }
+    }
+
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io { path: path.into(), source }
+    }
+}

@@ -1,0 +1,35 @@
+//! # maq — Mixture of Action Queries
+//!
+//! Action-chunking robot policies decode a chunk of K actions from a query: ACT uses one learned K×D
+//! embedding, decoder-only VLAs use K placeholder tokens. MAQ (the paper in `shared/seeds/maq-paper.txt`)
+//! replaces it with a router-weighted mixture of N learned queries, `Q_t = Σ_i p_i Q_i`, which improves
+//! precise manipulation and shows, chunk by chunk, which primitive skill the policy uses.
+//!
+//! This crate holds the contract every backbone adapter is written against:
+//! - [`QueryProvider`] with [`FixedQueries`], [`PlaceholderQueries`] and [`MixtureOfActionQueries`];
+//! - routers ([`router`]): latent pooling (Perceiver), token preserving and mean pooling;
+//! - the temperature schedule and load-balancing loss;
+//! - the [`Policy`] trait;
+//! - shared, differentiable model blocks in [`nn`], training utilities in [`train`], parameter audits and
+//!   seeded initialization in [`params`], atomic file writes in [`io`].
+
+pub mod balance;
+pub mod error;
+pub mod io;
+pub mod nn;
+pub mod params;
+pub mod policy;
+pub mod query;
+pub mod router;
+pub mod schedule;
+pub mod train;
+
+pub use error::{Error, Result};
+pub use params::ParamCount;
+pub use policy::{Batch, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, TrainableGroup};
+pub use query::{
+    build_query_provider, FixedQueries, MixtureConfig, MixtureOfActionQueries, PlaceholderQueries, QueryConfig,
+    QueryContext, QueryOutput, QueryProvider, Routing,
+};
+pub use router::{LatentPoolingRouter, MeanPoolingRouter, Router, RouterConfig, TokenPreservingRouter};
+pub use schedule::{LrSchedule, TemperatureSchedule};

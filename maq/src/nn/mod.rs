@@ -1,0 +1,159 @@
+//! Shared building blocks for the adapters, written so that gradients flow through every one of them.
+//!
+//! candle-nn's fused `softmax_last_dim`, `layer_norm`, `rms_norm` and rope kernels have no backward pass:
+//! `backward()` succeeds but nothing upstream of them receives a gradient. Everything here is composed of
+//! differentiable primitives instead, so it is safe to train.
+
+mod attention;
+mod mlp_resnet;
+mod position;
+
+pub use attention::MultiheadAttention;
+pub use candle_nn::{linear, linear_no_bias, Linear};
+pub use mlp_resnet::MlpResNet;
+pub use position::{sine_position_embedding_2d, sinusoid_table_1d};
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+
+/// Differentiable softmax over `dim`.
+///
+/// The max subtracted for stability is detached: softmax is shift-invariant, so the gradient is exact
+/// and the backward graph stays small.
+pub fn softmax<Dim: candle_core::shape::Dim>(xs: &Tensor, dim: Dim) -> Result<Tensor> {
+    let dim = dim.to_index(xs.shape(), "softmax")?;
+    let max = xs.max_keepdim(dim)?.detach();
+    let exp = xs.broadcast_sub(&max)?.exp()?;
+    let sum = exp.sum_keepdim(dim)?;
+    exp.broadcast_div(&sum)
+}
+
+/// Layer normalization over the last dimension, composed of differentiable ops.
+///
+/// Statistics are computed in f32 even for half-precision inputs, as PyTorch does.
+pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
+    let dtype = xs.dtype();
+    let xs = if dtype == DType::F32 || dtype == DType::F64 { xs.clone() } else { xs.to_dtype(DType::F32)? };
+    let mean = xs.mean_keepdim(D::Minus1)?;
+    let centered = xs.broadcast_sub(&mean)?;
+    let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
+    let normed = centered.broadcast_div(&(var + eps)?.sqrt()?)?.to_dtype(dtype)?;
+    let scaled = normed.broadcast_mul(weight)?;
+    match bias {
+        Some(b) => scaled.broadcast_add(b),
+        None => Ok(scaled),
+    }
+}
+
+/// `nn.LayerNorm` with PyTorch's key names (`weight`, `bias`), initialized to ones/zeros.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
+        let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(Self { weight, bias: Some(bias), eps })
+    }
+
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>, eps: f64) -> Self {
+        Self { weight, bias, eps }
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        layer_norm(xs, &self.weight, self.bias.as_ref(), self.eps)
+    }
+}
+
+/// Activation functions used by the supported backbones, named as their configs name them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    #[default]
+    Relu,
+    /// Exact (erf) GELU, PyTorch's `nn.GELU()` default.
+    Gelu,
+    /// tanh-approximated GELU.
+    GeluTanh,
+    /// OpenAI CLIP's `x * sigmoid(1.702 x)`.
+    QuickGelu,
+}
+
+impl Module for Activation {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::Relu => xs.relu(),
+            Activation::Gelu => xs.gelu_erf(),
+            Activation::GeluTanh => xs.gelu(),
+            Activation::QuickGelu => xs * candle_nn::ops::sigmoid(&(xs * 1.702)?)?,
+        }
+    }
+}
+
+/// Dropout that is active only in training; candle has no global train/eval mode, so callers say which.
+pub fn dropout(xs: &Tensor, p: f32, train: bool) -> Result<Tensor> {
+    if train && p > 0.0 {
+        candle_nn::ops::dropout(xs, p)
+    } else {
+        Ok(xs.clone())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn softmax_matches_candle_and_has_gradient() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_vec(vec![1f32, 2., 3., -1., 0.5, 4.], (2, 3), &dev)?;
+        let ours = softmax(x.as_tensor(), D::Minus1)?;
+        let fused = candle_nn::ops::softmax_last_dim(x.as_tensor())?;
+        let diff = (ours.clone() - fused)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-6, "softmax differs from candle's by {diff}");
+        let w = Tensor::new(&[[1f32, 2., 3.], [3., 1., 2.]], &dev)?;
+        let grads = (ours * w)?.sum_all()?.backward()?;
+        let g = grads.get(&x).expect("softmax input gets a gradient");
+        assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        Ok(())
+    }
+
+    #[test]
+    fn layer_norm_matches_candle_and_has_gradient() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::randn(0f32, 2.0, (4, 7), &dev)?;
+        let w = Var::randn(1f32, 0.1, 7, &dev)?;
+        let b = Var::randn(0f32, 0.1, 7, &dev)?;
+        let ours = layer_norm(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), 1e-5)?;
+        let fused = candle_nn::ops::layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5)?;
+        let diff = (ours.clone() - fused)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 1e-5, "layer norm differs from candle's by {diff}");
+        let grads = ours.sqr()?.sum_all()?.backward()?;
+        for (name, v) in [("x", &x), ("weight", &w), ("bias", &b)] {
+            let g = grads.get(v).unwrap_or_else(|| panic!("{name} gets no gradient"));
+            assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0, "{name} gradient is zero");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn quick_gelu_and_gelu_values() -> Result<()> {
+        let x = Tensor::new(&[-1f32, 0., 1.], &Device::Cpu)?;
+        let q = Activation::QuickGelu.forward(&x)?.to_vec1::<f32>()?;
+        let expect = [-1.0 / (1.0 + 1.702f32.exp()), 0.0, 1.0 / (1.0 + (-1.702f32).exp())];
+        for (a, b) in q.iter().zip(expect) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        let g = Activation::Gelu.forward(&x)?.to_vec1::<f32>()?;
+        assert!((g[2] - 0.841_344_7).abs() < 1e-5, "gelu(1) = {}", g[2]);
+        Ok(())
+    }
+}

@@ -1,0 +1,200 @@
+//! Variable builders: a shape-recording one for parameter audits and a seeded one for reproducible training.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Device, Shape, Tensor, Var};
+use candle_nn::init::{FanInOut, NormalOrUniform};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+
+use crate::Result;
+
+/// Every tensor a model asked for while being built, by name, with its shape.
+///
+/// Built by running the model's real constructor on a [`VarBuilder`] whose backend records each request and
+/// hands back a broadcast zero scalar, so a 7 B-parameter model is counted without allocating its weights.
+#[derive(Debug, Clone, Default)]
+pub struct ParamCount {
+    shapes: BTreeMap<String, Vec<usize>>,
+}
+
+struct ShapeRecorder {
+    shapes: Arc<Mutex<BTreeMap<String, Vec<usize>>>>,
+}
+
+impl SimpleBackend for ShapeRecorder {
+    fn get(&self, s: Shape, name: &str, _h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let mut shapes = self.shapes.lock().expect("shape recorder lock");
+        if let Some(prev) = shapes.get(name) {
+            if prev.as_slice() != s.dims() {
+                candle_core::bail!("{name} requested twice with different shapes: {prev:?} and {:?}", s.dims())
+            }
+        }
+        shapes.insert(name.to_string(), s.dims().to_vec());
+        // One element, broadcast: stride-0 views cost nothing whatever the shape.
+        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("parameter audit: {name} was requested without a shape, so it cannot be counted")
+    }
+
+    fn contains_tensor(&self, _name: &str) -> bool {
+        // Optional weights must be decided by the config, not by what a file happens to hold.
+        false
+    }
+}
+
+impl ParamCount {
+    /// Runs `build` on a shape-recording builder and returns what it built and every tensor it requested.
+    pub fn record<T>(dtype: DType, build: impl FnOnce(VarBuilder) -> Result<T>) -> Result<(T, ParamCount)> {
+        let shapes = Arc::new(Mutex::new(BTreeMap::new()));
+        let vb = VarBuilder::from_backend(Box::new(ShapeRecorder { shapes: shapes.clone() }), dtype, Device::Cpu);
+        let built = build(vb)?;
+        let shapes = shapes.lock().expect("shape recorder lock").clone();
+        Ok((built, ParamCount { shapes }))
+    }
+
+    pub fn from_shapes(shapes: impl IntoIterator<Item = (String, Vec<usize>)>) -> Self {
+        Self { shapes: shapes.into_iter().collect() }
+    }
+
+    /// Tensors by name, sorted.
+    pub fn shapes(&self) -> &BTreeMap<String, Vec<usize>> {
+        &self.shapes
+    }
+
+    /// Total number of elements.
+    pub fn total(&self) -> usize {
+        self.shapes.values().map(|s| s.iter().product::<usize>()).sum()
+    }
+
+    /// Elements of the tensors at or under module path `prefix` (`prefix` itself or `prefix.*`).
+    pub fn under(&self, prefix: &str) -> usize {
+        self.shapes
+            .iter()
+            .filter(|(name, _)| is_under(name, prefix))
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    }
+
+    /// Keeps only the tensors for which `keep(name)` holds (e.g. to drop non-trainable buffers).
+    pub fn filter(&self, keep: impl Fn(&str) -> bool) -> ParamCount {
+        ParamCount { shapes: self.shapes.iter().filter(|(n, _)| keep(n)).map(|(n, s)| (n.clone(), s.clone())).collect() }
+    }
+}
+
+/// Whether `name` is the module path `prefix` or lies under it.
+pub fn is_under(name: &str, prefix: &str) -> bool {
+    prefix.is_empty() || name == prefix || (name.starts_with(prefix) && name.as_bytes().get(prefix.len()) == Some(&b'.'))
+}
+
+/// A [`VarBuilder`] that creates missing variables in `varmap`, drawing their initial values from a RNG
+/// seeded with `seed`. Construction order is deterministic, so the same seed gives the same model —
+/// candle's own CPU RNG cannot be seeded.
+pub fn seeded_var_builder(varmap: &VarMap, seed: u64, dtype: DType, device: &Device) -> VarBuilder<'static> {
+    let backend = SeededInit { varmap: varmap.clone(), rng: Mutex::new(rand::rngs::StdRng::seed_from_u64(seed)) };
+    VarBuilder::from_backend(Box::new(backend), dtype, device.clone())
+}
+
+struct SeededInit {
+    varmap: VarMap,
+    rng: Mutex<rand::rngs::StdRng>,
+}
+
+impl SeededInit {
+    fn sample(&self, shape: &Shape, init: Init) -> Vec<f32> {
+        let n = shape.elem_count();
+        let mut rng = self.rng.lock().expect("init rng lock");
+        let normal = |rng: &mut rand::rngs::StdRng, mean: f64, std: f64| -> Vec<f32> {
+            (0..n).map(|_| { let z: f64 = StandardNormal.sample(rng); (mean + std * z) as f32 }).collect()
+        };
+        let uniform =
+            |rng: &mut rand::rngs::StdRng, lo: f64, up: f64| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..=up) as f32).collect() };
+        match init {
+            Init::Const(c) => vec![c as f32; n],
+            Init::Randn { mean, stdev } => normal(&mut rng, mean, stdev),
+            Init::Uniform { lo, up } => uniform(&mut rng, lo, up),
+            Init::Kaiming { dist, fan, non_linearity } => {
+                let fan = match fan {
+                    FanInOut::FanIn => FanInOut::FanIn.for_shape(shape),
+                    FanInOut::FanOut => FanInOut::FanOut.for_shape(shape),
+                };
+                let std = non_linearity.gain() / (fan.max(1) as f64).sqrt();
+                match dist {
+                    NormalOrUniform::Normal => normal(&mut rng, 0.0, std),
+                    NormalOrUniform::Uniform => {
+                        let bound = 3f64.sqrt() * std;
+                        uniform(&mut rng, -bound, bound)
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl SimpleBackend for SeededInit {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        if let Some(var) = self.varmap.data().lock().expect("varmap lock").get(name) {
+            let t = var.as_tensor();
+            if t.shape() != &s {
+                candle_core::bail!("{name}: shape mismatch, the variable has {:?} but {:?} was requested", t.dims(), s.dims())
+            }
+            return t.to_dtype(dtype);
+        }
+        let values = self.sample(&s, h);
+        let var = Var::from_tensor(&Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?)?;
+        let tensor = var.as_tensor().clone();
+        self.varmap.data().lock().expect("varmap lock").insert(name.to_string(), var);
+        Ok(tensor)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        match self.varmap.data().lock().expect("varmap lock").get(name) {
+            Some(v) => v.as_tensor().to_dtype(dtype),
+            None => candle_core::bail!("{name} does not exist and has no shape to initialize it with"),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap.data().lock().expect("varmap lock").contains_key(name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recorder_counts_without_allocating() -> Result<()> {
+        let (lin, count) = ParamCount::record(DType::F32, |vb| {
+            // A 7B-sized matrix would need 200 MB; recorded, it is one scalar.
+            let big = candle_nn::linear(8192, 6144, vb.pp("big"))?;
+            candle_nn::linear(3, 2, vb.pp("small"))?;
+            Ok(big)
+        })?;
+        assert_eq!(lin.weight().dims(), [6144, 8192]);
+        assert_eq!(count.total(), 8192 * 6144 + 6144 + 3 * 2 + 2);
+        assert_eq!(count.under("small"), 8);
+        assert_eq!(count.under("smal"), 0, "prefixes match whole path segments");
+        assert_eq!(count.filter(|n| !n.ends_with("bias")).total(), 8192 * 6144 + 6);
+        Ok(())
+    }
+
+    #[test]
+    fn seeded_builder_is_reproducible() -> Result<()> {
+        let build = |seed| -> Result<Vec<f32>> {
+            let vm = VarMap::new();
+            let vb = seeded_var_builder(&vm, seed, DType::F32, &Device::Cpu);
+            let lin = candle_nn::linear(4, 3, vb.pp("l"))?;
+            assert_eq!(vm.all_vars().len(), 2);
+            Ok(lin.weight().flatten_all()?.to_vec1::<f32>()?)
+        };
+        assert_eq!(build(7)?, build(7)?);
+        assert_ne!(build(7)?, build(8)?);
+        Ok(())
+    }
+}

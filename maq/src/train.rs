@@ -1,0 +1,290 @@
+//! Training utilities candle lacks: AdamW with parameter groups, global-norm gradient clipping and the
+//! masked L1 loss of action chunks. (Learning-rate schedules are in [`crate::schedule`].)
+
+use std::collections::{HashMap, HashSet};
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Tensor, Var};
+
+use crate::{Error, Result};
+
+/// Variables optimized with one learning rate and weight decay (e.g. ACT's backbone vs the rest).
+#[derive(Debug, Clone)]
+pub struct ParamGroup {
+    pub name: String,
+    pub lr: f64,
+    pub weight_decay: f64,
+    /// `(name, var)`; names key the optimizer state in checkpoints.
+    pub vars: Vec<(String, Var)>,
+}
+
+/// AdamW hyper-parameters shared by all groups (PyTorch's defaults).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamWConfig {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> Self {
+        Self { beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+    }
+}
+
+struct ParamState {
+    name: String,
+    var: Var,
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+}
+
+struct GroupState {
+    lr: f64,
+    weight_decay: f64,
+    params: Vec<ParamState>,
+}
+
+/// AdamW with decoupled weight decay, step for step as `torch.optim.AdamW`: a variable without a gradient
+/// in a step is left untouched (its moments too), as PyTorch skips parameters whose `.grad` is `None`.
+pub struct AdamW {
+    cfg: AdamWConfig,
+    groups: Vec<GroupState>,
+    step: usize,
+}
+
+impl AdamW {
+    pub fn new(groups: Vec<ParamGroup>, cfg: AdamWConfig) -> Result<Self> {
+        let mut seen = HashSet::new();
+        let mut states = Vec::with_capacity(groups.len());
+        for g in groups {
+            if !(g.lr >= 0.0 && g.lr.is_finite() && g.weight_decay >= 0.0) {
+                return Err(Error::Config(format!(
+                    "parameter group '{}': lr {} and weight decay {} must be finite and non-negative",
+                    g.name, g.lr, g.weight_decay
+                )));
+            }
+            let mut params = Vec::with_capacity(g.vars.len());
+            for (name, var) in g.vars {
+                if !seen.insert(name.clone()) {
+                    return Err(Error::Config(format!("variable '{name}' is in more than one parameter group")));
+                }
+                let zeros = var.as_tensor().zeros_like()?.to_dtype(DType::F32)?;
+                params.push(ParamState { name, var, exp_avg: zeros.clone(), exp_avg_sq: zeros });
+            }
+            states.push(GroupState { lr: g.lr, weight_decay: g.weight_decay, params });
+        }
+        Ok(Self { cfg, groups: states, step: 0 })
+    }
+
+    /// Steps taken so far.
+    pub fn step_count(&self) -> usize {
+        self.step
+    }
+
+    /// One update; each group's rate is its `lr × lr_factor` (the schedule's multiplier).
+    pub fn step(&mut self, grads: &GradStore, lr_factor: f64) -> Result<()> {
+        self.step += 1;
+        let t = self.step as i32;
+        let AdamWConfig { beta1, beta2, eps } = self.cfg;
+        let bias1 = 1.0 - beta1.powi(t);
+        let bias2_sqrt = (1.0 - beta2.powi(t)).sqrt();
+        for group in &mut self.groups {
+            let lr = group.lr * lr_factor;
+            for p in &mut group.params {
+                let Some(grad) = grads.get(p.var.as_tensor()) else { continue };
+                let dtype = p.var.dtype();
+                let grad = grad.to_dtype(DType::F32)?;
+                let theta = p.var.as_tensor().to_dtype(DType::F32)?;
+                let theta = (theta * (1.0 - lr * group.weight_decay))?;
+                p.exp_avg = ((&p.exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?;
+                p.exp_avg_sq = ((&p.exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?;
+                let denom = ((p.exp_avg_sq.sqrt()? / bias2_sqrt)? + eps)?;
+                let update = ((&p.exp_avg / &denom)? * (lr / bias1))?;
+                p.var.set(&(theta - update)?.to_dtype(dtype)?)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Every optimized variable.
+    pub fn vars(&self) -> Vec<Var> {
+        self.groups.iter().flat_map(|g| g.params.iter().map(|p| p.var.clone())).collect()
+    }
+
+    /// Optimizer state for a checkpoint: `<var>.exp_avg`, `<var>.exp_avg_sq` and `__step__`.
+    pub fn state_tensors(&self) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for p in self.groups.iter().flat_map(|g| &g.params) {
+            out.insert(format!("{}.exp_avg", p.name), p.exp_avg.clone());
+            out.insert(format!("{}.exp_avg_sq", p.name), p.exp_avg_sq.clone());
+        }
+        let device = self.groups.iter().flat_map(|g| &g.params).next().map(|p| p.var.device().clone());
+        let device = device.unwrap_or(candle_core::Device::Cpu);
+        out.insert("__step__".into(), Tensor::new(&[self.step as i64], &device)?);
+        Ok(out)
+    }
+
+    /// Restores state written by [`AdamW::state_tensors`]; every variable's moments must be present.
+    pub fn load_state_tensors(&mut self, state: &HashMap<String, Tensor>) -> Result<()> {
+        let step = state.get("__step__").ok_or_else(|| Error::Config("optimizer state lacks __step__".into()))?;
+        let step = step.flatten_all()?.to_vec1::<i64>()?;
+        let step = *step.first().ok_or_else(|| Error::Config("optimizer state __step__ is empty".into()))?;
+        for p in self.groups.iter_mut().flat_map(|g| &mut g.params) {
+            for (suffix, slot) in [("exp_avg", &mut p.exp_avg), ("exp_avg_sq", &mut p.exp_avg_sq)] {
+                let key = format!("{}.{suffix}", p.name);
+                let t = state.get(&key).ok_or_else(|| Error::Config(format!("optimizer state lacks '{key}'")))?;
+                if t.dims() != slot.dims() {
+                    return Err(Error::shape(format!("optimizer state '{key}'"), format!("{:?}", slot.dims()), t.dims()));
+                }
+                *slot = t.to_dtype(DType::F32)?.to_device(slot.device())?;
+            }
+        }
+        self.step = step.max(0) as usize;
+        Ok(())
+    }
+}
+
+/// Scales the gradients of `vars` so that their global L2 norm is at most `max_norm`, exactly as
+/// `torch.nn.utils.clip_grad_norm_` (coefficient `max_norm / (norm + 1e-6)`, capped at 1). Returns the
+/// norm before clipping.
+pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Result<f64> {
+    let mut sum_sq = 0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sum_sq += g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+        }
+    }
+    let norm = sum_sq.sqrt();
+    let coef = max_norm / (norm + 1e-6);
+    if coef < 1.0 {
+        for v in vars {
+            if let Some(g) = grads.get(v.as_tensor()) {
+                let scaled = (g * coef)?;
+                grads.insert(v.as_tensor(), scaled);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+/// How the masked L1 loss is averaged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum L1Reduction {
+    /// Sum of valid errors over `B·K·A` (padded steps count as zeros): what LeRobot's ACT computes.
+    MeanOverAll,
+    /// Sum of valid errors over `(valid steps)·A`: the mean over real actions only.
+    MeanOverValid,
+}
+
+/// L1 loss of predicted chunks `(B, K, A)` against targets; `valid (B, K)` (non-zero = real action, zero =
+/// padding past the episode end) masks padded steps out.
+pub fn masked_l1_loss(pred: &Tensor, target: &Tensor, valid: Option<&Tensor>, reduction: L1Reduction) -> Result<Tensor> {
+    if pred.dims() != target.dims() {
+        return Err(Error::shape("L1 target", format!("{:?} like the prediction", pred.dims()), target.dims()));
+    }
+    let (b, k, a) = pred.dims3()?;
+    let err = (pred - target)?.abs()?;
+    let Some(valid) = valid else { return Ok(err.mean_all()?) };
+    if valid.dims() != [b, k] {
+        return Err(Error::shape("L1 valid mask", format!("({b}, {k})"), valid.dims()));
+    }
+    let mask = valid.to_dtype(DType::F32)?.ne(0f32)?.to_dtype(err.dtype())?.unsqueeze(2)?; // (B, K, 1)
+    let total = err.broadcast_mul(&mask)?.sum_all()?;
+    match reduction {
+        L1Reduction::MeanOverAll => Ok((total / (b * k * a) as f64)?),
+        L1Reduction::MeanOverValid => {
+            let count = mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? * a as f64;
+            if count == 0.0 {
+                return Err(Error::Config("L1 loss: every step of the batch is padding".into()));
+            }
+            Ok((total / count)?)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// One AdamW step from a hand-computed reference (PyTorch's update rule).
+    #[test]
+    fn adamw_matches_reference_update() -> Result<()> {
+        let dev = Device::Cpu;
+        let w = Var::from_vec(vec![1.0f32, -2.0], 2, &dev)?;
+        let mut opt = AdamW::new(
+            vec![ParamGroup { name: "g".into(), lr: 0.1, weight_decay: 0.5, vars: vec![("w".into(), w.clone())] }],
+            AdamWConfig::default(),
+        )?;
+        // loss = Σ w² → grad 2w.
+        for step in 1..=2 {
+            let before = w.as_tensor().to_vec1::<f32>()?;
+            let grads = w.as_tensor().sqr()?.sum_all()?.backward()?;
+            opt.step(&grads, 1.0)?;
+            let after = w.as_tensor().to_vec1::<f32>()?;
+            if step == 1 {
+                // Step 1: m̂ = g, v̂ = g², update = lr·g/(|g|+eps) ≈ lr·sign(g); decay first.
+                for (b, a) in before.iter().zip(&after) {
+                    let expect = b * (1.0 - 0.1 * 0.5) - 0.1 * b.signum();
+                    assert!((a - expect).abs() < 1e-6, "{a} vs {expect}");
+                }
+            }
+        }
+        assert_eq!(opt.step_count(), 2);
+        let state = opt.state_tensors()?;
+        let mut fresh = AdamW::new(
+            vec![ParamGroup { name: "g".into(), lr: 0.1, weight_decay: 0.5, vars: vec![("w".into(), w.clone())] }],
+            AdamWConfig::default(),
+        )?;
+        fresh.load_state_tensors(&state)?;
+        assert_eq!(fresh.step_count(), 2);
+        Ok(())
+    }
+
+    #[test]
+    fn duplicate_vars_and_missing_state_are_rejected() -> Result<()> {
+        let w = Var::zeros(2, DType::F32, &Device::Cpu)?;
+        let group = |n: &str| ParamGroup { name: n.into(), lr: 1e-3, weight_decay: 0.0, vars: vec![("w".into(), w.clone())] };
+        assert!(AdamW::new(vec![group("a"), group("b")], AdamWConfig::default()).is_err());
+        let mut opt = AdamW::new(vec![group("a")], AdamWConfig::default())?;
+        let err = opt.load_state_tensors(&HashMap::new()).unwrap_err().to_string();
+        assert!(err.contains("__step__"), "{err}");
+        Ok(())
+    }
+
+    #[test]
+    fn clipping_scales_to_max_norm() -> Result<()> {
+        let dev = Device::Cpu;
+        let a = Var::from_vec(vec![3.0f32], 1, &dev)?;
+        let b = Var::from_vec(vec![4.0f32], 1, &dev)?;
+        // grads: d/da (a·1) + d/db (b·1)·… → use loss = 3a + 4b so grads are (3, 4), norm 5.
+        let loss = ((a.as_tensor() * 3.0)? + (b.as_tensor() * 4.0)?)?.sum_all()?;
+        let mut grads = loss.backward()?;
+        let norm = clip_grad_norm(&mut grads, &[a.clone(), b.clone()], 1.0)?;
+        assert!((norm - 5.0).abs() < 1e-6);
+        let ga = grads.get(a.as_tensor()).unwrap().to_vec1::<f32>()?[0];
+        let gb = grads.get(b.as_tensor()).unwrap().to_vec1::<f32>()?[0];
+        assert!(((ga * ga + gb * gb).sqrt() - 1.0).abs() < 1e-5);
+        let norm = clip_grad_norm(&mut grads, &[a, b], 10.0)?;
+        assert!((norm - 1.0).abs() < 1e-4, "under the limit nothing changes");
+        Ok(())
+    }
+
+    #[test]
+    fn masked_l1_reductions() -> Result<()> {
+        let dev = Device::Cpu;
+        let pred = Tensor::zeros((1, 2, 2), DType::F32, &dev)?;
+        let target = Tensor::new(&[[[1f32, 1.], [3., 3.]]], &dev)?;
+        let valid = Tensor::new(&[[1u8, 0]], &dev)?;
+        let all = masked_l1_loss(&pred, &target, Some(&valid), L1Reduction::MeanOverAll)?.to_scalar::<f32>()?;
+        let real = masked_l1_loss(&pred, &target, Some(&valid), L1Reduction::MeanOverValid)?.to_scalar::<f32>()?;
+        assert_eq!(all, 0.5);
+        assert_eq!(real, 1.0);
+        let none = masked_l1_loss(&pred, &target, None, L1Reduction::MeanOverValid)?.to_scalar::<f32>()?;
+        assert_eq!(none, 2.0);
+        let bad = Tensor::new(&[[1u8, 0, 1]], &dev)?;
+        assert!(masked_l1_loss(&pred, &target, Some(&bad), L1Reduction::MeanOverAll).is_err());
+        Ok(())
+    }
+}
