@@ -1,1 +1,85 @@
-fn main() {}
+//! `maq`: train, fine-tune, evaluate, serve, inspect and audit action-chunking robot policies whose action
+//! queries are pluggable (fixed, placeholder, or a Mixture of Action Queries).
+//!
+//! Each subcommand lives in its own module and stays thin: parse, wire, report. This is the one place that
+//! maps a backbone name to its adapter (see `backbones.rs`).
+
+mod audit;
+mod backbones;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "maq", version, about, long_about = None, propagate_version = true)]
+#[command(after_help = "Start with `maq audit --backbone act --queries maq` to see what MAQ adds to a backbone.")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Arguments of a subcommand that has not been built yet: accepted, so that it can say so plainly.
+#[derive(clap::Args)]
+struct Pending {
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+    args: Vec<String>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train a policy (ACT or MAQ-ACT) from demonstrations [not built yet]
+    #[command(long_about = "Train a policy from a dataset of demonstrations: AdamW with backbone/other parameter \
+        groups, gradient clipping, L1 + KL + load-balancing losses, the router temperature schedule, atomic periodic \
+        checkpoints and --resume. Not built yet: arrives with the ACT adapter (issue 3).")]
+    Train(Pending),
+    /// Fine-tune a pretrained VLA with LoRA (OpenVLA-OFT) [not built yet]
+    #[command(long_about = "Fine-tune a pretrained vision-language-action model with LoRA on all linear layers, \
+        swapping its placeholder action tokens for a Mixture of Action Queries. Not built yet: arrives with the \
+        OpenVLA-OFT adapter (issue 5).")]
+    Finetune(Pending),
+    /// Evaluate a checkpoint in the built-in simulator [not built yet]
+    #[command(long_about = "Roll a checkpoint out in the built-in bimanual simulator (transfer-cube, insertion) with \
+        temporal ensembling or open-loop chunks; report success rates with intervals and routing traces. Not built \
+        yet: arrives with the simulator and evaluation (issue 4).")]
+    Eval(Pending),
+    /// Serve a policy over the openpi websocket protocol [not built yet]
+    #[command(long_about = "Serve a checkpoint as an openpi-compatible websocket policy server (msgpack frames, \
+        /healthz). Not built yet: arrives with the policy server issue.")]
+    Serve(Pending),
+    /// Predict action chunks for a batch of observations [not built yet]
+    #[command(long_about = "Read observations from a safetensors file, predict un-normalized action chunks (and MAQ \
+        gates) and write them to a safetensors file. Not built yet: arrives with the ACT adapter (issue 3).")]
+    Infer(Pending),
+    /// Count a backbone's parameters and what its query provider adds
+    Audit(audit::AuditArgs),
+    /// Generate demos, train ACT and MAQ-ACT, evaluate both and write a report [not built yet]
+    #[command(long_about = "The end-to-end demo: generate expert demonstrations in the built-in simulator, train ACT \
+        and MAQ-ACT with the same budget, evaluate both and write report.md with routing plots. Not built yet: \
+        arrives with issue 4.")]
+    Demo(Pending),
+    /// Inspect, convert and generate datasets [not built yet]
+    #[command(long_about = "Dataset tools: `data info`, `data convert` (LeRobot v3 <-> MCAP) and `data generate` \
+        (scripted experts in the built-in simulator). Not built yet: arrives with issue 4.")]
+    Data(Pending),
+}
+
+fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
+    anyhow::bail!("`maq {command}` is not built yet ({issue})")
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Train(_) => not_built("train", "arrives with the ACT adapter, issue 3"),
+        Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
+        Command::Eval(_) => not_built("eval", "arrives with the simulator and evaluation, issue 4"),
+        Command::Serve(_) => not_built("serve", "arrives with the policy server, issue 6"),
+        Command::Infer(_) => not_built("infer", "arrives with the ACT adapter, issue 3"),
+        Command::Audit(args) => audit::run(args),
+        Command::Demo(_) => not_built("demo", "arrives with the simulator and evaluation, issue 4"),
+        Command::Data(_) => not_built("data", "arrives with the datasets, issue 4"),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -25,7 +25,7 @@ pub mod schedule;
 pub mod train;
 
 pub use error::{Error, Result};
-pub use params::ParamCount;
+pub use params::{Audit, AuditComponent, ParamCount};
 pub use policy::{Batch, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, TrainableGroup};
 pub use query::{
     build_query_provider, FixedQueries, MixtureConfig, MixtureOfActionQueries, PlaceholderQueries, QueryConfig,

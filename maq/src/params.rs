@@ -87,6 +87,78 @@ impl ParamCount {
     }
 }
 
+/// One row of a parameter audit.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct AuditComponent {
+    pub name: String,
+    pub params: usize,
+    pub trainable: bool,
+}
+
+/// A model's parameters by component, with its query provider and router broken out.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Audit {
+    pub backbone: String,
+    /// Which query provider was audited (`fixed`, `placeholder`, `maq`).
+    pub queries: String,
+    pub components: Vec<AuditComponent>,
+    pub total_params: usize,
+    pub trainable_params: usize,
+    /// The query provider, its router included.
+    pub query_params: usize,
+    pub router_params: usize,
+    /// The query parameters of the backbone's own (default) provider.
+    pub default_query_params: usize,
+    /// `(query_params − default_query_params) / total_params × 100`.
+    pub overhead_percent: f64,
+}
+
+impl Audit {
+    /// Splits `count` into components: each `(label, prefixes, trainable)` takes the tensors under its
+    /// prefixes; tensors under none are reported as `other` so nothing goes uncounted.
+    pub fn from_count(
+        backbone: &str,
+        queries: &str,
+        count: &ParamCount,
+        components: &[(&str, &[&str], bool)],
+        query_prefix: &str,
+        router_prefix: &str,
+        default_query_params: usize,
+    ) -> Self {
+        let mut rows: Vec<AuditComponent> = components
+            .iter()
+            .map(|(label, prefixes, trainable)| AuditComponent {
+                name: label.to_string(),
+                params: prefixes.iter().map(|p| count.under(p)).sum(),
+                trainable: *trainable,
+            })
+            .filter(|c| c.params > 0)
+            .collect();
+        let other: usize = count
+            .shapes()
+            .iter()
+            .filter(|(name, _)| !components.iter().any(|(_, ps, _)| ps.iter().any(|p| is_under(name, p))))
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum();
+        if other > 0 {
+            rows.push(AuditComponent { name: "other".into(), params: other, trainable: true });
+        }
+        let total = count.total();
+        let query_params = count.under(query_prefix);
+        Audit {
+            backbone: backbone.into(),
+            queries: queries.into(),
+            trainable_params: rows.iter().filter(|c| c.trainable).map(|c| c.params).sum(),
+            components: rows,
+            total_params: total,
+            query_params,
+            router_params: count.under(router_prefix),
+            default_query_params,
+            overhead_percent: (query_params as f64 - default_query_params as f64) / total.max(1) as f64 * 100.0,
+        }
+    }
+}
+
 /// Whether `name` is the module path `prefix` or lies under it.
 pub fn is_under(name: &str, prefix: &str) -> bool {
     prefix.is_empty() || name == prefix || (name.starts_with(prefix) && name.as_bytes().get(prefix.len()) == Some(&b'.'))

@@ -1,4 +1,29 @@
-//! ACT (Action Chunking Transformer) adapter for maq, LeRobot checkpoint compatible
+//! # maq-act — the Action Chunking Transformer with pluggable action queries
 //!
-//! Not built yet: this crate is an empty placeholder until issue 3 (ACT adapter) lands. It exports nothing, so nothing
-//! can mistake it for a working implementation.
+//! ACT (Zhao et al., 2023, <https://arxiv.org/abs/2304.13705>) as LeRobot implements it
+//! (`lerobot/policies/act`), with the decoder's query position embedding injected as a
+//! [`maq::QueryProvider`]: [`maq::FixedQueries`] under `decoder_pos_embed` is ACT itself, a
+//! [`maq::MixtureOfActionQueries`] with a latent pooling router over the encoder memory is MAQ-ACT.
+//! Tensor names follow LeRobot's `model.safetensors` (without the `model.` prefix inside [`Act`]).
+
+pub mod audit;
+pub mod config;
+pub mod model;
+pub mod resnet;
+
+pub use config::{ActConfig, FeatureDef};
+pub use model::{kl_divergence, Act, ActInputs, ActOutput};
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Maq(#[from] maq::Error),
+    #[error("invalid ACT config: {0}")]
+    Config(String),
+    #[error("ACT input: {0}")]
+    Input(String),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;

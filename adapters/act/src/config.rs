@@ -1,0 +1,193 @@
+//! ACT configuration with LeRobot's `config.json` field names and defaults
+//! (`lerobot/policies/act/configuration_act.py`), plus the query provider `maq` injects.
+
+use indexmap::IndexMap;
+use maq::{FeatureKind, MixtureConfig, QueryConfig, RouterConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// One entry of `input_features` / `output_features`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureDef {
+    #[serde(rename = "type")]
+    pub kind: FeatureKind,
+    pub shape: Vec<usize>,
+}
+
+/// LeRobot's `ACTConfig`. Unknown fields of a LeRobot `config.json` are kept in `extra`, so a checkpoint
+/// written back in LeRobot's layout loses nothing.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ActConfig {
+    /// Input features in checkpoint order (camera order matters: tokens are concatenated in it).
+    pub input_features: IndexMap<String, FeatureDef>,
+    pub output_features: IndexMap<String, FeatureDef>,
+    pub chunk_size: usize,
+    pub n_action_steps: usize,
+    pub vision_backbone: String,
+    pub pretrained_backbone_weights: Option<String>,
+    pub replace_final_stride_with_dilation: bool,
+    pub pre_norm: bool,
+    pub dim_model: usize,
+    pub n_heads: usize,
+    pub dim_feedforward: usize,
+    pub feedforward_activation: String,
+    pub n_encoder_layers: usize,
+    pub n_decoder_layers: usize,
+    pub use_vae: bool,
+    pub latent_dim: usize,
+    pub n_vae_encoder_layers: usize,
+    pub temporal_ensemble_coeff: Option<f64>,
+    pub dropout: f32,
+    pub kl_weight: f64,
+    pub optimizer_lr: f64,
+    pub optimizer_weight_decay: f64,
+    pub optimizer_lr_backbone: f64,
+    /// The action query provider (`maq` extension; absent in LeRobot files, where it is the fixed query).
+    pub queries: QueryConfig,
+    #[serde(flatten)]
+    pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+impl Default for ActConfig {
+    fn default() -> Self {
+        Self {
+            input_features: IndexMap::new(),
+            output_features: IndexMap::new(),
+            chunk_size: 100,
+            n_action_steps: 100,
+            vision_backbone: "resnet18".into(),
+            pretrained_backbone_weights: Some("ResNet18_Weights.IMAGENET1K_V1".into()),
+            replace_final_stride_with_dilation: false,
+            pre_norm: false,
+            dim_model: 512,
+            n_heads: 8,
+            dim_feedforward: 3200,
+            feedforward_activation: "relu".into(),
+            n_encoder_layers: 4,
+            n_decoder_layers: 1,
+            use_vae: true,
+            latent_dim: 32,
+            n_vae_encoder_layers: 4,
+            temporal_ensemble_coeff: None,
+            dropout: 0.1,
+            kl_weight: 10.0,
+            optimizer_lr: 1e-5,
+            optimizer_weight_decay: 1e-4,
+            optimizer_lr_backbone: 1e-5,
+            queries: QueryConfig::Fixed,
+            extra: serde_json::Map::new(),
+        }
+    }
+}
+
+impl ActConfig {
+    /// LeRobot's defaults for the ALOHA setting: 14-d state and action, one 480×640 top camera.
+    pub fn aloha() -> Self {
+        let mut cfg = Self::default();
+        cfg.input_features.insert("observation.state".into(), FeatureDef { kind: FeatureKind::State, shape: vec![14] });
+        cfg.input_features
+            .insert("observation.images.top".into(), FeatureDef { kind: FeatureKind::Visual, shape: vec![3, 480, 640] });
+        cfg.output_features.insert("action".into(), FeatureDef { kind: FeatureKind::Action, shape: vec![14] });
+        cfg
+    }
+
+    /// The paper's MAQ-ACT query provider: N queries mixed by a latent pooling router.
+    pub fn maq_queries(num_queries: usize) -> QueryConfig {
+        QueryConfig::Mixture(MixtureConfig::new(num_queries, RouterConfig::latent_pooling_default()))
+    }
+
+    fn feature_of(&self, kind: FeatureKind) -> Option<(&String, &FeatureDef)> {
+        self.input_features.iter().find(|(_, f)| f.kind == kind)
+    }
+
+    /// Dimension of `observation.state`, if the policy reads the robot state.
+    pub fn state_dim(&self) -> Option<usize> {
+        self.feature_of(FeatureKind::State).map(|(_, f)| f.shape[0])
+    }
+
+    /// Dimension of `observation.environment_state`, if present.
+    pub fn env_state_dim(&self) -> Option<usize> {
+        self.feature_of(FeatureKind::Env).map(|(_, f)| f.shape[0])
+    }
+
+    /// Camera feature names in checkpoint order.
+    pub fn image_features(&self) -> Vec<(&String, &FeatureDef)> {
+        self.input_features.iter().filter(|(_, f)| f.kind == FeatureKind::Visual).collect()
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.output_features.values().find(|f| f.kind == FeatureKind::Action).map(|f| f.shape[0]).unwrap_or(0)
+    }
+
+    /// Tokens before the camera tokens: latent, then state and env state when present.
+    pub fn n_1d_tokens(&self) -> usize {
+        1 + self.state_dim().is_some() as usize + self.env_state_dim().is_some() as usize
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.vision_backbone != "resnet18" {
+            return bad(format!("vision_backbone '{}' is not supported (only resnet18)", self.vision_backbone));
+        }
+        if self.replace_final_stride_with_dilation {
+            // torchvision's BasicBlock raises "Dilation > 1 not supported in BasicBlock" for resnet18 too.
+            return bad("replace_final_stride_with_dilation needs a bottleneck ResNet; resnet18 (BasicBlock) does not support dilation".into());
+        }
+        for (name, f) in &self.input_features {
+            let ok = match f.kind {
+                FeatureKind::Visual => f.shape.len() == 3 && f.shape[0] == 3 && f.shape[1] > 0 && f.shape[2] > 0,
+                FeatureKind::State | FeatureKind::Env => f.shape.len() == 1 && f.shape[0] > 0,
+                _ => false,
+            };
+            if !ok {
+                return bad(format!("input feature '{name}' has type {:?} and shape {:?}, which ACT cannot read", f.kind, f.shape));
+            }
+        }
+        if self.input_features.values().filter(|f| f.kind == FeatureKind::State).count() > 1
+            || self.input_features.values().filter(|f| f.kind == FeatureKind::Env).count() > 1
+        {
+            return bad("ACT reads at most one STATE and one ENV input feature".into());
+        }
+        if self.image_features().is_empty() && self.env_state_dim().is_none() {
+            return bad("ACT needs at least one camera or an environment state among its input features".into());
+        }
+        if self.action_dim() == 0 {
+            return bad("output_features has no ACTION feature".into());
+        }
+        if self.dim_model == 0 || self.n_heads == 0 || self.dim_model % self.n_heads != 0 {
+            return bad(format!("dim_model {} must be a positive multiple of n_heads {}", self.dim_model, self.n_heads));
+        }
+        if self.dim_model % 4 != 0 && !self.image_features().is_empty() {
+            return bad(format!("dim_model {} must be divisible by 4 for the 2D sine position embedding", self.dim_model));
+        }
+        if self.chunk_size == 0 || self.n_action_steps == 0 || self.n_action_steps > self.chunk_size {
+            return bad(format!("need 0 < n_action_steps ({}) <= chunk_size ({})", self.n_action_steps, self.chunk_size));
+        }
+        if self.n_decoder_layers == 0 || self.n_encoder_layers == 0 || (self.use_vae && self.n_vae_encoder_layers == 0) {
+            return bad("encoder, decoder and VAE encoder need at least one layer each".into());
+        }
+        if !matches!(self.feedforward_activation.as_str(), "relu" | "gelu") {
+            return bad(format!("feedforward_activation '{}' is not supported (relu or gelu)", self.feedforward_activation));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout must be in [0, 1), got {}", self.dropout));
+        }
+        if self.temporal_ensemble_coeff.is_some() && self.n_action_steps != 1 {
+            return bad("temporal ensembling needs n_action_steps = 1 (a new chunk every step)".into());
+        }
+        self.queries.validate()?;
+        if matches!(self.queries, QueryConfig::Placeholder { .. }) {
+            return bad("ACT adds its query as a position embedding: use fixed or maq queries, not placeholder".into());
+        }
+        Ok(())
+    }
+
+    pub fn activation(&self) -> maq::nn::Activation {
+        match self.feedforward_activation.as_str() {
+            "gelu" => maq::nn::Activation::Gelu,
+            _ => maq::nn::Activation::Relu,
+        }
+    }
+}

@@ -1,0 +1,433 @@
+//! The ACT network (`ACT` in LeRobot's `modeling_act.py`): optional CVAE encoder, ResNet18 camera
+//! features, transformer encoder over `[latent, state, env, camera tokens]`, transformer decoder whose query
+//! position embedding comes from the injected [`QueryProvider`], and the action head.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{Conv2d, Conv2dConfig, Init, Linear, VarBuilder};
+use maq::nn::{dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, MultiheadAttention};
+use maq::{build_query_provider, QueryContext, QueryOutput, QueryProvider};
+
+use crate::config::ActConfig;
+use crate::resnet::ResNet18;
+
+/// ACT's transformers initialize every matrix xavier-uniform (`_reset_parameters`).
+fn xavier(rows: usize, cols: usize) -> Init {
+    let bound = (6.0 / (rows + cols) as f64).sqrt();
+    Init::Uniform { lo: -bound, up: bound }
+}
+
+/// `nn.Linear` with a xavier-uniform weight (PyTorch's default bias init).
+fn xavier_linear(din: usize, dout: usize, vb: VarBuilder) -> Result<Linear> {
+    let w = vb.get_with_hints((dout, din), "weight", xavier(dout, din))?;
+    let bound = 1.0 / (din as f64).sqrt();
+    let b = vb.get_with_hints(dout, "bias", Init::Uniform { lo: -bound, up: bound })?;
+    Ok(Linear::new(w, Some(b)))
+}
+
+fn add_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
+    match pos {
+        Some(p) => x.broadcast_add(p),
+        None => Ok(x.clone()),
+    }
+}
+
+struct FeedForward {
+    linear1: Linear,
+    linear2: Linear,
+    activation: Activation,
+    dropout: f32,
+}
+
+impl FeedForward {
+    fn new(cfg: &ActConfig, vb: &VarBuilder) -> Result<Self> {
+        let (d, f) = (cfg.dim_model, cfg.dim_feedforward);
+        Ok(Self {
+            linear1: xavier_linear(d, f, vb.pp("linear1"))?,
+            linear2: xavier_linear(f, d, vb.pp("linear2"))?,
+            activation: cfg.activation(),
+            dropout: cfg.dropout,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let h = self.activation.forward(&self.linear1.forward(x)?)?;
+        self.linear2.forward(&dropout(&h, self.dropout, train)?)
+    }
+}
+
+fn attention(cfg: &ActConfig, vb: VarBuilder) -> Result<MultiheadAttention> {
+    // The packed in_proj is a matrix of the transformer, so xavier-initialized like the others: the
+    // generic PyTorch init of MultiheadAttention gives the same bound.
+    MultiheadAttention::new(cfg.dim_model, cfg.n_heads, cfg.dropout, vb)
+}
+
+struct EncoderLayer {
+    self_attn: MultiheadAttention,
+    ffn: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    pre_norm: bool,
+    dropout: f32,
+}
+
+impl EncoderLayer {
+    fn new(cfg: &ActConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: attention(cfg, vb.pp("self_attn"))?,
+            ffn: FeedForward::new(cfg, &vb)?,
+            norm1: LayerNorm::new(cfg.dim_model, 1e-5, vb.pp("norm1"))?,
+            norm2: LayerNorm::new(cfg.dim_model, 1e-5, vb.pp("norm2"))?,
+            pre_norm: cfg.pre_norm,
+            dropout: cfg.dropout,
+        })
+    }
+
+    /// x `(B, S, D)`, pos `(1 or B, S, D)` added to queries and keys only.
+    fn forward(&self, x: &Tensor, pos: Option<&Tensor>, key_padding_mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let skip = x.clone();
+        let h = if self.pre_norm { self.norm1.forward(x)? } else { x.clone() };
+        let qk = add_pos(&h, pos)?;
+        let h = self.self_attn.forward(&qk, &qk, &h, key_padding_mask, train)?;
+        let mut x = (skip + dropout(&h, self.dropout, train)?)?;
+        let skip;
+        let h = if self.pre_norm {
+            skip = x.clone();
+            self.norm2.forward(&x)?
+        } else {
+            x = self.norm1.forward(&x)?;
+            skip = x.clone();
+            x
+        };
+        let x = (skip + dropout(&self.ffn.forward(&h, train)?, self.dropout, train)?)?;
+        if self.pre_norm {
+            Ok(x)
+        } else {
+            self.norm2.forward(&x)
+        }
+    }
+}
+
+/// `ACTEncoder`: layers, then `norm` only with pre-norm (post-norm's is `nn.Identity`, with no weights).
+struct Encoder {
+    layers: Vec<EncoderLayer>,
+    norm: Option<LayerNorm>,
+}
+
+impl Encoder {
+    fn new(cfg: &ActConfig, n_layers: usize, vb: VarBuilder) -> Result<Self> {
+        let layers = (0..n_layers).map(|i| EncoderLayer::new(cfg, vb.pp("layers").pp(i))).collect::<Result<_>>()?;
+        let norm = if cfg.pre_norm { Some(LayerNorm::new(cfg.dim_model, 1e-5, vb.pp("norm"))?) } else { None };
+        Ok(Self { layers, norm })
+    }
+
+    fn forward(&self, x: &Tensor, pos: Option<&Tensor>, key_padding_mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+        let mut x = x.clone();
+        for layer in &self.layers {
+            x = layer.forward(&x, pos, key_padding_mask, train)?;
+        }
+        match &self.norm {
+            Some(n) => n.forward(&x),
+            None => Ok(x),
+        }
+    }
+}
+
+struct DecoderLayer {
+    self_attn: MultiheadAttention,
+    multihead_attn: MultiheadAttention,
+    ffn: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    norm3: LayerNorm,
+    pre_norm: bool,
+    dropout: f32,
+}
+
+impl DecoderLayer {
+    fn new(cfg: &ActConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: attention(cfg, vb.pp("self_attn"))?,
+            multihead_attn: attention(cfg, vb.pp("multihead_attn"))?,
+            ffn: FeedForward::new(cfg, &vb)?,
+            norm1: LayerNorm::new(cfg.dim_model, 1e-5, vb.pp("norm1"))?,
+            norm2: LayerNorm::new(cfg.dim_model, 1e-5, vb.pp("norm2"))?,
+            norm3: LayerNorm::new(cfg.dim_model, 1e-5, vb.pp("norm3"))?,
+            pre_norm: cfg.pre_norm,
+            dropout: cfg.dropout,
+        })
+    }
+
+    /// x `(B, K, D)`, memory `(B, S, D)`, query_pos `(B, K, D)`, memory_pos `(1, S, D)`.
+    fn forward(&self, x: &Tensor, memory: &Tensor, query_pos: &Tensor, memory_pos: &Tensor, train: bool) -> Result<Tensor> {
+        let drop = |t: &Tensor| dropout(t, self.dropout, train);
+        // Self-attention block.
+        let skip = x.clone();
+        let h = if self.pre_norm { self.norm1.forward(x)? } else { x.clone() };
+        let qk = (&h + query_pos)?;
+        let mut x = (skip + drop(&self.self_attn.forward(&qk, &qk, &h, None, train)?)?)?;
+        // Cross-attention block.
+        let (h, skip) = if self.pre_norm {
+            (self.norm2.forward(&x)?, x.clone())
+        } else {
+            x = self.norm1.forward(&x)?;
+            (x.clone(), x.clone())
+        };
+        let keys = memory.broadcast_add(memory_pos)?;
+        let cross = self.multihead_attn.forward(&(&h + query_pos)?, &keys, memory, None, train)?;
+        x = (skip + drop(&cross)?)?;
+        // Feed-forward block.
+        let (h, skip) = if self.pre_norm {
+            (self.norm3.forward(&x)?, x.clone())
+        } else {
+            x = self.norm2.forward(&x)?;
+            (x.clone(), x.clone())
+        };
+        let x = (skip + drop(&self.ffn.forward(&h, train)?)?)?;
+        if self.pre_norm {
+            Ok(x)
+        } else {
+            self.norm3.forward(&x)
+        }
+    }
+}
+
+struct Decoder {
+    layers: Vec<DecoderLayer>,
+    norm: LayerNorm,
+}
+
+/// The CVAE posterior encoder over `[cls, state?, actions]`.
+struct VaeEncoder {
+    encoder: Encoder,
+    cls_embed: Tensor,
+    robot_state_input_proj: Option<Linear>,
+    action_input_proj: Linear,
+    latent_output_proj: Linear,
+    /// Fixed 1D sinusoid table `(1, 1 + state? + chunk, D)` (a buffer in LeRobot).
+    pos_enc: Tensor,
+    latent_dim: usize,
+}
+
+/// Inputs of one forward pass, already normalized. Cameras are in config order.
+pub struct ActInputs<'a> {
+    pub state: Option<&'a Tensor>,
+    pub env_state: Option<&'a Tensor>,
+    pub images: Vec<&'a Tensor>,
+    /// Target chunk `(B, K, A)` and its padding `(B, K)`: with both, training passes run the CVAE posterior.
+    pub actions: Option<&'a Tensor>,
+    pub action_is_pad: Option<&'a Tensor>,
+    /// Standard-normal noise `(B, latent)` for the reparameterization (drawn here when `None`).
+    pub latent_noise: Option<&'a Tensor>,
+}
+
+/// What the network returns.
+pub struct ActOutput {
+    /// `(B, K, A)` normalized actions.
+    pub actions: Tensor,
+    /// `(mu, log σ²)` of the CVAE posterior, each `(B, latent)`, in training passes with the VAE.
+    pub latent: Option<(Tensor, Tensor)>,
+    /// The query provider's output (its routing and auxiliary loss).
+    pub query: QueryOutput,
+}
+
+pub struct Act {
+    cfg: ActConfig,
+    vae: Option<VaeEncoder>,
+    backbone: Option<ResNet18>,
+    encoder: Encoder,
+    decoder: Decoder,
+    encoder_robot_state_input_proj: Option<Linear>,
+    encoder_env_state_input_proj: Option<Linear>,
+    encoder_latent_input_proj: Linear,
+    encoder_img_feat_input_proj: Option<Conv2d>,
+    encoder_1d_feature_pos_embed: Tensor,
+    queries: Box<dyn QueryProvider>,
+    action_head: Linear,
+    /// Names of tensors that are buffers, never trained (frozen batch norm).
+    frozen: Vec<String>,
+    /// 2D sine embeddings by feature-map size: they depend only on (h, w).
+    camera_pos_cache: Mutex<HashMap<(usize, usize), Tensor>>,
+}
+
+/// Where the injected query provider's weights live: ACT's own `decoder_pos_embed`, or `maq.*` for a mixture.
+pub fn query_prefix(cfg: &ActConfig) -> &'static str {
+    match cfg.queries {
+        maq::QueryConfig::Mixture(_) => "maq",
+        _ => "decoder_pos_embed",
+    }
+}
+
+impl Act {
+    /// Builds the network under `vb` (LeRobot's keys, without the `model.` prefix).
+    pub fn new(cfg: &ActConfig, vb: VarBuilder) -> crate::Result<Self> {
+        cfg.validate()?;
+        let d = cfg.dim_model;
+        let state_dim = cfg.state_dim();
+        let mut frozen = Vec::new();
+        let vae = if cfg.use_vae {
+            let n_tokens = 1 + state_dim.is_some() as usize + cfg.chunk_size;
+            Some(VaeEncoder {
+                encoder: Encoder::new(cfg, cfg.n_vae_encoder_layers, vb.pp("vae_encoder"))?,
+                cls_embed: vb.pp("vae_encoder_cls_embed").get_with_hints((1, d), "weight", Init::Randn { mean: 0.0, stdev: 1.0 })?,
+                robot_state_input_proj: state_dim.map(|s| linear(s, d, vb.pp("vae_encoder_robot_state_input_proj"))).transpose()?,
+                action_input_proj: linear(cfg.action_dim(), d, vb.pp("vae_encoder_action_input_proj"))?,
+                latent_output_proj: linear(d, 2 * cfg.latent_dim, vb.pp("vae_encoder_latent_output_proj"))?,
+                pos_enc: sinusoid_table_1d(n_tokens, d, vb.device())?.to_dtype(vb.dtype())?.unsqueeze(0)?,
+                latent_dim: cfg.latent_dim,
+            })
+        } else {
+            None
+        };
+        let has_cameras = !cfg.image_features().is_empty();
+        let backbone = if has_cameras { Some(ResNet18::new(vb.pp("backbone"), &mut frozen)?) } else { None };
+        let encoder_img_feat_input_proj = if has_cameras {
+            let pvb = vb.pp("encoder_img_feat_input_proj");
+            let cin = ResNet18::OUT_CHANNELS;
+            let bound = 1.0 / (cin as f64).sqrt();
+            let w = pvb.get_with_hints((d, cin, 1, 1), "weight", Init::Uniform { lo: -bound, up: bound })?;
+            let b = pvb.get_with_hints(d, "bias", Init::Uniform { lo: -bound, up: bound })?;
+            Some(Conv2d::new(w, Some(b), Conv2dConfig::default()))
+        } else {
+            None
+        };
+        let decoder = Decoder {
+            layers: (0..cfg.n_decoder_layers).map(|i| DecoderLayer::new(cfg, vb.pp("decoder").pp("layers").pp(i))).collect::<Result<_>>()?,
+            norm: LayerNorm::new(d, 1e-5, vb.pp("decoder").pp("norm"))?,
+        };
+        let queries = build_query_provider(&cfg.queries, cfg.chunk_size, d, vb.pp(query_prefix(cfg)))?;
+        Ok(Self {
+            vae,
+            backbone,
+            encoder: Encoder::new(cfg, cfg.n_encoder_layers, vb.pp("encoder"))?,
+            decoder,
+            encoder_robot_state_input_proj: state_dim.map(|s| linear(s, d, vb.pp("encoder_robot_state_input_proj"))).transpose()?,
+            encoder_env_state_input_proj: cfg.env_state_dim().map(|e| linear(e, d, vb.pp("encoder_env_state_input_proj"))).transpose()?,
+            encoder_latent_input_proj: linear(cfg.latent_dim, d, vb.pp("encoder_latent_input_proj"))?,
+            encoder_img_feat_input_proj,
+            encoder_1d_feature_pos_embed: vb.pp("encoder_1d_feature_pos_embed").get_with_hints(
+                (cfg.n_1d_tokens(), d),
+                "weight",
+                Init::Randn { mean: 0.0, stdev: 1.0 },
+            )?,
+            queries,
+            action_head: linear(d, cfg.action_dim(), vb.pp("action_head"))?,
+            frozen,
+            camera_pos_cache: Mutex::new(HashMap::new()),
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn config(&self) -> &ActConfig {
+        &self.cfg
+    }
+
+    pub fn query_provider(&self) -> &dyn QueryProvider {
+        self.queries.as_ref()
+    }
+
+    /// Tensor names that are buffers (frozen batch norm), relative to the builder root.
+    pub fn frozen_tensors(&self) -> &[String] {
+        &self.frozen
+    }
+
+    fn camera_pos(&self, h: usize, w: usize, dtype: DType, device: &candle_core::Device) -> Result<Tensor> {
+        let mut cache = self.camera_pos_cache.lock().expect("position cache lock");
+        if let Some(t) = cache.get(&(h, w)) {
+            return Ok(t.clone());
+        }
+        // (D, h, w) → (h·w, D), row-major over the feature map like `rearrange("b c h w -> (h w) b c")`.
+        let pos = sine_position_embedding_2d(h, w, self.cfg.dim_model, device)?
+            .to_dtype(dtype)?
+            .flatten_from(1)?
+            .t()?
+            .contiguous()?;
+        cache.insert((h, w), pos.clone());
+        Ok(pos)
+    }
+
+    /// The CVAE posterior `(mu, log σ²)` over `[cls, state?, actions]`.
+    fn posterior(&self, vae: &VaeEncoder, inputs: &ActInputs, actions: &Tensor, is_pad: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+        let b = actions.dim(0)?;
+        let d = self.cfg.dim_model;
+        let mut tokens = vec![vae.cls_embed.unsqueeze(0)?.broadcast_as((b, 1, d))?.contiguous()?];
+        if let (Some(proj), Some(state)) = (&vae.robot_state_input_proj, inputs.state) {
+            tokens.push(proj.forward(state)?.unsqueeze(1)?);
+        }
+        let n_prefix = tokens.len();
+        tokens.push(vae.action_input_proj.forward(actions)?);
+        let x = Tensor::cat(&tokens, 1)?; // (B, 1 + state? + K, D)
+        let prefix_pad = Tensor::zeros((b, n_prefix), DType::U8, actions.device())?;
+        let mask = Tensor::cat(&[prefix_pad, is_pad.to_dtype(DType::U8)?], 1)?;
+        let out = vae.encoder.forward(&x, Some(&vae.pos_enc), Some(&mask), train)?;
+        let params = vae.latent_output_proj.forward(&out.narrow(1, 0, 1)?.squeeze(1)?)?; // (B, 2·latent)
+        Ok((params.narrow(1, 0, vae.latent_dim)?, params.narrow(1, vae.latent_dim, vae.latent_dim)?))
+    }
+
+    /// One forward pass. `step` drives the router temperature in training.
+    pub fn forward(&self, inputs: &ActInputs, train: bool, step: usize) -> crate::Result<ActOutput> {
+        let d = self.cfg.dim_model;
+        let reference = inputs.images.first().copied().or(inputs.env_state).or(inputs.state);
+        let reference = reference.ok_or_else(|| crate::Error::Input("ACT needs camera images or an environment state".into()))?;
+        let (b, device, dtype) = (reference.dim(0)?, reference.device().clone(), reference.dtype());
+
+        let latent = match (&self.vae, inputs.actions, inputs.action_is_pad, train) {
+            (Some(vae), Some(actions), Some(is_pad), true) => Some(self.posterior(vae, inputs, actions, is_pad, train)?),
+            _ => None,
+        };
+        let latent_sample = match &latent {
+            Some((mu, logvar)) => {
+                let noise = match inputs.latent_noise {
+                    Some(n) => n.clone(),
+                    None => mu.randn_like(0.0, 1.0)?,
+                };
+                (mu + (logvar / 2.0)?.exp()? * noise)?
+            }
+            None => Tensor::zeros((b, self.cfg.latent_dim), dtype, &device)?,
+        };
+
+        // Encoder tokens: [latent, state?, env?, camera tokens...], each with its position embedding.
+        let mut tokens = vec![self.encoder_latent_input_proj.forward(&latent_sample)?.unsqueeze(1)?];
+        if let Some(proj) = &self.encoder_robot_state_input_proj {
+            let state = inputs.state.ok_or_else(|| crate::Error::Input("missing observation.state".into()))?;
+            tokens.push(proj.forward(state)?.unsqueeze(1)?);
+        }
+        if let Some(proj) = &self.encoder_env_state_input_proj {
+            let env = inputs.env_state.ok_or_else(|| crate::Error::Input("missing observation.environment_state".into()))?;
+            tokens.push(proj.forward(env)?.unsqueeze(1)?);
+        }
+        let mut pos = vec![self.encoder_1d_feature_pos_embed.clone()];
+        if let (Some(backbone), Some(proj)) = (&self.backbone, &self.encoder_img_feat_input_proj) {
+            for img in &inputs.images {
+                let feat = backbone.forward(img)?; // (B, 512, h, w)
+                let (_, _, h, w) = feat.dims4()?;
+                pos.push(self.camera_pos(h, w, dtype, &device)?);
+                let feat = proj.forward(&feat)?; // (B, D, h, w)
+                tokens.push(feat.flatten_from(2)?.transpose(1, 2)?); // (B, h·w, D)
+            }
+        }
+        let x = Tensor::cat(&tokens, 1)?; // (B, S, D)
+        let pos = Tensor::cat(&pos, 0)?.unsqueeze(0)?; // (1, S, D)
+        let memory = self.encoder.forward(&x, Some(&pos), None, train)?;
+
+        // The chunk query: ACT's learned embedding, or MAQ's routed mixture over the encoder memory.
+        let ctx = if train { QueryContext::training(step) } else { QueryContext::inference() };
+        let query = self.queries.forward(&ctx.with_group("encoder", memory.clone())?)?;
+        let query_pos = query.queries.to_dtype(dtype)?; // (B, K, D)
+        let mut y = Tensor::zeros((b, self.cfg.chunk_size, d), dtype, &device)?;
+        for layer in &self.decoder.layers {
+            y = layer.forward(&y, &memory, &query_pos, &pos, train)?;
+        }
+        let y = self.decoder.norm.forward(&y)?;
+        let actions = self.action_head.forward(&y)?; // (B, K, A)
+        Ok(ActOutput { actions, latent, query })
+    }
+}
+
+/// `mean_batch Σ_latent −½(1 + log σ² − μ² − σ²)`, LeRobot's KL term.
+pub fn kl_divergence(mu: &Tensor, logvar: &Tensor) -> Result<Tensor> {
+    let inner = ((logvar + 1.0)? - mu.sqr()? - logvar.exp()?)?;
+    (inner * -0.5)?.sum(D::Minus1)?.mean_all()
+}

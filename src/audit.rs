@@ -1,0 +1,132 @@
+//! `maq audit`: build a backbone on a shape-recording var builder (nothing allocated) and report its
+//! parameters by component, with the query provider and its router broken out.
+
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+use maq::Audit;
+
+use crate::backbones::{self, Backbone, QueryChoice};
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum QueriesArg {
+    /// The backbone's own learned query embedding (ACT)
+    Fixed,
+    /// Placeholder tokens (decoder-only VLAs)
+    Placeholder,
+    /// A Mixture of Action Queries
+    Maq,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum RouterArg {
+    /// Perceiver-style latent pooling (MAQ-ACT)
+    Latent,
+    /// Flatten the context tokens, then linear (CLIP-RT+)
+    Token,
+    /// Mean per modality, then linear (OpenVLA-OFT)
+    Mean,
+}
+
+#[derive(Args)]
+pub struct AuditArgs {
+    /// Backbone to audit
+    #[arg(long, value_enum)]
+    backbone: Backbone,
+    /// Query provider; defaults to the backbone's own
+    #[arg(long, value_enum)]
+    queries: Option<QueriesArg>,
+    /// Number of mixed queries N (with --queries maq; default: the paper's value for the backbone)
+    #[arg(long)]
+    num_queries: Option<usize>,
+    /// Router of the mixture (default: the paper's choice for the backbone)
+    #[arg(long, value_enum)]
+    router: Option<RouterArg>,
+    /// Backbone config file (JSON) instead of the default geometry
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Print one JSON object instead of a table
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn run(args: AuditArgs) -> anyhow::Result<()> {
+    let queries = match args.queries {
+        None => QueryChoice::Default,
+        Some(QueriesArg::Fixed) => QueryChoice::Fixed,
+        Some(QueriesArg::Placeholder) => QueryChoice::Placeholder,
+        Some(QueriesArg::Maq) => QueryChoice::Mixture { num_queries: args.num_queries, router: args.router.map(router_name) },
+    };
+    if args.num_queries.is_some() && !matches!(queries, QueryChoice::Mixture { .. }) {
+        anyhow::bail!("--num-queries only applies with --queries maq");
+    }
+    if args.router.is_some() && !matches!(queries, QueryChoice::Mixture { .. }) {
+        anyhow::bail!("--router only applies with --queries maq");
+    }
+    let audit = backbones::audit(args.backbone, &queries, args.config.as_deref())?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&audit)?);
+    } else {
+        print!("{}", table(&audit));
+    }
+    Ok(())
+}
+
+fn router_name(r: RouterArg) -> &'static str {
+    match r {
+        RouterArg::Latent => "latent",
+        RouterArg::Token => "token",
+        RouterArg::Mean => "mean",
+    }
+}
+
+/// `12345678` → `12,345,678`.
+fn thousands(n: usize) -> String {
+    let s = n.to_string();
+    let mut out = String::new();
+    for (i, c) in s.chars().enumerate() {
+        if i > 0 && (s.len() - i) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
+}
+
+fn table(a: &Audit) -> String {
+    let mut rows: Vec<(String, String, String)> =
+        a.components.iter().map(|c| (c.name.clone(), thousands(c.params), if c.trainable { "yes" } else { "no" }.to_string())).collect();
+    rows.push(("total".into(), thousands(a.total_params), thousands(a.trainable_params)));
+    let w0 = rows.iter().map(|r| r.0.len()).max().unwrap_or(0).max("component".len());
+    let w1 = rows.iter().map(|r| r.1.len()).max().unwrap_or(0).max("parameters".len());
+    let mut out = format!("{} backbone, {} queries\n\n", a.backbone, a.queries);
+    out += &format!("{:<w0$}  {:>w1$}  trainable\n", "component", "parameters");
+    out += &format!("{}  {}  ---------\n", "-".repeat(w0), "-".repeat(w1));
+    for (i, (name, params, trainable)) in rows.iter().enumerate() {
+        if i + 1 == rows.len() {
+            out += &format!("{}  {}  ---------\n", "-".repeat(w0), "-".repeat(w1));
+        }
+        out += &format!("{name:<w0$}  {params:>w1$}  {trainable}\n");
+    }
+    out += &format!(
+        "\nquery provider: {} parameters (router {}); the backbone's default provider: {}\noverhead: {:+.4}% of the total\n",
+        thousands(a.query_params),
+        thousands(a.router_params),
+        thousands(a.default_query_params),
+        a.overhead_percent
+    );
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::thousands;
+
+    #[test]
+    fn thousands_separators() {
+        assert_eq!(thousands(0), "0");
+        assert_eq!(thousands(999), "999");
+        assert_eq!(thousands(1000), "1,000");
+        assert_eq!(thousands(51_620_000), "51,620,000");
+    }
+}

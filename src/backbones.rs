@@ -1,0 +1,71 @@
+//! The one place that maps a backbone name to its adapter.
+
+use std::path::Path;
+
+use anyhow::{bail, Context};
+use clap::ValueEnum;
+use maq::{Audit, MixtureConfig, QueryConfig, RouterConfig};
+use maq_act::ActConfig;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum Backbone {
+    /// Action Chunking Transformer (LeRobot layout)
+    Act,
+    /// CLIP-RT+ (not built yet)
+    ClipRt,
+    /// OpenVLA-OFT (not built yet)
+    OpenvlaOft,
+}
+
+/// The query provider asked for on the command line.
+pub enum QueryChoice {
+    /// The backbone's own provider.
+    Default,
+    Fixed,
+    Placeholder,
+    Mixture { num_queries: Option<usize>, router: Option<&'static str> },
+}
+
+/// Reads an ACT config from a LeRobot/maq `config.json` or a checkpoint directory holding one.
+fn read_act_config(path: &Path) -> anyhow::Result<ActConfig> {
+    let file = if path.is_dir() { path.join("config.json") } else { path.to_path_buf() };
+    let text = std::fs::read_to_string(&file).with_context(|| format!("cannot read {}", file.display()))?;
+    let cfg: ActConfig = serde_json::from_str(&text).with_context(|| format!("{} is not an ACT config", file.display()))?;
+    Ok(cfg)
+}
+
+fn act_queries(cfg: &ActConfig, choice: &QueryChoice) -> anyhow::Result<QueryConfig> {
+    Ok(match choice {
+        QueryChoice::Default => cfg.queries.clone(),
+        QueryChoice::Fixed => QueryConfig::Fixed,
+        QueryChoice::Placeholder => bail!("ACT adds its query as a position embedding; use --queries fixed or maq"),
+        QueryChoice::Mixture { num_queries, router } => {
+            let n = num_queries.unwrap_or(8);
+            let router = match router.unwrap_or("latent") {
+                "latent" => RouterConfig::latent_pooling_default(),
+                // ACT's context is its whole encoder memory: the latent, state/env tokens and every camera token.
+                "token" => {
+                    let camera_tokens: usize = cfg.image_features().iter().map(|(_, f)| f.shape[1].div_ceil(32) * f.shape[2].div_ceil(32)).sum();
+                    RouterConfig::TokenPreserving { num_tokens: cfg.n_1d_tokens() + camera_tokens, hidden_dim: None }
+                }
+                _ => RouterConfig::MeanPooling { pools: vec![vec!["encoder".into()]], hidden_dim: None },
+            };
+            QueryConfig::Mixture(MixtureConfig::new(n, router))
+        }
+    })
+}
+
+pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>) -> anyhow::Result<Audit> {
+    match backbone {
+        Backbone::Act => {
+            let mut cfg = match config {
+                Some(p) => read_act_config(p)?,
+                None => ActConfig::aloha(),
+            };
+            cfg.queries = act_queries(&cfg, queries)?;
+            Ok(maq_act::audit::audit(&cfg)?)
+        }
+        Backbone::ClipRt => bail!("the clip-rt backbone is not built yet (CLIP-RT+ adapter issue)"),
+        Backbone::OpenvlaOft => bail!("the openvla-oft backbone is not built yet (issue 5)"),
+    }
+}
