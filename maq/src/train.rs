@@ -94,11 +94,13 @@ impl AdamW {
             for p in &mut group.params {
                 let Some(grad) = grads.get(p.var.as_tensor()) else { continue };
                 let dtype = p.var.dtype();
-                let grad = grad.to_dtype(DType::F32)?;
-                let theta = p.var.as_tensor().to_dtype(DType::F32)?;
+                // Detached: a gradient carries the backward graph, which the moments would otherwise keep
+                // alive from step to step.
+                let grad = grad.detach().to_dtype(DType::F32)?;
+                let theta = p.var.as_tensor().detach().to_dtype(DType::F32)?;
                 let theta = (theta * (1.0 - lr * group.weight_decay))?;
-                p.exp_avg = ((&p.exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?;
-                p.exp_avg_sq = ((&p.exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?;
+                p.exp_avg = ((&p.exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?.detach();
+                p.exp_avg_sq = ((&p.exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?.detach();
                 let denom = ((p.exp_avg_sq.sqrt()? / bias2_sqrt)? + eps)?;
                 let update = ((&p.exp_avg / &denom)? * (lr / bias1))?;
                 p.var.set(&(theta - update)?.to_dtype(dtype)?)?;

@@ -1,0 +1,104 @@
+//! End-to-end tests of the `maq` command.
+
+use std::process::Command;
+
+fn maq(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_maq")).args(args).env("RAYON_NUM_THREADS", "1").output().expect("run maq")
+}
+
+fn json(args: &[&str]) -> serde_json::Value {
+    let out = maq(args);
+    assert!(out.status.success(), "maq {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("audit --json prints one JSON object")
+}
+
+#[test]
+fn audit_act_matches_lerobot_parameter_count() {
+    // LeRobot 0.4.4, ACTPolicy at its defaults with 14-d state/action and one 480×640 camera:
+    // sum(p.numel() for p in policy.parameters()) = 51,613,582.
+    let a = json(&["audit", "--backbone", "act", "--json"]);
+    assert_eq!(a["total_params"], 51_613_582);
+    assert_eq!(a["queries"], "fixed");
+    assert_eq!(a["query_params"], 100 * 512);
+    assert_eq!(a["router_params"], 0);
+    assert_eq!(a["overhead_percent"], 0.0);
+    let rows = a["components"].as_array().unwrap();
+    let row = |name: &str| rows.iter().find(|r| r["name"] == name).unwrap_or_else(|| panic!("no row {name}"))["params"].as_u64().unwrap();
+    assert_eq!(row("vision backbone (ResNet18)"), 11_166_912);
+    assert_eq!(row("transformer encoder"), 17_332_736);
+    assert_eq!(row("transformer decoder"), 5_385_856);
+    let sum: u64 = rows.iter().map(|r| r["params"].as_u64().unwrap()).sum();
+    assert_eq!(sum, 51_613_582, "components add up to the total");
+}
+
+#[test]
+fn audit_maq_act_reports_queries_router_and_overhead() {
+    let a = json(&["audit", "--backbone", "act", "--queries", "maq", "--num-queries", "4", "--json"]);
+    let queries = 4 * 100 * 512;
+    let router = a["router_params"].as_u64().unwrap();
+    assert!(router > 0);
+    assert_eq!(a["query_params"].as_u64().unwrap(), queries + router);
+    let total = a["total_params"].as_u64().unwrap();
+    assert_eq!(total, 51_613_582 - 51_200 + queries + router, "MAQ replaces decoder_pos_embed, nothing else");
+    let expect = (queries + router - 51_200) as f64 / total as f64 * 100.0;
+    assert!((a["overhead_percent"].as_f64().unwrap() - expect).abs() < 1e-9);
+
+    let mean = json(&["audit", "--backbone", "act", "--queries", "maq", "--router", "mean", "--json"]);
+    // Mean pooling over the encoder memory: one linear 512 → 8.
+    assert_eq!(mean["router_params"], 512 * 8 + 8);
+
+    let table = maq(&["audit", "--backbone", "act", "--queries", "maq"]);
+    assert!(table.status.success());
+    let text = String::from_utf8(table.stdout).unwrap();
+    assert!(text.contains("router") && text.contains("overhead"), "{text}");
+}
+
+#[test]
+fn audit_rejects_bad_requests_clearly() {
+    let out = maq(&["audit", "--backbone", "act", "--queries", "placeholder"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("position embedding"));
+    let out = maq(&["audit", "--backbone", "act", "--num-queries", "4"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--queries maq"));
+    let out = maq(&["audit", "--backbone", "act", "--queries", "maq", "--num-queries", "0"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("num_queries = 0"));
+    let out = maq(&["audit", "--backbone", "act", "--config", "/nonexistent/config.json"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/config.json"));
+}
+
+#[test]
+fn audit_reads_a_lerobot_config_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = r#"{
+        "type": "act",
+        "input_features": {
+            "observation.state": {"type": "STATE", "shape": [6]},
+            "observation.environment_state": {"type": "ENV", "shape": [4]}
+        },
+        "output_features": {"action": {"type": "ACTION", "shape": [6]}},
+        "chunk_size": 20, "n_action_steps": 20, "dim_model": 64, "n_heads": 4, "dim_feedforward": 128,
+        "n_encoder_layers": 1, "n_decoder_layers": 1, "n_vae_encoder_layers": 1, "latent_dim": 8,
+        "normalization_mapping": {"STATE": "MEAN_STD"}
+    }"#;
+    std::fs::write(dir.path().join("config.json"), cfg).unwrap();
+    let a = json(&["audit", "--backbone", "act", "--config", dir.path().to_str().unwrap(), "--json"]);
+    let rows = a["components"].as_array().unwrap();
+    assert!(rows.iter().all(|r| r["name"] != "vision backbone (ResNet18)"), "a state-only policy has no backbone");
+    assert_eq!(a["query_params"], 20 * 64);
+}
+
+#[test]
+fn unbuilt_subcommands_say_so_and_fail() {
+    for cmd in ["train", "finetune", "eval", "serve", "infer", "demo", "data"] {
+        let out = maq(&[cmd, "--anything"]);
+        assert!(!out.status.success(), "maq {cmd} must fail until it is built");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("not built yet"), "maq {cmd}: {err}");
+        assert!(out.stdout.is_empty(), "maq {cmd} printed output it did not compute");
+        let help = maq(&[cmd, "--help"]);
+        assert!(help.status.success() && !help.stdout.is_empty(), "maq {cmd} --help");
+    }
+}
