@@ -23,7 +23,7 @@ from safetensors.torch import save_file
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
-from lerobot.policies.act.modeling_act import ACTPolicy
+from lerobot.policies.act.modeling_act import ACTPolicy, ACTTemporalEnsembler
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "fixtures/act"
@@ -143,6 +143,18 @@ def make(name, spec, b=2, chunk=5, action_dim=3):
     print(f"{name}: loss {loss.item():.6f}", {k: round(v, 6) for k, v in loss_dict.items()})
 
 
+def ensembler_fixture(steps=12, chunk=5, action_dim=2, coeff=0.3):
+    """LeRobot's online ACTTemporalEnsembler fed one new chunk per step: fixtures/act/temporal_ensemble.safetensors."""
+    torch.manual_seed(7)
+    chunks = torch.randn(steps, 1, chunk, action_dim)
+    ens = ACTTemporalEnsembler(coeff, chunk)
+    out = torch.stack([ens.update(c.clone())[0] for c in chunks])
+    save_file({"chunks": chunks[:, 0].contiguous(), "actions": out.contiguous(), "coeff": torch.tensor([coeff])},
+              OUT / "temporal_ensemble.safetensors")
+    print("temporal ensemble:", tuple(out.shape))
+
+
 if __name__ == "__main__":
     for name, spec in CONFIGS.items():
         make(name, spec)
+    ensembler_fixture()

@@ -1,4 +1,8 @@
-//! Evaluation for maq: built-in simulator, rollouts, routing traces and plots, policy server
+//! # maq-eval — running policies
 //!
-//! Not built yet: this crate is an empty placeholder until issue 4 (evaluation) lands. It exports nothing, so nothing
-//! can mistake it for a working implementation.
+//! Chunk executors turn predicted action chunks into one action per control step. The built-in
+//! simulator, rollouts, routing traces and the policy server arrive with issue 4 and the server issue.
+
+pub mod executor;
+
+pub use executor::{ChunkExecutor, ExecutorError, OpenLoopExecutor, TemporalEnsembler};
