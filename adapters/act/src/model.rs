@@ -59,8 +59,9 @@ impl FeedForward {
 }
 
 fn attention(cfg: &ActConfig, vb: VarBuilder) -> Result<MultiheadAttention> {
-    // The packed in_proj is a matrix of the transformer, so xavier-initialized like the others: the
-    // generic PyTorch init of MultiheadAttention gives the same bound.
+    // LeRobot re-initializes every transformer matrix xavier-uniform; for the packed in_proj that is
+    // PyTorch's MultiheadAttention default too. out_proj keeps the default U(±1/√D) instead of xavier's
+    // U(±√(3/D)): an initialization detail only, irrelevant once a checkpoint is loaded.
     MultiheadAttention::new(cfg.dim_model, cfg.n_heads, cfg.dropout, vb)
 }
 

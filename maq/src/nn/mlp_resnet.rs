@@ -44,3 +44,31 @@ impl Module for MlpResNet {
         self.fc2.forward(&self.layer_norm2.forward(&x)?)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    #[test]
+    fn shapes_keys_and_gradients() -> Result<()> {
+        let varmap = VarMap::new();
+        let vb = crate::params::seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu);
+        let head = MlpResNet::new(2, 12, 8, 3, vb)?;
+        let x = Tensor::randn(0f32, 1.0, (4, 2, 12), &Device::Cpu)?;
+        let y = head.forward(&x)?;
+        assert_eq!(y.dims(), [4, 2, 3]);
+        let vars = varmap.data().lock().unwrap().clone();
+        for key in ["layer_norm1.weight", "fc1.weight", "mlp_resnet_blocks.1.ffn.0.bias", "mlp_resnet_blocks.1.ffn.1.weight", "layer_norm2.bias", "fc2.bias"] {
+            assert!(vars.contains_key(key), "missing OpenVLA-OFT key {key}");
+        }
+        assert_eq!(vars.len(), 4 + 2 * 4 + 4);
+        let grads = y.sqr()?.sum_all()?.backward()?;
+        for (name, v) in &vars {
+            let g = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("{name} gets no gradient"));
+            assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0, "{name} has a zero gradient");
+        }
+        Ok(())
+    }
+}

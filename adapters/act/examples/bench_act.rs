@@ -1,0 +1,92 @@
+//! Times ACT / MAQ-ACT on CPU: chunk inference (batch 1) or one training step (forward with the CVAE,
+//! backward, AdamW). Prints one JSON line of timings; `scripts/bench_act.sh` runs it next to LeRobot on
+//! PyTorch and prints the comparison table.
+//!
+//! `cargo run --release -p maq-act --example bench_act -- <default|small> <infer|train> <fixed|maq> <iters> <batch>`
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use maq::params::seeded_var_builder;
+use maq::train::{masked_l1_loss, AdamW, AdamWConfig, L1Reduction, ParamGroup};
+use maq::FeatureKind;
+use maq_act::{kl_divergence, Act, ActConfig, ActInputs, FeatureDef};
+
+fn config(name: &str, queries: &str) -> ActConfig {
+    let mut cfg = ActConfig::aloha();
+    if name == "small" {
+        cfg.input_features.insert("observation.images.top".into(), FeatureDef { kind: FeatureKind::Visual, shape: vec![3, 96, 128] });
+        cfg.chunk_size = 50;
+        cfg.n_action_steps = 50;
+        cfg.dim_model = 128;
+        cfg.n_heads = 4;
+        cfg.dim_feedforward = 512;
+        cfg.n_encoder_layers = 2;
+        cfg.n_vae_encoder_layers = 1;
+    }
+    if queries == "maq" {
+        cfg.queries = ActConfig::maq_queries(8);
+    }
+    cfg
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let arg = |i: usize, default: &str| args.get(i).cloned().unwrap_or_else(|| default.to_string());
+    let (name, mode, queries) = (arg(0, "small"), arg(1, "infer"), arg(2, "fixed"));
+    let iters: usize = arg(3, "10").parse()?;
+    let batch: usize = arg(4, "1").parse()?;
+    let cfg = config(&name, &queries);
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let act = Act::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, &dev))?;
+    let (_, img) = cfg.image_features()[0];
+    let state = Tensor::randn(0f32, 1.0, (batch, 14), &dev)?;
+    let image = Tensor::randn(0f32, 1.0, (batch, img.shape[0], img.shape[1], img.shape[2]), &dev)?;
+    let actions = Tensor::randn(0f32, 1.0, (batch, cfg.chunk_size, 14), &dev)?;
+    let is_pad = Tensor::zeros((batch, cfg.chunk_size), DType::U8, &dev)?;
+    let train = mode == "train";
+    let inputs = ActInputs {
+        state: Some(&state),
+        env_state: None,
+        images: vec![&image],
+        actions: train.then_some(&actions),
+        action_is_pad: train.then_some(&is_pad),
+        latent_noise: None,
+    };
+    let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
+    let vars = varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let mut opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-5, weight_decay: 1e-4, vars }], AdamWConfig::default())?;
+    let mut times = Vec::new();
+    for i in 0..iters + 2 {
+        let t0 = Instant::now();
+        if train {
+            let out = act.forward(&inputs, true, i)?;
+            let (mu, logvar) = out.latent.expect("VAE");
+            let mut loss = (masked_l1_loss(&out.actions, &actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
+            if let Some(aux) = out.query.aux_loss {
+                loss = (loss + aux)?;
+            }
+            let mut grads = loss.backward()?;
+            maq::train::clip_grad_norm(&mut grads, &opt.vars(), 10.0)?;
+            opt.step(&grads, 1.0)?;
+        } else {
+            let out = act.forward(&inputs, false, 0)?;
+            out.actions.to_vec3::<f32>()?;
+        }
+        if i >= 2 {
+            times.push(t0.elapsed().as_secs_f64() * 1e3); // the first two are warm-up
+        }
+    }
+    println!(
+        "{{\"impl\": \"maq\", \"config\": \"{name}\", \"mode\": \"{mode}\", \"queries\": \"{queries}\", \"batch\": {batch}, \"median_ms\": {:.3}}}",
+        median(times)
+    );
+    Ok(())
+}
