@@ -7,6 +7,9 @@ writes fixtures/act/<name>/:
 - weights.safetensors: the model's state_dict (model.* keys, buffers included) *without* the ResNet18
   backbone: a random ResNet18 is 45 MB, so its weights are instead synthesized by `synth()` below, a
   closed-form formula the Rust test reproduces bit for bit;
+- policy_{pre,post}processor*.json/.safetensors (LeRobot >= 0.4 normalizer files) with random dataset stats,
+  and e2e.safetensors: a raw observation batch (images in [0, 1]) and the un-normalized chunk that LeRobot's
+  preprocessor -> predict_action_chunk -> postprocessor produces;
 - io.safetensors: a normalized observation batch, the eval-mode chunk `actions`, and for training the
   target chunk, its padding, the VAE noise, LeRobot's (mu, log_sigma_x2), its l1/kld/total loss.
 
@@ -24,6 +27,7 @@ from safetensors.torch import save_file
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.act.configuration_act import ACTConfig
 from lerobot.policies.act.modeling_act import ACTPolicy, ACTTemporalEnsembler
+from lerobot.policies.act.processor_act import make_act_pre_post_processors
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "fixtures/act"
@@ -138,9 +142,33 @@ def make(name, spec, b=2, chunk=5, action_dim=3):
               l1_loss=torch.tensor([loss_dict["l1_loss"]]))
     if spec["vae"]:
         io.update(mu=captured["mu"], log_sigma_x2=captured["log_sigma_x2"], kld_loss=torch.tensor([loss_dict["kld_loss"]]))
-    save_file({k: v.contiguous() for k, v in io.items()}, out_dir / "io.safetensors",
+    save_file({k: io[k].contiguous() for k in sorted(io)}, out_dir / "io.safetensors",
               metadata={"generator": "scripts/gen_act_fixtures.py", "lerobot": "0.4.4", "torch": torch.__version__})
+    end_to_end(policy, cfg, spec, out_dir, b)
     print(f"{name}: loss {loss.item():.6f}", {k: round(v, 6) for k, v in loss_dict.items()})
+
+
+def end_to_end(policy, cfg, spec, out_dir, b):
+    """Raw observation -> LeRobot preprocessor -> chunk -> postprocessor, with the processors saved."""
+    stats = {"observation.state": {"mean": torch.randn(spec["state"]), "std": torch.rand(spec["state"]) + 0.5,
+                                   "min": -torch.ones(spec["state"]), "max": torch.ones(spec["state"])},
+             "action": {"mean": torch.randn(3), "std": torch.rand(3) + 0.5}}
+    if spec["env"]:
+        stats["observation.environment_state"] = {"mean": torch.randn(spec["env"]), "std": torch.rand(spec["env"]) + 0.5}
+    for k in spec["cams"]:
+        stats[k] = {"mean": torch.rand(3, 1, 1) * 0.5 + 0.25, "std": torch.rand(3, 1, 1) * 0.2 + 0.1}
+    pre, post = make_act_pre_post_processors(cfg, dataset_stats=stats)
+    pre.save_pretrained(out_dir)
+    post.save_pretrained(out_dir)
+    raw = {"observation.state": stats["observation.state"]["mean"] + torch.randn(b, spec["state"])}
+    if spec["env"]:
+        raw["observation.environment_state"] = torch.randn(b, spec["env"]) * 2.0
+    for k, shape in spec["cams"].items():
+        raw[k] = torch.rand(b, *shape)
+    policy.eval()
+    with torch.no_grad():
+        chunk = post(policy.predict_action_chunk(pre(dict(raw))))
+    save_file(dict(raw, action=chunk.contiguous()), out_dir / "e2e.safetensors")
 
 
 def ensembler_fixture(steps=12, chunk=5, action_dim=2, coeff=0.3):

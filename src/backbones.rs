@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::{bail, Context};
 use clap::ValueEnum;
 use maq::{Audit, MixtureConfig, QueryConfig, RouterConfig};
-use maq_act::ActConfig;
+use maq_act::{ActConfig, ActPolicy};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum Backbone {
@@ -67,5 +67,17 @@ pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>) -
         }
         Backbone::ClipRt => bail!("the clip-rt backbone is not built yet (CLIP-RT+ adapter issue)"),
         Backbone::OpenvlaOft => bail!("the openvla-oft backbone is not built yet (issue 5)"),
+    }
+}
+
+/// Loads a policy directory, choosing the adapter from `config.json`'s `type`.
+pub fn load_policy(path: &Path, device: &candle_core::Device) -> anyhow::Result<ActPolicy> {
+    let dir = maq_act::checkpoint::resolve_dir(path);
+    let config = dir.join("config.json");
+    let text = std::fs::read_to_string(&config).with_context(|| format!("{}: cannot read the policy config", config.display()))?;
+    let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", config.display()))?;
+    match value.get("type").and_then(|t| t.as_str()) {
+        Some("act") | None => Ok(ActPolicy::load_dir(&dir, device)?),
+        Some(other) => bail!("{}: policy type '{other}' is not supported (supported: act)", config.display()),
     }
 }

@@ -6,6 +6,7 @@
 
 mod audit;
 mod backbones;
+mod infer;
 
 use clap::{Parser, Subcommand};
 
@@ -45,10 +46,10 @@ enum Command {
     #[command(long_about = "Serve a checkpoint as an openpi-compatible websocket policy server (msgpack frames, \
         /healthz). Not built yet: arrives with the policy server issue.")]
     Serve(Pending),
-    /// Predict action chunks for a batch of observations [not built yet]
+    /// Predict action chunks for a batch of observations
     #[command(long_about = "Read observations from a safetensors file, predict un-normalized action chunks (and MAQ \
-        gates) and write them to a safetensors file. Not built yet: arrives with the ACT adapter (issue 3).")]
-    Infer(Pending),
+        gates) with a LeRobot ACT policy directory or a maq checkpoint, and write them to a safetensors file.")]
+    Infer(infer::InferArgs),
     /// Count a backbone's parameters and what its query provider adds
     Audit(audit::AuditArgs),
     /// Generate demos, train ACT and MAQ-ACT, evaluate both and write a report [not built yet]
@@ -73,7 +74,7 @@ fn main() {
         Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
         Command::Eval(_) => not_built("eval", "arrives with the simulator and evaluation, issue 4"),
         Command::Serve(_) => not_built("serve", "arrives with the policy server, issue 6"),
-        Command::Infer(_) => not_built("infer", "arrives with the ACT adapter, issue 3"),
+        Command::Infer(args) => infer::run(args),
         Command::Audit(args) => audit::run(args),
         Command::Demo(_) => not_built("demo", "arrives with the simulator and evaluation, issue 4"),
         Command::Data(_) => not_built("data", "arrives with the datasets, issue 4"),

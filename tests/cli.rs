@@ -2,6 +2,9 @@
 
 use std::process::Command;
 
+#[path = "../adapters/act/tests/support/mod.rs"]
+mod support;
+
 fn maq(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_maq")).args(args).env("RAYON_NUM_THREADS", "1").output().expect("run maq")
 }
@@ -92,7 +95,7 @@ fn audit_reads_a_lerobot_config_file() {
 
 #[test]
 fn unbuilt_subcommands_say_so_and_fail() {
-    for cmd in ["train", "finetune", "eval", "serve", "infer", "demo", "data"] {
+    for cmd in ["train", "finetune", "eval", "serve", "demo", "data"] {
         let out = maq(&[cmd, "--anything"]);
         assert!(!out.status.success(), "maq {cmd} must fail until it is built");
         let err = String::from_utf8_lossy(&out.stderr);
@@ -101,4 +104,41 @@ fn unbuilt_subcommands_say_so_and_fail() {
         let help = maq(&[cmd, "--help"]);
         assert!(help.status.success() && !help.stdout.is_empty(), "maq {cmd} --help");
     }
+}
+
+#[test]
+fn infer_reproduces_lerobot_chunks_and_rejects_bad_input() {
+    let fixture = support::fixtures_root().join("env_state_camera");
+    let (inputs, expected) = support::e2e(&fixture).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let policy = dir.path().join("policy");
+    std::fs::create_dir(&policy).unwrap();
+    support::policy_dir(&fixture, &policy, support::Layout::Processors).unwrap();
+    let obs = dir.path().join("obs.safetensors");
+    candle_core::safetensors::save(&inputs, &obs).unwrap();
+    let out = dir.path().join("out.safetensors");
+    let args = |o: &std::path::Path| -> Vec<String> {
+        ["infer", "--checkpoint", policy.to_str().unwrap(), "--observation", o.to_str().unwrap(), "--out", out.to_str().unwrap()]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let run = |o: &std::path::Path| maq(&args(o).iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let res = run(&obs);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let got = candle_core::safetensors::load(&out, &candle_core::Device::Cpu).unwrap();
+    let d = (&got["action"] - &expected).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(d <= 1e-4, "maq infer differs from LeRobot by {d}");
+    assert!(!got.contains_key("gates"), "ACT with its fixed query has no gates");
+
+    let mut bad = inputs.clone();
+    bad.insert("observation.state".into(), candle_core::Tensor::zeros((2, 9), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap());
+    let bad_obs = dir.path().join("bad.safetensors");
+    candle_core::safetensors::save(&bad, &bad_obs).unwrap();
+    let res = run(&bad_obs);
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("observation.state") && err.contains("[2, 9]"), "{err}");
+    let res = run(&dir.path().join("missing.safetensors"));
+    assert!(!res.status.success() && String::from_utf8_lossy(&res.stderr).contains("missing.safetensors"));
 }

@@ -16,6 +16,7 @@
 pub mod balance;
 pub mod error;
 pub mod io;
+pub mod normalize;
 pub mod nn;
 pub mod params;
 pub mod policy;
@@ -25,6 +26,7 @@ pub mod schedule;
 pub mod train;
 
 pub use error::{Error, Result};
+pub use normalize::{NormMode, Normalizer};
 pub use params::{Audit, AuditComponent, ParamCount};
 pub use policy::{Batch, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, TrainableGroup};
 pub use query::{

@@ -45,9 +45,14 @@ pub struct ActConfig {
     pub optimizer_weight_decay: f64,
     pub optimizer_lr_backbone: f64,
     /// The action query provider (`maq` extension; absent in LeRobot files, where it is the fixed query).
+    #[serde(skip_serializing_if = "is_fixed")]
     pub queries: QueryConfig,
     #[serde(flatten)]
     pub extra: serde_json::Map<String, serde_json::Value>,
+}
+
+fn is_fixed(q: &QueryConfig) -> bool {
+    *q == QueryConfig::Fixed
 }
 
 impl Default for ActConfig {

@@ -7,12 +7,15 @@
 //! Tensor names follow LeRobot's `model.safetensors` (without the `model.` prefix inside [`Act`]).
 
 pub mod audit;
+pub mod checkpoint;
 pub mod config;
 pub mod model;
+pub mod policy;
 pub mod resnet;
 
 pub use config::{ActConfig, FeatureDef};
 pub use model::{kl_divergence, Act, ActInputs, ActOutput};
+pub use policy::{ActPolicy, CheckpointFormat};
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -24,6 +27,8 @@ pub enum Error {
     Config(String),
     #[error("ACT input: {0}")]
     Input(String),
+    #[error("{}: {message}", path.display())]
+    Checkpoint { path: std::path::PathBuf, message: String },
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

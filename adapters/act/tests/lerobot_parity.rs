@@ -5,61 +5,29 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
+
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use maq::train::{masked_l1_loss, L1Reduction};
-use maq::ParamCount;
 use maq_act::{kl_divergence, Act, ActConfig, ActInputs};
 
-type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
+use support::Result;
+
+mod support;
 
 const TOLERANCE: f32 = 1e-4;
 
 fn fixture_dirs() -> Vec<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/act");
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root).expect("fixtures/act").map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
+    let mut dirs: Vec<PathBuf> =
+        std::fs::read_dir(support::fixtures_root()).expect("fixtures/act").map(|e| e.unwrap().path()).filter(|p| p.is_dir()).collect();
     dirs.sort();
     dirs
 }
 
-/// The generator's closed-form ResNet18 weights (`synth` in scripts/gen_act_fixtures.py).
-fn synth(name: &str, shape: &[usize]) -> Result<Tensor> {
-    let n: usize = shape.iter().product();
-    let seed = name.bytes().map(|b| b as u64).sum::<u64>() % 997;
-    let values: Vec<f32> = (0..n)
-        .map(|i| {
-            let b = (i as f64 * 0.7311 + seed as f64 * 0.013).sin();
-            let v = if shape.len() == 1 {
-                if name.ends_with("running_var") {
-                    0.5 + b * b
-                } else if name.ends_with("weight") {
-                    1.0 + 0.1 * b
-                } else {
-                    0.1 * b
-                }
-            } else {
-                let fan_out = shape[0] * shape[2..].iter().product::<usize>();
-                b * 2f64.sqrt() * (2.0 / fan_out as f64).sqrt()
-            };
-            v as f32
-        })
-        .collect();
-    Ok(Tensor::from_vec(values, shape, &Device::Cpu)?)
-}
-
 fn load(dir: &Path) -> Result<(ActConfig, Act, HashMap<String, Tensor>)> {
-    let cfg: ActConfig = serde_json::from_str(&std::fs::read_to_string(dir.join("config.json"))?)?;
-    let mut weights: HashMap<String, Tensor> = candle_core::safetensors::load(dir.join("weights.safetensors"), &Device::Cpu)?
-        .into_iter()
-        .map(|(k, v)| (k.strip_prefix("model.").expect("model.* keys").to_string(), v))
-        .collect();
-    // The backbone's names and shapes come from the real constructor.
-    let (_, shapes) = ParamCount::record(DType::F32, |vb| Act::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
-    for (name, shape) in shapes.shapes() {
-        if name.starts_with("backbone.") {
-            weights.insert(name.clone(), synth(&format!("model.{name}"), shape)?);
-        }
-    }
+    let (cfg, weights) = support::full_weights(dir)?;
+    let weights: HashMap<String, Tensor> =
+        weights.into_iter().map(|(k, v)| (k.strip_prefix("model.").expect("model.* keys").to_string(), v)).collect();
     let act = Act::new(&cfg, VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu))?;
     let io = candle_core::safetensors::load(dir.join("io.safetensors"), &Device::Cpu)?;
     Ok((cfg, act, io))

@@ -1,0 +1,252 @@
+//! `ActPolicy`: the ACT network with its normalization, implementing [`maq::Policy`].
+
+use std::collections::{HashMap, HashSet};
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use maq::train::{masked_l1_loss, L1Reduction};
+use maq::{Batch, Feature, FeatureKind, Mode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryConfig, QueryProvider, Routing, TrainableGroup};
+
+use crate::checkpoint::{self, checkpoint_path, is_auxiliary_key};
+use crate::config::ActConfig;
+use crate::model::{kl_divergence, Act, ActInputs};
+use crate::Error;
+
+/// Which layout [`ActPolicy::save_as`] writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CheckpointFormat {
+    /// LeRobot's layout plus `"queries"` in config.json when the queries are not ACT's own.
+    Maq,
+    /// Exactly LeRobot's layout (fixed queries only), loadable by `ACTPolicy.from_pretrained`.
+    LeRobot,
+}
+
+pub struct ActPolicy {
+    act: Act,
+    cfg: ActConfig,
+    normalizer: Normalizer,
+    spec: PolicySpec,
+    /// Every tensor of the network (trainable ones and frozen buffers), named as under `model.`.
+    varmap: VarMap,
+    frozen: HashSet<String>,
+}
+
+impl ActPolicy {
+    fn from_varmap(cfg: ActConfig, normalizer: Normalizer, varmap: VarMap, vb: VarBuilder) -> crate::Result<Self> {
+        let act = Act::new(&cfg, vb)?;
+        let frozen = act.frozen_tensors().iter().cloned().collect();
+        let spec = PolicySpec {
+            backbone: "act".into(),
+            inputs: cfg.input_features.iter().map(|(n, f)| Feature { name: n.clone(), kind: f.kind, shape: f.shape.clone() }).collect(),
+            action_dim: cfg.action_dim(),
+            chunk_size: cfg.chunk_size,
+        };
+        Ok(Self { act, cfg, normalizer, spec, varmap, frozen })
+    }
+
+    /// A freshly initialized policy (weights from `seed`) with the given normalization.
+    pub fn new(cfg: ActConfig, normalizer: Normalizer, seed: u64, device: &Device) -> crate::Result<Self> {
+        let varmap = VarMap::new();
+        let vb = maq::params::seeded_var_builder(&varmap, seed, DType::F32, device);
+        Self::from_varmap(cfg, normalizer, varmap, vb)
+    }
+
+    /// Loads a LeRobot ACT policy directory or a `maq` ACT checkpoint. Every network tensor must be in the
+    /// file with its shape, and the file may hold nothing else but buffers and normalization statistics.
+    pub fn load_dir(path: &Path, device: &Device) -> crate::Result<Self> {
+        let dir = checkpoint::resolve_dir(path);
+        let cfg = checkpoint::read_config(&dir)?;
+        let weights = checkpoint::read_weights(&dir, device)?;
+        let normalizer = checkpoint::read_normalizer(&dir, &cfg, &weights, device)?;
+        let model_path = dir.join(checkpoint::MODEL_FILE);
+        // The names the network asks for, from its real constructor on the shape recorder.
+        let (_, expected) = maq::ParamCount::record(DType::F32, |vb| Act::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
+        let expected = expected.shapes();
+        let mut missing: Vec<&String> = expected.keys().filter(|n| !weights.contains_key(&format!("model.{n}"))).collect();
+        missing.sort();
+        if !missing.is_empty() {
+            return Err(Error::Checkpoint { path: model_path, message: format!("missing tensors: {missing:?}") });
+        }
+        let mut unexpected: Vec<&String> =
+            weights.keys().filter(|k| !is_auxiliary_key(k) && !k.strip_prefix("model.").is_some_and(|n| expected.contains_key(n))).collect();
+        unexpected.sort();
+        if !unexpected.is_empty() {
+            return Err(Error::Checkpoint { path: model_path, message: format!("unexpected tensors (another architecture?): {unexpected:?}") });
+        }
+        let varmap = VarMap::new();
+        {
+            let mut data = varmap.data().lock().expect("varmap lock");
+            for name in expected.keys() {
+                data.insert(name.clone(), Var::from_tensor(&weights[&format!("model.{name}")].to_dtype(DType::F32)?)?);
+            }
+        }
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        Self::from_varmap(cfg, normalizer, varmap, vb).map_err(|e| checkpoint_path(&model_path, e))
+    }
+
+    pub fn config(&self) -> &ActConfig {
+        &self.cfg
+    }
+
+    pub fn normalizer(&self) -> &Normalizer {
+        &self.normalizer
+    }
+
+    pub fn network(&self) -> &Act {
+        &self.act
+    }
+
+    /// Checks that `name` is `(B, ..feature shape)` and finite, and returns it as f32.
+    fn input(&self, batch: &Batch, name: &str, shape: &[usize]) -> crate::Result<Tensor> {
+        let t = batch.get(name)?;
+        let dims = t.dims();
+        if dims.len() != shape.len() + 1 || dims[1..] != *shape {
+            return Err(Error::Input(format!("'{name}' has shape {dims:?}, expected (B, {})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", "))));
+        }
+        let t = t.to_dtype(DType::F32)?;
+        let finite = t.flatten_all()?.to_vec1::<f32>()?.iter().all(|v| v.is_finite());
+        if !finite {
+            return Err(Error::Input(format!("'{name}' contains NaN or infinite values")));
+        }
+        Ok(t)
+    }
+
+    /// Rejects keys the policy does not read (a misspelled camera would otherwise be ignored silently).
+    pub fn check_keys(&self, batch: &Batch) -> crate::Result<()> {
+        let known: HashSet<&str> = self.cfg.input_features.keys().map(|k| k.as_str()).chain(["action", "action_is_pad"]).collect();
+        let mut extra: Vec<&String> = batch.tensors.keys().filter(|k| !known.contains(k.as_str())).collect();
+        extra.sort();
+        if !extra.is_empty() {
+            let mut expected: Vec<&String> = self.cfg.input_features.keys().collect();
+            expected.sort();
+            return Err(Error::Input(format!("unexpected keys {extra:?}; this policy reads {expected:?}")));
+        }
+        Ok(())
+    }
+
+    /// The un-normalized chunk `(B, chunk, A)` and the routing for raw observations.
+    pub fn predict_chunk(&self, batch: &Batch) -> crate::Result<(Tensor, Option<Routing>)> {
+        let out = self.forward(batch, Mode::Eval)?;
+        let action_name = self.cfg.output_features.keys().next().cloned().unwrap_or_else(|| "action".into());
+        Ok((self.normalizer.unnormalize(&action_name, &out.actions)?, out.routing))
+    }
+
+    fn forward_inner(&self, batch: &Batch, mode: Mode) -> crate::Result<PolicyOutput> {
+        self.check_keys(batch)?;
+        let mut normalized: HashMap<String, Tensor> = HashMap::new();
+        for (name, f) in &self.cfg.input_features {
+            let x = self.input(batch, name, &f.shape)?;
+            normalized.insert(name.clone(), self.normalizer.normalize(name, &x)?);
+        }
+        let train = mode.is_training();
+        let action_name = self.cfg.output_features.keys().next().cloned().unwrap_or_else(|| "action".into());
+        let target = match batch.tensors.get("action") {
+            Some(_) => Some(self.normalizer.normalize(&action_name, &self.input(batch, "action", &[self.cfg.chunk_size, self.cfg.action_dim()])?)?),
+            None => None,
+        };
+        let is_pad = match (&target, batch.tensors.get("action_is_pad")) {
+            (Some(t), Some(p)) => {
+                if p.dims() != [t.dim(0)?, self.cfg.chunk_size] {
+                    return Err(Error::Input(format!("'action_is_pad' has shape {:?}, expected (B, {})", p.dims(), self.cfg.chunk_size)));
+                }
+                p.to_dtype(DType::U8)?
+            }
+            (Some(t), None) => Tensor::zeros((t.dim(0)?, self.cfg.chunk_size), DType::U8, t.device())?,
+            _ => Tensor::zeros((1, 1), DType::U8, &Device::Cpu)?,
+        };
+        let feature = |kind: FeatureKind| self.cfg.input_features.iter().find(|(_, f)| f.kind == kind).map(|(n, _)| &normalized[n]);
+        let inputs = ActInputs {
+            state: feature(FeatureKind::State),
+            env_state: feature(FeatureKind::Env),
+            images: self.cfg.image_features().iter().map(|(n, _)| &normalized[n.as_str()]).collect(),
+            actions: if train { target.as_ref() } else { None },
+            action_is_pad: if train && target.is_some() { Some(&is_pad) } else { None },
+            latent_noise: None,
+        };
+        let out = self.act.forward(&inputs, train, mode.step())?;
+        let mut losses = Vec::new();
+        if let Some(target) = &target {
+            let valid = (1.0 - is_pad.to_dtype(DType::F32)?)?;
+            // LeRobot's reduction: padded steps count as zeros in the mean over B·K·A.
+            losses.push(("l1".to_string(), masked_l1_loss(&out.actions, target, Some(&valid), L1Reduction::MeanOverAll)?));
+            if let Some((mu, logvar)) = &out.latent {
+                losses.push(("kl".to_string(), (kl_divergence(mu, logvar)? * self.cfg.kl_weight)?));
+            }
+            if let Some(aux) = &out.query.aux_loss {
+                losses.push(("load_balance".to_string(), aux.clone()));
+            }
+        }
+        Ok(PolicyOutput { actions: out.actions, routing: out.query.routing, losses })
+    }
+
+    /// Writes the policy in `format`; each file atomically.
+    pub fn save_as(&self, dir: &Path, format: CheckpointFormat) -> crate::Result<()> {
+        let mut cfg = self.cfg.clone();
+        if format == CheckpointFormat::LeRobot && cfg.queries != QueryConfig::Fixed {
+            return Err(Error::Config("LeRobot's ACT has only its fixed query: save MAQ policies in the maq format".into()));
+        }
+        cfg.extra.entry("type").or_insert_with(|| "act".into());
+        let mut tensors: HashMap<String, Tensor> =
+            self.varmap.data().lock().expect("varmap lock").iter().map(|(k, v)| (format!("model.{k}"), v.as_tensor().clone())).collect();
+        if cfg.use_vae {
+            // LeRobot's buffer, which its strict loader expects.
+            let n = 1 + cfg.state_dim().is_some() as usize + cfg.chunk_size;
+            let device = tensors.values().next().map(|t| t.device().clone()).unwrap_or(Device::Cpu);
+            tensors.insert("model.vae_encoder_pos_enc".into(), maq::nn::sinusoid_table_1d(n, cfg.dim_model, &device)?.unsqueeze(0)?);
+        }
+        std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
+        maq::io::save_safetensors(&tensors, &dir.join(checkpoint::MODEL_FILE))?;
+        checkpoint::write_processors(dir, &cfg, &self.normalizer)?;
+        maq::io::write_json(&cfg, &dir.join(checkpoint::CONFIG_FILE))?;
+        Ok(())
+    }
+}
+
+fn to_maq(e: Error) -> maq::Error {
+    match e {
+        Error::Maq(m) => m,
+        Error::Candle(c) => maq::Error::Candle(c),
+        other => maq::Error::Context(other.to_string()),
+    }
+}
+
+impl Policy for ActPolicy {
+    fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    fn query_provider(&self) -> &dyn QueryProvider {
+        self.act.query_provider()
+    }
+
+    fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
+        self.forward_inner(batch, mode).map_err(to_maq)
+    }
+
+    /// LeRobot's optimizer groups: the vision backbone (`lr_backbone`) and everything else.
+    fn trainable_groups(&self) -> Vec<TrainableGroup> {
+        let data = self.varmap.data().lock().expect("varmap lock");
+        let mut backbone = Vec::new();
+        let mut rest = Vec::new();
+        let mut names: Vec<&String> = data.keys().filter(|k| !self.frozen.contains(*k)).collect();
+        names.sort();
+        for name in names {
+            let entry = (name.clone(), data[name].clone());
+            if maq::params::is_under(name, "backbone") {
+                backbone.push(entry);
+            } else {
+                rest.push(entry);
+            }
+        }
+        vec![TrainableGroup { name: "backbone".into(), vars: backbone }, TrainableGroup { name: "other".into(), vars: rest }]
+    }
+
+    fn save(&self, dir: &Path) -> maq::Result<()> {
+        self.save_as(dir, CheckpointFormat::Maq).map_err(to_maq)
+    }
+
+    fn load(dir: &Path, device: &Device) -> maq::Result<Self> {
+        Self::load_dir(dir, device).map_err(to_maq)
+    }
+}

@@ -1,0 +1,45 @@
+//! `maq infer`: observations (safetensors) → un-normalized action chunks (and MAQ gates) (safetensors).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use clap::Args;
+use maq::Batch;
+
+use crate::backbones;
+
+#[derive(Args)]
+pub struct InferArgs {
+    /// Policy directory: a LeRobot ACT policy (config.json + model.safetensors + processors) or a maq checkpoint
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Observation batch keyed by feature name: observation.state (B, S), observation.images.<cam>
+    /// (B, 3, H, W) in [0, 1], observation.environment_state (B, E)
+    #[arg(long)]
+    observation: PathBuf,
+    /// Output file: `action` (B, chunk, A) un-normalized, and `gates` (B, N) for MAQ policies
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn run(args: InferArgs) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let policy = backbones::load_policy(&args.checkpoint, &device)?;
+    let observation = maq::io::load_safetensors(&args.observation, &device)?;
+    let mut batch = Batch::new();
+    for (k, v) in observation {
+        batch = batch.with(k, v);
+    }
+    let (action, routing) = policy.predict_chunk(&batch).with_context(|| format!("observation {}", args.observation.display()))?;
+    let mut out: HashMap<String, Tensor> = HashMap::new();
+    let dims = action.dims().to_vec();
+    out.insert("action".into(), action.contiguous()?);
+    if let Some(r) = routing {
+        out.insert("gates".into(), r.gates.contiguous()?);
+    }
+    maq::io::save_safetensors(&out, &args.out)?;
+    eprintln!("wrote {} ({} × {} × {} actions{})", args.out.display(), dims[0], dims[1], dims[2], if out.contains_key("gates") { ", gates" } else { "" });
+    Ok(())
+}
