@@ -59,6 +59,10 @@ fn saved_policies_reload_identically() -> Result<()> {
     let src = tempfile::tempdir()?;
     support::policy_dir(&fixture, src.path(), Layout::Buffers)?;
     let policy = ActPolicy::load_dir(src.path(), &Device::Cpu)?;
+    // For checking with LeRobot itself (scripts/check_lerobot_load.py): keep the LeRobot-format export.
+    if let Ok(export) = std::env::var("MAQ_LEROBOT_EXPORT") {
+        policy.save_as(Path::new(&export), CheckpointFormat::LeRobot)?;
+    }
     for format in [CheckpointFormat::LeRobot, CheckpointFormat::Maq] {
         let out = tempfile::tempdir()?;
         policy.save_as(out.path(), format)?;
