@@ -175,13 +175,13 @@ impl LoraLinear {
         Ok(())
     }
 
-    /// Forward pass; `train` enables the adapter dropout.
-    pub fn forward_t(&self, xs: &Tensor, train: bool) -> candle_core::Result<Tensor> {
+    /// Forward pass; `rng` (training passes) enables the adapter dropout.
+    pub fn forward_t(&self, xs: &Tensor, rng: Option<&maq::nn::TrainRng>) -> candle_core::Result<Tensor> {
         let y = self.base.forward(xs)?;
         match (&self.adapter, self.merged) {
             (Some(ad), false) => {
                 let dtype = ad.a.weight().dtype();
-                let h = maq::nn::dropout(&xs.to_dtype(dtype)?, ad.dropout, train)?;
+                let h = maq::nn::dropout(&xs.to_dtype(dtype)?, ad.dropout, rng)?;
                 let low = ad.b.forward(&ad.a.forward(&h)?)?;
                 let low = (low * ad.scale)?.to_dtype(y.dtype())?;
                 y + low
@@ -193,6 +193,6 @@ impl LoraLinear {
 
 impl Module for LoraLinear {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
-        self.forward_t(xs, false)
+        self.forward_t(xs, None)
     }
 }

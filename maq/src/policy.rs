@@ -74,11 +74,11 @@ impl Batch {
     }
 }
 
-/// Training or inference. Training enables dropout and the CVAE posterior and carries the step that drives
-/// the router temperature schedule.
+/// Training or inference. Training enables dropout and the CVAE posterior; its step drives the router
+/// temperature schedule and, with the run's seed, every random draw of the pass (see `nn::TrainRng`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
-    Train { step: usize },
+    Train { step: usize, seed: u64 },
     Eval,
 }
 
@@ -87,9 +87,17 @@ impl Mode {
         matches!(self, Mode::Train { .. })
     }
 
+    /// The seeded randomness of a training pass; `None` in inference.
+    pub fn rng(&self) -> Option<crate::nn::TrainRng> {
+        match self {
+            Mode::Train { step, seed } => Some(crate::nn::TrainRng::for_step(*seed, *step)),
+            Mode::Eval => None,
+        }
+    }
+
     pub fn step(&self) -> usize {
         match self {
-            Mode::Train { step } => *step,
+            Mode::Train { step, .. } => *step,
             Mode::Eval => 0,
         }
     }

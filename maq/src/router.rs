@@ -184,11 +184,12 @@ impl Router for LatentPoolingRouter {
         // The latents do not depend on the input: their self-attention runs once, then broadcasts.
         let r = self.latents.unsqueeze(0)?.to_dtype(x.dtype())?; // (1, L, D)
         let rn = self.self_norm.forward(&r)?;
-        let r = (&r + self.self_attn.forward(&rn, &rn, &rn, None, ctx.is_training())?)?;
+        // Router attention has no dropout.
+        let r = (&r + self.self_attn.forward(&rn, &rn, &rn, None, None)?)?;
         let r = r.broadcast_as((b, self.num_latents, d))?.contiguous()?; // (B, L, D)
         let xn = self.context_norm.forward(&x)?;
         let q = self.query_norm.forward(&r)?;
-        let u = (&r + self.cross_attn.forward(&q, &xn, &xn, None, ctx.is_training())?)?; // (B, L, D)
+        let u = (&r + self.cross_attn.forward(&q, &xn, &xn, None, None)?)?; // (B, L, D)
         let z = self.proj.forward(&u)?.reshape((b, self.num_latents * self.proj_dim))?; // (B, L·D')
         self.head.forward(&z) // (B, N)
     }

@@ -62,7 +62,7 @@ impl Policy for MyPolicy {
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
         let tokens = self.encoder.forward(batch.get("observation.state")?)?.unsqueeze(1)?; // (B, 1, D)
         let ctx = match mode {
-            Mode::Train { step } => QueryContext::training(step),
+            Mode::Train { step, .. } => QueryContext::training(step),
             Mode::Eval => QueryContext::inference(),
         };
         let q = self.queries.forward(&ctx.with_group("state", tokens.clone())?)?; // (B, K, D)
@@ -118,12 +118,12 @@ fn an_external_backbone_trains_saves_and_reloads() -> Result<(), Box<dyn std::er
         let groups = policy.trainable_groups();
         let vars = groups[0].vars.clone();
         let mut opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-2, weight_decay: 0.0, vars }], AdamWConfig::default())?;
-        let first = policy.forward(&batch, Mode::Train { step: 0 })?.total_loss()?.to_scalar::<f32>()?;
+        let first = policy.forward(&batch, Mode::Train { step: 0, seed: 0 })?.total_loss()?.to_scalar::<f32>()?;
         for step in 0..200 {
-            let loss = policy.forward(&batch, Mode::Train { step })?.total_loss()?;
+            let loss = policy.forward(&batch, Mode::Train { step, seed: 0 })?.total_loss()?;
             opt.step(&loss.backward()?, 1.0)?;
         }
-        let last = policy.forward(&batch, Mode::Train { step: 200 })?.total_loss()?.to_scalar::<f32>()?;
+        let last = policy.forward(&batch, Mode::Train { step: 200, seed: 0 })?.total_loss()?.to_scalar::<f32>()?;
         assert!(last < first / 4.0, "{}: loss fell only from {first} to {last}", queries.kind());
 
         let eval = policy.forward(&Batch::new().with("observation.state", state.clone()), Mode::Eval)?;

@@ -67,7 +67,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for i in 0..iters + 2 {
         let t0 = Instant::now();
         if train {
-            let out = act.forward(&inputs, true, i)?;
+            let out = act.forward(&inputs, Some(&maq::nn::TrainRng::for_step(0, i)), i)?;
             let (mu, logvar) = out.latent.expect("VAE");
             let mut loss = (masked_l1_loss(&out.actions, &actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
             if let Some(aux) = out.query.aux_loss {
@@ -77,7 +77,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             maq::train::clip_grad_norm(&mut grads, &opt.vars(), 10.0)?;
             opt.step(&grads, 1.0)?;
         } else {
-            let out = act.forward(&inputs, false, 0)?;
+            let out = act.forward(&inputs, None, 0)?;
             out.actions.to_vec3::<f32>()?;
         }
         if i >= 2 {

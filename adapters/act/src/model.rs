@@ -7,7 +7,7 @@ use std::sync::Mutex;
 
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Conv2d, Conv2dConfig, Init, Linear, VarBuilder};
-use maq::nn::{dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, MultiheadAttention};
+use maq::nn::{dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, MultiheadAttention, TrainRng};
 use maq::{build_query_provider, QueryContext, QueryOutput, QueryProvider};
 
 use crate::config::ActConfig;
@@ -52,9 +52,9 @@ impl FeedForward {
         })
     }
 
-    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, rng: Option<&TrainRng>) -> Result<Tensor> {
         let h = self.activation.forward(&self.linear1.forward(x)?)?;
-        self.linear2.forward(&dropout(&h, self.dropout, train)?)
+        self.linear2.forward(&dropout(&h, self.dropout, rng)?)
     }
 }
 
@@ -87,12 +87,12 @@ impl EncoderLayer {
     }
 
     /// x `(B, S, D)`, pos `(1 or B, S, D)` added to queries and keys only.
-    fn forward(&self, x: &Tensor, pos: Option<&Tensor>, key_padding_mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, pos: Option<&Tensor>, key_padding_mask: Option<&Tensor>, rng: Option<&TrainRng>) -> Result<Tensor> {
         let skip = x.clone();
         let h = if self.pre_norm { self.norm1.forward(x)? } else { x.clone() };
         let qk = add_pos(&h, pos)?;
-        let h = self.self_attn.forward(&qk, &qk, &h, key_padding_mask, train)?;
-        let mut x = (skip + dropout(&h, self.dropout, train)?)?;
+        let h = self.self_attn.forward(&qk, &qk, &h, key_padding_mask, rng)?;
+        let mut x = (skip + dropout(&h, self.dropout, rng)?)?;
         let skip;
         let h = if self.pre_norm {
             skip = x.clone();
@@ -102,7 +102,7 @@ impl EncoderLayer {
             skip = x.clone();
             x
         };
-        let x = (skip + dropout(&self.ffn.forward(&h, train)?, self.dropout, train)?)?;
+        let x = (skip + dropout(&self.ffn.forward(&h, rng)?, self.dropout, rng)?)?;
         if self.pre_norm {
             Ok(x)
         } else {
@@ -124,10 +124,10 @@ impl Encoder {
         Ok(Self { layers, norm })
     }
 
-    fn forward(&self, x: &Tensor, pos: Option<&Tensor>, key_padding_mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, pos: Option<&Tensor>, key_padding_mask: Option<&Tensor>, rng: Option<&TrainRng>) -> Result<Tensor> {
         let mut x = x.clone();
         for layer in &self.layers {
-            x = layer.forward(&x, pos, key_padding_mask, train)?;
+            x = layer.forward(&x, pos, key_padding_mask, rng)?;
         }
         match &self.norm {
             Some(n) => n.forward(&x),
@@ -162,13 +162,13 @@ impl DecoderLayer {
     }
 
     /// x `(B, K, D)`, memory `(B, S, D)`, query_pos `(B, K, D)`, memory_pos `(1, S, D)`.
-    fn forward(&self, x: &Tensor, memory: &Tensor, query_pos: &Tensor, memory_pos: &Tensor, train: bool) -> Result<Tensor> {
-        let drop = |t: &Tensor| dropout(t, self.dropout, train);
+    fn forward(&self, x: &Tensor, memory: &Tensor, query_pos: &Tensor, memory_pos: &Tensor, rng: Option<&TrainRng>) -> Result<Tensor> {
+        let drop = |t: &Tensor| dropout(t, self.dropout, rng);
         // Self-attention block.
         let skip = x.clone();
         let h = if self.pre_norm { self.norm1.forward(x)? } else { x.clone() };
         let qk = (&h + query_pos)?;
-        let mut x = (skip + drop(&self.self_attn.forward(&qk, &qk, &h, None, train)?)?)?;
+        let mut x = (skip + drop(&self.self_attn.forward(&qk, &qk, &h, None, rng)?)?)?;
         // Cross-attention block.
         let (h, skip) = if self.pre_norm {
             (self.norm2.forward(&x)?, x.clone())
@@ -177,7 +177,7 @@ impl DecoderLayer {
             (x.clone(), x.clone())
         };
         let keys = memory.broadcast_add(memory_pos)?;
-        let cross = self.multihead_attn.forward(&(&h + query_pos)?, &keys, memory, None, train)?;
+        let cross = self.multihead_attn.forward(&(&h + query_pos)?, &keys, memory, None, rng)?;
         x = (skip + drop(&cross)?)?;
         // Feed-forward block.
         let (h, skip) = if self.pre_norm {
@@ -186,7 +186,7 @@ impl DecoderLayer {
             x = self.norm2.forward(&x)?;
             (x.clone(), x.clone())
         };
-        let x = (skip + drop(&self.ffn.forward(&h, train)?)?)?;
+        let x = (skip + drop(&self.ffn.forward(&h, rng)?)?)?;
         if self.pre_norm {
             Ok(x)
         } else {
@@ -350,7 +350,7 @@ impl Act {
     }
 
     /// The CVAE posterior `(mu, log σ²)` over `[cls, state?, actions]`.
-    fn posterior(&self, vae: &VaeEncoder, inputs: &ActInputs, actions: &Tensor, is_pad: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
+    fn posterior(&self, vae: &VaeEncoder, inputs: &ActInputs, actions: &Tensor, is_pad: &Tensor, rng: Option<&TrainRng>) -> Result<(Tensor, Tensor)> {
         let b = actions.dim(0)?;
         let d = self.cfg.dim_model;
         let mut tokens = vec![vae.cls_embed.unsqueeze(0)?.broadcast_as((b, 1, d))?.contiguous()?];
@@ -362,27 +362,30 @@ impl Act {
         let x = Tensor::cat(&tokens, 1)?; // (B, 1 + state? + K, D)
         let prefix_pad = Tensor::zeros((b, n_prefix), DType::U8, actions.device())?;
         let mask = Tensor::cat(&[prefix_pad, is_pad.to_dtype(DType::U8)?], 1)?;
-        let out = vae.encoder.forward(&x, Some(&vae.pos_enc), Some(&mask), train)?;
+        let out = vae.encoder.forward(&x, Some(&vae.pos_enc), Some(&mask), rng)?;
         let params = vae.latent_output_proj.forward(&out.narrow(1, 0, 1)?.squeeze(1)?)?; // (B, 2·latent)
         Ok((params.narrow(1, 0, vae.latent_dim)?, params.narrow(1, vae.latent_dim, vae.latent_dim)?))
     }
 
-    /// One forward pass. `step` drives the router temperature in training.
-    pub fn forward(&self, inputs: &ActInputs, train: bool, step: usize) -> crate::Result<ActOutput> {
+    /// One forward pass; a training pass when `rng` is given (dropout, CVAE posterior), whose `step`
+    /// drives the router temperature.
+    pub fn forward(&self, inputs: &ActInputs, rng: Option<&TrainRng>, step: usize) -> crate::Result<ActOutput> {
+        let train = rng.is_some();
         let d = self.cfg.dim_model;
         let reference = inputs.images.first().copied().or(inputs.env_state).or(inputs.state);
         let reference = reference.ok_or_else(|| crate::Error::Input("ACT needs camera images or an environment state".into()))?;
         let (b, device, dtype) = (reference.dim(0)?, reference.device().clone(), reference.dtype());
 
         let latent = match (&self.vae, inputs.actions, inputs.action_is_pad, train) {
-            (Some(vae), Some(actions), Some(is_pad), true) => Some(self.posterior(vae, inputs, actions, is_pad, train)?),
+            (Some(vae), Some(actions), Some(is_pad), true) => Some(self.posterior(vae, inputs, actions, is_pad, rng)?),
             _ => None,
         };
         let latent_sample = match &latent {
             Some((mu, logvar)) => {
-                let noise = match inputs.latent_noise {
-                    Some(n) => n.clone(),
-                    None => mu.randn_like(0.0, 1.0)?,
+                let noise = match (inputs.latent_noise, rng) {
+                    (Some(n), _) => n.clone(),
+                    (None, Some(rng)) => rng.normal(mu.dims(), mu.device())?.to_dtype(mu.dtype())?,
+                    (None, None) => unreachable!("the posterior runs in training passes only"),
                 };
                 (mu + (logvar / 2.0)?.exp()? * noise)?
             }
@@ -411,7 +414,7 @@ impl Act {
         }
         let x = Tensor::cat(&tokens, 1)?; // (B, S, D)
         let pos = Tensor::cat(&pos, 0)?.unsqueeze(0)?; // (1, S, D)
-        let memory = self.encoder.forward(&x, Some(&pos), None, train)?;
+        let memory = self.encoder.forward(&x, Some(&pos), None, rng)?;
 
         // The chunk query: ACT's learned embedding, or MAQ's routed mixture over the encoder memory.
         let ctx = if train { QueryContext::training(step) } else { QueryContext::inference() };
@@ -419,7 +422,7 @@ impl Act {
         let query_pos = query.queries.to_dtype(dtype)?; // (B, K, D)
         let mut y = Tensor::zeros((b, self.cfg.chunk_size, d), dtype, &device)?;
         for layer in &self.decoder.layers {
-            y = layer.forward(&y, &memory, &query_pos, &pos, train)?;
+            y = layer.forward(&y, &memory, &query_pos, &pos, rng)?;
         }
         let y = self.decoder.norm.forward(&y)?;
         let actions = self.action_head.forward(&y)?; // (B, K, A)

@@ -164,7 +164,8 @@ impl ActPolicy {
             action_is_pad: if train && target.is_some() { Some(&is_pad) } else { None },
             latent_noise: None,
         };
-        let out = self.act.forward(&inputs, train, mode.step())?;
+        let rng = mode.rng();
+        let out = self.act.forward(&inputs, rng.as_ref(), mode.step())?;
         let mut losses = Vec::new();
         if let Some(target) = &target {
             let valid = (1.0 - is_pad.to_dtype(DType::F32)?)?;

@@ -67,7 +67,7 @@ fn inputs(d: &Data) -> ActInputs<'_> {
 }
 
 fn loss(act: &Act, d: &Data, step: usize) -> Result<Tensor> {
-    let out = act.forward(&inputs(d), true, step)?;
+    let out = act.forward(&inputs(d), Some(&maq::nn::TrainRng::for_step(0, step)), step)?;
     let valid = (1.0 - d.is_pad.to_dtype(DType::F32)?)?;
     let l1 = masked_l1_loss(&out.actions, &d.actions, Some(&valid), L1Reduction::MeanOverAll)?;
     let (mu, logvar) = out.latent.expect("training with actions runs the CVAE");

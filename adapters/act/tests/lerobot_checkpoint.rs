@@ -114,7 +114,7 @@ fn training_batches_give_the_loss_terms() -> Result<()> {
     assert_eq!(names, ["l1"]);
     assert!(eval.total_loss()?.to_scalar::<f32>()? < 1e-4);
     let pad = Tensor::zeros((2, 5), DType::U8, &Device::Cpu)?;
-    let train = policy.forward(&b.with("action_is_pad", pad), Mode::Train { step: 0 })?;
+    let train = policy.forward(&b.with("action_is_pad", pad), Mode::Train { step: 0, seed: 0 })?;
     let names: Vec<&str> = train.losses.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(names, ["l1", "kl"]);
     Ok(())

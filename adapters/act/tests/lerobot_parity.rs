@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use maq::train::{masked_l1_loss, L1Reduction};
+use maq::nn::TrainRng;
 use maq_act::{kl_divergence, Act, ActConfig, ActInputs};
 
 use support::Result;
@@ -55,7 +56,7 @@ fn eval_chunks_match_lerobot() -> Result<()> {
     assert!(dirs.len() >= 5, "expected the generator's five configurations");
     for dir in dirs {
         let (cfg, act, io) = load(&dir)?;
-        let out = act.forward(&inputs(&cfg, &io, false), false, 0)?;
+        let out = act.forward(&inputs(&cfg, &io, false), None, 0)?;
         let d = max_diff(&out.actions, &io["actions_eval"])?;
         assert!(d <= TOLERANCE, "{}: eval chunk differs from LeRobot by {d}", dir.display());
         assert!(out.latent.is_none());
@@ -67,7 +68,7 @@ fn eval_chunks_match_lerobot() -> Result<()> {
 fn training_pass_and_loss_match_lerobot() -> Result<()> {
     for dir in fixture_dirs() {
         let (cfg, act, io) = load(&dir)?;
-        let out = act.forward(&inputs(&cfg, &io, true), true, 0)?;
+        let out = act.forward(&inputs(&cfg, &io, true), Some(&TrainRng::for_step(0, 0)), 0)?;
         let name = dir.file_name().unwrap().to_string_lossy().to_string();
         let d = max_diff(&out.actions, &io["actions_train"])?;
         assert!(d <= TOLERANCE, "{name}: training chunk differs by {d}");

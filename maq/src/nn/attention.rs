@@ -3,7 +3,7 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, Linear, VarBuilder};
 
-use super::{dropout, softmax};
+use super::{dropout, softmax, TrainRng};
 
 /// `nn.MultiheadAttention` (batch-first here): a packed `in_proj_weight = [Wq; Wk; Wv]` of shape `(3D, D)`,
 /// `in_proj_bias (3D)`, and `out_proj.{weight,bias}`. Dropout applies to the attention weights in training.
@@ -50,14 +50,14 @@ impl MultiheadAttention {
     }
 
     /// query `(B, T, D)`, key/value `(B, S, D)`; `key_padding_mask (B, S)` is non-zero where a key must be
-    /// ignored (PyTorch's boolean convention). Returns `(B, T, D)`.
+    /// ignored (PyTorch's boolean convention); `rng` in training passes (attention dropout). Returns `(B, T, D)`.
     pub fn forward(
         &self,
         query: &Tensor,
         key: &Tensor,
         value: &Tensor,
         key_padding_mask: Option<&Tensor>,
-        train: bool,
+        rng: Option<&TrainRng>,
     ) -> Result<Tensor> {
         let (b, t, d) = query.dims3()?;
         let (kb, s, kd) = key.dims3()?;
@@ -86,7 +86,7 @@ impl MultiheadAttention {
             let neg_inf = Tensor::full(f32::NEG_INFINITY, scores.shape(), scores.device())?.to_dtype(scores.dtype())?;
             scores = ignore.where_cond(&neg_inf, &scores)?;
         }
-        let weights = dropout(&softmax(&scores, D::Minus1)?, self.dropout, train)?;
+        let weights = dropout(&softmax(&scores, D::Minus1)?, self.dropout, rng)?;
         let out = weights.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?; // (B, T, D)
         self.out_proj.forward(&out)
     }

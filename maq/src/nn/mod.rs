@@ -97,12 +97,46 @@ impl Module for Activation {
     }
 }
 
-/// Dropout that is active only in training; candle has no global train/eval mode, so callers say which.
-pub fn dropout(xs: &Tensor, p: f32, train: bool) -> Result<Tensor> {
-    if train && p > 0.0 {
-        candle_nn::ops::dropout(xs, p)
-    } else {
-        Ok(xs.clone())
+/// The randomness of one training pass (dropout masks, VAE noise), drawn from a RNG seeded by the run's
+/// seed and the step: a run is reproducible and a resumed run continues exactly as an uninterrupted one.
+/// (candle's CPU RNG cannot be seeded.) Shared behind a mutex because modules run with `&self`.
+pub struct TrainRng(std::sync::Mutex<rand::rngs::StdRng>);
+
+impl TrainRng {
+    pub fn for_step(seed: u64, step: usize) -> Self {
+        use rand::SeedableRng;
+        // SplitMix-style mixing so neighbouring steps get unrelated streams.
+        let mut z = seed ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        Self(std::sync::Mutex::new(rand::rngs::StdRng::seed_from_u64(z ^ (z >> 31))))
+    }
+
+    /// Standard-normal samples of `shape`.
+    pub fn normal(&self, shape: &[usize], device: &candle_core::Device) -> Result<Tensor> {
+        use rand_distr::Distribution;
+        let mut rng = self.0.lock().expect("train rng lock");
+        let n = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rand_distr::StandardNormal.sample(&mut *rng)).collect();
+        Tensor::from_vec(v, shape, device)
+    }
+
+    /// Inverted-dropout mask of `shape`: 0 with probability `p`, else `1/(1−p)`.
+    pub fn dropout_mask(&self, shape: &[usize], p: f32, device: &candle_core::Device) -> Result<Tensor> {
+        use rand::Rng;
+        let mut rng = self.0.lock().expect("train rng lock");
+        let n = shape.iter().product();
+        let keep = 1.0 / (1.0 - p);
+        let v: Vec<f32> = (0..n).map(|_| if rng.random::<f32>() < p { 0.0 } else { keep }).collect();
+        Tensor::from_vec(v, shape, device)
+    }
+}
+
+/// Dropout, active only in training passes (`rng` given); candle has no global train/eval mode.
+pub fn dropout(xs: &Tensor, p: f32, rng: Option<&TrainRng>) -> Result<Tensor> {
+    match rng {
+        Some(rng) if p > 0.0 => xs * rng.dropout_mask(xs.dims(), p, xs.device())?.to_dtype(xs.dtype())?,
+        _ => Ok(xs.clone()),
     }
 }
 
