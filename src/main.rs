@@ -30,7 +30,8 @@ enum Command {
     /// Train a policy (ACT or MAQ-ACT) from demonstrations [not built yet]
     #[command(long_about = "Train a policy from a dataset of demonstrations: AdamW with backbone/other parameter \
         groups, gradient clipping, L1 + KL + load-balancing losses, the router temperature schedule, atomic periodic \
-        checkpoints and --resume. Not built yet: arrives with the ACT adapter (issue 3).")]
+        checkpoints and --resume. The trainer exists (maq::trainer); the command waits for the dataset readers \
+        (MCAP, LeRobot v3) of issue 4.")]
     Train(Pending),
     /// Fine-tune a pretrained VLA with LoRA (OpenVLA-OFT) [not built yet]
     #[command(long_about = "Fine-tune a pretrained vision-language-action model with LoRA on all linear layers, \
@@ -70,7 +71,7 @@ fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
 fn main() {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Train(_) => not_built("train", "arrives with the ACT adapter, issue 3"),
+        Command::Train(_) => not_built("train", "the trainer is built, the dataset readers it needs arrive with issue 4"),
         Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
         Command::Eval(_) => not_built("eval", "arrives with the simulator and evaluation, issue 4"),
         Command::Serve(_) => not_built("serve", "arrives with the policy server, issue 6"),

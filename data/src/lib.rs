@@ -1,4 +1,120 @@
-//! Episodes and datasets for maq (MCAP, LeRobot v3), stats and chunk sampling
+//! # maq-data — episodes, datasets, statistics and chunk sampling
 //!
-//! Not built yet: this crate is an empty placeholder until issue 4 (datasets and simulator) lands. It exports nothing, so nothing
-//! can mistake it for a working implementation.
+//! A dataset is a list of episodes; an episode holds, per feature, one value per frame. Training samples a
+//! frame uniformly over all frames, takes the observation there and the next `chunk` actions, padding past
+//! the episode end with the last action and marking it in `action_is_pad` (as LeRobot does).
+//! File formats (MCAP with ROS 2 schemas, LeRobot v3) implement [`EpisodeDataset`] and arrive with issue 4.
+
+mod sampler;
+mod stats;
+
+pub use sampler::ChunkSampler;
+pub use stats::{compute_stats, FeatureStats};
+
+use std::sync::Arc;
+
+use maq::{Feature, FeatureKind};
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("dataset: {0}")]
+    Invalid(String),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+/// Per-frame values of one feature: `frames × prod(shape)` values, frame-major.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FrameValues {
+    /// Vectors (state, action) or float images (CHW, in [0, 1]).
+    F32(Vec<f32>),
+    /// 8-bit images, CHW, scaled to [0, 1] when sampled.
+    U8(Vec<u8>),
+}
+
+impl FrameValues {
+    fn len(&self) -> usize {
+        match self {
+            FrameValues::F32(v) => v.len(),
+            FrameValues::U8(v) => v.len(),
+        }
+    }
+}
+
+/// One recorded episode.
+#[derive(Debug, Clone)]
+pub struct Episode {
+    pub frames: usize,
+    /// The task instruction, when the episode has one.
+    pub task: Option<String>,
+    /// Values by feature name, in the dataset's feature order.
+    pub values: Vec<(String, FrameValues)>,
+}
+
+/// A dataset of episodes with a fixed feature layout.
+pub trait EpisodeDataset: Send + Sync {
+    /// Features with their per-frame shapes; actions have kind `ACTION`.
+    fn features(&self) -> &[Feature];
+    fn fps(&self) -> f64;
+    fn num_episodes(&self) -> usize;
+    /// Episode `index`, decoded (implementations may cache).
+    fn episode(&self, index: usize) -> Result<Arc<Episode>>;
+}
+
+/// Episodes held in memory (simulator output, tests).
+#[derive(Debug, Clone)]
+pub struct InMemoryDataset {
+    features: Vec<Feature>,
+    fps: f64,
+    episodes: Vec<Arc<Episode>>,
+}
+
+impl InMemoryDataset {
+    /// Checks that every episode has every feature with `frames × prod(shape)` values.
+    pub fn new(features: Vec<Feature>, fps: f64, episodes: Vec<Episode>) -> Result<Self> {
+        if !features.iter().any(|f| f.kind == FeatureKind::Action) {
+            return Err(Error::Invalid("no ACTION feature".into()));
+        }
+        if !(fps > 0.0) {
+            return Err(Error::Invalid(format!("fps must be positive, got {fps}")));
+        }
+        for (i, ep) in episodes.iter().enumerate() {
+            if ep.frames == 0 {
+                return Err(Error::Invalid(format!("episode {i} has no frames")));
+            }
+            for f in &features {
+                let values = ep.values.iter().find(|(n, _)| *n == f.name).map(|(_, v)| v).ok_or_else(|| {
+                    Error::Invalid(format!("episode {i} lacks feature '{}'", f.name))
+                })?;
+                let per_frame: usize = f.shape.iter().product();
+                if values.len() != ep.frames * per_frame {
+                    return Err(Error::Invalid(format!(
+                        "episode {i}, feature '{}': {} values for {} frames of shape {:?}",
+                        f.name,
+                        values.len(),
+                        ep.frames,
+                        f.shape
+                    )));
+                }
+            }
+        }
+        Ok(Self { features, fps, episodes: episodes.into_iter().map(Arc::new).collect() })
+    }
+}
+
+impl EpisodeDataset for InMemoryDataset {
+    fn features(&self) -> &[Feature] {
+        &self.features
+    }
+    fn fps(&self) -> f64 {
+        self.fps
+    }
+    fn num_episodes(&self) -> usize {
+        self.episodes.len()
+    }
+    fn episode(&self, index: usize) -> Result<Arc<Episode>> {
+        self.episodes.get(index).cloned().ok_or_else(|| Error::Invalid(format!("no episode {index} (have {})", self.episodes.len())))
+    }
+}

@@ -24,11 +24,12 @@ pub mod query;
 pub mod router;
 pub mod schedule;
 pub mod train;
+pub mod trainer;
 
 pub use error::{Error, Result};
 pub use normalize::{NormMode, Normalizer};
 pub use params::{Audit, AuditComponent, ParamCount};
-pub use policy::{Batch, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, TrainableGroup};
+pub use policy::{Batch, BatchSource, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, TrainableGroup};
 pub use query::{
     build_query_provider, FixedQueries, MixtureConfig, MixtureOfActionQueries, PlaceholderQueries, QueryConfig,
     QueryContext, QueryOutput, QueryProvider, Routing,

@@ -151,3 +151,9 @@ pub trait Policy: Send + Sync {
     where
         Self: Sized;
 }
+
+/// Yields the training batch of a step. Implementations derive the batch from (seed, step) alone, so a
+/// resumed run sees exactly the batches an uninterrupted one would.
+pub trait BatchSource: Send {
+    fn batch(&mut self, step: usize) -> Result<Batch>;
+}

@@ -1,0 +1,94 @@
+//! Training batches: a uniformly random frame, its observation and the next `chunk` actions.
+
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use maq::{Batch, BatchSource, FeatureKind};
+use rand::{Rng, SeedableRng};
+
+use crate::{Episode, EpisodeDataset, Error, FrameValues, Result};
+
+/// Samples `(observation at t, actions t..t+chunk)` batches deterministically from `(seed, step)`.
+pub struct ChunkSampler {
+    dataset: Arc<dyn EpisodeDataset>,
+    chunk_size: usize,
+    batch_size: usize,
+    seed: u64,
+    /// Cumulative frame counts, to map a global frame index to (episode, frame).
+    offsets: Vec<usize>,
+    device: Device,
+}
+
+impl ChunkSampler {
+    pub fn new(dataset: Arc<dyn EpisodeDataset>, chunk_size: usize, batch_size: usize, seed: u64) -> Result<Self> {
+        if chunk_size == 0 || batch_size == 0 {
+            return Err(Error::Invalid(format!("chunk size ({chunk_size}) and batch size ({batch_size}) must be positive")));
+        }
+        let mut offsets = vec![0];
+        for i in 0..dataset.num_episodes() {
+            let n = dataset.episode(i)?.frames;
+            offsets.push(offsets.last().unwrap() + n);
+        }
+        if *offsets.last().unwrap() == 0 {
+            return Err(Error::Invalid("the dataset has no frames".into()));
+        }
+        Ok(Self { dataset, chunk_size, batch_size, seed, offsets, device: Device::Cpu })
+    }
+
+    pub fn total_frames(&self) -> usize {
+        *self.offsets.last().unwrap()
+    }
+
+    /// Episode and frame of global frame index `g`.
+    fn locate(&self, g: usize) -> (usize, usize) {
+        let ep = self.offsets.partition_point(|&o| o <= g) - 1;
+        (ep, g - self.offsets[ep])
+    }
+
+    /// The batch of `step`.
+    pub fn sample(&self, step: usize) -> Result<Batch> {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64);
+        let picks: Vec<(usize, usize)> = (0..self.batch_size).map(|_| self.locate(rng.random_range(0..self.total_frames()))).collect();
+        let episodes: Vec<Arc<Episode>> = picks.iter().map(|(e, _)| self.dataset.episode(*e)).collect::<Result<_>>()?;
+        let mut batch = Batch::new();
+        for f in self.dataset.features() {
+            let per_frame: usize = f.shape.iter().product();
+            let frames = if f.kind == FeatureKind::Action { self.chunk_size } else { 1 };
+            let mut data = Vec::with_capacity(self.batch_size * frames * per_frame);
+            for ((_, t), ep) in picks.iter().zip(&episodes) {
+                let values = &ep.values.iter().find(|(n, _)| *n == f.name).expect("validated feature").1;
+                for k in 0..frames {
+                    // Past the episode end the last frame repeats (and is marked as padding for actions).
+                    let frame = (t + k).min(ep.frames - 1);
+                    let range = frame * per_frame..(frame + 1) * per_frame;
+                    match values {
+                        FrameValues::F32(v) => data.extend_from_slice(&v[range]),
+                        FrameValues::U8(v) => data.extend(v[range].iter().map(|x| *x as f32 / 255.0)),
+                    }
+                }
+            }
+            let mut shape = vec![self.batch_size];
+            if f.kind == FeatureKind::Action {
+                shape.push(self.chunk_size);
+            }
+            shape.extend_from_slice(&f.shape);
+            batch = batch.with(f.name.clone(), Tensor::from_vec(data, shape, &self.device)?);
+            if f.kind == FeatureKind::Action {
+                let pad: Vec<u8> = picks
+                    .iter()
+                    .zip(&episodes)
+                    .flat_map(|((_, t), ep)| (0..self.chunk_size).map(move |k| (t + k >= ep.frames) as u8))
+                    .collect();
+                batch = batch.with("action_is_pad", Tensor::from_vec(pad, (self.batch_size, self.chunk_size), &self.device)?);
+            }
+        }
+        batch.instructions = episodes.iter().map(|e| e.task.clone().unwrap_or_default()).collect();
+        Ok(batch)
+    }
+}
+
+impl BatchSource for ChunkSampler {
+    fn batch(&mut self, step: usize) -> maq::Result<Batch> {
+        self.sample(step).map_err(|e| maq::Error::Context(e.to_string()))
+    }
+}

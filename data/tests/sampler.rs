@@ -1,0 +1,86 @@
+//! Chunk sampling (padding, determinism), statistics and dataset validation.
+
+use std::sync::Arc;
+
+use maq::{Feature, FeatureKind};
+use maq_data::{compute_stats, ChunkSampler, Episode, FeatureStats, FrameValues, InMemoryDataset};
+
+fn features() -> Vec<Feature> {
+    vec![
+        Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![1] },
+        Feature { name: "observation.images.top".into(), kind: FeatureKind::Visual, shape: vec![2, 1, 2] },
+        Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![1] },
+    ]
+}
+
+/// Episode `e` of `n` frames: state = 100e + t, action = 100e + t + 0.5, image pixels = t (u8).
+fn episode(e: usize, n: usize) -> Episode {
+    let state: Vec<f32> = (0..n).map(|t| (100 * e + t) as f32).collect();
+    let action: Vec<f32> = state.iter().map(|s| s + 0.5).collect();
+    let image: Vec<u8> = (0..n).flat_map(|t| [t as u8, t as u8, 255, 255]).collect();
+    Episode {
+        frames: n,
+        task: Some(format!("task {e}")),
+        values: vec![
+            ("observation.state".into(), FrameValues::F32(state)),
+            ("observation.images.top".into(), FrameValues::U8(image)),
+            ("action".into(), FrameValues::F32(action)),
+        ],
+    }
+}
+
+#[test]
+fn chunks_are_consistent_padded_and_deterministic() -> Result<(), Box<dyn std::error::Error>> {
+    let ds = Arc::new(InMemoryDataset::new(features(), 50.0, vec![episode(0, 3), episode(1, 7)])?);
+    let sampler = ChunkSampler::new(ds, 4, 16, 9)?;
+    assert_eq!(sampler.total_frames(), 10);
+    let b = sampler.sample(5)?;
+    let state = b.get("observation.state")?.to_vec2::<f32>()?;
+    let action = b.get("action")?.to_vec3::<f32>()?;
+    let pad = b.get("action_is_pad")?.to_vec2::<u8>()?;
+    let image = b.get("observation.images.top")?.flatten_from(1)?.to_vec2::<f32>()?; // (B, C·H·W)
+    assert_eq!(b.get("action")?.dims(), [16, 4, 1]);
+    for i in 0..16 {
+        let s = state[i][0] as usize;
+        let (e, t) = (s / 100, s % 100);
+        let len = if e == 0 { 3 } else { 7 };
+        assert_eq!(b.instructions[i], format!("task {e}"));
+        assert!((image[i][0] - t as f32 / 255.0).abs() < 1e-6 && image[i][3] == 1.0);
+        for k in 0..4 {
+            let frame = (t + k).min(len - 1);
+            assert_eq!(action[i][k][0], (100 * e + frame) as f32 + 0.5, "sample {i} step {k}");
+            assert_eq!(pad[i][k], (t + k >= len) as u8);
+        }
+    }
+    assert_eq!(sampler.sample(5)?.get("action")?.to_vec3::<f32>()?, action, "same step, same batch");
+    assert_ne!(sampler.sample(6)?.get("observation.state")?.to_vec2::<f32>()?, state);
+    Ok(())
+}
+
+#[test]
+fn statistics() -> Result<(), Box<dyn std::error::Error>> {
+    let ds = InMemoryDataset::new(features(), 50.0, vec![episode(0, 5)])?;
+    let stats = compute_stats(&ds)?;
+    let s = &stats["observation.state"];
+    assert_eq!((s.mean[0], s.min[0], s.max[0]), (2.0, 0.0, 4.0));
+    assert!((s.std[0] - 2f32.sqrt()).abs() < 1e-6);
+    assert!((s.q01[0] - 0.04).abs() < 1e-6 && (s.q99[0] - 3.96).abs() < 1e-5);
+    let img = &stats["observation.images.top"];
+    assert_eq!(img.shape, vec![2, 1, 1], "per-channel image statistics");
+    assert_eq!(img.max[1], 1.0);
+    let flat = FeatureStats::flat(&stats)?;
+    assert_eq!(flat["observation.images.top.mean"].dims(), [2, 1, 1]);
+    Ok(())
+}
+
+#[test]
+fn inconsistent_episodes_are_rejected() {
+    let mut bad = episode(0, 3);
+    bad.values[0].1 = FrameValues::F32(vec![0.0; 2]);
+    let e = InMemoryDataset::new(features(), 50.0, vec![bad]).unwrap_err().to_string();
+    assert!(e.contains("observation.state") && e.contains("2 values for 3 frames"), "{e}");
+    let mut missing = episode(0, 3);
+    missing.values.pop();
+    assert!(InMemoryDataset::new(features(), 50.0, vec![missing]).unwrap_err().to_string().contains("lacks feature 'action'"));
+    assert!(InMemoryDataset::new(features()[..2].to_vec(), 50.0, vec![]).is_err(), "no action feature");
+}
