@@ -9,6 +9,7 @@
 pub mod audit;
 pub mod checkpoint;
 pub mod config;
+mod im2col;
 pub mod model;
 pub mod policy;
 pub mod resnet;

@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, Init, Linear, VarBuilder};
+use candle_nn::{Init, Linear, VarBuilder};
 use maq::nn::{dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, MultiheadAttention, TrainRng};
 use maq::{build_query_provider, QueryContext, QueryOutput, QueryProvider};
 
@@ -243,7 +243,8 @@ pub struct Act {
     encoder_robot_state_input_proj: Option<Linear>,
     encoder_env_state_input_proj: Option<Linear>,
     encoder_latent_input_proj: Linear,
-    encoder_img_feat_input_proj: Option<Conv2d>,
+    /// The 1×1 convolution `(D, 512, 1, 1)` applied as a linear map on channels-last features.
+    encoder_img_feat_input_proj: Option<Linear>,
     encoder_1d_feature_pos_embed: Tensor,
     queries: Box<dyn QueryProvider>,
     action_head: Linear,
@@ -290,7 +291,7 @@ impl Act {
             let bound = 1.0 / (cin as f64).sqrt();
             let w = pvb.get_with_hints((d, cin, 1, 1), "weight", Init::Uniform { lo: -bound, up: bound })?;
             let b = pvb.get_with_hints(d, "bias", Init::Uniform { lo: -bound, up: bound })?;
-            Some(Conv2d::new(w, Some(b), Conv2dConfig::default()))
+            Some(Linear::new(w.reshape((d, cin))?, Some(b)))
         } else {
             None
         };
@@ -405,11 +406,11 @@ impl Act {
         let mut pos = vec![self.encoder_1d_feature_pos_embed.clone()];
         if let (Some(backbone), Some(proj)) = (&self.backbone, &self.encoder_img_feat_input_proj) {
             for img in &inputs.images {
-                let feat = backbone.forward(img)?; // (B, 512, h, w)
-                let (_, _, h, w) = feat.dims4()?;
+                // The backbone runs channels-last, so its map is already token-major.
+                let feat = backbone.forward(&img.permute((0, 2, 3, 1))?.contiguous()?)?; // (B, h, w, 512)
+                let (_, h, w, _) = feat.dims4()?;
                 pos.push(self.camera_pos(h, w, dtype, &device)?);
-                let feat = proj.forward(&feat)?; // (B, D, h, w)
-                tokens.push(feat.flatten_from(2)?.transpose(1, 2)?); // (B, h·w, D)
+                tokens.push(proj.forward(&feat.flatten(1, 2)?)?); // (B, h·w, D)
             }
         }
         let x = Tensor::cat(&tokens, 1)?; // (B, S, D)

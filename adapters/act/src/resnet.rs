@@ -4,10 +4,13 @@
 //! max-pool has no backward.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, Init, VarBuilder};
+use candle_nn::{Init, VarBuilder};
+
+use crate::im2col::Im2Col;
 
 /// torchvision's `FrozenBatchNorm2d`: `x · w/√(var + eps) + (b − mean · w/√(var + eps))` with all four
-/// tensors as buffers (never trained). The affine map is folded once at construction.
+/// tensors as buffers (never trained). The affine map is folded once at construction and applied over the
+/// channel (last) axis of channels-last maps.
 #[derive(Debug, Clone)]
 struct FrozenBatchNorm2d {
     scale: Tensor,
@@ -23,7 +26,7 @@ impl FrozenBatchNorm2d {
         }
         let scale = (w / (var + 1e-5)?.sqrt()?)?.detach();
         let shift = (b - (mean * &scale)?)?.detach();
-        Ok(Self { scale: scale.reshape((1, c, 1, 1))?, shift: shift.reshape((1, c, 1, 1))? })
+        Ok(Self { scale, shift })
     }
 }
 
@@ -33,35 +36,107 @@ impl Module for FrozenBatchNorm2d {
     }
 }
 
-fn conv(cin: usize, cout: usize, k: usize, stride: usize, padding: usize, vb: VarBuilder) -> Result<Conv2d> {
-    let cfg = Conv2dConfig { padding, stride, dilation: 1, groups: 1, cudnn_fwd_algo: None };
-    // torchvision: kaiming_normal_(mode="fan_out", nonlinearity="relu").
-    let std = (2.0 / (cout * k * k) as f64).sqrt();
-    let w = vb.get_with_hints((cout, cin, k, k), "weight", Init::Randn { mean: 0.0, stdev: std })?;
-    Ok(Conv2d::new(w, None, cfg))
+/// Pads a channels-last map `(B, H, W, C)` with `value`: `top`/`left` before, and after up to `(hp, wp)`.
+fn pad_nhwc(x: &Tensor, top: usize, left: usize, hp: usize, wp: usize, value: f32) -> Result<Tensor> {
+    let (b, h, w, c) = x.dims4()?;
+    let fill = |shape: (usize, usize, usize, usize)| -> Result<Tensor> { Tensor::full(value, shape, x.device())?.to_dtype(x.dtype()) };
+    let mut parts = Vec::new();
+    if left > 0 {
+        parts.push(fill((b, h, left, c))?);
+    }
+    parts.push(x.clone());
+    if wp > w + left {
+        parts.push(fill((b, h, wp - w - left, c))?);
+    }
+    let x = if parts.len() > 1 { Tensor::cat(&parts, 2)? } else { x.clone() };
+    let mut parts = Vec::new();
+    if top > 0 {
+        parts.push(fill((b, top, wp, c))?);
+    }
+    parts.push(x);
+    if hp > h + top {
+        parts.push(fill((b, hp - h - top, wp, c))?);
+    }
+    if parts.len() > 1 {
+        Tensor::cat(&parts, 1)
+    } else {
+        Ok(parts.pop().expect("one part"))
+    }
+}
+
+/// The `(B, ho, wo, C)` view of a padded map sampled at rows `dy + stride·i`, columns `dx + stride·j`;
+/// strided selection is a reshape + narrow, so it has a backward pass.
+fn window(xp: &Tensor, dy: usize, dx: usize, ho: usize, wo: usize, stride: usize) -> Result<Tensor> {
+    let (b, _, wp, c) = xp.dims4()?;
+    let rows = xp.narrow(1, dy, stride * ho)?;
+    let rows = if stride == 1 { rows } else { rows.reshape((b, ho, stride, wp, c))?.narrow(2, 0, 1)?.squeeze(2)? };
+    let cols = rows.narrow(2, dx, stride * wo)?;
+    if stride == 1 {
+        Ok(cols)
+    } else {
+        cols.reshape((b, ho, wo, stride, c))?.narrow(3, 0, 1)?.squeeze(3)
+    }
+}
+
+/// A bias-free convolution on channels-last maps: the k×k shifted windows are concatenated on the
+/// channel axis (im2col reading contiguous channel vectors) and multiplied by the weight, reshaped once
+/// per pass from PyTorch's `(out, in, kh, kw)` to `(kh·kw·in, out)`. Output `(B, ho, wo, out)` comes out
+/// channels-last, with no layout copy.
+#[derive(Debug, Clone)]
+struct Conv {
+    weight: Tensor,
+    k: usize,
+    stride: usize,
+    padding: usize,
+}
+
+impl Conv {
+    fn new(cin: usize, cout: usize, k: usize, stride: usize, padding: usize, vb: VarBuilder) -> Result<Self> {
+        // torchvision: kaiming_normal_(mode="fan_out", nonlinearity="relu").
+        let std = (2.0 / (cout * k * k) as f64).sqrt();
+        let weight = vb.get_with_hints((cout, cin, k, k), "weight", Init::Randn { mean: 0.0, stdev: std })?;
+        Ok(Self { weight, k, stride, padding })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, h, w, cin) = x.dims4()?;
+        let cout = self.weight.dim(0)?;
+        let k = self.k;
+        let op = Im2Col { k, stride: self.stride, padding: self.padding };
+        let (ho, wo) = op.out_size(h, w);
+        if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 {
+            // The im2col op is CPU/f32 only: elsewhere use candle's conv2d on channels-first maps.
+            let cfg = candle_nn::Conv2dConfig { padding: self.padding, stride: self.stride, dilation: 1, groups: 1, cudnn_fwd_algo: None };
+            let y = candle_nn::Conv2d::new(self.weight.clone(), None, cfg).forward(&x.permute((0, 3, 1, 2))?.contiguous()?)?;
+            return y.permute((0, 2, 3, 1))?.contiguous();
+        }
+        let weight = self.weight.permute((2, 3, 1, 0))?.reshape((k * k * cin, cout))?; // (kh·kw·in, out)
+        let cols = if k == 1 && self.stride == 1 { x.clone() } else { x.contiguous()?.apply_op1(op)? };
+        cols.reshape((b * ho * wo, k * k * cin))?.matmul(&weight)?.reshape((b, ho, wo, cout))
+    }
 }
 
 #[derive(Debug, Clone)]
 struct BasicBlock {
-    conv1: Conv2d,
+    conv1: Conv,
     bn1: FrozenBatchNorm2d,
-    conv2: Conv2d,
+    conv2: Conv,
     bn2: FrozenBatchNorm2d,
-    downsample: Option<(Conv2d, FrozenBatchNorm2d)>,
+    downsample: Option<(Conv, FrozenBatchNorm2d)>,
 }
 
 impl BasicBlock {
     fn new(cin: usize, cout: usize, stride: usize, vb: VarBuilder, frozen: &mut Vec<String>) -> Result<Self> {
         let downsample = if stride != 1 || cin != cout {
             let ds = vb.pp("downsample");
-            Some((conv(cin, cout, 1, stride, 0, ds.pp(0))?, FrozenBatchNorm2d::new(cout, ds.pp(1), frozen)?))
+            Some((Conv::new(cin, cout, 1, stride, 0, ds.pp(0))?, FrozenBatchNorm2d::new(cout, ds.pp(1), frozen)?))
         } else {
             None
         };
         Ok(Self {
-            conv1: conv(cin, cout, 3, stride, 1, vb.pp("conv1"))?,
+            conv1: Conv::new(cin, cout, 3, stride, 1, vb.pp("conv1"))?,
             bn1: FrozenBatchNorm2d::new(cout, vb.pp("bn1"), frozen)?,
-            conv2: conv(cout, cout, 3, 1, 1, vb.pp("conv2"))?,
+            conv2: Conv::new(cout, cout, 3, 1, 1, vb.pp("conv2"))?,
             bn2: FrozenBatchNorm2d::new(cout, vb.pp("bn2"), frozen)?,
             downsample,
         })
@@ -80,25 +155,16 @@ impl Module for BasicBlock {
     }
 }
 
-/// 3×3, stride 2, padding 1 max-pool written with strided views and `maximum`, which (unlike candle's
-/// `max_pool2d`) has a backward pass, so the stem trains.
+/// 3×3, stride 2, padding 1 max-pool on channels-last maps, written with strided views and `maximum`,
+/// which (unlike candle's `max_pool2d`) has a backward pass, so the stem trains.
 fn max_pool_3x3_s2(xs: &Tensor) -> Result<Tensor> {
-    let (b, c, h, w) = xs.dims4()?;
+    let (_, h, w, _) = xs.dims4()?;
     let (ho, wo) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
-    // Pad with -inf to (2·ho + 2, 2·wo + 2): one row/column on top/left (PyTorch's padding) and enough on
-    // the bottom/right that every window offset has 2·ho rows to take.
-    let (hp, wp) = (2 * ho + 2, 2 * wo + 2);
-    let neg = |shape: (usize, usize, usize, usize)| -> Result<Tensor> {
-        Tensor::full(f32::NEG_INFINITY, shape, xs.device())?.to_dtype(xs.dtype())
-    };
-    let x = Tensor::cat(&[neg((b, c, h, 1))?, xs.clone(), neg((b, c, h, wp - w - 1))?], 3)?;
-    let x = Tensor::cat(&[neg((b, c, 1, wp))?, x, neg((b, c, hp - h - 1, wp))?], 2)?;
+    let xp = pad_nhwc(xs, 1, 1, 2 * ho + 2, 2 * wo + 2, f32::NEG_INFINITY)?;
     let mut out: Option<Tensor> = None;
     for dy in 0..3 {
-        // Rows dy, dy+2, ...: take 2·ho rows from dy, fold pairs, keep the first of each pair.
-        let rows = x.narrow(2, dy, 2 * ho)?.reshape((b, c, ho, 2, wp))?.narrow(3, 0, 1)?.squeeze(3)?;
         for dx in 0..3 {
-            let win = rows.narrow(3, dx, 2 * wo)?.reshape((b, c, ho, wo, 2))?.narrow(4, 0, 1)?.squeeze(4)?;
+            let win = window(&xp, dy, dx, ho, wo, 2)?;
             out = Some(match out {
                 None => win,
                 Some(m) => m.maximum(&win)?,
@@ -108,10 +174,10 @@ fn max_pool_3x3_s2(xs: &Tensor) -> Result<Tensor> {
     out.expect("nine window offsets").contiguous()
 }
 
-/// ResNet18 trunk up to layer4: `(B, 3, H, W)` → `(B, 512, ⌈H/32⌉, ⌈W/32⌉)`.
+/// ResNet18 trunk up to layer4 on channels-last maps: `(B, H, W, 3)` → `(B, ⌈H/32⌉, ⌈W/32⌉, 512)`.
 #[derive(Debug, Clone)]
 pub struct ResNet18 {
-    conv1: Conv2d,
+    conv1: Conv,
     bn1: FrozenBatchNorm2d,
     layers: Vec<Vec<BasicBlock>>,
 }
@@ -121,7 +187,7 @@ impl ResNet18 {
 
     /// Builds under `vb`; the names of the frozen batch-norm buffers are appended to `frozen`.
     pub fn new(vb: VarBuilder, frozen: &mut Vec<String>) -> Result<Self> {
-        let conv1 = conv(3, 64, 7, 2, 3, vb.pp("conv1"))?;
+        let conv1 = Conv::new(3, 64, 7, 2, 3, vb.pp("conv1"))?;
         let bn1 = FrozenBatchNorm2d::new(64, vb.pp("bn1"), frozen)?;
         let mut layers = Vec::new();
         let mut cin = 64;
@@ -155,13 +221,21 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    /// NCHW → NHWC and back.
+    fn nhwc(x: &Tensor) -> Result<Tensor> {
+        x.permute((0, 2, 3, 1))?.contiguous()
+    }
+    fn nchw(x: &Tensor) -> Result<Tensor> {
+        x.permute((0, 3, 1, 2))?.contiguous()
+    }
+
     #[test]
     fn max_pool_matches_candle_and_has_gradient() -> Result<()> {
         let dev = Device::Cpu;
         for (h, w) in [(8, 8), (7, 9), (15, 20), (1, 2)] {
             let x = Var::randn(0f32, 1.0, (2, 3, h, w), &dev)?;
-            let ours = max_pool_3x3_s2(x.as_tensor())?;
-            // candle's pool has no padding argument: pad with -inf by hand for the reference.
+            let ours = nchw(&max_pool_3x3_s2(&nhwc(x.as_tensor())?)?)?;
+            // candle's pool has no padding argument: replicate-padding gives the same maxima.
             let padded = x.as_tensor().pad_with_same(2, 1, 1)?.pad_with_same(3, 1, 1)?;
             let reference = padded.max_pool2d_with_stride(3, 2)?;
             assert_eq!(ours.dims(), reference.dims(), "{h}×{w}");
@@ -170,6 +244,43 @@ mod tests {
             let g = ours.sum_all()?.backward()?;
             let total = g.get(&x).expect("max-pool input gets a gradient").sum_all()?.to_scalar::<f32>()?;
             assert!(total > 0.0);
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn channels_last_conv_matches_candle_conv2d() -> Result<()> {
+        let dev = Device::Cpu;
+        for (k, stride, padding, h, w) in [(7, 2, 3, 17, 22), (3, 1, 1, 9, 8), (3, 2, 1, 9, 10), (1, 2, 0, 9, 7), (1, 1, 0, 4, 4)] {
+            let x = Var::randn(0f32, 1.0, (2, 5, h, w), &dev)?;
+            let weight = Var::randn(0f32, 0.3, (6, 5, k, k), &dev)?;
+            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding };
+            let ours = nchw(&conv.forward(&nhwc(x.as_tensor())?)?)?;
+            let cfg = candle_nn::Conv2dConfig { padding, stride, dilation: 1, groups: 1, cudnn_fwd_algo: None };
+            let reference = candle_nn::Conv2d::new(weight.as_tensor().clone(), None, cfg).forward(x.as_tensor())?;
+            assert_eq!(ours.dims(), reference.dims(), "k{k} s{stride} p{padding} {h}×{w}");
+            let d = (ours.clone() - &reference)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(d < 1e-4, "k{k} s{stride} p{padding}: conv differs by {d}");
+            // The input gradient is im2col's adjoint: <im2col(x), y> = <x, grad> for the loss <im2col(x), y>.
+            let target = Tensor::randn(0f32, 1.0, ours.dims(), &dev)?;
+            let g = (&ours * &target)?.sum_all()?.backward()?;
+            let gx = g.get(&x).expect("input gradient");
+            let lhs = (&ours * &target)?.sum_all()?.to_scalar::<f32>()?;
+            let conv_of_x = |x: &Tensor| -> Result<f32> { (nchw(&conv.forward(&nhwc(x)?)?)? * &target)?.sum_all()?.to_scalar::<f32>() };
+            // Linearity in x: the loss equals <x, ∂loss/∂x>.
+            let rhs = (x.as_tensor() * gx)?.sum_all()?.to_scalar::<f32>()?;
+            assert!((lhs - rhs).abs() <= 1e-3 * lhs.abs().max(1.0), "k{k} s{stride} p{padding}: adjoint {lhs} vs {rhs}");
+            assert!((conv_of_x(x.as_tensor())? - lhs).abs() < 1e-3);
+            // With stride 1 the gradients agree with candle's conv2d backward (whose stride-2 input gradient
+            // has the wrong width for odd sizes, so it cannot serve as the reference there).
+            if stride == 1 {
+                let r = (reference * &target)?.sum_all()?.backward()?;
+                for (name, v) in [("input", &x), ("weight", &weight)] {
+                    let (a, b) = (g.get(v).expect("gradient"), r.get(v).expect("reference gradient"));
+                    let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+                    assert!(d < 1e-3, "k{k} s{stride} p{padding}: {name} gradient differs by {d}");
+                }
+            }
         }
         Ok(())
     }
