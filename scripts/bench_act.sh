@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# ACT on CPU, maq vs LeRobot/PyTorch side by side in one run (the machine is shared and noisy: compare
-# ratios of medians). Needs the reference venv (.venv-ref with lerobot, see README).
-#   scripts/bench_act.sh [iters]
+# ACT on CPU, maq vs LeRobot/PyTorch side by side in one run. The machine is shared and noisy, so the three
+# implementations run interleaved for several rounds and the table reports the median over rounds of
+# each run's median, and their ratios. Needs the reference venv (.venv-ref with lerobot, see README).
+#   scripts/bench_act.sh [iters per run] [rounds]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 iters=${1:-10}
+rounds=${2:-3}
 threads=${BENCH_THREADS:-2}
 export RAYON_NUM_THREADS=$threads BENCH_THREADS=$threads
 cargo build --release -q -p maq-act --example bench_act
@@ -12,20 +14,23 @@ bin=target/release/examples/bench_act
 py=.venv-ref/bin/python
 rows=()
 run() { rows+=("$("$@" 2>/dev/null | tail -1)"); }
-for spec in "default infer 1" "small infer 1" "small train 8"; do
-  set -- $spec
-  run $py scripts/bench_act_torch.py "$1" "$2" "$iters" "$3"
-  run $bin "$1" "$2" fixed "$iters" "$3"
-  run $bin "$1" "$2" maq "$iters" "$3"
+for _ in $(seq "$rounds"); do
+  for spec in "default infer 1" "small infer 1" "small train 8"; do
+    set -- $spec
+    run $py scripts/bench_act_torch.py "$1" "$2" "$iters" "$3"
+    run $bin "$1" "$2" fixed "$iters" "$3"
+    run $bin "$1" "$2" maq "$iters" "$3"
+  done
 done
+echo "threads: $threads, $iters iterations per run, $rounds interleaved rounds, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
 printf '%s\n' "${rows[@]}" | python3 -c '
-import json, sys
+import json, statistics, sys
 rows = [json.loads(l) for l in sys.stdin if l.strip()]
 key = lambda r: (r["config"], r["mode"], r["batch"])
 print("| config | mode | batch | PyTorch ms | maq ACT ms | maq / PyTorch | maq MAQ-ACT ms | MAQ overhead |")
 print("| --- | --- | --- | --- | --- | --- | --- | --- |")
 for k in dict.fromkeys(key(r) for r in rows):
-    g = {(r["impl"], r["queries"]): r["median_ms"] for r in rows if key(r) == k}
-    pt, fx, mq = g.get(("pytorch", "fixed")), g.get(("maq", "fixed")), g.get(("maq", "maq"))
+    med = lambda impl, q: statistics.median(r["median_ms"] for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == q)
+    pt, fx, mq = med("pytorch", "fixed"), med("maq", "fixed"), med("maq", "maq")
     print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (mq / fx - 1):+.1f}% |")
 '

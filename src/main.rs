@@ -10,6 +10,11 @@ mod infer;
 
 use clap::{Parser, Subcommand};
 
+// candle allocates every op's output; glibc's malloc hands large blocks back to the kernel, so each pass
+// page-faults its activations in again. mimalloc keeps them: ResNet18 at 480×640 runs ~1.5× faster.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(name = "maq", version, about, long_about = None, propagate_version = true)]
 #[command(after_help = "Start with `maq audit --backbone act --queries maq` to see what MAQ adds to a backbone.")]

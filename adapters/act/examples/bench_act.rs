@@ -6,6 +6,11 @@
 
 use std::time::Instant;
 
+// The same allocator as the `maq` binary: candle allocates every op's output, and glibc's malloc returns
+// large blocks to the kernel, so each pass page-faults its activations back in.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use maq::params::seeded_var_builder;

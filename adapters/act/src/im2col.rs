@@ -1,10 +1,11 @@
 //! im2col for channels-last maps as a candle custom op with a backward pass (col2im), for the CPU.
 //!
-//! Output row `(b, oy, ox)` holds, for each kernel offset `(ky, kx)` in order, the `C` channel values of
-//! input pixel `(oy·s + ky − p, ox·s + kx − p)` (zeros outside): one contiguous copy per offset, so the
-//! convolution becomes one matmul with the weight reshaped to `(kh·kw·C, out)`. candle's own conv2d on CPU
-//! gathers from channels-first maps element by element and then transposes its result; this is ~2× faster
-//! on ResNet18 and keeps activations token-major for ACT's encoder.
+//! Output row `(b, oy, ox)` holds entry `c·k² + ky·k + kx` = channel `c` of input pixel
+//! `(oy·s + ky − p, ox·s + kx − p)` (zero outside): PyTorch's `(out, in, kh, kw)` weight order, so the
+//! convolution is one matmul with the weight as stored, viewed `(out, in·k²)` and transposed — no per-pass
+//! weight copy (which would cost as much as the convolution itself at small image sizes). candle's own
+//! conv2d on CPU works on channels-first maps and transposes its result; this keeps activations
+//! channels-last (token-major for ACT's encoder) throughout.
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -51,12 +52,15 @@ impl CustomOp1 for Im2Col {
         out.par_chunks_mut(wo * row).enumerate().for_each(|(by, dst)| {
             let (bi, oy) = (by / ho, by % ho);
             for ox in 0..wo {
+                let out_row = &mut dst[ox * row..(ox + 1) * row];
                 for ky in 0..self.k {
                     for kx in 0..self.k {
                         if let Some((iy, ix)) = self.source(oy, ox, ky, kx, h, w) {
-                            let src = ((bi * h + iy) * w + ix) * c;
-                            let d = ox * row + (ky * self.k + kx) * c;
-                            dst[d..d + c].copy_from_slice(&x[src..src + c]);
+                            let src = &x[((bi * h + iy) * w + ix) * c..][..c];
+                            let offset = ky * self.k + kx;
+                            for (ci, v) in src.iter().enumerate() {
+                                out_row[ci * kk + offset] = *v;
+                            }
                         }
                     }
                 }
@@ -90,7 +94,8 @@ impl CustomOp1 for Col2Im {
         let g = f32_slice(storage, layout, self.name())?;
         let Col2Im { op, b, h, w, c } = *self;
         let (ho, wo) = op.out_size(h, w);
-        let row = op.k * op.k * c;
+        let kk = op.k * op.k;
+        let row = kk * c;
         let mut out = vec![0f32; b * h * w * c];
         // Parallel over images; within one, output pixels overlap, so accumulate sequentially.
         out.par_chunks_mut(h * w * c).enumerate().for_each(|(bi, dst)| {
@@ -100,10 +105,10 @@ impl CustomOp1 for Col2Im {
                     for ky in 0..op.k {
                         for kx in 0..op.k {
                             if let Some((iy, ix)) = op.source(oy, ox, ky, kx, h, w) {
-                                let src = base + (ky * op.k + kx) * c;
+                                let offset = base + ky * op.k + kx;
                                 let d = (iy * w + ix) * c;
-                                for (o, v) in dst[d..d + c].iter_mut().zip(&g[src..src + c]) {
-                                    *o += v;
+                                for (ci, o) in dst[d..d + c].iter_mut().enumerate() {
+                                    *o += g[offset + ci * kk];
                                 }
                             }
                         }

@@ -78,9 +78,8 @@ fn window(xp: &Tensor, dy: usize, dx: usize, ho: usize, wo: usize, stride: usize
     }
 }
 
-/// A bias-free convolution on channels-last maps: the k×k shifted windows are concatenated on the
-/// channel axis (im2col reading contiguous channel vectors) and multiplied by the weight, reshaped once
-/// per pass from PyTorch's `(out, in, kh, kw)` to `(kh·kw·in, out)`. Output `(B, ho, wo, out)` comes out
+/// A bias-free convolution on channels-last maps: im2col (see [`Im2Col`]) and one matmul with PyTorch's
+/// `(out, in, kh, kw)` weight viewed as `(in·kh·kw, out)`. Output `(B, ho, wo, out)` comes out
 /// channels-last, with no layout copy.
 #[derive(Debug, Clone)]
 struct Conv {
@@ -110,7 +109,7 @@ impl Conv {
             let y = candle_nn::Conv2d::new(self.weight.clone(), None, cfg).forward(&x.permute((0, 3, 1, 2))?.contiguous()?)?;
             return y.permute((0, 2, 3, 1))?.contiguous();
         }
-        let weight = self.weight.permute((2, 3, 1, 0))?.reshape((k * k * cin, cout))?; // (kh·kw·in, out)
+        let weight = self.weight.reshape((cout, cin * k * k))?.t()?; // (in·kh·kw, out), a view
         let cols = if k == 1 && self.stride == 1 { x.clone() } else { x.contiguous()?.apply_op1(op)? };
         cols.reshape((b * ho * wo, k * k * cin))?.matmul(&weight)?.reshape((b, ho, wo, cout))
     }
