@@ -9,7 +9,7 @@ iters=${1:-10}
 rounds=${2:-3}
 threads=${BENCH_THREADS:-2}
 export RAYON_NUM_THREADS=$threads BENCH_THREADS=$threads
-cargo build --release -q -p maq-act --example bench_act
+cargo build --release -q --example bench_act
 bin=target/release/examples/bench_act
 py=.venv-ref/bin/python
 rows=()

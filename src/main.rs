@@ -4,16 +4,14 @@
 //! Each subcommand lives in its own module and stays thin: parse, wire, report. This is the one place that
 //! maps a backbone name to its adapter (see `backbones.rs`).
 
+mod alloc;
 mod audit;
 mod backbones;
 mod infer;
 
 use clap::{Parser, Subcommand};
 
-// candle allocates every op's output; glibc's malloc hands large blocks back to the kernel, so each pass
-// page-faults its activations in again. mimalloc keeps them: ResNet18 at 480×640 runs ~1.5× faster.
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 
 #[derive(Parser)]
 #[command(name = "maq", version, about, long_about = None, propagate_version = true)]
@@ -74,6 +72,7 @@ fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
 }
 
 fn main() {
+    alloc::keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Train(_) => not_built("train", "the trainer is built, the dataset readers it needs arrive with issue 4"),

@@ -2,14 +2,13 @@
 //! backward, AdamW). Prints one JSON line of timings; `scripts/bench_act.sh` runs it next to LeRobot on
 //! PyTorch and prints the comparison table.
 //!
-//! `cargo run --release -p maq-act --example bench_act -- <default|small> <infer|train> <fixed|maq> <iters> <batch>`
+//! `cargo run --release --example bench_act -- <default|small> <infer|train> <fixed|maq> <iters> <batch>`
 
 use std::time::Instant;
 
-// The same allocator as the `maq` binary: candle allocates every op's output, and glibc's malloc returns
-// large blocks to the kernel, so each pass page-faults its activations back in.
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+// The same allocator as the `maq` binary.
+#[path = "../src/alloc.rs"]
+mod alloc;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -42,6 +41,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
+    alloc::keep_freed_memory();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let arg = |i: usize, default: &str| args.get(i).cloned().unwrap_or_else(|| default.to_string());
     let (name, mode, queries) = (arg(0, "small"), arg(1, "infer"), arg(2, "fixed"));
