@@ -2,11 +2,13 @@
 # ACT on CPU, maq vs LeRobot/PyTorch side by side in one run. The machine is shared and noisy, so the three
 # implementations run interleaved for several rounds and the table reports the median over rounds of
 # each run's median, and their ratios. Needs the reference venv (.venv-ref with lerobot, see README).
-#   scripts/bench_act.sh [iters per run] [rounds]
+#   scripts/bench_act.sh [rounds] [iteration scale]
+# Each run times N iterations after 2 warm-up ones: N = 5 (default config), 40 (small inference), 8 (small
+# training step), times the scale.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-iters=${1:-10}
-rounds=${2:-3}
+rounds=${1:-3}
+scale=${2:-1}
 threads=${BENCH_THREADS:-2}
 export RAYON_NUM_THREADS=$threads BENCH_THREADS=$threads
 cargo build --release -q --example bench_act
@@ -15,14 +17,15 @@ py=.venv-ref/bin/python
 rows=()
 run() { rows+=("$("$@" 2>/dev/null | tail -1)"); }
 for _ in $(seq "$rounds"); do
-  for spec in "default infer 1" "small infer 1" "small train 8"; do
+  for spec in "default infer 1 5" "small infer 1 40" "small train 8 8"; do
     set -- $spec
+    iters=$(( $4 * scale ))
     run $py scripts/bench_act_torch.py "$1" "$2" "$iters" "$3"
     run $bin "$1" "$2" fixed "$iters" "$3"
     run $bin "$1" "$2" maq "$iters" "$3"
   done
 done
-echo "threads: $threads, $iters iterations per run, $rounds interleaved rounds, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
+echo "threads: $threads, $rounds interleaved rounds, iteration scale $scale, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
 printf '%s\n' "${rows[@]}" | python3 -c '
 import json, statistics, sys
 rows = [json.loads(l) for l in sys.stdin if l.strip()]

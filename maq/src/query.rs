@@ -190,7 +190,7 @@ impl PlaceholderQueries {
     /// A learned pad vector `weight (D)` under `vb`, repeated K times.
     pub fn learned_pad(k: usize, d: usize, vb: VarBuilder) -> Result<Self> {
         let pad = vb.get_with_hints(d, "weight", Init::Randn { mean: 0.0, stdev: 0.02 })?;
-        Ok(Self::from_pad(k, pad)?)
+        Self::from_pad(k, pad)
     }
 
     /// Repeats an existing pad vector `(D)`, e.g. row 0 of a token embedding table.

@@ -381,16 +381,16 @@ impl Act {
             (Some(vae), Some(actions), Some(is_pad), true) => Some(self.posterior(vae, inputs, actions, is_pad, rng)?),
             _ => None,
         };
-        let latent_sample = match &latent {
-            Some((mu, logvar)) => {
-                let noise = match (inputs.latent_noise, rng) {
-                    (Some(n), _) => n.clone(),
-                    (None, Some(rng)) => rng.normal(mu.dims(), mu.device())?.to_dtype(mu.dtype())?,
-                    (None, None) => unreachable!("the posterior runs in training passes only"),
+        // The posterior runs only in training passes, so `rng` is there whenever `latent` is.
+        let latent_sample = match (&latent, rng) {
+            (Some((mu, logvar)), Some(rng)) => {
+                let noise = match inputs.latent_noise {
+                    Some(n) => n.clone(),
+                    None => rng.normal(mu.dims(), mu.device())?.to_dtype(mu.dtype())?,
                 };
                 (mu + (logvar / 2.0)?.exp()? * noise)?
             }
-            None => Tensor::zeros((b, self.cfg.latent_dim), dtype, &device)?,
+            _ => Tensor::zeros((b, self.cfg.latent_dim), dtype, &device)?,
         };
 
         // Encoder tokens: [latent, state?, env?, camera tokens...], each with its position embedding.

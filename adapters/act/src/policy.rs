@@ -105,8 +105,8 @@ impl ActPolicy {
             return Err(Error::Input(format!("'{name}' has shape {dims:?}, expected (B, {})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", "))));
         }
         let t = t.to_dtype(DType::F32)?;
-        let finite = t.flatten_all()?.to_vec1::<f32>()?.iter().all(|v| v.is_finite());
-        if !finite {
+        // One reduction instead of a host copy: the sum is finite only when every value is.
+        if !t.sum_all()?.to_scalar::<f32>()?.is_finite() {
             return Err(Error::Input(format!("'{name}' contains NaN or infinite values")));
         }
         Ok(t)
@@ -125,11 +125,15 @@ impl ActPolicy {
         Ok(())
     }
 
+    /// The action feature's name (`action` in LeRobot's datasets).
+    fn action_name(&self) -> &str {
+        self.cfg.output_features.keys().next().map(|k| k.as_str()).unwrap_or("action")
+    }
+
     /// The un-normalized chunk `(B, chunk, A)` and the routing for raw observations.
     pub fn predict_chunk(&self, batch: &Batch) -> crate::Result<(Tensor, Option<Routing>)> {
-        let out = self.forward(batch, Mode::Eval)?;
-        let action_name = self.cfg.output_features.keys().next().cloned().unwrap_or_else(|| "action".into());
-        Ok((self.normalizer.unnormalize(&action_name, &out.actions)?, out.routing))
+        let out = self.forward_inner(batch, Mode::Eval)?;
+        Ok((self.normalizer.unnormalize(self.action_name(), &out.actions)?, out.routing))
     }
 
     fn forward_inner(&self, batch: &Batch, mode: Mode) -> crate::Result<PolicyOutput> {
@@ -140,34 +144,34 @@ impl ActPolicy {
             normalized.insert(name.clone(), self.normalizer.normalize(name, &x)?);
         }
         let train = mode.is_training();
-        let action_name = self.cfg.output_features.keys().next().cloned().unwrap_or_else(|| "action".into());
+        // Targets, when the batch has them: the normalized chunk and its padding (none given: no padding).
         let target = match batch.tensors.get("action") {
-            Some(_) => Some(self.normalizer.normalize(&action_name, &self.input(batch, "action", &[self.cfg.chunk_size, self.cfg.action_dim()])?)?),
             None => None,
-        };
-        let is_pad = match (&target, batch.tensors.get("action_is_pad")) {
-            (Some(t), Some(p)) => {
-                if p.dims() != [t.dim(0)?, self.cfg.chunk_size] {
-                    return Err(Error::Input(format!("'action_is_pad' has shape {:?}, expected (B, {})", p.dims(), self.cfg.chunk_size)));
-                }
-                p.to_dtype(DType::U8)?
+            Some(_) => {
+                let k = self.cfg.chunk_size;
+                let action = self.normalizer.normalize(self.action_name(), &self.input(batch, "action", &[k, self.cfg.action_dim()])?)?;
+                let b = action.dim(0)?;
+                let is_pad = match batch.tensors.get("action_is_pad") {
+                    Some(p) if p.dims() == [b, k] => p.to_dtype(DType::U8)?,
+                    Some(p) => return Err(Error::Input(format!("'action_is_pad' has shape {:?}, expected ({b}, {k})", p.dims()))),
+                    None => Tensor::zeros((b, k), DType::U8, action.device())?,
+                };
+                Some((action, is_pad))
             }
-            (Some(t), None) => Tensor::zeros((t.dim(0)?, self.cfg.chunk_size), DType::U8, t.device())?,
-            _ => Tensor::zeros((1, 1), DType::U8, &Device::Cpu)?,
         };
         let feature = |kind: FeatureKind| self.cfg.input_features.iter().find(|(_, f)| f.kind == kind).map(|(n, _)| &normalized[n]);
         let inputs = ActInputs {
             state: feature(FeatureKind::State),
             env_state: feature(FeatureKind::Env),
             images: self.cfg.image_features().iter().map(|(n, _)| &normalized[n.as_str()]).collect(),
-            actions: if train { target.as_ref() } else { None },
-            action_is_pad: if train && target.is_some() { Some(&is_pad) } else { None },
+            actions: target.as_ref().filter(|_| train).map(|(a, _)| a),
+            action_is_pad: target.as_ref().filter(|_| train).map(|(_, p)| p),
             latent_noise: None,
         };
         let rng = mode.rng();
         let out = self.act.forward(&inputs, rng.as_ref(), mode.step())?;
         let mut losses = Vec::new();
-        if let Some(target) = &target {
+        if let Some((target, is_pad)) = &target {
             let valid = (1.0 - is_pad.to_dtype(DType::F32)?)?;
             // LeRobot's reduction: padded steps count as zeros in the mean over B·K·A.
             losses.push(("l1".to_string(), masked_l1_loss(&out.actions, target, Some(&valid), L1Reduction::MeanOverAll)?));
