@@ -58,7 +58,7 @@ fn one_hot_gates_select_a_query_and_gates_sum_to_one() -> Result<()> {
         let d = (mixed - queries.get(i)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(d < 1e-6, "one-hot gate {i} does not select query {i} ({d})");
     }
-    let tokens = Tensor::randn(0f32, 1.0, (6, 3, D), &Device::Cpu)?;
+    let tokens = seeded_normal(1, &[6, 3, D])?;
     let out = maq.forward(&context(&tokens, Some(10))?)?;
     assert_eq!(out.queries.dims(), [6, K, D]);
     let routing = out.routing.expect("MAQ routes");
@@ -82,13 +82,19 @@ fn low_temperature_approaches_argmax() -> Result<()> {
     let vb = seeded_var_builder(&varmap, 1, DType::F32, &Device::Cpu);
     let maq = MixtureOfActionQueries::new(&cfg, K, D, vb)?;
     let queries = varmap.data().lock().unwrap()["queries"].as_tensor().clone();
-    let tokens = Tensor::randn(0f32, 1.0, (8, 3, D), &Device::Cpu)?;
+    let tokens = seeded_normal(2, &[8, 3, D])?;
     let out = maq.forward(&context(&tokens, None)?)?;
     let routing = out.routing.unwrap();
     let argmax = routing.logits.argmax(1)?.to_vec1::<u32>()?;
     let gates = routing.gates.to_vec2::<f32>()?;
+    let logits = routing.logits.to_vec2::<f32>()?;
     for (b, &i) in argmax.iter().enumerate() {
-        assert!(gates[b][i as usize] > 0.999, "sample {b}: gate of the argmax is {}", gates[b][i as usize]);
+        // softmax(g/τ) puts at least 1 − (N−1)·exp(−margin/τ) on the argmax.
+        let mut sorted = logits[b].clone();
+        sorted.sort_by(|x, y| y.total_cmp(x));
+        let bound = 1.0 - (N as f64 - 1.0) * (-((sorted[0] - sorted[1]) as f64) / 1e-3).exp();
+        assert!(bound > 0.9, "sample {b}: the seeded logits are too close to test ({sorted:?})");
+        assert!(gates[b][i as usize] as f64 >= bound - 1e-6, "sample {b}: gate of the argmax is {}", gates[b][i as usize]);
         let d = (out.queries.get(b)? - queries.get(i as usize)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(d < 1e-2, "sample {b}: mixed query is {d} from the argmax query");
     }
@@ -100,9 +106,9 @@ fn every_variable_of_maq_and_each_router_gets_a_gradient() -> Result<()> {
     for router in routers() {
         let varmap = VarMap::new();
         let maq = mixture(router.clone(), &varmap, 2)?;
-        let tokens = Tensor::randn(0f32, 1.0, (4, 3, D), &Device::Cpu)?;
+        let tokens = seeded_normal(3, &[4, 3, D])?;
         let out = maq.forward(&context(&tokens, Some(0))?)?;
-        let weights = Tensor::randn(0f32, 1.0, (4, K, D), &Device::Cpu)?;
+        let weights = seeded_normal(4, &[4, K, D])?;
         let loss = ((out.queries * weights)?.sum_all()? + out.aux_loss.unwrap())?;
         let grads = loss.backward()?;
         let vars = varmap.data().lock().unwrap().clone();

@@ -44,13 +44,15 @@ struct Data {
 
 fn data(b: usize) -> Result<Data> {
     let dev = Device::Cpu;
+    // Seeded, so the tests are deterministic.
+    let rng = maq::nn::TrainRng::for_step(42, b);
     let mut pad = vec![0u8; b * 6];
     pad[5] = 1; // the first sample's last step is past the episode end
     Ok(Data {
-        state: Tensor::randn(0f32, 1.0, (b, 4), &dev)?,
-        env: Tensor::randn(0f32, 1.0, (b, 3), &dev)?,
-        image: Tensor::rand(0f32, 1.0, (b, 3, 64, 64), &dev)?,
-        actions: Tensor::randn(0f32, 1.0, (b, 6, 4), &dev)?,
+        state: rng.normal(&[b, 4], &dev)?,
+        env: rng.normal(&[b, 3], &dev)?,
+        image: rng.normal(&[b, 3, 64, 64], &dev)?,
+        actions: rng.normal(&[b, 6, 4], &dev)?,
         is_pad: Tensor::from_vec(pad, (b, 6), &dev)?,
     })
 }
