@@ -30,7 +30,7 @@ fn config(name: &str, queries: &str) -> ActConfig {
         cfg.n_vae_encoder_layers = 1;
     }
     if queries == "maq" {
-        cfg.queries = ActConfig::maq_queries(8);
+        cfg.queries = ActConfig::maq_queries(8, cfg.dim_model);
     }
     cfg
 }

@@ -42,7 +42,7 @@ fn act_queries(cfg: &ActConfig, choice: &QueryChoice) -> anyhow::Result<QueryCon
         QueryChoice::Mixture { num_queries, router } => {
             let n = num_queries.unwrap_or(8);
             let router = match router.unwrap_or("latent") {
-                "latent" => RouterConfig::latent_pooling_default(),
+                "latent" => RouterConfig::latent_pooling_for_width(cfg.dim_model),
                 // ACT's context is its whole encoder memory: the latent, state/env tokens and every camera token.
                 "token" => {
                     let camera_tokens: usize = cfg.image_features().iter().map(|(_, f)| f.shape[1].div_ceil(32) * f.shape[2].div_ceil(32)).sum();

@@ -8,6 +8,7 @@ mod alloc;
 mod audit;
 mod backbones;
 mod infer;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -30,12 +31,12 @@ struct Pending {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Train a policy (ACT or MAQ-ACT) from demonstrations [not built yet]
-    #[command(long_about = "Train a policy from a dataset of demonstrations: AdamW with backbone/other parameter \
-        groups, gradient clipping, L1 + KL + load-balancing losses, the router temperature schedule, atomic periodic \
-        checkpoints and --resume. The trainer exists (maq::trainer); the command waits for the dataset readers \
-        (MCAP, LeRobot v3) of issue 4.")]
-    Train(Pending),
+    /// Train a policy (ACT or MAQ-ACT) from demonstrations
+    #[command(long_about = "Train ACT or MAQ-ACT on an episode file: AdamW with backbone/other parameter groups, \
+        gradient clipping, L1 + KL + load-balancing losses, the router temperature annealed over the run, a metrics \
+        CSV, atomic checkpoints in LeRobot's policy layout (fixed-query ones load in LeRobot as is) and --resume to the \
+        same result as an uninterrupted run.")]
+    Train(train::TrainArgs),
     /// Fine-tune a pretrained VLA with LoRA (OpenVLA-OFT) [not built yet]
     #[command(long_about = "Fine-tune a pretrained vision-language-action model with LoRA on all linear layers, \
         swapping its placeholder action tokens for a Mixture of Action Queries. Not built yet: arrives with the \
@@ -75,7 +76,7 @@ fn main() {
     alloc::keep_freed_memory();
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Train(_) => not_built("train", "the trainer is built, the dataset readers it needs arrive with issue 4"),
+        Command::Train(args) => train::run(args),
         Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
         Command::Eval(_) => not_built("eval", "arrives with the simulator and evaluation, issue 4"),
         Command::Serve(_) => not_built("serve", "arrives with the policy server, issue 6"),

@@ -48,9 +48,11 @@ pub enum RouterConfig {
 }
 
 impl RouterConfig {
-    /// The latent pooling router with MAQ-ACT defaults: 4 latents, 8 heads, D' = 64, MLP hidden 256.
-    pub fn latent_pooling_default() -> Self {
-        RouterConfig::LatentPooling { num_latents: 4, num_heads: 8, proj_dim: 64, hidden_dim: 256 }
+    /// The latent pooling router for width `d` with MAQ-ACT defaults: 4 latents, D' = d/8 (64 at ACT's
+    /// d = 512), an MLP of 256, and 8 heads (fewer when 8 does not divide d).
+    pub fn latent_pooling_for_width(d: usize) -> Self {
+        let num_heads = [8, 4, 2, 1].into_iter().find(|h| d % h == 0).unwrap_or(1);
+        RouterConfig::LatentPooling { num_latents: 4, num_heads, proj_dim: (d / 8).clamp(1, 64), hidden_dim: 256 }
     }
 
     /// Short name as used on the command line: `latent`, `token` or `mean`.

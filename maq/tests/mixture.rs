@@ -246,7 +246,7 @@ fn fixed_and_placeholder_providers() -> Result<()> {
 
 #[test]
 fn query_config_round_trips_through_json() -> Result<()> {
-    let cfg = QueryConfig::Mixture(MixtureConfig::new(8, RouterConfig::latent_pooling_default()));
+    let cfg = QueryConfig::Mixture(MixtureConfig::new(8, RouterConfig::latent_pooling_for_width(512)));
     let text = serde_json::to_string(&cfg)?;
     assert!(text.contains("\"kind\":\"maq\"") && text.contains("latent_pooling"), "{text}");
     let back: QueryConfig = serde_json::from_str(&text)?;

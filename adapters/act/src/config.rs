@@ -99,8 +99,8 @@ impl ActConfig {
     }
 
     /// The paper's MAQ-ACT query provider: N queries mixed by a latent pooling router.
-    pub fn maq_queries(num_queries: usize) -> QueryConfig {
-        QueryConfig::Mixture(MixtureConfig::new(num_queries, RouterConfig::latent_pooling_default()))
+    pub fn maq_queries(num_queries: usize, dim_model: usize) -> QueryConfig {
+        QueryConfig::Mixture(MixtureConfig::new(num_queries, RouterConfig::latent_pooling_for_width(dim_model)))
     }
 
     fn feature_of(&self, kind: FeatureKind) -> Option<(&String, &FeatureDef)> {
