@@ -7,6 +7,7 @@
 mod alloc;
 mod audit;
 mod backbones;
+mod data;
 mod infer;
 mod train;
 
@@ -24,7 +25,7 @@ struct Cli {
 
 /// Arguments of a subcommand that has not been built yet: accepted, so that it can say so plainly.
 #[derive(clap::Args)]
-struct Pending {
+pub struct Pending {
     #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
     args: Vec<String>,
 }
@@ -62,13 +63,11 @@ enum Command {
         and MAQ-ACT with the same budget, evaluate both and write report.md with routing plots. Not built yet: \
         arrives with issue 4.")]
     Demo(Pending),
-    /// Inspect, convert and generate datasets [not built yet]
-    #[command(long_about = "Dataset tools: `data info`, `data convert` (LeRobot v3 <-> MCAP) and `data generate` \
-        (scripted experts in the built-in simulator). Not built yet: arrives with issue 4.")]
-    Data(Pending),
+    /// Inspect, convert and generate datasets
+    Data(data::DataArgs),
 }
 
-fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
+pub(crate) fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
     anyhow::bail!("`maq {command}` is not built yet ({issue})")
 }
 
@@ -83,7 +82,7 @@ fn main() {
         Command::Infer(args) => infer::run(args),
         Command::Audit(args) => audit::run(args),
         Command::Demo(_) => not_built("demo", "arrives with the simulator and evaluation, issue 4"),
-        Command::Data(_) => not_built("data", "arrives with the datasets, issue 4"),
+        Command::Data(args) => data::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -81,6 +81,19 @@ fn train_resume_and_infer() {
     assert_eq!(got["action"].dims(), [1, 4, 2]);
     assert_eq!(got["gates"].dims(), [1, 3]);
 
+    // `maq data info` describes the file.
+    let info = maq(&["data", "info", data.to_str().unwrap(), "--json"]);
+    assert!(info.status.success(), "{}", String::from_utf8_lossy(&info.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!((v["episodes"].as_u64(), v["frames"].as_u64(), v["fps"].as_f64()), (Some(3), Some(36), Some(50.0)));
+    assert_eq!(v["features"][1]["shape"], serde_json::json!([3, 32, 32]));
+    let text = maq(&["data", "info", data.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&text.stdout).contains("3 episodes, 36 frames at 50 fps"));
+    for sub in ["convert", "generate"] {
+        let res = maq(&["data", sub, "x"]);
+        assert!(!res.status.success() && String::from_utf8_lossy(&res.stderr).contains("not built yet"));
+    }
+
     // Not an MCAP file: a clear error.
     let res = maq(&["train", "--dataset", config.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert!(!res.status.success() && String::from_utf8_lossy(&res.stderr).contains("MCAP"));
