@@ -1,0 +1,158 @@
+//! Routing traces: the gates of every chunk with its episode, step, task and (when known) the expert's
+//! stage, written as CSV or JSON; and how well the dominant query tracks the stage (the paper's "queries
+//! specialize into primitives", measured): normalized mutual information and purity.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TraceRow {
+    pub episode: usize,
+    pub step: usize,
+    pub task: String,
+    /// The expert's stage label at this step (approach, grasp, ...), when the episode carries one.
+    pub stage: Option<String>,
+    /// Gates `p` over the N queries.
+    pub gates: Vec<f32>,
+}
+
+impl TraceRow {
+    /// The query with the largest gate.
+    pub fn dominant(&self) -> usize {
+        self.gates.iter().enumerate().fold((0, f32::NEG_INFINITY), |(bi, bv), (i, v)| if *v > bv { (i, *v) } else { (bi, bv) }).0
+    }
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RoutingTrace {
+    pub rows: Vec<TraceRow>,
+}
+
+/// Agreement between the dominant query and the stage label.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StageAgreement {
+    /// `I(query; stage) / sqrt(H(query) H(stage))` in [0, 1] (0 when either is constant).
+    pub nmi: f64,
+    /// Fraction of steps whose stage is the most common stage of their dominant query.
+    pub purity: f64,
+    pub steps: usize,
+}
+
+fn entropy(counts: impl Iterator<Item = usize>, n: f64) -> f64 {
+    counts.filter(|c| *c > 0).map(|c| c as f64 / n).map(|p| -p * p.ln()).sum()
+}
+
+impl RoutingTrace {
+    pub fn push(&mut self, row: TraceRow) {
+        self.rows.push(row);
+    }
+
+    /// Agreement over the labelled rows for which `keep` holds (e.g. one task); `None` without labels.
+    pub fn stage_agreement(&self, keep: impl Fn(&TraceRow) -> bool) -> Option<StageAgreement> {
+        let pairs: Vec<(usize, &str)> =
+            self.rows.iter().filter(|r| keep(r)).filter_map(|r| r.stage.as_deref().map(|s| (r.dominant(), s))).collect();
+        if pairs.is_empty() {
+            return None;
+        }
+        let n = pairs.len() as f64;
+        let mut joint: HashMap<(usize, &str), usize> = HashMap::new();
+        let mut by_query: HashMap<usize, usize> = HashMap::new();
+        let mut by_stage: HashMap<&str, usize> = HashMap::new();
+        for (q, s) in &pairs {
+            *joint.entry((*q, s)).or_default() += 1;
+            *by_query.entry(*q).or_default() += 1;
+            *by_stage.entry(s).or_default() += 1;
+        }
+        let mi: f64 = joint
+            .iter()
+            .map(|((q, s), c)| {
+                let p = *c as f64 / n;
+                p * (p / ((by_query[q] as f64 / n) * (by_stage[s] as f64 / n))).ln()
+            })
+            .sum();
+        let (hq, hs) = (entropy(by_query.values().copied(), n), entropy(by_stage.values().copied(), n));
+        let nmi = if hq > 0.0 && hs > 0.0 { (mi / (hq * hs).sqrt()).clamp(0.0, 1.0) } else { 0.0 };
+        let mut best: BTreeMap<usize, usize> = BTreeMap::new();
+        for ((q, _), c) in &joint {
+            let b = best.entry(*q).or_default();
+            *b = (*b).max(*c);
+        }
+        let purity = best.values().sum::<usize>() as f64 / n;
+        Some(StageAgreement { nmi, purity, steps: pairs.len() })
+    }
+
+    /// `episode,step,task,stage,gate_0,…,gate_{N−1}`; written atomically.
+    pub fn write_csv(&self, path: &Path) -> maq::Result<()> {
+        let n = self.rows.first().map(|r| r.gates.len()).unwrap_or(0);
+        let mut out = String::from("episode,step,task,stage");
+        for i in 0..n {
+            out += &format!(",gate_{i}");
+        }
+        out.push('\n');
+        let quote = |s: &str| if s.contains([',', '"', '\n']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.to_string() };
+        for r in &self.rows {
+            out += &format!("{},{},{},{}", r.episode, r.step, quote(&r.task), quote(r.stage.as_deref().unwrap_or("")));
+            for g in &r.gates {
+                out += &format!(",{g}");
+            }
+            out.push('\n');
+        }
+        maq::io::write_atomic(path, out.as_bytes())
+    }
+
+    pub fn write_json(&self, path: &Path) -> maq::Result<()> {
+        maq::io::write_json(self, path)
+    }
+
+    pub fn read_json(path: &Path) -> maq::Result<Self> {
+        maq::io::read_json(path)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(step: usize, q: usize, stage: &str) -> TraceRow {
+        let mut gates = vec![0.1; 3];
+        gates[q] = 0.8;
+        TraceRow { episode: 0, step, task: "insertion".into(), stage: Some(stage.into()), gates }
+    }
+
+    #[test]
+    fn agreement_is_one_for_a_perfect_map_and_zero_for_independence() {
+        let perfect = RoutingTrace { rows: vec![row(0, 0, "grasp"), row(1, 0, "grasp"), row(2, 2, "insert"), row(3, 2, "insert")] };
+        let a = perfect.stage_agreement(|_| true).unwrap();
+        assert!((a.nmi - 1.0).abs() < 1e-12 && a.purity == 1.0 && a.steps == 4);
+        // Each query sees both stages equally: I = 0, purity 1/2.
+        let independent = RoutingTrace { rows: vec![row(0, 0, "grasp"), row(1, 0, "insert"), row(2, 1, "grasp"), row(3, 1, "insert")] };
+        let a = independent.stage_agreement(|_| true).unwrap();
+        assert!(a.nmi.abs() < 1e-12 && a.purity == 0.5);
+        // Hand-computed: queries {0: g, g, i}, {1: i}: purity 3/4.
+        let partial = RoutingTrace { rows: vec![row(0, 0, "grasp"), row(1, 0, "grasp"), row(2, 0, "insert"), row(3, 1, "insert")] };
+        let a = partial.stage_agreement(|_| true).unwrap();
+        assert_eq!(a.purity, 0.75);
+        let ln = f64::ln;
+        // Joint: (0, grasp) 1/2, (0, insert) 1/4, (1, insert) 1/4; marginals q (3/4, 1/4), stage (1/2, 1/2).
+        let mi = 0.5 * ln(0.5 / (0.75 * 0.5)) + 0.25 * ln(0.25 / (0.75 * 0.5)) + 0.25 * ln(0.25 / (0.25 * 0.5));
+        let hq = -(0.75 * ln(0.75) + 0.25 * ln(0.25));
+        let hs = -(2.0 * 0.5 * ln(0.5));
+        assert!((a.nmi - mi / (hq * hs).sqrt()).abs() < 1e-12);
+        assert!(RoutingTrace::default().stage_agreement(|_| true).is_none());
+    }
+
+    #[test]
+    fn csv_and_json_round_trip() {
+        let dir = std::env::temp_dir().join(format!("maq-trace-{}", std::process::id()));
+        let mut t = RoutingTrace::default();
+        t.push(TraceRow { episode: 1, step: 7, task: "pick, then place".into(), stage: None, gates: vec![0.25, 0.75] });
+        t.write_csv(&dir.join("t.csv")).unwrap();
+        let csv = std::fs::read_to_string(dir.join("t.csv")).unwrap();
+        assert_eq!(csv, "episode,step,task,stage,gate_0,gate_1\n1,7,\"pick, then place\",,0.25,0.75\n");
+        t.write_json(&dir.join("t.json")).unwrap();
+        assert_eq!(RoutingTrace::read_json(&dir.join("t.json")).unwrap(), t);
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
