@@ -7,8 +7,8 @@ use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
 use maq::trainer::{Trainer, TrainerConfig};
-use maq::{FeatureKind, NormMode, Normalizer, QueryConfig};
-use maq_act::{ActConfig, ActPolicy, FeatureDef};
+use maq::{NormMode, Normalizer, QueryConfig};
+use maq_act::{ActConfig, ActPolicy};
 use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats, ReadOptions};
 
 use crate::backbones::Backbone;
@@ -93,16 +93,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
         }
         None => ActConfig::default(),
     };
-    cfg.input_features.clear();
-    cfg.output_features.clear();
-    for f in dataset.features() {
-        let def = FeatureDef { kind: f.kind, shape: f.shape.clone() };
-        match f.kind {
-            FeatureKind::Action => cfg.output_features.insert(f.name.clone(), def),
-            FeatureKind::Language => continue,
-            _ => cfg.input_features.insert(f.name.clone(), def),
-        };
-    }
+    cfg.set_features(dataset.features());
     if let Some(k) = args.chunk_size {
         cfg.chunk_size = k;
     }

@@ -8,7 +8,7 @@ use std::sync::Arc;
 use candle_core::Device;
 use maq::trainer::{Trainer, TrainerConfig};
 use maq::{Feature, FeatureKind, NormMode, Normalizer, Policy};
-use maq_act::{ActConfig, ActPolicy, FeatureDef};
+use maq_act::{ActConfig, ActPolicy};
 use maq_data::{compute_stats, ChunkSampler, Episode, FeatureStats, FrameValues, InMemoryDataset};
 
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
@@ -49,14 +49,7 @@ fn dataset() -> Result<Arc<InMemoryDataset>> {
 
 fn policy(ds: &InMemoryDataset, maq: bool) -> Result<ActPolicy> {
     let mut cfg = ActConfig::default();
-    for f in maq_data::EpisodeDataset::features(ds) {
-        let def = FeatureDef { kind: f.kind, shape: f.shape.clone() };
-        if f.kind == FeatureKind::Action {
-            cfg.output_features.insert(f.name.clone(), def);
-        } else {
-            cfg.input_features.insert(f.name.clone(), def);
-        }
-    }
+    cfg.set_features(maq_data::EpisodeDataset::features(ds));
     (cfg.chunk_size, cfg.n_action_steps, cfg.dim_model, cfg.n_heads, cfg.dim_feedforward) = (4, 4, 32, 4, 64);
     (cfg.n_encoder_layers, cfg.n_decoder_layers, cfg.n_vae_encoder_layers, cfg.latent_dim) = (1, 1, 1, 4);
     if maq {

@@ -103,6 +103,20 @@ impl ActConfig {
         QueryConfig::Mixture(MixtureConfig::new(num_queries, RouterConfig::latent_pooling_for_width(dim_model)))
     }
 
+    /// Takes the inputs (cameras, state, env state) and the action from a dataset's features, in order.
+    pub fn set_features(&mut self, features: &[maq::Feature]) {
+        self.input_features.clear();
+        self.output_features.clear();
+        for f in features {
+            let def = FeatureDef { kind: f.kind, shape: f.shape.clone() };
+            match f.kind {
+                FeatureKind::Action => self.output_features.insert(f.name.clone(), def),
+                FeatureKind::Language => continue,
+                _ => self.input_features.insert(f.name.clone(), def),
+            };
+        }
+    }
+
     fn feature_of(&self, kind: FeatureKind) -> Option<(&String, &FeatureDef)> {
         self.input_features.iter().find(|(_, f)| f.kind == kind)
     }
