@@ -36,6 +36,7 @@ fn dataset() -> Result<Arc<InMemoryDataset>> {
             Episode {
                 frames: 20,
                 task: None,
+                stages: None,
                 values: vec![
                     ("observation.state".into(), FrameValues::F32(state)),
                     ("observation.environment_state".into(), FrameValues::F32(env)),

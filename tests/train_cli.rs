@@ -24,6 +24,7 @@ fn dataset() -> InMemoryDataset {
             Episode {
                 frames: n,
                 task: Some("reach".into()),
+                stages: None,
                 values: vec![
                     ("observation.state".into(), FrameValues::F32(state)),
                     ("observation.images.top".into(), FrameValues::U8(image)),

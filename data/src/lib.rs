@@ -52,6 +52,8 @@ pub struct Episode {
     pub frames: usize,
     /// The task instruction, when the episode has one.
     pub task: Option<String>,
+    /// The expert's stage label (approach, grasp, ...) of every frame, when recorded (simulator demos).
+    pub stages: Option<Vec<String>>,
     /// Values by feature name, in the dataset's feature order.
     pub values: Vec<(String, FrameValues)>,
 }
@@ -86,6 +88,11 @@ impl InMemoryDataset {
         for (i, ep) in episodes.iter().enumerate() {
             if ep.frames == 0 {
                 return Err(Error::Invalid(format!("episode {i} has no frames")));
+            }
+            if let Some(stages) = &ep.stages {
+                if stages.len() != ep.frames {
+                    return Err(Error::Invalid(format!("episode {i}: {} stage labels for {} frames", stages.len(), ep.frames)));
+                }
             }
             for f in &features {
                 let values = ep.values.iter().find(|(n, _)| *n == f.name).map(|(_, v)| v).ok_or_else(|| {

@@ -22,14 +22,16 @@ use crate::{Episode, EpisodeDataset, Error, FrameValues, InMemoryDataset, Result
 pub struct TopicMap {
     pub topics: BTreeMap<String, String>,
     pub task: String,
+    /// Per-frame stage labels (`std_msgs/msg/String`, published when the stage changes).
+    pub stage: String,
 }
 
 impl TopicMap {
     /// `observation.state` → `/observation/state`, `action` → `/action`, `observation.images.top` →
-    /// `/observation/images/top`: dots become slashes. The task is on `/task`.
+    /// `/observation/images/top`: dots become slashes. The task is on `/task`, stage labels on `/stage`.
     pub fn defaults(features: &[Feature]) -> Self {
         let topics = features.iter().map(|f| (f.name.clone(), format!("/{}", f.name.replace('.', "/")))).collect();
-        Self { topics, task: "/task".into() }
+        Self { topics, task: "/task".into(), stage: "/stage".into() }
     }
 }
 
@@ -88,6 +90,7 @@ pub fn write_mcap(path: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
     }
     let sid = writer.add_schema(STRING, "ros2msg", schema_text(STRING).as_bytes()).map_err(|e| file_error(path, e))?;
     let task_channel = writer.add_channel(sid, &topics.task, "cdr", &BTreeMap::new()).map_err(|e| file_error(path, e))?;
+    let stage_channel = writer.add_channel(sid, &topics.stage, "cdr", &BTreeMap::new()).map_err(|e| file_error(path, e))?;
 
     let mut boundaries = Vec::new();
     let mut t0 = 0u64;
@@ -105,6 +108,11 @@ pub fn write_mcap(path: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
         }
         for k in 0..ep.frames {
             let t = t0 + k as u64 * period;
+            if let Some(stages) = &ep.stages {
+                if k == 0 || stages[k] != stages[k - 1] {
+                    write(stage_channel, t, &cdr::encode_string(&stages[k]))?;
+                }
+            }
             for f in &features {
                 let values = &ep.values.iter().find(|(n, _)| *n == f.name).expect("validated feature").1;
                 let data = if f.kind == FeatureKind::Visual {
@@ -216,7 +224,7 @@ fn read_tracks(path: &Path, bytes: &[u8], limit: usize, topics: &TopicMap) -> Re
                     schemas.insert(header.id, header.name);
                 }
                 Record::Channel(c) => {
-                    let mapped = topics.topics.values().any(|t| *t == c.topic) || c.topic == topics.task;
+                    let mapped = topics.topics.values().any(|t| *t == c.topic) || c.topic == topics.task || c.topic == topics.stage;
                     if mapped && c.message_encoding != "cdr" {
                         return Err(file_error(path, format!("topic {}: message encoding '{}' is not cdr", c.topic, c.message_encoding)));
                     }
@@ -236,6 +244,26 @@ fn read_tracks(path: &Path, bytes: &[u8], limit: usize, topics: &TopicMap) -> Re
         track.messages.sort_by_key(|(t, _)| *t);
     }
     Ok(tracks)
+}
+
+/// The latest stage label at or before each frame of the episode starting at `t0`; `None` when the
+/// episode's first frame has no label (an unlabelled episode).
+fn stage_labels(path: &Path, track: &Track, t0: u64, frames: usize, period: f64, topic: &str, episode: usize) -> Result<Option<Vec<String>>> {
+    let mut labels = Vec::with_capacity(frames);
+    let mut current: Option<String> = None;
+    let mut cursor = track.messages.partition_point(|(t, _)| *t < t0);
+    if track.messages.get(cursor).is_none_or(|(t, _)| *t != t0) {
+        return Ok(None);
+    }
+    for k in 0..frames {
+        let t = t0 + (k as f64 * period).round() as u64;
+        while cursor < track.messages.len() && track.messages[cursor].0 <= t {
+            current = Some(cdr::decode_string(&track.messages[cursor].1).map_err(|e| file_error(path, format!("topic {topic}: {e}")))?);
+            cursor += 1;
+        }
+        labels.push(current.clone().ok_or_else(|| file_error(path, format!("topic {topic}: no stage label at frame {k} of episode {episode}")))?);
+    }
+    Ok(Some(labels))
 }
 
 /// Reads an MCAP episode file into memory.
@@ -300,6 +328,7 @@ pub fn read_mcap(path: &Path, options: &ReadOptions) -> Result<InMemoryDataset> 
         }
     };
     let task_track = tracks.get(&topics.task);
+    let stage_track = tracks.get(&topics.stage);
     let mut episodes = Vec::new();
     for (i, (t0, frames)) in boundaries.into_iter().enumerate() {
         let mut values = Vec::new();
@@ -325,7 +354,11 @@ pub fn read_mcap(path: &Path, options: &ReadOptions) -> Result<InMemoryDataset> 
             .map(|(_, d)| cdr::decode_string(d))
             .transpose()
             .map_err(|e| file_error(path, format!("topic {}: {e}", topics.task)))?;
-        episodes.push(Episode { frames, task, values });
+        let stages = match stage_track {
+            Some(track) => stage_labels(path, track, t0, frames, period, &topics.stage, i)?,
+            None => None,
+        };
+        episodes.push(Episode { frames, task, stages, values });
     }
     InMemoryDataset::new(features, fps, episodes).map_err(|e| file_error(path, e))
 }

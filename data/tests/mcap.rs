@@ -22,6 +22,7 @@ fn episode(e: usize, n: usize) -> Episode {
     Episode {
         frames: n,
         task: Some(format!("task {e}")),
+        stages: (e == 0).then(|| (0..n).map(|k| if k < n / 2 { "approach".to_string() } else { "grasp".to_string() }).collect()),
         values: vec![
             ("observation.state".into(), FrameValues::F32(state)),
             ("observation.images.top".into(), FrameValues::U8(image)),
@@ -48,6 +49,7 @@ fn episodes_round_trip_through_mcap() -> Result<(), Box<dyn std::error::Error>> 
         let (a, b) = (ds.episode(e)?, back.episode(e)?);
         assert_eq!(a.frames, b.frames);
         assert_eq!(a.task, b.task);
+        assert_eq!(a.stages, b.stages, "episode {e}: stage labels survive (episode 1 has none)");
         assert_eq!(a.values, b.values, "episode {e}: values survive (png is lossless)");
     }
     // The file is a real MCAP with ROS 2 schemas.

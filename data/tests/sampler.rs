@@ -21,6 +21,7 @@ fn episode(e: usize, n: usize) -> Episode {
     Episode {
         frames: n,
         task: Some(format!("task {e}")),
+        stages: None,
         values: vec![
             ("observation.state".into(), FrameValues::F32(state)),
             ("observation.images.top".into(), FrameValues::U8(image)),
