@@ -70,9 +70,20 @@ pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>) -
     }
 }
 
-/// Loads a policy directory, choosing the adapter from `config.json`'s `type`.
+/// The policy directory `path` names: itself, or for a `maq train` output directory its newest checkpoint.
+pub fn policy_dir(path: &Path) -> anyhow::Result<std::path::PathBuf> {
+    let latest = path.join("checkpoints").join("LATEST");
+    if !path.join("config.json").is_file() && latest.is_file() {
+        let name = std::fs::read_to_string(&latest).with_context(|| format!("cannot read {}", latest.display()))?;
+        return Ok(path.join("checkpoints").join(name.trim()));
+    }
+    Ok(maq_act::checkpoint::resolve_dir(path))
+}
+
+/// Loads a policy directory (or a training output directory's newest checkpoint), choosing the adapter
+/// from `config.json`'s `type`.
 pub fn load_policy(path: &Path, device: &candle_core::Device) -> anyhow::Result<ActPolicy> {
-    let dir = maq_act::checkpoint::resolve_dir(path);
+    let dir = policy_dir(path)?;
     let config = dir.join("config.json");
     let text = std::fs::read_to_string(&config).with_context(|| format!("{}: cannot read the policy config", config.display()))?;
     let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", config.display()))?;

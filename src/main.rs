@@ -8,6 +8,8 @@ mod alloc;
 mod audit;
 mod backbones;
 mod data;
+mod demo;
+mod eval;
 mod infer;
 mod train;
 
@@ -43,11 +45,13 @@ enum Command {
         swapping its placeholder action tokens for a Mixture of Action Queries. Not built yet: arrives with the \
         OpenVLA-OFT adapter (issue 5).")]
     Finetune(Pending),
-    /// Evaluate a checkpoint in the built-in simulator [not built yet]
+    /// Evaluate a checkpoint in the built-in simulator
     #[command(long_about = "Roll a checkpoint out in the built-in bimanual simulator (transfer-cube, insertion) with \
-        temporal ensembling or open-loop chunks; report success rates with intervals and routing traces. Not built \
-        yet: arrives with the simulator and evaluation (issue 4).")]
-    Eval(Pending),
+        temporal ensembling (default, m = 0.01) or open-loop chunks, many episodes in lockstep. Reports per task the \
+        success rate with a 95% Wilson interval, the mean max reward with a bootstrap interval and the max-reward \
+        distribution; for MAQ policies also the routing of every chunk and, on held-out expert episodes, how well \
+        the dominant query tracks the expert's stage (normalized mutual information and purity).")]
+    Eval(eval::EvalArgs),
     /// Serve a policy over the openpi websocket protocol [not built yet]
     #[command(long_about = "Serve a checkpoint as an openpi-compatible websocket policy server (msgpack frames, \
         /healthz). Not built yet: arrives with the policy server issue.")]
@@ -58,11 +62,12 @@ enum Command {
     Infer(infer::InferArgs),
     /// Count a backbone's parameters and what its query provider adds
     Audit(audit::AuditArgs),
-    /// Generate demos, train ACT and MAQ-ACT, evaluate both and write a report [not built yet]
-    #[command(long_about = "The end-to-end demo: generate expert demonstrations in the built-in simulator, train ACT \
-        and MAQ-ACT with the same budget, evaluate both and write report.md with routing plots. Not built yet: \
-        arrives with issue 4.")]
-    Demo(Pending),
+    /// Generate demos, train ACT and MAQ-ACT, evaluate both and write a report
+    #[command(long_about = "The end-to-end demo, with nothing downloaded: generate scripted-expert demonstrations in \
+        the built-in simulator (transfer-cube, insertion), train ACT (fixed query) and MAQ-ACT (N = 8) with the same \
+        budget, evaluate both with temporal ensembling and write report.md (success table with intervals, settings, \
+        timings) and the routing plots into --out. The default takes about 15 minutes on 2 cores; --quick about 3.")]
+    Demo(demo::DemoArgs),
     /// Inspect, convert and generate datasets
     Data(data::DataArgs),
 }
@@ -77,11 +82,11 @@ fn main() {
     let result = match cli.command {
         Command::Train(args) => train::run(args),
         Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
-        Command::Eval(_) => not_built("eval", "arrives with the simulator and evaluation, issue 4"),
+        Command::Eval(args) => eval::run(args),
         Command::Serve(_) => not_built("serve", "arrives with the policy server, issue 6"),
         Command::Infer(args) => infer::run(args),
         Command::Audit(args) => audit::run(args),
-        Command::Demo(_) => not_built("demo", "arrives with the simulator and evaluation, issue 4"),
+        Command::Demo(args) => demo::run(args),
         Command::Data(args) => data::run(args),
     };
     if let Err(e) = result {

@@ -192,7 +192,7 @@ impl Env {
         let bodies = match task {
             Task::TransferCube => {
                 let pos = [uniform(&mut rng, 0.05, 0.25), uniform(&mut rng, -0.15, 0.15), CUBE_HALF[2]];
-                vec![Body::new(pos, CUBE_HALF, [0.02, 0.012, 0.015], [220, 40, 40])]
+                vec![Body::new(pos, CUBE_HALF, [0.02, 0.02, 0.015], [220, 40, 40])]
             }
             Task::Insertion => {
                 let peg = [uniform(&mut rng, 0.10, 0.25), uniform(&mut rng, -0.15, 0.15), PEG_HALF[2]];

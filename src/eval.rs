@@ -1,0 +1,216 @@
+//! `maq eval`: roll a checkpoint out in the built-in simulator and report success with intervals, the
+//! routing of every chunk, and how well the dominant query tracks the expert's stage.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use clap::Args;
+use maq::{Batch, Feature, Policy};
+use maq_act::ActPolicy;
+use maq_eval::rollout::{rollout, routing_on_expert_episodes};
+use maq_eval::sim::Task;
+use maq_eval::{ChunkPolicy, Execution, RolloutConfig, RoutingTrace, StageAgreement, TaskReport};
+use serde::Serialize;
+
+use crate::backbones;
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Policy directory (or a `maq train` output directory: its newest checkpoint is used)
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Environment: builtin:transfer-cube, builtin:insertion, builtin:all, or a comma-separated list
+    #[arg(long, default_value = "builtin:all")]
+    env: String,
+    /// Evaluation episodes per task (each from its own seeded initial state)
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
+    /// Seed of the evaluation initial states (never those of `maq data generate`)
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Temporal ensembling with this coefficient m (weights exp(−m·i), ACT's 0.01); the default
+    #[arg(long, conflicts_with = "n_action_steps")]
+    temporal_ensemble: Option<f64>,
+    /// Execute the first K actions of each chunk open loop instead of ensembling
+    #[arg(long)]
+    n_action_steps: Option<usize>,
+    /// Held-out expert episodes per task on which the router's dominant query is compared with the
+    /// expert's stage labels (NMI, purity); 0 to skip
+    #[arg(long, default_value_t = 10)]
+    stage_episodes: usize,
+    /// Episodes simulated together (one batched forward per control step)
+    #[arg(long, default_value_t = 50)]
+    parallel: usize,
+    /// Directory for eval.json, routing.csv (gates of every rollout chunk) and routing_stages.csv
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the report as JSON instead of a table
+    #[arg(long)]
+    json: bool,
+}
+
+/// An ACT policy as rollouts see it.
+pub struct ActChunkPolicy {
+    policy: ActPolicy,
+    inputs: Vec<Feature>,
+}
+
+impl ActChunkPolicy {
+    pub fn new(policy: ActPolicy) -> Self {
+        let inputs = policy.spec().inputs.clone();
+        Self { policy, inputs }
+    }
+}
+
+impl ChunkPolicy for ActChunkPolicy {
+    fn inputs(&self) -> &[Feature] {
+        &self.inputs
+    }
+    fn chunk_size(&self) -> usize {
+        self.policy.spec().chunk_size
+    }
+    fn predict(&mut self, batch: &Batch) -> maq_eval::Result<(Tensor, Option<Tensor>)> {
+        let (chunk, routing) = self.policy.predict_chunk(batch).map_err(|e| maq_eval::Error::Policy(e.to_string()))?;
+        Ok((chunk, routing.map(|r| r.gates)))
+    }
+}
+
+/// How an evaluation runs.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalSettings {
+    pub tasks: Vec<String>,
+    pub episodes: usize,
+    pub seed: u64,
+    pub execution: Execution,
+    pub stage_episodes: usize,
+    pub parallel: usize,
+}
+
+#[derive(Serialize)]
+pub struct EvalReport {
+    pub checkpoint: PathBuf,
+    pub settings: EvalSettings,
+    pub tasks: Vec<TaskReport>,
+    /// Dominant query vs stage over all tasks' labelled expert episodes (stage names are per task).
+    pub stage_agreement_all_tasks: Option<StageAgreement>,
+    pub seconds: f64,
+    #[serde(skip)]
+    pub rollout_trace: RoutingTrace,
+    #[serde(skip)]
+    pub stage_trace: RoutingTrace,
+}
+
+/// Evaluates `policy` on every task of `settings`, with a progress bar labelled `label`.
+pub fn evaluate(policy: &mut ActChunkPolicy, checkpoint: &Path, settings: &EvalSettings, label: &str) -> anyhow::Result<EvalReport> {
+    let started = Instant::now();
+    let tasks: Vec<Task> = settings.tasks.iter().map(|t| Task::from_name(t).with_context(|| format!("unknown task {t}"))).collect::<anyhow::Result<_>>()?;
+    let bar = indicatif::ProgressBar::new((tasks.len() * settings.episodes) as u64).with_prefix(label.to_string());
+    bar.set_style(indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes  eta {eta}  {msg}").expect("valid template"));
+    let mut rollout_trace = RoutingTrace::default();
+    let mut stage_trace = RoutingTrace::default();
+    let mut reports = Vec::new();
+    for (i, &task) in tasks.iter().enumerate() {
+        bar.set_message(task.name());
+        let cfg = RolloutConfig { task, episodes: settings.episodes, seed: settings.seed, execution: settings.execution, parallel: settings.parallel };
+        let offset = (i * settings.episodes) as u64;
+        let outcomes = rollout(&cfg, policy, &mut rollout_trace, &mut |done| bar.set_position(offset + done as u64))
+            .with_context(|| format!("rollouts of {}", task.name()))?;
+        routing_on_expert_episodes(task, settings.stage_episodes, settings.seed, policy, &mut stage_trace)?;
+        let agreement = stage_trace.stage_agreement(|r| r.task == task.name());
+        reports.push(TaskReport::new(task, outcomes, agreement));
+    }
+    bar.finish_and_clear();
+    // Across tasks the stage names are pooled: "grasp" of the cube and of the peg count as one primitive,
+    // as the claim that queries specialize into shared primitives has it.
+    let stage_agreement_all_tasks = stage_trace.stage_agreement(|_| true);
+    Ok(EvalReport {
+        checkpoint: checkpoint.to_path_buf(),
+        settings: settings.clone(),
+        tasks: reports,
+        stage_agreement_all_tasks,
+        seconds: started.elapsed().as_secs_f64(),
+        rollout_trace,
+        stage_trace,
+    })
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1}", 100.0 * x)
+}
+
+/// The report as a Markdown table (also readable as plain text).
+pub fn table(report: &EvalReport) -> String {
+    let mut out = String::from("| task | episodes | success % | 95% CI | mean max reward (95% CI) | max reward 0/1/2/3/4 | NMI | purity |\n|---|---|---|---|---|---|---|---|\n");
+    for t in &report.tasks {
+        let (nmi, purity) = t.stage_agreement.map(|a| (format!("{:.3}", a.nmi), format!("{:.3}", a.purity))).unwrap_or(("–".into(), "–".into()));
+        let counts: Vec<String> = t.max_reward_counts.iter().map(|c| c.to_string()).collect();
+        out += &format!(
+            "| {} | {} | {} | {}–{} | {:.2} ({:.2}–{:.2}) | {} | {nmi} | {purity} |\n",
+            t.task,
+            t.episodes,
+            pct(t.success_rate),
+            pct(t.success_interval.0),
+            pct(t.success_interval.1),
+            t.mean_max_reward,
+            t.mean_max_reward_interval.0,
+            t.mean_max_reward_interval.1,
+            counts.join("/"),
+        );
+    }
+    out
+}
+
+/// Writes eval.json and the routing traces into `dir`.
+pub fn write_outputs(report: &EvalReport, dir: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    maq::io::write_atomic(&dir.join("eval.json"), serde_json::to_string_pretty(report)?.as_bytes())?;
+    if !report.rollout_trace.rows.is_empty() {
+        report.rollout_trace.write_csv(&dir.join("routing.csv"))?;
+        report.stage_trace.write_csv(&dir.join("routing_stages.csv"))?;
+    }
+    Ok(())
+}
+
+pub fn execution(temporal_ensemble: Option<f64>, n_action_steps: Option<usize>) -> Execution {
+    match (temporal_ensemble, n_action_steps) {
+        (_, Some(k)) => Execution::OpenLoop(k),
+        (Some(m), None) => Execution::TemporalEnsemble(m),
+        (None, None) => Execution::TemporalEnsemble(0.01),
+    }
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
+    if args.episodes == 0 {
+        anyhow::bail!("--episodes must be at least 1");
+    }
+    let policy = backbones::load_policy(&args.checkpoint, &Device::Cpu)?;
+    let mut policy = ActChunkPolicy::new(policy);
+    let settings = EvalSettings {
+        tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
+        episodes: args.episodes,
+        seed: args.seed,
+        execution: execution(args.temporal_ensemble, args.n_action_steps),
+        stage_episodes: args.stage_episodes,
+        parallel: args.parallel,
+    };
+    let report = evaluate(&mut policy, &args.checkpoint, &settings, "eval")?;
+    if let Some(dir) = &args.out {
+        write_outputs(&report, dir)?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print!("{}", table(&report));
+        if let Some(a) = report.stage_agreement_all_tasks {
+            println!("dominant query vs expert stage, all tasks: NMI {:.3}, purity {:.3} over {} steps", a.nmi, a.purity, a.steps);
+        }
+        println!("{:.1} s; {:?}", report.seconds, settings.execution);
+        if let Some(dir) = &args.out {
+            println!("wrote {}", dir.join("eval.json").display());
+        }
+    }
+    Ok(())
+}
