@@ -3,13 +3,18 @@
 //! A dataset is a list of episodes; an episode holds, per feature, one value per frame. Training samples a
 //! frame uniformly over all frames, takes the observation there and the next `chunk` actions, padding past
 //! the episode end with the last action and marking it in `action_is_pad` (as LeRobot does).
-//! Episode files: MCAP with ROS 2 message schemas ([`write_mcap`], [`read_mcap`]); LeRobot v3 arrives with issue 4.
+//! Episode files: MCAP with ROS 2 message schemas ([`write_mcap`], [`read_mcap`]) and LeRobot v3.0 dataset
+//! directories ([`LeRobotDataset`], [`read_lerobot`], [`write_lerobot`]).
 
 pub mod cdr;
+mod lerobot;
 mod mcap_file;
 mod sampler;
 mod stats;
+#[cfg(feature = "video")]
+mod video;
 
+pub use lerobot::{is_lerobot_dir, lerobot_kind, read_lerobot, write_lerobot, LeRobotDataset, LeRobotOptions};
 pub use mcap_file::{open_mcap, read_mcap, write_mcap, ReadOptions, TopicMap};
 pub use sampler::ChunkSampler;
 pub use stats::{compute_stats, FeatureStats};
