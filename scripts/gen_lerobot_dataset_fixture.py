@@ -17,6 +17,12 @@ returns exactly the fixture's frames, tasks and episode boundaries):
 
 The dataset: 3 episodes of 5, 8 and 6 frames at 10 fps, a 3-d `observation.state`, a 2-d `action` and one
 8x10 RGB camera `observation.images.cam` stored as dtype image (use_videos=False), two distinct tasks.
+
+Also fixtures/lerobot_v3/video/: the same layout with the camera (32x32, moving gradients) stored as dtype
+video, as LeRobot records it by default (AV1 via libsvtav1, all episodes in one mp4), 2 episodes of 4 and 6
+frames, and video_frames.u8: every frame as LeRobot itself decodes it (uint8, channels-first, frame after frame;
+AV1 is lossy, so maq's ffmpeg decoding is compared with LeRobot's, within a small tolerance for the
+YUV-to-RGB conversion).
 """
 import json
 import shutil
@@ -70,6 +76,37 @@ def generate():
     print(f"wrote {dataset_dir} and {OUT / 'expected.json'}")
 
 
+def generate_video():
+    dataset_dir = OUT / "video"
+    if dataset_dir.exists():
+        shutil.rmtree(dataset_dir)
+    size = 32
+    features = {**FEATURES, "observation.images.cam": {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channels"]}}
+    ds = LeRobotDataset.create(REPO_ID, FPS, features, root=dataset_dir, use_videos=True)
+    rng = np.random.default_rng(5)
+    y, x = np.mgrid[0:size, 0:size]
+    t = 0
+    for frames, task in [(4, "pick the cube"), (6, "push the cube left")]:
+        for _ in range(frames):
+            # Smooth content that changes a lot from frame to frame: lossy coding keeps it close, and a frame
+            # read from the wrong time is far off.
+            image = np.stack([(x * 8 + t * 40) % 256, (y * 8 + t * 25) % 256, ((x + y) * 4 + t * 60) % 256], axis=-1).astype(np.uint8)
+            ds.add_frame({
+                "observation.state": rng.normal(size=3).astype(np.float32),
+                "action": rng.uniform(-1, 1, size=2).astype(np.float32),
+                "observation.images.cam": image,
+                "task": task,
+            })
+            t += 1
+        ds.save_episode()
+    ds.finalize()
+    shutil.rmtree(dataset_dir / "images", ignore_errors=True)
+    loaded = LeRobotDataset(REPO_ID, root=dataset_dir)
+    frames = [(loaded[i]["observation.images.cam"] * 255).round().to(torch.uint8).numpy() for i in range(len(loaded))]
+    (OUT / "video_frames.u8").write_bytes(np.stack(frames).tobytes())
+    print(f"wrote {dataset_dir} and {OUT / 'video_frames.u8'} ({len(frames)} frames, decoded by {loaded.video_backend})")
+
+
 def check(dataset_dir):
     expected = json.loads((OUT / "expected.json").read_text())
     ds = LeRobotDataset(REPO_ID, root=dataset_dir)
@@ -98,9 +135,25 @@ def check(dataset_dir):
             if not torch.equal(image, torch.tensor(ep["observation.images.cam"][k], dtype=torch.uint8)):
                 failures.append(f"{where}: observation.images.cam differs")
         index += ep["frames"]
+    # Training reads action chunks across frames with delta_timestamps: they must stop at episode ends
+    # (padded with the last action and flagged in action_is_pad), which tests the episode boundaries and timestamps.
+    horizon = 3
+    chunked = LeRobotDataset(REPO_ID, root=dataset_dir, delta_timestamps={"action": [k / FPS for k in range(horizon)]})
+    index = 0
+    for e, ep in enumerate(expected["episodes"]):
+        for k in range(ep["frames"]):
+            item = chunked[index + k]
+            want = [ep["action"][min(k + j, ep["frames"] - 1)] for j in range(horizon)]
+            pad = [k + j >= ep["frames"] for j in range(horizon)]
+            if not torch.equal(item["action"], torch.tensor(want)) or item["action_is_pad"].tolist() != pad:
+                failures.append(f"episode {e} frame {k}: action chunk {item['action'].tolist()} pad {item['action_is_pad'].tolist()}")
+        index += ep["frames"]
+    for key in ("observation.state", "action"):
+        if key not in ds.meta.stats or "mean" not in ds.meta.stats[key]:
+            failures.append(f"meta/stats.json lacks {key} mean")
     for f in failures[:20]:
         print("MISMATCH", f)
-    print(f"LeRobot loaded {dataset_dir}: {index} frames checked, {len(failures)} mismatches")
+    print(f"LeRobot loaded {dataset_dir}: {index} frames and action chunks checked, {len(failures)} mismatches")
     sys.exit(1 if failures else 0)
 
 
@@ -109,5 +162,6 @@ if __name__ == "__main__":
         check(Path(sys.argv[2]))
     elif len(sys.argv) == 1:
         generate()
+        generate_video()
     else:
         sys.exit(__doc__)

@@ -639,6 +639,9 @@ fn info_feature(f: &Feature) -> Result<InfoFeature> {
         };
         return Err(invalid(format!("feature '{}' ({:?}) would not read back as {:?}: LeRobot names it '{hint}'", f.name, f.kind, f.kind)));
     }
+    if f.shape.contains(&0) {
+        return Err(invalid(format!("feature '{}' has shape {:?}: LeRobot features hold at least one value", f.name, f.shape)));
+    }
     match f.kind {
         FeatureKind::Visual if f.shape.len() == 3 && f.shape[0] == 3 => Ok(InfoFeature {
             dtype: "image".into(),

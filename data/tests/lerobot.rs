@@ -111,7 +111,7 @@ fn fixture_round_trips_through_write_lerobot() -> TestResult {
     assert_same(&ds, &read_lerobot(&out, &no_options())?)?;
     // Nothing but the dataset is left beside it, and an existing target is not overwritten.
     assert_eq!(std::fs::read_dir(dir.path())?.count(), 1);
-    let err = write_lerobot(&out, &ds).err().expect("target exists");
+    let err = write_lerobot(&out, &ds).expect_err("target exists");
     assert!(err.to_string().contains("already exists"), "{err}");
     let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("meta/stats.json"))?)?;
     assert_eq!(stats["observation.images.cam"]["mean"].as_array().unwrap().len(), 3, "per-channel image stats (3, 1, 1)");
@@ -176,7 +176,7 @@ fn features_lerobot_would_misread_are_refused() -> TestResult {
     ];
     let ds = InMemoryDataset::new(features, 10.0, vec![ep])?;
     let dir = tempfile::tempdir()?;
-    let err = write_lerobot(&dir.path().join("out"), &ds).err().expect("misnamed feature");
+    let err = write_lerobot(&dir.path().join("out"), &ds).expect_err("misnamed feature");
     assert!(err.to_string().contains("'joints'") && err.to_string().contains("observation.state"), "{err}");
     assert_eq!(std::fs::read_dir(dir.path())?.count(), 0, "a failed write leaves nothing behind");
     Ok(())
@@ -347,5 +347,33 @@ fn video_features_need_the_video_build() -> TestResult {
     // Leaving the camera out reads the rest.
     let only = LeRobotOptions { features: Some(vec!["observation.state".into(), "action".into()]) };
     assert_eq!(read_lerobot(&root, &only)?.num_episodes(), 3);
+    Ok(())
+}
+
+/// The camera of fixtures/lerobot_v3/video is an AV1 mp4 as LeRobot records it (both episodes in one file);
+/// maq's ffmpeg decoding must match LeRobot's own decoding frame for frame, up to YUV-to-RGB rounding.
+#[cfg(feature = "video")]
+#[test]
+fn video_cameras_decode_as_lerobot_decodes_them() -> TestResult {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/lerobot_v3");
+    let want = std::fs::read(root.join("video_frames.u8"))?;
+    let ds = read_lerobot(&root.join("video"), &no_options())?;
+    let cam = ds.features().iter().find(|f| f.name == "observation.images.cam").expect("camera");
+    assert_eq!(cam.shape, [3, 32, 32]);
+    let frame = 3 * 32 * 32;
+    let mut offset = 0;
+    for (e, (frames, task)) in [(4, "pick the cube"), (6, "push the cube left")].into_iter().enumerate() {
+        let ep = ds.episode(e)?;
+        assert_eq!((ep.frames, ep.task.as_deref()), (frames, Some(task)));
+        let FrameValues::U8(got) = values(&ep, "observation.images.cam") else { panic!("u8 frames") };
+        for k in 0..frames {
+            let (a, b) = (&got[k * frame..(k + 1) * frame], &want[(offset + k) * frame..(offset + k + 1) * frame]);
+            let max = a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0);
+            // Debian's ffmpeg (libdav1d) gives exactly LeRobot's frames here; a frame from the wrong time differs by
+            // about 60 on average (the gradients move fast).
+            assert!(max <= 3, "episode {e} frame {k}: max |maq - LeRobot| = {max}");
+        }
+        offset += frames;
+    }
     Ok(())
 }
