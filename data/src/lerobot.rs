@@ -864,3 +864,27 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
     let text = serde_json::to_string_pretty(&info).expect("json serializes");
     std::fs::write(root.join(INFO), text).map_err(|e| invalid(format!("{}: cannot write: {e}", root.join(INFO).display())))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn path_templates_fill_as_python_formats_them() {
+        let path = fill_template("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", &[("chunk_index", 2), ("file_index", 17)], &[("video_key", "observation.images.top")]);
+        assert_eq!(path.unwrap(), "videos/observation.images.top/chunk-002/file-017.mp4");
+        assert_eq!(fill_template("data/{episode_index}.parquet", &[("episode_index", 1234)], &[]).unwrap(), "data/1234.parquet");
+        let err = fill_template("data/{episode_chunk:03d}/x.parquet", &[("chunk_index", 0)], &[]).unwrap_err();
+        assert!(err.to_string().contains("unknown field '{episode_chunk:03d}'"), "{err}");
+        assert!(fill_template("data/{chunk_index", &[("chunk_index", 0)], &[]).is_err());
+    }
+
+    #[test]
+    fn image_shapes_follow_the_axis_names() {
+        let f = |shape: Vec<usize>, names: serde_json::Value| InfoFeature { dtype: "video".into(), shape, names: Some(names) };
+        assert_eq!(chw_shape("cam", &f(vec![480, 640, 3], serde_json::json!(["height", "width", "channels"]))).unwrap(), [3, 480, 640]);
+        assert_eq!(chw_shape("cam", &f(vec![3, 480, 640], serde_json::json!(["channels", "height", "width"]))).unwrap(), [3, 480, 640]);
+        assert_eq!(chw_shape("cam", &f(vec![480, 640, 3], serde_json::Value::Null)).unwrap(), [3, 480, 640]);
+        assert!(chw_shape("cam", &f(vec![480, 640], serde_json::Value::Null)).is_err());
+    }
+}
