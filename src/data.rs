@@ -3,10 +3,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use anyhow::bail;
-
+use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use maq_data::{compute_stats, EpisodeDataset, InMemoryDataset, ReadOptions};
+use maq_data::{compute_stats, EpisodeDataset, InMemoryDataset, LeRobotDataset, LeRobotOptions, ReadOptions};
 use maq_eval::demos::{generate_demos, DemoConfig};
 
 #[derive(Args)]
@@ -17,19 +16,42 @@ pub struct DataArgs {
 
 #[derive(Subcommand)]
 enum DataCommand {
-    /// Episodes, frames, fps, features and statistics of an episode file
+    /// Episodes, frames, fps, features and statistics of an MCAP file or a LeRobot v3.0 dataset
     Info {
-        /// MCAP episode file
+        /// MCAP episode file (.mcap) or LeRobot v3.0 dataset directory (with meta/info.json)
         path: PathBuf,
-        /// Frame rate to align a foreign recording on (files written by maq carry theirs)
+        /// Frame rate to align a foreign MCAP recording on (files written by maq and LeRobot datasets carry theirs)
         #[arg(long)]
         fps: Option<f64>,
+        /// Read only these LeRobot features (repeatable), e.g. to leave out video cameras
+        #[arg(long = "feature", value_name = "NAME")]
+        features: Vec<String>,
         /// Print one JSON object instead of text
         #[arg(long)]
         json: bool,
     },
-    /// Convert between LeRobot v3 datasets and MCAP [not built yet]
-    Convert(crate::Pending),
+    /// Convert between MCAP episode files and LeRobot v3.0 datasets
+    #[command(long_about = "Convert between an MCAP episode file and a LeRobot v3.0 dataset directory; the direction \
+        follows the input. A directory with meta/info.json becomes an MCAP file (OUT ends in .mcap): action, \
+        observation.state, observation.environment_state and the observation.images.* cameras, with each episode's task. \
+        An .mcap file becomes a LeRobot dataset directory at OUT (which must not exist), cameras stored as png images \
+        in the parquet files, with meta/stats.json; it loads in LeRobot as LeRobotDataset(repo_id, root=OUT). Cameras \
+        stored as mp4 video need a maq built with `--features video` and the ffmpeg command, or --feature to \
+        leave them out.",
+        after_help = "Examples:\n  maq data convert ~/.cache/huggingface/lerobot/lerobot/aloha_sim_insertion_human demos.mcap\n  \
+        maq data convert demos.mcap datasets/aloha_insertion\n  maq data convert robot_bag.mcap datasets/robot --fps 30")]
+    Convert {
+        /// LeRobot v3.0 dataset directory or .mcap file
+        input: PathBuf,
+        /// .mcap file (from a LeRobot dataset) or new dataset directory (from an MCAP file)
+        output: PathBuf,
+        /// Frame rate to align a foreign MCAP recording on (files written by maq carry theirs)
+        #[arg(long)]
+        fps: Option<f64>,
+        /// Read only these LeRobot features (repeatable), e.g. to leave out video cameras
+        #[arg(long = "feature", value_name = "NAME")]
+        features: Vec<String>,
+    },
     /// Generate expert demonstrations in the built-in simulator
     #[command(long_about = "Run the scripted experts of the built-in simulator and write their successful \
         episodes to an MCAP file: per step the arms' state, the object state, the expert's action and stage label \
@@ -52,11 +74,27 @@ enum DataCommand {
     },
 }
 
-/// Opens a dataset by path: an MCAP episode file.
-pub fn open_dataset(path: &Path, fps: Option<f64>) -> anyhow::Result<Arc<dyn EpisodeDataset>> {
-    match path.extension().and_then(|e| e.to_str()) {
-        Some("mcap") => Ok(maq_data::open_mcap(path, &ReadOptions { fps, features: None })?),
-        _ => bail!("{}: not a dataset maq reads (an .mcap episode file)", path.display()),
+fn fmt(v: &[f32]) -> String {
+    let items: Vec<String> = v.iter().take(8).map(|x| format!("{x:.4}")).collect();
+    format!("[{}{}]", items.join(", "), if v.len() > 8 { ", …" } else { "" })
+}
+
+/// Opens an MCAP file or a LeRobot v3.0 directory, whichever `path` is (LeRobot episodes are decoded
+/// as they are asked for); `features` selects LeRobot features.
+pub fn open_dataset(path: &Path, fps: Option<f64>, features: &[String]) -> anyhow::Result<Arc<dyn EpisodeDataset>> {
+    if maq_data::is_lerobot_dir(path) {
+        let ds = LeRobotDataset::open(path, &LeRobotOptions { features: (!features.is_empty()).then(|| features.to_vec()) })?;
+        if let Some(fps) = fps.filter(|f| *f != ds.fps()) {
+            bail!("--fps {fps}: {} is a LeRobot dataset at {} fps; --fps is for MCAP recordings", path.display(), ds.fps());
+        }
+        Ok(Arc::new(ds))
+    } else if path.is_dir() {
+        bail!("{} is a directory without meta/info.json, not a LeRobot v3.0 dataset", path.display())
+    } else {
+        if !features.is_empty() {
+            bail!("--feature selects features of LeRobot datasets; {} is an MCAP file", path.display());
+        }
+        Ok(maq_data::open_mcap(path, &ReadOptions { fps, features: None })?)
     }
 }
 
@@ -86,26 +124,23 @@ pub fn generate(cfg: &DemoConfig, out: &Path) -> anyhow::Result<Arc<InMemoryData
     let bar = indicatif::ProgressBar::new((cfg.tasks.len() * cfg.episodes_per_task) as u64).with_prefix("demos");
     bar.set_style(indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes  eta {eta}").expect("valid template"));
     let (dataset, summary) = generate_demos(cfg, &mut || bar.inc(1))?;
-    bar.set_message("writing");
     maq_data::write_mcap(out, &dataset)?;
     bar.finish_and_clear();
-    let frames: usize = (0..dataset.num_episodes()).map(|e| dataset.episode(e).map(|ep| ep.frames)).sum::<Result<_, _>>()?;
     for (task, kept, attempts) in &summary.per_task {
         eprintln!("{}: {kept} expert episodes ({} of {attempts} attempts failed and were dropped)", task.name(), attempts - kept);
     }
-    eprintln!("wrote {} ({} episodes, {frames} frames at {} fps)", out.display(), dataset.num_episodes(), dataset.fps());
+    eprintln!("wrote {} ({} episodes, {} frames at {} fps)", out.display(), dataset.num_episodes(), total_frames(&dataset)?, dataset.fps());
     Ok(Arc::new(dataset))
 }
 
-fn fmt(v: &[f32]) -> String {
-    let items: Vec<String> = v.iter().take(8).map(|x| format!("{x:.4}")).collect();
-    format!("[{}{}]", items.join(", "), if v.len() > 8 { ", …" } else { "" })
+pub fn total_frames(ds: &dyn EpisodeDataset) -> anyhow::Result<usize> {
+    Ok((0..ds.num_episodes()).map(|e| ds.episode(e).map(|ep| ep.frames)).sum::<Result<_, _>>()?)
 }
 
 pub fn run(args: DataArgs) -> anyhow::Result<()> {
     match args.command {
-        DataCommand::Info { path, fps, json } => {
-            let ds = open_dataset(&path, fps)?;
+        DataCommand::Info { path, fps, features, json } => {
+            let ds = open_dataset(&path, fps, &features)?;
             let frames: Vec<usize> = (0..ds.num_episodes()).map(|e| ds.episode(e).map(|ep| ep.frames)).collect::<Result<_, _>>()?;
             let stats = compute_stats(ds.as_ref())?;
             if json {
@@ -132,7 +167,20 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        DataCommand::Convert(_) => crate::not_built("data convert", "LeRobot v3 datasets arrive with issue 4"),
+        DataCommand::Convert { input, output, fps, features } => {
+            let ds = open_dataset(&input, fps, &features).with_context(|| format!("reading {}", input.display()))?;
+            if maq_data::is_lerobot_dir(&input) {
+                if output.extension().is_none_or(|e| e != "mcap") {
+                    bail!("{} is a LeRobot dataset, so OUT is an MCAP file and must end in .mcap (got {})", input.display(), output.display());
+                }
+                maq_data::write_mcap(&output, ds.as_ref())?;
+            } else {
+                maq_data::write_lerobot(&output, ds.as_ref())?;
+            }
+            let frames = total_frames(ds.as_ref())?;
+            println!("{} → {}: {} episodes, {frames} frames at {} fps", input.display(), output.display(), ds.num_episodes(), ds.fps());
+            Ok(())
+        }
         DataCommand::Generate { env, episodes, out, seed, image } => {
             let tasks = maq_eval::sim::Task::parse_env(&env).map_err(anyhow::Error::msg)?;
             let cfg = DemoConfig { tasks, episodes_per_task: episodes, seed, image_size: image.0 };

@@ -100,7 +100,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let demo_cfg = DemoConfig { tasks: tasks.clone(), episodes_per_task: episodes, seed: args.seed, image_size };
     let dataset = crate::data::generate(&demo_cfg, &args.out.join("demos.mcap"))?;
     let demo_seconds = t0.elapsed().as_secs_f64();
-    let frames: usize = (0..dataset.num_episodes()).map(|e| dataset.episode(e).map(|ep| ep.frames)).sum::<Result<_, _>>()?;
+    let frames = crate::data::total_frames(dataset.as_ref())?;
 
     let settings = EvalSettings {
         tasks: tasks.iter().map(|t| t.name().to_string()).collect(),

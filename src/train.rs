@@ -35,9 +35,10 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 8)]
     num_queries: usize,
     /// Dataset: an MCAP episode file (ROS 2 schemas, as `maq data generate` writes them or recorded on a robot)
+    /// or a LeRobot v3.0 dataset directory
     #[arg(long)]
     dataset: PathBuf,
-    /// Frame rate to align a foreign recording on (files written by maq carry theirs)
+    /// Frame rate to align a foreign MCAP recording on (files written by maq and LeRobot datasets carry theirs)
     #[arg(long)]
     fps: Option<f64>,
     /// Output directory: metrics.csv and checkpoints/step_N (LeRobot policy layout)
@@ -172,7 +173,7 @@ pub fn run(args: TrainArgs) -> anyhow::Result<()> {
     if !matches!(args.backbone, Backbone::Act) {
         bail!("`maq train` trains ACT; use `maq finetune` for VLA backbones");
     }
-    let dataset = crate::data::open_dataset(&args.dataset, args.fps)?;
+    let dataset = crate::data::open_dataset(&args.dataset, args.fps, &[])?;
     let cfg = match &args.config {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
