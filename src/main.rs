@@ -9,6 +9,7 @@ mod audit;
 mod backbones;
 mod data;
 mod infer;
+mod inspect;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -65,6 +66,11 @@ enum Command {
     Demo(Pending),
     /// Inspect, convert and generate datasets
     Data(data::DataArgs),
+    /// Inspect what a run recorded: plot routing traces
+    #[command(long_about = "Inspect what a run recorded. `maq inspect routing --trace TRACE --out DIR` draws a routing \
+        trace (CSV or JSON) as PNG plots: the mean gate per task/stage and query, and each query's gate over the \
+        steps of an episode with the expert's stages as bands, to see which query the policy uses when.")]
+    Inspect(inspect::InspectArgs),
 }
 
 pub(crate) fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
@@ -83,6 +89,7 @@ fn main() {
         Command::Audit(args) => audit::run(args),
         Command::Demo(_) => not_built("demo", "arrives with the simulator and evaluation, issue 4"),
         Command::Data(args) => data::run(args),
+        Command::Inspect(args) => inspect::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

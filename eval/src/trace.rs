@@ -1,5 +1,5 @@
 //! Routing traces: the gates of every chunk with its episode, step, task and (when known) the expert's
-//! stage, written as CSV or JSON; and how well the dominant query tracks the stage (the paper's "queries
+//! stage, written and read as CSV or JSON; and how well the dominant query tracks the stage (the paper's "queries
 //! specialize into primitives", measured): normalized mutual information and purity.
 
 use std::collections::{BTreeMap, HashMap};
@@ -102,6 +102,35 @@ impl RoutingTrace {
         maq::io::write_atomic(path, out.as_bytes())
     }
 
+    /// Reads what [`write_csv`](Self::write_csv) writes (quoted fields included); an empty stage is `None`.
+    pub fn read_csv(path: &Path) -> maq::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| maq::Error::io(path, e))?;
+        let bad = |message: String| maq::Error::file(path, message);
+        let mut records = csv_records(&text).map_err(bad)?.into_iter();
+        let Some((_, header)) = records.next() else {
+            return Err(bad("empty file: expected the header episode,step,task,stage,gate_0,…".into()));
+        };
+        let gate_names_ok = header.iter().skip(4).enumerate().all(|(i, h)| *h == format!("gate_{i}"));
+        if header.len() < 4 || header[..4] != ["episode", "step", "task", "stage"] || !gate_names_ok {
+            return Err(bad(format!("line 1: expected the header episode,step,task,stage,gate_0,…, got {}", header.join(","))));
+        }
+        let mut trace = RoutingTrace::default();
+        for (line, fields) in records {
+            if fields.len() != header.len() {
+                return Err(bad(format!("line {line}: {} fields, the header has {}", fields.len(), header.len())));
+            }
+            let index = |i: usize| {
+                fields[i].parse::<usize>().map_err(|_| bad(format!("line {line}: {} {:?} is not a whole number", header[i], fields[i])))
+            };
+            let gates = (4..fields.len())
+                .map(|i| fields[i].parse::<f32>().map_err(|_| bad(format!("line {line}: {} {:?} is not a number", header[i], fields[i]))))
+                .collect::<maq::Result<Vec<f32>>>()?;
+            let stage = (!fields[3].is_empty()).then(|| fields[3].clone());
+            trace.push(TraceRow { episode: index(0)?, step: index(1)?, task: fields[2].clone(), stage, gates });
+        }
+        Ok(trace)
+    }
+
     pub fn write_json(&self, path: &Path) -> maq::Result<()> {
         maq::io::write_json(self, path)
     }
@@ -109,6 +138,49 @@ impl RoutingTrace {
     pub fn read_json(path: &Path) -> maq::Result<Self> {
         maq::io::read_json(path)
     }
+}
+
+/// CSV records with the line each starts on: fields split on commas, `"…"` quoting with `""` for a quote
+/// (so a quoted field may hold commas and newlines), `\r\n` or `\n` line ends, blank lines skipped.
+fn csv_records(text: &str) -> Result<Vec<(usize, Vec<String>)>, String> {
+    let mut records = Vec::new();
+    let (mut fields, mut field) = (Vec::new(), String::new());
+    let (mut line, mut start, mut quoted) = (1, 1, false);
+    let mut chars = text.chars().peekable();
+    while let Some(c) = chars.next() {
+        match (quoted, c) {
+            (true, '"') if chars.peek() == Some(&'"') => {
+                chars.next();
+                field.push('"');
+            }
+            (true, '"') => quoted = false,
+            (true, c) => {
+                line += usize::from(c == '\n');
+                field.push(c);
+            }
+            (false, '"') if field.is_empty() => quoted = true,
+            (false, ',') => fields.push(std::mem::take(&mut field)),
+            (false, '\r') if chars.peek() == Some(&'\n') => {}
+            (false, '\n') => {
+                fields.push(std::mem::take(&mut field));
+                if !(fields.len() == 1 && fields[0].is_empty()) {
+                    records.push((start, std::mem::take(&mut fields)));
+                }
+                fields.clear(); // a skipped blank line leaves its one empty field behind
+                line += 1;
+                start = line;
+            }
+            (false, c) => field.push(c),
+        }
+    }
+    if quoted {
+        return Err(format!("line {start}: a quoted field is not closed"));
+    }
+    if !field.is_empty() || !fields.is_empty() {
+        fields.push(field);
+        records.push((start, fields));
+    }
+    Ok(records)
 }
 
 #[cfg(test)]
@@ -151,8 +223,32 @@ mod tests {
         t.write_csv(&dir.join("t.csv")).unwrap();
         let csv = std::fs::read_to_string(dir.join("t.csv")).unwrap();
         assert_eq!(csv, "episode,step,task,stage,gate_0,gate_1\n1,7,\"pick, then place\",,0.25,0.75\n");
+        t.push(TraceRow { episode: 1, step: 8, task: "say \"hi\"\nthen go".into(), stage: Some("grasp".into()), gates: vec![0.1, 0.9] });
+        t.write_csv(&dir.join("t2.csv")).unwrap();
+        assert_eq!(RoutingTrace::read_csv(&dir.join("t2.csv")).unwrap(), t);
         t.write_json(&dir.join("t.json")).unwrap();
         assert_eq!(RoutingTrace::read_json(&dir.join("t.json")).unwrap(), t);
         let _ = std::fs::remove_dir_all(dir);
+    }
+
+    #[test]
+    fn read_csv_names_the_line_at_fault() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.csv");
+        let read = |text: &str| {
+            std::fs::write(&p, text).unwrap();
+            RoutingTrace::read_csv(&p).map_err(|e| e.to_string())
+        };
+        let ok = read("episode,step,task,stage,gate_0\r\n0,3,lift,,1\r\n\r\n").unwrap();
+        assert_eq!(ok.rows, vec![TraceRow { episode: 0, step: 3, task: "lift".into(), stage: None, gates: vec![1.0] }]);
+        let err = read("episode,step,task,stage,gate_0\n0,1,lift,,0.5\n0,x,lift,,0.5\n").unwrap_err();
+        assert!(err.ends_with("t.csv: line 3: step \"x\" is not a whole number"), "{err}");
+        let err = read("episode,step,task,stage,gate_0\n0,1,lift,,0.5,0.5\n").unwrap_err();
+        assert!(err.contains("line 2: 6 fields, the header has 5"), "{err}");
+        let err = read("episode,step,task,gate_0\n").unwrap_err();
+        assert!(err.contains("line 1: expected the header"), "{err}");
+        let err = read("episode,step,task,stage,gate_0\n0,1,\"lift,,0.5\n").unwrap_err();
+        assert!(err.contains("line 2: a quoted field is not closed"), "{err}");
+        assert!(read("").unwrap_err().contains("empty file"));
     }
 }
