@@ -138,8 +138,10 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
 
     eprintln!("4/4 report");
     let maq = runs.iter().find(|r| r.name == "maq-act").expect("maq-act ran");
-    let plots: Vec<PathBuf> = Vec::new();
-    let _ = maq;
+    // The labelled expert episodes show the gates against the expert's stages; the rollouts show the
+    // policy routing on its own.
+    let mut plots = maq_eval::plot_routing(&maq.report.stage_trace, None, &args.out.join("plots").join("expert-episodes"), 1)?;
+    plots.extend(maq_eval::plot_routing(&maq.report.rollout_trace, None, &args.out.join("plots").join("rollouts"), 1)?);
     let report = render_report(&args, &tasks, episodes, frames, steps, demo_seconds, &runs, &plots, started.elapsed().as_secs_f64());
     let path = args.out.join("report.md");
     maq::io::write_atomic(&path, report.as_bytes())?;
@@ -214,10 +216,10 @@ fn render_report(
         let _ = writeln!(r, "| train {}{loss} | {:.1} |\n| evaluate {} | {:.1} |", run.name, run.train_seconds, run.name, run.report.seconds);
     }
     if !plots.is_empty() {
-        let _ = writeln!(r, "\n## Routing (MAQ-ACT)\n");
+        let _ = writeln!(r, "\n## Routing (MAQ-ACT)\n\nOn held-out expert episodes (background bands: the expert's stage), then in the policy's own rollouts.\n");
         for p in plots {
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            let _ = writeln!(r, "![{name}](plots/{name})\n");
+            let relative = p.strip_prefix(&args.out).unwrap_or(p);
+            let _ = writeln!(r, "![{}]({})\n", relative.display(), relative.display());
         }
     }
     r

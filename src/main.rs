@@ -11,6 +11,7 @@ mod data;
 mod demo;
 mod eval;
 mod infer;
+mod inspect;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -70,6 +71,11 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Inspect, convert and generate datasets
     Data(data::DataArgs),
+    /// Inspect what a run recorded: plot routing traces
+    #[command(long_about = "Inspect what a run recorded. `maq inspect routing --trace TRACE --out DIR` draws a routing \
+        trace (CSV or JSON) as PNG plots: the mean gate per task/stage and query, and each query's gate over the \
+        steps of an episode with the expert's stages as bands, to see which query the policy uses when.")]
+    Inspect(inspect::InspectArgs),
 }
 
 pub(crate) fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
@@ -88,6 +94,7 @@ fn main() {
         Command::Audit(args) => audit::run(args),
         Command::Demo(args) => demo::run(args),
         Command::Data(args) => data::run(args),
+        Command::Inspect(args) => inspect::run(args),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -2,16 +2,21 @@
 //!
 //! The built-in bimanual simulator with scripted experts ([`sim`]), expert demonstrations as datasets
 //! ([`demos`]), batched rollouts with success intervals and routing on labelled expert episodes
-//! ([`rollout`]), chunk executors (open loop, temporal ensembling) and routing traces that measure how
-//! well the dominant query tracks the expert's stage.
+//! ([`rollout`]), chunk executors (open loop, temporal ensembling), routing traces that measure how well
+//! the dominant query tracks the expert's stage, and routing plots as PNG ([`plot`]: gates over time,
+//! mean gate per task/stage and query).
 
 pub mod demos;
 pub mod executor;
+pub mod plot;
 pub mod rollout;
 pub mod sim;
 pub mod trace;
 
 pub use executor::{ChunkExecutor, ExecutorError, OpenLoopExecutor, TemporalEnsembler};
+pub use plot::{
+    heat_colour, plot_gates_over_time, plot_query_usage, plot_routing, plot_task_gates_over_time, query_colour, query_usage, stage_colour, PlotError, QueryUsage, UsageRow,
+};
 pub use rollout::{ChunkPolicy, EpisodeOutcome, Execution, RolloutConfig, TaskReport};
 pub use trace::{RoutingTrace, StageAgreement, TraceRow};
 
