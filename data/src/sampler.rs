@@ -8,8 +8,16 @@ use rand::{Rng, SeedableRng};
 
 use crate::{Episode, EpisodeDataset, Error, FrameValues, Result};
 
-/// Samples `(observation at t, actions t..t+chunk)` batches deterministically from `(seed, step)`.
+/// Samples `(observation at t, actions t..t+chunk)` batches deterministically from `(seed, step)`. As a
+/// [`BatchSource`] it prepares step `s + 1`'s batch on a worker thread while step `s` trains, so episode
+/// decoding (images, lazily read datasets) stays off the training thread.
 pub struct ChunkSampler {
+    core: Arc<SamplerCore>,
+    /// The batch being prepared on the worker thread, and its step.
+    prefetch: Option<(usize, std::thread::JoinHandle<Result<Batch>>)>,
+}
+
+struct SamplerCore {
     dataset: Arc<dyn EpisodeDataset>,
     chunk_size: usize,
     batch_size: usize,
@@ -32,10 +40,22 @@ impl ChunkSampler {
         if *offsets.last().unwrap() == 0 {
             return Err(Error::Invalid("the dataset has no frames".into()));
         }
-        Ok(Self { dataset, chunk_size, batch_size, seed, offsets, device: Device::Cpu })
+        let core = SamplerCore { dataset, chunk_size, batch_size, seed, offsets, device: Device::Cpu };
+        Ok(Self { core: Arc::new(core), prefetch: None })
     }
 
     pub fn total_frames(&self) -> usize {
+        self.core.total_frames()
+    }
+
+    /// The batch of `step`.
+    pub fn sample(&self, step: usize) -> Result<Batch> {
+        self.core.sample(step)
+    }
+}
+
+impl SamplerCore {
+    fn total_frames(&self) -> usize {
         *self.offsets.last().unwrap()
     }
 
@@ -45,8 +65,7 @@ impl ChunkSampler {
         (ep, g - self.offsets[ep])
     }
 
-    /// The batch of `step`.
-    pub fn sample(&self, step: usize) -> Result<Batch> {
+    fn sample(&self, step: usize) -> Result<Batch> {
         let mut rng = rand::rngs::StdRng::seed_from_u64(self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64);
         let picks: Vec<(usize, usize)> = (0..self.batch_size).map(|_| self.locate(rng.random_range(0..self.total_frames()))).collect();
         let episodes: Vec<Arc<Episode>> = picks.iter().map(|(e, _)| self.dataset.episode(*e)).collect::<Result<_>>()?;
@@ -89,6 +108,12 @@ impl ChunkSampler {
 
 impl BatchSource for ChunkSampler {
     fn batch(&mut self, step: usize) -> maq::Result<Batch> {
-        self.sample(step).map_err(|e| maq::Error::Context(e.to_string()))
+        let batch = match self.prefetch.take() {
+            Some((s, worker)) if s == step => worker.join().map_err(|_| maq::Error::Context("the batch worker thread panicked".into()))?,
+            _ => self.core.sample(step),
+        };
+        let core = Arc::clone(&self.core);
+        self.prefetch = Some((step + 1, std::thread::spawn(move || core.sample(step + 1))));
+        batch.map_err(|e| maq::Error::Context(e.to_string()))
     }
 }

@@ -58,6 +58,23 @@ fn chunks_are_consistent_padded_and_deterministic() -> Result<(), Box<dyn std::e
     Ok(())
 }
 
+/// The batch source prepares the next step's batch on a worker thread; whatever order the steps come in
+/// (a resumed run jumps), each step gets exactly its own batch.
+#[test]
+fn prefetched_batches_equal_sampled_ones() -> Result<(), Box<dyn std::error::Error>> {
+    use maq::BatchSource;
+    let ds = Arc::new(InMemoryDataset::new(features(), 50.0, vec![episode(0, 3), episode(1, 7)])?);
+    let mut source = ChunkSampler::new(ds, 4, 8, 3)?;
+    for step in [0, 1, 2, 7, 8, 3, 3] {
+        let prefetched = source.batch(step)?;
+        let direct = source.sample(step)?;
+        for key in ["observation.state", "action"] {
+            assert_eq!(prefetched.get(key)?.flatten_all()?.to_vec1::<f32>()?, direct.get(key)?.flatten_all()?.to_vec1::<f32>()?, "step {step}, {key}");
+        }
+    }
+    Ok(())
+}
+
 #[test]
 fn statistics() -> Result<(), Box<dyn std::error::Error>> {
     let ds = InMemoryDataset::new(features(), 50.0, vec![episode(0, 5)])?;

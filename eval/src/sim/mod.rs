@@ -198,8 +198,8 @@ impl Env {
                 let peg = [uniform(&mut rng, 0.10, 0.25), uniform(&mut rng, -0.15, 0.15), PEG_HALF[2]];
                 let socket = [uniform(&mut rng, -0.25, -0.10), uniform(&mut rng, -0.15, 0.15), SOCKET_HALF[2]];
                 vec![
-                    Body::new(peg, PEG_HALF, [0.03, 0.01, 0.012], [230, 120, 30]),
-                    Body::new(socket, SOCKET_HALF, [0.02, 0.012, 0.02], [50, 90, 210]),
+                    Body::new(peg, PEG_HALF, [0.03, 0.015, 0.012], [230, 120, 30]),
+                    Body::new(socket, SOCKET_HALF, [0.02, 0.02, 0.02], [50, 90, 210]),
                 ]
             }
         };
