@@ -32,7 +32,7 @@ pub struct DemoArgs {
     /// Tasks: builtin:transfer-cube, builtin:insertion or builtin:all (one policy learns all of them)
     #[arg(long, default_value = "builtin:all")]
     env: String,
-    /// Expert demonstrations per task [default: 50, --quick 10]
+    /// Expert demonstrations per task [default: 200, --quick 20]
     #[arg(long)]
     episodes: Option<usize>,
     /// Training steps of each policy [default: 6000, --quick 400]
@@ -89,7 +89,7 @@ struct PolicyRun {
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
-    let episodes = args.episodes.unwrap_or(if args.quick { 10 } else { 50 });
+    let episodes = args.episodes.unwrap_or(if args.quick { 20 } else { 200 });
     let steps = args.steps.unwrap_or(if args.quick { 400 } else { 6000 });
     let eval_episodes = args.eval_episodes.unwrap_or(if args.quick { 10 } else { 50 });
     let image_size = args.camera.and_then(|c| c.0);
@@ -105,7 +105,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let settings = EvalSettings {
         tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
         episodes: eval_episodes,
-        seed: args.seed,
+        seeds: vec![args.seed],
         execution: Execution::TemporalEnsemble(0.01),
         stage_episodes: if args.quick { 2 } else { 10 },
         parallel: 50,

@@ -30,6 +30,10 @@ pub struct EvalArgs {
     /// Seed of the evaluation initial states (never those of `maq data generate`)
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Evaluate over this many seeds (seed, seed + 1, ...), --episodes each; the report pools them and
+    /// lists each seed's success rate
+    #[arg(long, default_value_t = 1)]
+    seeds: usize,
     /// Temporal ensembling with this coefficient m (weights exp(−m·i), ACT's 0.01); the default
     #[arg(long, conflicts_with = "n_action_steps")]
     temporal_ensemble: Option<f64>,
@@ -81,8 +85,9 @@ impl ChunkPolicy for ActChunkPolicy {
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalSettings {
     pub tasks: Vec<String>,
+    /// Episodes per task and seed.
     pub episodes: usize,
-    pub seed: u64,
+    pub seeds: Vec<u64>,
     pub execution: Execution,
     pub stage_episodes: usize,
     pub parallel: usize,
@@ -106,18 +111,24 @@ pub struct EvalReport {
 pub fn evaluate(policy: &mut ActChunkPolicy, checkpoint: &Path, settings: &EvalSettings, label: &str) -> anyhow::Result<EvalReport> {
     let started = Instant::now();
     let tasks: Vec<Task> = settings.tasks.iter().map(|t| Task::from_name(t).with_context(|| format!("unknown task {t}"))).collect::<anyhow::Result<_>>()?;
-    let bar = indicatif::ProgressBar::new((tasks.len() * settings.episodes) as u64).with_prefix(label.to_string());
+    let per_task = settings.episodes * settings.seeds.len();
+    let bar = indicatif::ProgressBar::new((tasks.len() * per_task) as u64).with_prefix(label.to_string());
     bar.set_style(indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes  eta {eta}  {msg}").expect("valid template"));
     let mut rollout_trace = RoutingTrace::default();
     let mut stage_trace = RoutingTrace::default();
     let mut reports = Vec::new();
     for (i, &task) in tasks.iter().enumerate() {
         bar.set_message(task.name());
-        let cfg = RolloutConfig { task, episodes: settings.episodes, seed: settings.seed, execution: settings.execution, parallel: settings.parallel };
-        let offset = (i * settings.episodes) as u64;
-        let outcomes = rollout(&cfg, policy, &mut rollout_trace, &mut |done| bar.set_position(offset + done as u64))
-            .with_context(|| format!("rollouts of {}", task.name()))?;
-        routing_on_expert_episodes(task, settings.stage_episodes, settings.seed, policy, &mut stage_trace)?;
+        let mut outcomes = Vec::new();
+        for (j, &seed) in settings.seeds.iter().enumerate() {
+            let cfg = RolloutConfig { task, episodes: settings.episodes, seed, execution: settings.execution, parallel: settings.parallel, first_episode: j * settings.episodes };
+            let offset = (i * per_task + j * settings.episodes) as u64;
+            outcomes.extend(
+                rollout(&cfg, policy, &mut rollout_trace, &mut |done| bar.set_position(offset + done as u64))
+                    .with_context(|| format!("rollouts of {} (seed {seed})", task.name()))?,
+            );
+        }
+        routing_on_expert_episodes(task, settings.stage_episodes, settings.seeds[0], policy, &mut stage_trace)?;
         let agreement = stage_trace.stage_agreement(|r| r.task == task.name());
         reports.push(TaskReport::new(task, outcomes, agreement));
     }
@@ -183,15 +194,15 @@ pub fn execution(temporal_ensemble: Option<f64>, n_action_steps: Option<usize>) 
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
-    if args.episodes == 0 {
-        anyhow::bail!("--episodes must be at least 1");
+    if args.episodes == 0 || args.seeds == 0 {
+        anyhow::bail!("--episodes and --seeds must be at least 1");
     }
     let policy = backbones::load_policy(&args.checkpoint, &Device::Cpu)?;
     let mut policy = ActChunkPolicy::new(policy);
     let settings = EvalSettings {
         tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
         episodes: args.episodes,
-        seed: args.seed,
+        seeds: (0..args.seeds as u64).map(|i| args.seed + i).collect(),
         execution: execution(args.temporal_ensemble, args.n_action_steps),
         stage_episodes: args.stage_episodes,
         parallel: args.parallel,
@@ -204,6 +215,12 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print!("{}", table(&report));
+        if settings.seeds.len() > 1 {
+            for t in &report.tasks {
+                let rates: Vec<String> = t.per_seed.iter().map(|(s, _, r)| format!("seed {s}: {}", pct(*r))).collect();
+                println!("{} success % per seed: {}", t.task, rates.join(", "));
+            }
+        }
         if let Some(a) = report.stage_agreement_all_tasks {
             println!("dominant query vs expert stage, all tasks: NMI {:.3}, purity {:.3} over {} steps", a.nmi, a.purity, a.steps);
         }

@@ -89,6 +89,8 @@ pub fn observation_batch(inputs: &[Feature], observations: &[&Observation]) -> R
 
 #[derive(Debug, Clone, Serialize)]
 pub struct EpisodeOutcome {
+    /// The evaluation seed the episode's initial state was drawn with.
+    pub seed: u64,
     pub episode: usize,
     pub env_seed: u64,
     pub max_reward: u8,
@@ -105,6 +107,8 @@ pub struct RolloutConfig {
     pub execution: Execution,
     /// Episodes stepped together (one batched forward per step).
     pub parallel: usize,
+    /// The number the first episode gets in outcomes and traces (keeps several seeds' episodes apart).
+    pub first_episode: usize,
 }
 
 /// Rolls `policy` out for `cfg.episodes` seeded episodes; every chunk's gates go into `trace`;
@@ -131,7 +135,7 @@ pub fn rollout(cfg: &RolloutConfig, policy: &mut dyn ChunkPolicy, trace: &mut Ro
                 for (j, &e) in needing.iter().enumerate() {
                     executors[e].push_chunk(&chunks[j])?;
                     if let Some(gates) = &gates {
-                        trace.push(TraceRow { episode: group[e], step: t, task: cfg.task.name().into(), stage: None, gates: gates[j].clone() });
+                        trace.push(TraceRow { episode: cfg.first_episode + group[e], step: t, task: cfg.task.name().into(), stage: None, gates: gates[j].clone() });
                     }
                 }
             }
@@ -147,7 +151,7 @@ pub fn rollout(cfg: &RolloutConfig, policy: &mut dyn ChunkPolicy, trace: &mut Ro
             }
         }
         for (e, env) in envs.iter().enumerate() {
-            outcomes.push(EpisodeOutcome { episode: group[e], env_seed: seeds[e], max_reward: env.max_reward(), success: env.success(), success_step: success_step[e] });
+            outcomes.push(EpisodeOutcome { seed: cfg.seed, episode: cfg.first_episode + group[e], env_seed: seeds[e], max_reward: env.max_reward(), success: env.success(), success_step: success_step[e] });
         }
         first += group.len();
         progress(first);
@@ -211,6 +215,8 @@ pub struct TaskReport {
     pub mean_max_reward_interval: (f64, f64),
     /// Episodes by max reward 0..=4.
     pub max_reward_counts: [usize; 5],
+    /// Success rate per evaluation seed (seed, episodes, rate), when several seeds were run.
+    pub per_seed: Vec<(u64, usize, f64)>,
     /// Dominant query vs expert stage on held-out expert episodes (routed policies only).
     pub stage_agreement: Option<StageAgreement>,
     pub outcomes: Vec<EpisodeOutcome>,
@@ -222,9 +228,14 @@ impl TaskReport {
         let successes = outcomes.iter().filter(|o| o.success).count();
         let rewards: Vec<f64> = outcomes.iter().map(|o| o.max_reward as f64).collect();
         let mut max_reward_counts = [0; 5];
+        let mut by_seed: std::collections::BTreeMap<u64, (usize, usize)> = Default::default();
         for o in &outcomes {
             max_reward_counts[o.max_reward.min(4) as usize] += 1;
+            let entry = by_seed.entry(o.seed).or_default();
+            entry.0 += 1;
+            entry.1 += o.success as usize;
         }
+        let per_seed = by_seed.into_iter().map(|(seed, (n, k))| (seed, n, k as f64 / n as f64)).collect();
         Self {
             task: task.name().into(),
             episodes: n,
@@ -234,6 +245,7 @@ impl TaskReport {
             mean_max_reward: rewards.iter().sum::<f64>() / n.max(1) as f64,
             mean_max_reward_interval: bootstrap_mean_interval(&rewards, task as u64),
             max_reward_counts,
+            per_seed,
             stage_agreement,
             outcomes,
         }
@@ -290,7 +302,7 @@ mod tests {
     fn a_policy_that_holds_still_fails_and_its_gates_are_traced() {
         let inputs = crate::demos::sim_features(None).into_iter().filter(|f| f.kind != maq::FeatureKind::Action).collect();
         let mut policy = HoldStill { inputs };
-        let cfg = RolloutConfig { task: Task::TransferCube, episodes: 5, seed: 0, execution: Execution::OpenLoop(1), parallel: 2 };
+        let cfg = RolloutConfig { task: Task::TransferCube, episodes: 5, seed: 0, execution: Execution::OpenLoop(1), parallel: 2, first_episode: 0 };
         let mut trace = RoutingTrace::default();
         let mut done = Vec::new();
         let outcomes = rollout(&cfg, &mut policy, &mut trace, &mut |n| done.push(n)).unwrap();
