@@ -1,12 +1,13 @@
 //! The top camera: an orthographic view of the table, objects and grippers drawn lowest first, each
-//! brighter the higher it is (so a lifted object reads differently from one on the table), grippers as
-//! squares that grow with height and fill in when closed.
+//! brighter the higher it is (so a lifted object reads differently from one on the table), grippers as two
+//! fingers that grow with height and close in with the gripper, so a held object stays visible between them.
 
 use super::{Env, GRASP_THRESHOLD};
 
-/// The table area the camera sees: x to the image's width, y to its height.
-const VIEW_X: [f64; 2] = [-0.5, 0.5];
-const VIEW_Y: [f64; 2] = [-0.35, 0.35];
+/// The table area the camera sees (where objects and meeting points lie): x to the image's width, y to
+/// its height.
+pub const VIEW_X: [f64; 2] = [-0.35, 0.35];
+pub const VIEW_Y: [f64; 2] = [-0.25, 0.25];
 const TABLE: [u8; 3] = [186, 170, 140];
 const GRIPPER_COLORS: [[u8; 3]; 2] = [[40, 170, 70], [240, 200, 40]];
 
@@ -74,14 +75,12 @@ pub fn top_camera(env: &Env, h: usize, w: usize) -> Vec<u8> {
                 let half = 0.012 + 0.03 * arm.pos[2].clamp(0.0, 0.4);
                 let color = lit(GRIPPER_COLORS[a], z);
                 let center = [arm.pos[0], arm.pos[1]];
-                if arm.grip < GRASP_THRESHOLD {
-                    canvas.fill(center, [half, half], color);
-                } else {
-                    // Open: only the two fingers, either side along y.
-                    let finger = [half, half * 0.3];
-                    canvas.fill([center[0], center[1] + half * 0.7], finger, color);
-                    canvas.fill([center[0], center[1] - half * 0.7], finger, color);
-                }
+                // Two fingers either side along y; closed ones (dark tips) sit close together.
+                let spread = half * (0.35 + 0.65 * arm.grip.clamp(0.0, 1.0));
+                let finger = [half, half * 0.25];
+                let color = if arm.grip < GRASP_THRESHOLD { color.map(|c| c / 2) } else { color };
+                canvas.fill([center[0], center[1] + spread], finger, color);
+                canvas.fill([center[0], center[1] - spread], finger, color);
             }
         }
     }
@@ -103,7 +102,8 @@ mod tests {
         assert!(colors.len() >= 5, "table, peg, socket and two grippers: {colors:?}");
         // The socket (blue) is drawn where it lies.
         let s = env.bodies[1].pos;
-        let (c, r) = (((s[0] + 0.5) / 1.0 * 80.0) as usize, ((0.35 - s[1]) / 0.7 * 64.0) as usize);
+        let c = ((s[0] - super::VIEW_X[0]) / (super::VIEW_X[1] - super::VIEW_X[0]) * 80.0) as usize;
+        let r = ((super::VIEW_Y[1] - s[1]) / (super::VIEW_Y[1] - super::VIEW_Y[0]) * 64.0) as usize;
         let px = [image[r * 80 + c], image[plane + r * 80 + c], image[2 * plane + r * 80 + c]];
         assert!(px[2] > px[0] + 60, "socket pixel {px:?}");
         // Deterministic.
