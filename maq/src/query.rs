@@ -166,8 +166,7 @@ impl QueryProvider for FixedQueries {
     }
     fn forward(&self, ctx: &QueryContext) -> Result<QueryOutput> {
         let b = ctx.batch_size()?;
-        let (k, d) = self.weight.dims2()?;
-        Ok(QueryOutput { queries: self.weight.unsqueeze(0)?.broadcast_as((b, k, d))?, routing: None, aux_loss: None })
+        Ok(QueryOutput { queries: crate::nn::repeat_batch(&self.weight, b)?, routing: None, aux_loss: None })
     }
 }
 
@@ -213,7 +212,7 @@ impl QueryProvider for PlaceholderQueries {
     fn forward(&self, ctx: &QueryContext) -> Result<QueryOutput> {
         let b = ctx.batch_size()?;
         let queries = match &self.pad {
-            Some(pad) => pad.reshape((1, 1, self.d))?.broadcast_as((b, self.k, self.d))?,
+            Some(pad) => crate::nn::repeat_batch(&crate::nn::repeat_batch(&pad.reshape(self.d)?, self.k)?, b)?,
             None => Tensor::zeros((b, self.k, self.d), self.dtype, &self.device)?,
         };
         Ok(QueryOutput { queries, routing: None, aux_loss: None })

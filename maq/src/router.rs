@@ -6,10 +6,10 @@
 //! - [`MeanPoolingRouter`] (OpenVLA-OFT): mean within configured pools of groups, concat → linear → N.
 
 use candle_core::{Module, Tensor};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{linear, LayerNorm, MultiheadAttention};
+use crate::nn::{linear, LayerNorm, Linear, MultiheadAttention};
 use crate::query::QueryContext;
 use crate::{Error, Result};
 
@@ -182,13 +182,13 @@ impl LatentPoolingRouter {
 impl Router for LatentPoolingRouter {
     fn forward(&self, ctx: &QueryContext) -> Result<Tensor> {
         let x = ctx.all_tokens()?; // (B, T, D)
-        let (b, _t, d) = x.dims3()?;
+        let (b, _, _) = x.dims3()?;
         // The latents do not depend on the input: their self-attention runs once, then broadcasts.
         let r = self.latents.unsqueeze(0)?.to_dtype(x.dtype())?; // (1, L, D)
         let rn = self.self_norm.forward(&r)?;
         // Router attention has no dropout.
         let r = (&r + self.self_attn.forward(&rn, &rn, &rn, None, None)?)?;
-        let r = r.broadcast_as((b, self.num_latents, d))?.contiguous()?; // (B, L, D)
+        let r = crate::nn::repeat_batch(&r.squeeze(0)?, b)?; // (B, L, D)
         let xn = self.context_norm.forward(&x)?;
         let q = self.query_norm.forward(&r)?;
         let u = (&r + self.cross_attn.forward(&q, &xn, &xn, None, None)?)?; // (B, L, D)

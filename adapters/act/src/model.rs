@@ -6,8 +6,8 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
-use maq::nn::{dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, MultiheadAttention, TrainRng};
+use candle_nn::{Init, VarBuilder};
+use maq::nn::{add_rows, dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, Linear, MultiheadAttention, TrainRng};
 use maq::{build_query_provider, QueryContext, QueryOutput, QueryProvider};
 
 use crate::config::ActConfig;
@@ -29,7 +29,7 @@ fn xavier_linear(din: usize, dout: usize, vb: VarBuilder) -> Result<Linear> {
 
 fn add_pos(x: &Tensor, pos: Option<&Tensor>) -> Result<Tensor> {
     match pos {
-        Some(p) => x.broadcast_add(p),
+        Some(p) => add_rows(x, p),
         None => Ok(x.clone()),
     }
 }
@@ -176,7 +176,7 @@ impl DecoderLayer {
             x = self.norm1.forward(&x)?;
             (x.clone(), x.clone())
         };
-        let keys = memory.broadcast_add(memory_pos)?;
+        let keys = add_rows(memory, memory_pos)?;
         let cross = self.multihead_attn.forward(&(&h + query_pos)?, &keys, memory, None, rng)?;
         x = (skip + drop(&cross)?)?;
         // Feed-forward block.
@@ -353,8 +353,7 @@ impl Act {
     /// The CVAE posterior `(mu, log σ²)` over `[cls, state?, actions]`.
     fn posterior(&self, vae: &VaeEncoder, inputs: &ActInputs, actions: &Tensor, is_pad: &Tensor, rng: Option<&TrainRng>) -> Result<(Tensor, Tensor)> {
         let b = actions.dim(0)?;
-        let d = self.cfg.dim_model;
-        let mut tokens = vec![vae.cls_embed.unsqueeze(0)?.broadcast_as((b, 1, d))?.contiguous()?];
+        let mut tokens = vec![maq::nn::repeat_batch(&vae.cls_embed, b)?];
         if let (Some(proj), Some(state)) = (&vae.robot_state_input_proj, inputs.state) {
             tokens.push(proj.forward(state)?.unsqueeze(1)?);
         }

@@ -1,9 +1,9 @@
 //! Multi-head attention in PyTorch's `nn.MultiheadAttention` layout, so that ACT checkpoints load as is.
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Init, Linear, VarBuilder};
+use candle_nn::{Init, VarBuilder};
 
-use super::{dropout, softmax, TrainRng};
+use super::{dropout, softmax, Linear, TrainRng};
 
 /// `nn.MultiheadAttention` (batch-first here): a packed `in_proj_weight = [Wq; Wk; Wv]` of shape `(3D, D)`,
 /// `in_proj_bias (3D)`, and `out_proj.{weight,bias}`. Dropout applies to the attention weights in training.

@@ -1,9 +1,9 @@
 //! OpenVLA-OFT's `MLPResNet` L1 regression head (also used by CLIP-RT+), with its key names.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
-use super::{linear, LayerNorm};
+use super::{linear, LayerNorm, Linear};
 
 /// `x → LN → fc1 → ReLU → blocks × [x + ReLU(Linear(LN(x)))] → LN → fc2`.
 ///

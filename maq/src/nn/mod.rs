@@ -5,11 +5,12 @@
 //! differentiable primitives instead, so it is safe to train.
 
 mod attention;
+mod linear;
 mod mlp_resnet;
 mod position;
 
 pub use attention::MultiheadAttention;
-pub use candle_nn::{linear, linear_no_bias, Linear};
+pub use linear::{add_rows, linear, linear_no_bias, mul_rows, repeat_batch, Linear};
 pub use mlp_resnet::MlpResNet;
 pub use position::{sine_position_embedding_2d, sinusoid_table_1d};
 
@@ -39,9 +40,9 @@ pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64)
     let centered = xs.broadcast_sub(&mean)?;
     let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
     let normed = centered.broadcast_div(&(var + eps)?.sqrt()?)?.to_dtype(dtype)?;
-    let scaled = normed.broadcast_mul(weight)?;
+    let scaled = mul_rows(&normed, weight)?;
     match bias {
-        Some(b) => scaled.broadcast_add(b),
+        Some(b) => add_rows(&scaled, b),
         None => Ok(scaled),
     }
 }

@@ -1,0 +1,205 @@
+//! `nn.Linear`, and adding / scaling by a vector repeated over rows, with backward passes that sum over
+//! rows in one pass.
+//!
+//! Why not candle-nn's `Linear` and `broadcast_add`: a broadcast's backward sums the gradient over the
+//! broadcast (leading) dimensions with candle's generic reduction, which does two divisions per element;
+//! bias, layer-norm and embedding gradients and the batch-broadcast weight of candle's 3-D `Linear` spent
+//! ~17 % of an ACT training step there. Here the leading dimensions are flattened into one matrix product,
+//! and the row sums of the other gradients are a plain accumulation over contiguous rows.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+/// Sums a contiguous f32 `(n, m)` buffer over its rows into `(m)`.
+struct RowSum {
+    m: usize,
+}
+
+impl CustomOp1 for RowSum {
+    fn name(&self) -> &'static str {
+        "row-sum"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let CpuStorage::F32(data) = storage else { candle_core::bail!("row-sum: only f32 is supported") };
+        let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("row-sum: the input must be contiguous") };
+        let mut acc = vec![0f32; self.m];
+        for row in data[start..end].chunks_exact(self.m) {
+            for (a, x) in acc.iter_mut().zip(row) {
+                *a += x;
+            }
+        }
+        Ok((CpuStorage::F32(acc), Shape::from(self.m)))
+    }
+}
+
+/// `grad` summed over every dimension it has beyond `like`'s, reshaped to `like`'s shape.
+fn sum_rows_like(grad: &Tensor, like: &Tensor) -> Result<Tensor> {
+    let m = like.elem_count();
+    grad.contiguous()?.apply_op1_no_bwd(&RowSum { m })?.reshape(like.shape())
+}
+
+#[derive(Clone, Copy)]
+enum RowOp {
+    Add,
+    Mul,
+}
+
+/// `x ∘ v` for a contiguous f32 `x` whose trailing elements `v` covers (`x.elem_count() % v.elem_count() == 0`).
+impl CustomOp2 for RowOp {
+    fn name(&self) -> &'static str {
+        match self {
+            RowOp::Add => "add-rows",
+            RowOp::Mul => "mul-rows",
+        }
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(x), CpuStorage::F32(v)) = (s1, s2) else { candle_core::bail!("{}: only f32 is supported", self.name()) };
+        let (Some((x0, x1)), Some((v0, v1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+            candle_core::bail!("{}: the inputs must be contiguous", self.name())
+        };
+        let v = &v[v0..v1];
+        let mut out = x[x0..x1].to_vec();
+        for row in out.chunks_exact_mut(v.len()) {
+            match self {
+                RowOp::Add => row.iter_mut().zip(v).for_each(|(o, b)| *o += b),
+                RowOp::Mul => row.iter_mut().zip(v).for_each(|(o, g)| *o *= g),
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, v: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok(match self {
+            RowOp::Add => (Some(grad.clone()), Some(sum_rows_like(grad, v)?)),
+            RowOp::Mul => (Some(mul_rows(grad, &v.detach())?), Some(sum_rows_like(&(grad * x.detach())?, v)?)),
+        })
+    }
+}
+
+/// Applies `op` when `v` is `x`'s trailing shape (leading 1s allowed) on a CPU f32 tensor; otherwise
+/// candle's broadcasting op.
+fn row_op(x: &Tensor, v: &Tensor, op: RowOp) -> Result<Tensor> {
+    let trailing: Vec<usize> = v.dims().iter().copied().skip_while(|d| *d == 1).collect();
+    let dims = x.dims();
+    let repeats_rows = trailing.len() <= dims.len() && dims[dims.len() - trailing.len()..] == trailing[..];
+    if repeats_rows && x.device().is_cpu() && x.dtype() == DType::F32 && v.dtype() == DType::F32 {
+        x.contiguous()?.apply_op2(&v.contiguous()?, op)
+    } else {
+        match op {
+            RowOp::Add => x.broadcast_add(v),
+            RowOp::Mul => x.broadcast_mul(v),
+        }
+    }
+}
+
+/// `x + v` with `v` broadcast over `x`'s leading dimensions.
+pub fn add_rows(x: &Tensor, v: &Tensor) -> Result<Tensor> {
+    row_op(x, v, RowOp::Add)
+}
+
+/// `x * v` with `v` broadcast over `x`'s leading dimensions.
+pub fn mul_rows(x: &Tensor, v: &Tensor) -> Result<Tensor> {
+    row_op(x, v, RowOp::Mul)
+}
+
+/// `x` repeated `batch` times along a new leading dimension: `(…) → (batch, …)` (a learned embedding
+/// shared by every sample, e.g. ACT's queries or a router's latents).
+pub fn repeat_batch(x: &Tensor, batch: usize) -> Result<Tensor> {
+    let mut shape = vec![batch];
+    shape.extend_from_slice(x.dims());
+    add_rows(&Tensor::zeros(shape, x.dtype(), x.device())?, x)
+}
+
+/// `nn.Linear`: `x Wᵀ + b` over the last dimension of an input of any rank.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    /// `(out, in)`, PyTorch's layout.
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (out_dim, in_dim) = self.weight.dims2()?;
+        let dims = x.dims();
+        let Some((&last, lead)) = dims.split_last() else { candle_core::bail!("linear: a scalar input") };
+        if last != in_dim {
+            candle_core::bail!("linear: input {dims:?} does not end in the layer's {in_dim} features")
+        }
+        // All leading dimensions as rows of one matrix: the weight gradient is one gemm.
+        let rows: usize = lead.iter().product();
+        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => add_rows(&y, b)?,
+            None => y,
+        };
+        let mut shape = lead.to_vec();
+        shape.push(out_dim);
+        y.reshape(shape)
+    }
+}
+
+/// `nn.Linear(in_dim, out_dim)` with PyTorch's default initialization (as candle-nn's `linear`).
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    let weight = vb.get_with_hints((out_dim, in_dim), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    let bias = vb.get_with_hints(out_dim, "bias", Init::Uniform { lo: -bound, up: bound })?;
+    Ok(Linear::new(weight, Some(bias)))
+}
+
+/// `nn.Linear(in_dim, out_dim, bias=False)`.
+pub fn linear_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
+    Ok(Linear::new(vb.get_with_hints((out_dim, in_dim), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?, None))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+        (a - b)?.abs()?.max_all()?.to_scalar::<f32>()
+    }
+
+    /// Same values and gradients as candle-nn's broadcasting versions.
+    #[test]
+    fn matches_candle_nn_forward_and_backward() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 5, 4), &dev)?)?;
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (6, 4), &dev)?)?;
+        let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, 6, &dev)?)?;
+        let g = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 6), &dev)?)?;
+        let q = Var::from_tensor(&Tensor::randn(0f32, 1.0, (5, 6), &dev)?)?;
+        let ours = mul_rows(&Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone())).forward(&x)?, &g)?;
+        let ours = (ours * repeat_batch(q.as_tensor(), 3)?)?;
+        let theirs = candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone())).forward(&x)?.broadcast_mul(&g)?;
+        let theirs = theirs.broadcast_mul(&q.as_tensor().unsqueeze(0)?)?;
+        assert!(diff(&ours, &theirs)? < 1e-5);
+        let (ga, gb) = (ours.sqr()?.sum_all()?.backward()?, theirs.sqr()?.sum_all()?.backward()?);
+        for v in [&x, &w, &b, &g, &q] {
+            let (a, b) = (ga.get(v).expect("gradient"), gb.get(v).expect("gradient"));
+            assert!(diff(a, b)? < 1e-3 * b.abs()?.max_all()?.to_scalar::<f32>()?.max(1.0), "gradient differs by {}", diff(a, b)?);
+        }
+        // Shapes that are not a row repeat still broadcast; a wrong input width is an error.
+        let col = Tensor::ones((3, 5, 1), DType::F32, &dev)?;
+        assert_eq!(add_rows(x.as_tensor(), &col)?.dims(), [3, 5, 4]);
+        assert!(Linear::new(w.as_tensor().clone(), None).forward(&Tensor::zeros((2, 3), DType::F32, &dev)?).is_err());
+        Ok(())
+    }
+}
