@@ -54,29 +54,12 @@ pub struct DemoArgs {
     camera: Option<ImageSize>,
 }
 
-/// The demo's ACT: LeRobot's architecture at a CPU-sized width (64, 4 heads, feed-forward 256, 2 encoder
-/// layers, 1 decoder layer, 1 VAE encoder layer), chunks of 20 steps (0.4 s), every input standardized
-/// (the object state too), and a learning rate suited to a few thousand steps.
+/// The demo's ACT (configs/act_builtin_sim.json): LeRobot's architecture at a CPU-sized width (64, 4
+/// heads, feed-forward 256, 2 encoder layers, 1 decoder layer, 1 VAE encoder layer), chunks of 20 steps
+/// (0.4 s), every input standardized (the object state too), and a learning rate suited to a few thousand
+/// steps.
 pub fn demo_act_config() -> ActConfig {
-    let mut cfg = ActConfig {
-        chunk_size: 20,
-        n_action_steps: 20,
-        dim_model: 64,
-        n_heads: 4,
-        dim_feedforward: 256,
-        n_encoder_layers: 2,
-        n_decoder_layers: 1,
-        n_vae_encoder_layers: 1,
-        latent_dim: 16,
-        optimizer_lr: 5e-4,
-        optimizer_lr_backbone: 1e-4,
-        ..ActConfig::default()
-    };
-    cfg.extra.insert(
-        "normalization_mapping".into(),
-        serde_json::json!({"VISUAL": "MEAN_STD", "STATE": "MEAN_STD", "ENV": "MEAN_STD", "ACTION": "MEAN_STD"}),
-    );
-    cfg
+    serde_json::from_str(include_str!("../configs/act_builtin_sim.json")).expect("configs/act_builtin_sim.json is an ACT config")
 }
 
 struct PolicyRun {
@@ -86,8 +69,14 @@ struct PolicyRun {
     report: EvalReport,
 }
 
+/// The 1-minute load average (Linux), so that timings can be read against what else the machine ran.
+fn load_average() -> Option<f64> {
+    std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
+}
+
 pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     let started = Instant::now();
+    let load_at_start = load_average();
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
     let episodes = args.episodes.unwrap_or(if args.quick { 20 } else { 200 });
     let steps = args.steps.unwrap_or(if args.quick { 400 } else { 6000 });
@@ -142,7 +131,8 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     // policy routing on its own.
     let mut plots = maq_eval::plot_routing(&maq.report.stage_trace, None, &args.out.join("plots").join("expert-episodes"), 1)?;
     plots.extend(maq_eval::plot_routing(&maq.report.rollout_trace, None, &args.out.join("plots").join("rollouts"), 1)?);
-    let report = render_report(&args, &tasks, episodes, frames, steps, demo_seconds, &runs, &plots, started.elapsed().as_secs_f64());
+    let machine = Machine { cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1), load: [load_at_start, load_average()] };
+    let report = render_report(&args, &tasks, episodes, frames, steps, demo_seconds, &runs, &plots, &machine, started.elapsed().as_secs_f64());
     let path = args.out.join("report.md");
     maq::io::write_atomic(&path, report.as_bytes())?;
     print!("{}", summary_table(&runs));
@@ -171,6 +161,12 @@ fn summary_table(runs: &[PolicyRun]) -> String {
     out
 }
 
+struct Machine {
+    cores: usize,
+    /// Load average at the start and the end.
+    load: [Option<f64>; 2],
+}
+
 #[allow(clippy::too_many_arguments)]
 fn render_report(
     args: &DemoArgs,
@@ -181,6 +177,7 @@ fn render_report(
     demo_seconds: f64,
     runs: &[PolicyRun],
     plots: &[PathBuf],
+    machine: &Machine,
     total_seconds: f64,
 ) -> String {
     let cfg = demo_act_config();
@@ -210,7 +207,14 @@ fn render_report(
         let s = &run.report.settings;
         let _ = writeln!(r, "- Evaluation: {} episodes per task from seeded initial states disjoint from the demos', temporal ensembling m = 0.01, {} held-out expert episodes per task for the stage agreement.", s.episodes, s.stage_episodes);
     }
-    let _ = writeln!(r, "\n## Timings\n\n| step | seconds |\n|---|---|\n| demonstrations | {demo_seconds:.1} |");
+    let load = |l: Option<f64>| l.map(|v| format!("{v:.1}")).unwrap_or_else(|| "unknown".into());
+    let _ = writeln!(
+        r,
+        "\n## Timings\n\n{} cores; load average {} at the start, {} at the end (other work on the machine slows every step).\n\n| step | seconds |\n|---|---|\n| demonstrations | {demo_seconds:.1} |",
+        machine.cores,
+        load(machine.load[0]),
+        load(machine.load[1])
+    );
     for run in runs {
         let loss = run.final_loss.map(|l| format!(" (final loss {l:.4})")).unwrap_or_default();
         let _ = writeln!(r, "| train {}{loss} | {:.1} |\n| evaluate {} | {:.1} |", run.name, run.train_seconds, run.name, run.report.seconds);
