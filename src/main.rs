@@ -67,7 +67,8 @@ enum Command {
     #[command(long_about = "The end-to-end demo, with nothing downloaded: generate scripted-expert demonstrations in \
         the built-in simulator (transfer-cube, insertion), train ACT (fixed query) and MAQ-ACT (N = 8) with the same \
         budget, evaluate both with temporal ensembling and write report.md (success table with intervals, settings, \
-        timings) and the routing plots into --out. The default takes about 15 minutes on 2 cores; --quick about 3.")]
+        timings) and the routing plots into --out. The default took 12.5 minutes on a busy 2-core machine; --quick \
+        about 1.5.")]
     Demo(demo::DemoArgs),
     /// Inspect, convert and generate datasets
     Data(data::DataArgs),

@@ -126,6 +126,12 @@ pub fn train_act(dataset: Arc<dyn EpisodeDataset>, job: &ActTraining, label: &st
         }
     };
     cfg.validate()?;
+    if let (Some(weights), false) = (&cfg.pretrained_backbone_weights, cfg.image_features().is_empty()) {
+        eprintln!(
+            "warning: the config names pretrained backbone weights ({weights}), which maq does not download: the \
+             ResNet18 starts from random weights (set \"pretrained_backbone_weights\": null to say so)"
+        );
+    }
 
     let stats = FeatureStats::flat(&compute_stats(dataset.as_ref())?)?;
     let norm_map = match cfg.extra.get("normalization_mapping") {
