@@ -25,7 +25,7 @@ pub struct DemoArgs {
     /// Output directory: demos.mcap, act/ and maq-act/ (checkpoints, metrics, eval), plots/, report.md
     #[arg(long, default_value = "runs/demo")]
     out: PathBuf,
-    /// A short version (fewer demos, steps and evaluation episodes; about 3 minutes) to try the pipeline out;
+    /// A short version (fewer demos, steps and evaluation episodes; about 1.5 minutes) to try the pipeline out;
     /// its success rates mean little
     #[arg(long)]
     quick: bool,
