@@ -1,4 +1,41 @@
-//! OpenVLA-OFT adapter for maq (Prismatic vision + bidirectional Llama-2 + OFT heads)
+//! # maq-openvla-oft — OpenVLA-OFT with pluggable action queries
 //!
-//! Not built yet: this crate is an empty placeholder until issue 5 (OpenVLA-OFT adapter) lands. It exports nothing, so nothing
-//! can mistake it for a working implementation.
+//! OpenVLA-OFT (Kim, Finn & Liang, 2025, <https://arxiv.org/abs/2502.19645>; code: moojink/openvla-oft) as
+//! its repository builds it: Prismatic's fused DINOv2 + SigLIP vision backbone (features of the
+//! second-to-last block, 1–3 images concatenated along the patches), the 3-layer projector, a proprio
+//! token, Llama-2-7B with bidirectional attention, K = chunk × action_dim placeholder tokens whose input
+//! embeddings are zero, and the MLPResNet L1 regression head; FiLM optional.
+//!
+//! The placeholders come from an injected [`maq::QueryProvider`]: [`maq::PlaceholderQueries`] (zeros) is
+//! OpenVLA-OFT itself; a [`maq::MixtureOfActionQueries`] with a mean pooling router over the vision +
+//! proprio tokens and the language tokens is the paper's MAQ (N = 10). Every linear layer of the vision
+//! towers, projector and LLM can carry a LoRA adapter (`maq-lora`), as OpenVLA-OFT fine-tunes with r = 32.
+
+pub mod audit;
+pub mod config;
+pub mod llama;
+pub mod model;
+pub mod policy;
+pub mod tokenizer;
+pub mod vit;
+
+pub use config::{LlamaConfig, OftConfig, PromptTokens, VitConfig};
+pub use model::{fuse_camera_images, OftInputs, OftOutput, OpenVlaOft};
+pub use policy::OftPolicy;
+pub use tokenizer::{prompt_text, ByteLevelTokenizer, PromptTokenizer};
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Maq(#[from] maq::Error),
+    #[error(transparent)]
+    Lora(#[from] maq_lora::Error),
+    #[error("invalid OpenVLA-OFT config: {0}")]
+    Config(String),
+    #[error("OpenVLA-OFT input: {0}")]
+    Input(String),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;

@@ -1,0 +1,277 @@
+//! `OftPolicy`: the OpenVLA-OFT network with its normalization and tokenizer, implementing [`maq::Policy`].
+//!
+//! Batches carry one `(B, 3, H, W)` image in `[0, 1]` per configured camera (already resized and
+//! center-cropped to the towers' size), `observation.state (B, P)`, the task instructions, and for
+//! training `action (B, chunk, A)` (+ optional `action_is_pad (B, chunk)`).
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use maq::params::is_under;
+use maq::train::{masked_l1_loss, L1Reduction};
+use maq::{Batch, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, TrainableGroup};
+use serde::{Deserialize, Serialize};
+
+use crate::config::OftConfig;
+use crate::model::{fuse_camera_images, OftInputs, OpenVlaOft, QUERY_PREFIX};
+use crate::tokenizer::{ByteLevelTokenizer, PromptTokenizer};
+use crate::{Error, Result};
+
+pub const STATE_KEY: &str = "observation.state";
+pub const ACTION_KEY: &str = "action";
+const CONFIG_FILE: &str = "config.json";
+const WEIGHTS_FILE: &str = "model.safetensors";
+const STATS_FILE: &str = "normalizer.safetensors";
+
+/// What `config.json` of a saved policy holds.
+#[derive(Debug, Serialize, Deserialize)]
+struct SavedPolicy {
+    #[serde(rename = "type")]
+    kind: String,
+    config: OftConfig,
+    tokenizer: String,
+    norm_eps: f64,
+    norm_map: BTreeMap<String, NormMode>,
+}
+
+pub struct OftPolicy {
+    model: OpenVlaOft,
+    cfg: OftConfig,
+    normalizer: Normalizer,
+    tokenizer: Box<dyn PromptTokenizer>,
+    spec: PolicySpec,
+    varmap: VarMap,
+}
+
+/// The inputs and output a config implies, in LeRobot's vocabulary.
+fn spec_of(cfg: &OftConfig) -> PolicySpec {
+    let s = cfg.dino.image_size;
+    let mut inputs: Vec<Feature> = cfg.cameras.iter().map(|c| Feature { name: c.clone(), kind: FeatureKind::Visual, shape: vec![3, s, s] }).collect();
+    if let Some(p) = cfg.proprio_dim {
+        inputs.push(Feature { name: STATE_KEY.into(), kind: FeatureKind::State, shape: vec![p] });
+    }
+    inputs.push(Feature { name: "task".into(), kind: FeatureKind::Language, shape: vec![] });
+    PolicySpec { backbone: "openvla-oft".into(), inputs, action_dim: cfg.action_dim, chunk_size: cfg.chunk_size }
+}
+
+fn to_maq(e: Error) -> maq::Error {
+    match e {
+        Error::Maq(m) => m,
+        Error::Candle(c) => maq::Error::Candle(c),
+        other => maq::Error::Context(other.to_string()),
+    }
+}
+
+impl OftPolicy {
+    fn from_varmap(cfg: OftConfig, normalizer: Normalizer, tokenizer: Box<dyn PromptTokenizer>, varmap: VarMap, vb: VarBuilder) -> Result<Self> {
+        let model = OpenVlaOft::new(&cfg, vb, None)?;
+        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer, varmap })
+    }
+
+    /// A randomly initialized policy (weights from `seed`) with the byte-level stand-in tokenizer.
+    pub fn new(cfg: OftConfig, normalizer: Normalizer, seed: u64, device: &Device) -> Result<Self> {
+        let tokenizer = Box::new(ByteLevelTokenizer::new(&cfg.prompt, cfg.llm.vocab_size)?);
+        let varmap = VarMap::new();
+        let vb = maq::params::seeded_var_builder(&varmap, seed, DType::F32, device);
+        Self::from_varmap(cfg, normalizer, tokenizer, varmap, vb)
+    }
+
+    /// The features a policy of `cfg` normalizes, for building its [`Normalizer`].
+    pub fn features(cfg: &OftConfig) -> Vec<Feature> {
+        let mut f = spec_of(cfg).inputs;
+        f.push(Feature { name: ACTION_KEY.into(), kind: FeatureKind::Action, shape: vec![cfg.action_dim] });
+        f
+    }
+
+    pub fn network(&self) -> &OpenVlaOft {
+        &self.model
+    }
+
+    pub fn config(&self) -> &OftConfig {
+        &self.cfg
+    }
+
+    /// Every tensor of the network by name.
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
+    /// `name` as f32 `(B, ..shape)`, finite.
+    fn input(&self, batch: &Batch, name: &str, shape: &[usize]) -> Result<Tensor> {
+        let t = batch.get(name)?;
+        if t.rank() != shape.len() + 1 || t.dims()[1..] != *shape {
+            let want: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+            let hint = if t.rank() == 4 { " (resize and center-crop camera images to the towers' size first)" } else { "" };
+            return Err(Error::Input(format!("'{name}' has shape {:?}, expected (B, {}){hint}", t.dims(), want.join(", "))));
+        }
+        let t = t.to_dtype(DType::F32)?;
+        // One reduction instead of a host copy: the sum is finite only when every value is.
+        if !t.sum_all()?.to_scalar::<f32>()?.is_finite() {
+            return Err(Error::Input(format!("'{name}' contains NaN or infinite values")));
+        }
+        Ok(t)
+    }
+
+    fn check_keys(&self, batch: &Batch) -> Result<()> {
+        let known: HashSet<&str> =
+            self.cfg.cameras.iter().map(|c| c.as_str()).chain([STATE_KEY, ACTION_KEY, "action_is_pad"]).collect();
+        let mut extra: Vec<&String> = batch.tensors.keys().filter(|k| !known.contains(k.as_str())).collect();
+        extra.sort();
+        if !extra.is_empty() {
+            return Err(Error::Input(format!("unexpected keys {extra:?}; this policy reads the cameras {:?} and '{STATE_KEY}'", self.cfg.cameras)));
+        }
+        Ok(())
+    }
+
+    fn forward_inner(&self, batch: &Batch, mode: Mode) -> Result<PolicyOutput> {
+        self.check_keys(batch)?;
+        let b = batch.instructions.len();
+        if b == 0 {
+            return Err(Error::Input("the batch has no task instructions (one per sample)".into()));
+        }
+        let s = self.cfg.dino.image_size;
+        let mut images = Vec::with_capacity(self.cfg.num_images());
+        for camera in &self.cfg.cameras {
+            let image = self.input(batch, camera, &[3, s, s])?;
+            if image.dim(0)? != b {
+                return Err(Error::Input(format!("'{camera}' has {} images for {b} instructions", image.dim(0)?)));
+            }
+            images.push(image);
+        }
+        let pixel_values = fuse_camera_images(&self.cfg, &images)?; // (B, 6·n, S, S)
+        let proprio = match self.cfg.proprio_dim {
+            Some(p) => Some(self.normalizer.normalize(STATE_KEY, &self.input(batch, STATE_KEY, &[p])?)?),
+            None => None,
+        };
+        let prompt_ids = batch.instructions.iter().map(|i| self.tokenizer.encode_prompt(i)).collect::<Result<Vec<_>>>()?;
+        let inputs = OftInputs { pixel_values: &pixel_values, proprio: proprio.as_ref(), prompt_ids: &prompt_ids };
+        let rng = mode.rng();
+        let out = self.model.forward(&inputs, mode.is_training().then_some(mode.step()), rng.as_ref())?;
+
+        let mut losses = Vec::new();
+        if batch.tensors.contains_key(ACTION_KEY) {
+            let (k, a) = (self.cfg.chunk_size, self.cfg.action_dim);
+            let target = self.normalizer.normalize(ACTION_KEY, &self.input(batch, ACTION_KEY, &[k, a])?)?;
+            let l1 = match batch.tensors.get("action_is_pad") {
+                Some(p) if p.dims() == [b, k] => {
+                    let valid = (1.0 - p.to_dtype(DType::F32)?)?;
+                    masked_l1_loss(&out.actions, &target, Some(&valid), L1Reduction::MeanOverValid)?
+                }
+                Some(p) => return Err(Error::Input(format!("'action_is_pad' has shape {:?}, expected ({b}, {k})", p.dims()))),
+                // OpenVLA-OFT's loss: the mean absolute error over the whole chunk.
+                None => masked_l1_loss(&out.actions, &target, None, L1Reduction::MeanOverAll)?,
+            };
+            losses.push(("l1".to_string(), l1));
+            if let Some(aux) = &out.query.aux_loss {
+                losses.push(("load_balance".to_string(), aux.clone()));
+            }
+        }
+        Ok(PolicyOutput { actions: out.actions, routing: out.query.routing, losses })
+    }
+
+    /// The un-normalized chunk `(B, chunk, A)` for raw observations.
+    pub fn predict_chunk(&self, batch: &Batch) -> Result<Tensor> {
+        let out = self.forward_inner(batch, Mode::Eval)?;
+        Ok(self.normalizer.unnormalize(ACTION_KEY, &out.actions)?)
+    }
+
+    fn save_dir(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
+        let tensors: HashMap<String, Tensor> =
+            self.varmap.data().lock().expect("varmap lock").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        maq::io::save_safetensors(&tensors, &dir.join(WEIGHTS_FILE))?;
+        maq::io::save_safetensors(&self.normalizer.flat_stats(), &dir.join(STATS_FILE))?;
+        let saved = SavedPolicy {
+            kind: "openvla-oft".into(),
+            config: self.cfg.clone(),
+            tokenizer: self.tokenizer.kind().into(),
+            norm_eps: self.normalizer.eps(),
+            norm_map: self.normalizer.norm_map().clone(),
+        };
+        maq::io::write_json(&saved, &dir.join(CONFIG_FILE))?;
+        Ok(())
+    }
+
+    /// Reads a policy written by [`Policy::save`]: every tensor the config builds must be in the file with
+    /// its shape, and nothing else.
+    pub fn load_dir(dir: &Path, device: &Device) -> Result<Self> {
+        let saved: SavedPolicy = maq::io::read_json(&dir.join(CONFIG_FILE))?;
+        if saved.kind != "openvla-oft" {
+            return Err(Error::Config(format!("{}: policy type '{}' is not openvla-oft", dir.display(), saved.kind)));
+        }
+        if saved.tokenizer != "byte_level" {
+            return Err(Error::Config(format!("{}: tokenizer '{}' is not supported (byte_level)", dir.display(), saved.tokenizer)));
+        }
+        let cfg = saved.config;
+        let weights_path = dir.join(WEIGHTS_FILE);
+        let weights = maq::io::load_safetensors(&weights_path, device)?;
+        let expected = crate::audit::count(&cfg, None)?;
+        let mut missing: Vec<&String> = expected.shapes().keys().filter(|n| !weights.contains_key(*n)).collect();
+        missing.sort();
+        let mut unexpected: Vec<&String> = weights.keys().filter(|n| !expected.shapes().contains_key(*n)).collect();
+        unexpected.sort();
+        if !missing.is_empty() || !unexpected.is_empty() {
+            return Err(Error::Config(format!("{}: missing tensors {missing:?}, unexpected tensors {unexpected:?}", weights_path.display())));
+        }
+        let varmap = VarMap::new();
+        {
+            let mut data = varmap.data().lock().expect("varmap lock");
+            for (name, t) in &weights {
+                data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+            }
+        }
+        let stats = maq::io::load_safetensors(&dir.join(STATS_FILE), device)?;
+        let normalizer = Normalizer::new(saved.norm_eps, saved.norm_map, &Self::features(&cfg), &stats)?;
+        let tokenizer = Box::new(ByteLevelTokenizer::new(&cfg.prompt, cfg.llm.vocab_size)?);
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+        Self::from_varmap(cfg, normalizer, tokenizer, varmap, vb)
+    }
+}
+
+impl Policy for OftPolicy {
+    fn spec(&self) -> &PolicySpec {
+        &self.spec
+    }
+
+    fn query_provider(&self) -> &dyn QueryProvider {
+        self.model.query_provider()
+    }
+
+    fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
+        self.forward_inner(batch, mode).map_err(to_maq)
+    }
+
+    /// `heads` (FiLM, proprio projector, action head), `queries` (the provider) and `backbone` (vision,
+    /// projector, LLM). Tensors the action path never reads (see [`OpenVlaOft::unused_prefixes`]) are left out:
+    /// they would get no gradient.
+    fn trainable_groups(&self) -> Vec<TrainableGroup> {
+        let unused = self.model.unused_prefixes();
+        let data = self.varmap.data().lock().expect("varmap lock");
+        let mut names: Vec<&String> = data.keys().filter(|n| !unused.iter().any(|p| is_under(n, p))).collect();
+        names.sort();
+        let mut groups: Vec<TrainableGroup> =
+            ["backbone", "heads", "queries"].iter().map(|g| TrainableGroup { name: g.to_string(), vars: Vec::new() }).collect();
+        for name in names {
+            let film = name.starts_with("vision_backbone.") && (name.contains(".scale.") || name.contains(".shift."));
+            let group = if is_under(name, QUERY_PREFIX) {
+                2
+            } else if film || is_under(name, "proprio_projector") || is_under(name, "action_head") {
+                1
+            } else {
+                0
+            };
+            groups[group].vars.push((name.clone(), data[name].clone()));
+        }
+        groups
+    }
+
+    fn save(&self, dir: &Path) -> maq::Result<()> {
+        self.save_dir(dir).map_err(to_maq)
+    }
+
+    fn load(dir: &Path, device: &Device) -> maq::Result<Self> {
+        Self::load_dir(dir, device).map_err(to_maq)
+    }
+}
