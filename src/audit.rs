@@ -45,6 +45,9 @@ pub struct AuditArgs {
     /// Backbone config file (JSON) instead of the default geometry
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Named geometry of the backbone (openvla-oft: libero, aloha or tiny; default libero)
+    #[arg(long)]
+    preset: Option<String>,
     /// Print one JSON object instead of a table
     #[arg(long)]
     json: bool,
@@ -63,7 +66,7 @@ pub fn run(args: AuditArgs) -> anyhow::Result<()> {
     if args.router.is_some() && !matches!(queries, QueryChoice::Mixture { .. }) {
         anyhow::bail!("--router only applies with --queries maq");
     }
-    let audit = backbones::audit(args.backbone, &queries, args.config.as_deref())?;
+    let audit = backbones::audit(args.backbone, &queries, args.config.as_deref(), args.preset.as_deref())?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&audit)?);
     } else {

@@ -6,6 +6,7 @@ use anyhow::{bail, Context};
 use clap::ValueEnum;
 use maq::{Audit, MixtureConfig, QueryConfig, RouterConfig};
 use maq_act::{ActConfig, ActPolicy};
+use maq_openvla_oft::OftConfig;
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum Backbone {
@@ -13,7 +14,7 @@ pub enum Backbone {
     Act,
     /// CLIP-RT+ (not built yet)
     ClipRt,
-    /// OpenVLA-OFT (not built yet)
+    /// OpenVLA-OFT (Prismatic DINOv2 + SigLIP, bidirectional Llama-2, L1 head)
     OpenvlaOft,
 }
 
@@ -55,7 +56,46 @@ fn act_queries(cfg: &ActConfig, choice: &QueryChoice) -> anyhow::Result<QueryCon
     })
 }
 
-pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>) -> anyhow::Result<Audit> {
+/// OpenVLA-OFT's queries: its zero placeholders by default; MAQ with N = 10 and the mean pooling router.
+fn oft_queries(cfg: &OftConfig, choice: &QueryChoice) -> anyhow::Result<QueryConfig> {
+    Ok(match choice {
+        QueryChoice::Default | QueryChoice::Placeholder => QueryConfig::Placeholder { learned_pad: false },
+        QueryChoice::Fixed => bail!("OpenVLA-OFT's action queries are placeholder tokens; use --queries placeholder or maq"),
+        QueryChoice::Mixture { num_queries, router } => {
+            let n = num_queries.unwrap_or(10);
+            let d = cfg.llm.hidden_size;
+            match router.unwrap_or("mean") {
+                "mean" => cfg.mixture_of_action_queries(n),
+                "latent" => QueryConfig::Mixture(MixtureConfig::new(n, RouterConfig::latent_pooling_for_width(d))),
+                // Every context token: patches, proprio and the pooled language token.
+                _ => QueryConfig::Mixture(MixtureConfig::new(
+                    n,
+                    RouterConfig::TokenPreserving { num_tokens: cfg.num_vision_tokens() + 1, hidden_dim: None },
+                )),
+            }
+        }
+    })
+}
+
+/// OpenVLA-OFT's geometry from a JSON config file or a preset (default: LIBERO).
+fn oft_config(config: Option<&Path>, preset: Option<&str>) -> anyhow::Result<OftConfig> {
+    match (config, preset) {
+        (Some(_), Some(_)) => bail!("give either --config or --preset, not both"),
+        (Some(path), None) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("{} is not an OpenVLA-OFT config", path.display()))
+        }
+        (None, preset) => Ok(OftConfig::preset(preset.unwrap_or("libero"))?),
+    }
+}
+
+/// LoRA rank the OpenVLA-OFT audit reports (the reference fine-tuning's r = 32 on all linear layers).
+const OFT_AUDIT_LORA_RANK: usize = 32;
+
+pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>, preset: Option<&str>) -> anyhow::Result<Audit> {
+    if preset.is_some() && !matches!(backbone, Backbone::OpenvlaOft) {
+        bail!("--preset only applies to --backbone openvla-oft");
+    }
     match backbone {
         Backbone::Act => {
             let mut cfg = match config {
@@ -66,7 +106,11 @@ pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>) -
             Ok(maq_act::audit::audit(&cfg)?)
         }
         Backbone::ClipRt => bail!("the clip-rt backbone is not built yet (CLIP-RT+ adapter issue)"),
-        Backbone::OpenvlaOft => bail!("the openvla-oft backbone is not built yet (issue 5)"),
+        Backbone::OpenvlaOft => {
+            let mut cfg = oft_config(config, preset)?;
+            cfg.queries = oft_queries(&cfg, queries)?;
+            Ok(maq_openvla_oft::audit::audit(&cfg, Some(OFT_AUDIT_LORA_RANK))?)
+        }
     }
 }
 

@@ -109,7 +109,7 @@ fn lora_adapters_train_and_leave_a_fresh_model_unchanged() {
 fn bad_input_is_rejected_clearly() {
     let cfg = maq_tiny();
     let policy = OftPolicy::new(cfg.clone(), identity(&cfg), 0, &Device::Cpu).unwrap();
-    let err = |b: &Batch| policy.forward(b, Mode::Eval).err().expect("must fail").to_string();
+    let err = |b: &Batch| policy.forward(b, Mode::Eval).expect_err("must fail").to_string();
 
     let mut b = batch(&cfg, false);
     b.tensors.insert("observation.images.top".into(), Tensor::zeros((2, 3, 56, 56), DType::F32, &Device::Cpu).unwrap());
@@ -161,4 +161,26 @@ fn a_saved_policy_reloads_to_the_same_actions() {
     let d = (&before - &after).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert_eq!(d, 0.0, "reloaded policy differs by {d}");
     assert_eq!(loaded.query_provider().num_queries(), 4);
+}
+
+#[test]
+fn the_tiny_preset_overfits_one_batch() {
+    let cfg = maq_tiny();
+    let policy = OftPolicy::new(cfg.clone(), identity(&cfg), 3, &Device::Cpu).unwrap();
+    let groups = policy
+        .trainable_groups()
+        .into_iter()
+        .map(|g| maq::train::ParamGroup { name: g.name, lr: 1e-3, weight_decay: 0.0, vars: g.vars })
+        .collect();
+    let mut opt = maq::train::AdamW::new(groups, Default::default()).unwrap();
+    let b = batch(&cfg, true);
+    let mut l1 = Vec::new();
+    for step in 0..30 {
+        let out = policy.forward(&b, Mode::Train { step, seed: 0 }).unwrap();
+        l1.push(out.losses[0].1.to_scalar::<f32>().unwrap());
+        let grads = out.total_loss().unwrap().backward().unwrap();
+        opt.step(&grads, 1.0).unwrap();
+    }
+    let (first, last) = (l1[0], *l1.last().unwrap());
+    assert!(last < 0.3 * first, "L1 went from {first} to {last}: {l1:?}");
 }
