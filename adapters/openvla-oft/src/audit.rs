@@ -4,6 +4,10 @@
 //! provider); LoRA adapters are counted on their own row and kept out of the total, since merging folds them
 //! into the base weights. `trainable_params` is what OpenVLA-OFT's fine-tuning trains: LoRA, FiLM, the
 //! proprio projector, the action head and the query provider (the base stays frozen).
+//!
+//! The paper quotes +655k parameters (0.0087 %) for MAQ on OpenVLA-OFT. The configured geometry gives
+//! N·K·D = 10 · 56 · 4096 = 2,293,760 for the queries alone, plus 81,930 for the linear router: 2,375,690
+//! (0.031 % of 7.71 B). The audit reports what the model builds.
 
 use candle_core::DType;
 use maq::params::is_under;
@@ -22,7 +26,7 @@ pub fn oft_lora_config(rank: usize) -> LoraConfig {
 }
 
 /// FiLM's per-block `scale` / `shift` projections inside the vision towers.
-fn is_film(name: &str) -> bool {
+pub(crate) fn is_film(name: &str) -> bool {
     name.starts_with("vision_backbone.") && [".scale.weight", ".scale.bias", ".shift.weight", ".shift.bias"].iter().any(|s| name.ends_with(s))
 }
 

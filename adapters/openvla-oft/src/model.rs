@@ -193,7 +193,8 @@ impl OpenVlaOft {
         let prompt_embeds = prompts.iter().map(|ids| self.llm.embed(&Tensor::new(ids.as_slice(), device)?)).collect::<Result<Vec<_>>>()?; // (T_b, D)
 
         // The mean embedding of each sample's text (BOS, prompt, stop): FiLM's conditioning and the router's
-        // language token. Per sample, so prompts of different lengths need no padding here.
+        // language token. OpenVLA-OFT averages the non-action embeddings of its padded batch, pads included;
+        // per sample, as here, it is the same at inference (batch 1) and independent of the batch in training.
         let language = prompt_embeds
             .iter()
             .map(|e| Ok(Tensor::cat(&[e, &stop_embed], 0)?.mean_keepdim(0)?))

@@ -14,6 +14,7 @@ use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{Batch, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, TrainableGroup};
 use serde::{Deserialize, Serialize};
 
+use crate::audit::is_film;
 use crate::config::OftConfig;
 use crate::model::{fuse_camera_images, OftInputs, OpenVlaOft, QUERY_PREFIX};
 use crate::tokenizer::{ByteLevelTokenizer, PromptTokenizer};
@@ -254,10 +255,9 @@ impl Policy for OftPolicy {
         let mut groups: Vec<TrainableGroup> =
             ["backbone", "heads", "queries"].iter().map(|g| TrainableGroup { name: g.to_string(), vars: Vec::new() }).collect();
         for name in names {
-            let film = name.starts_with("vision_backbone.") && (name.contains(".scale.") || name.contains(".shift."));
             let group = if is_under(name, QUERY_PREFIX) {
                 2
-            } else if film || is_under(name, "proprio_projector") || is_under(name, "action_head") {
+            } else if is_film(name) || is_under(name, "proprio_projector") || is_under(name, "action_head") {
                 1
             } else {
                 0
