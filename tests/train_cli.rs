@@ -90,10 +90,9 @@ fn train_resume_and_infer() {
     assert_eq!(v["features"][1]["shape"], serde_json::json!([3, 32, 32]));
     let text = maq(&["data", "info", data.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&text.stdout).contains("3 episodes, 36 frames at 50 fps"));
-    for sub in ["convert", "generate"] {
-        let res = maq(&["data", sub, "x"]);
-        assert!(!res.status.success() && String::from_utf8_lossy(&res.stderr).contains("not built yet"));
-    }
+    // A dataset that does not exist is named.
+    let res = maq(&["data", "convert", "missing.mcap", out.join("x").to_str().unwrap()]);
+    assert!(!res.status.success() && String::from_utf8_lossy(&res.stderr).contains("missing.mcap"));
 
     // Not an MCAP file: a clear error.
     let res = maq(&["train", "--dataset", config.to_str().unwrap(), "--out", out.to_str().unwrap()]);
