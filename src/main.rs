@@ -12,6 +12,7 @@ mod demo;
 mod eval;
 mod infer;
 mod inspect;
+mod serve;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -53,10 +54,13 @@ enum Command {
         distribution; for MAQ policies also the routing of every chunk and, on held-out expert episodes, how well \
         the dominant query tracks the expert's stage (normalized mutual information and purity).")]
     Eval(eval::EvalArgs),
-    /// Serve a policy over the openpi websocket protocol [not built yet]
-    #[command(long_about = "Serve a checkpoint as an openpi-compatible websocket policy server (msgpack frames, \
-        /healthz). Not built yet: arrives with the policy server issue.")]
-    Serve(Pending),
+    /// Serve a policy over the openpi websocket protocol
+    #[command(long_about = "Serve a checkpoint as an openpi-compatible websocket policy server: a msgpack metadata \
+        frame on connect, msgpack observations in (openpi's ALOHA layout or LeRobot feature names), msgpack \
+        action chunks out (plus MAQ gates and server timing), errors as a text frame then close 1011, GET /healthz. \
+        Raw chunks by default, or server-side open-loop steps or temporal ensembling per connection. Stops \
+        cleanly on SIGINT/SIGTERM after answering in-flight requests.")]
+    Serve(serve::ServeArgs),
     /// Predict action chunks for a batch of observations
     #[command(long_about = "Read observations from a safetensors file, predict un-normalized action chunks (and MAQ \
         gates) with a LeRobot ACT policy directory or a maq checkpoint, and write them to a safetensors file.")]
@@ -89,7 +93,7 @@ fn main() {
         Command::Train(args) => train::run(args),
         Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
         Command::Eval(args) => eval::run(args),
-        Command::Serve(_) => not_built("serve", "arrives with the policy server, issue 6"),
+        Command::Serve(args) => serve::run(args),
         Command::Infer(args) => infer::run(args),
         Command::Audit(args) => audit::run(args),
         Command::Demo(args) => demo::run(args),

@@ -95,7 +95,7 @@ fn audit_reads_a_lerobot_config_file() {
 
 #[test]
 fn unbuilt_subcommands_say_so_and_fail() {
-    for cmd in ["finetune", "serve"] {
+    for cmd in ["finetune"] {
         let out = maq(&[cmd, "--anything"]);
         assert!(!out.status.success(), "maq {cmd} must fail until it is built");
         let err = String::from_utf8_lossy(&out.stderr);

@@ -4,12 +4,13 @@
 //! ([`demos`]), batched rollouts with success intervals and routing on labelled expert episodes
 //! ([`rollout`]), chunk executors (open loop, temporal ensembling), routing traces that measure how well
 //! the dominant query tracks the expert's stage, and routing plots as PNG ([`plot`]: gates over time,
-//! mean gate per task/stage and query).
+//! mean gate per task/stage and query), and the policy server speaking openpi's websocket protocol ([`server`]).
 
 pub mod demos;
 pub mod executor;
 pub mod plot;
 pub mod rollout;
+pub mod server;
 pub mod sim;
 pub mod trace;
 
@@ -17,6 +18,7 @@ pub use executor::{ChunkExecutor, ExecutorError, OpenLoopExecutor, TemporalEnsem
 pub use plot::{
     heat_colour, plot_gates_over_time, plot_query_usage, plot_routing, plot_task_gates_over_time, query_colour, query_usage, stage_colour, PlotError, QueryUsage, UsageRow,
 };
+pub use server::{CameraMap, PolicyServer, ServeStats, ServerConfig, ServerError, ShutdownHandle};
 pub use rollout::{ChunkPolicy, EpisodeOutcome, Execution, RolloutConfig, TaskReport};
 pub use trace::{RoutingTrace, StageAgreement, TraceRow};
 

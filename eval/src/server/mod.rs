@@ -1,0 +1,483 @@
+//! A policy server speaking openpi's websocket protocol (openpi-client 0.1.2, `WebsocketClientPolicy`), for
+//! any [`ChunkPolicy`].
+//!
+//! The protocol, as openpi's `WebsocketPolicyServer` speaks it:
+//! - on connect the server sends one **binary** frame, `msgpack(metadata)`;
+//! - each binary frame `msgpack(observation)` is answered by one binary frame `msgpack(result)`;
+//! - on an error the server sends the message as a **text** frame and closes with 1011 (internal error);
+//!   the client raises it. A frame over the size limit is answered the same way but closed with 1009
+//!   (message too big); bytes that are not websocket frames at all drop the connection.
+//! - `GET /healthz` on the same port answers `200 OK`.
+//!
+//! Observations are decoded as [`observation`] describes (openpi's ALOHA layout or LeRobot names).
+//! The result is
+//! - `actions`: msgpack-numpy float32 `(rows, A)`, un-normalized. What the rows are depends on the execution:
+//!   - raw chunks (the default): the whole predicted chunk, `rows = chunk_size`; the client executes it as it
+//!     likes (openpi's `ActionChunkBroker(policy, action_horizon)` replays the first `action_horizon` rows);
+//!   - `Execution::OpenLoop(k)`: the `k` actions to execute open loop before the next request, `rows = k`;
+//!   - `Execution::TemporalEnsemble(m)`: one request per control step; the one action to execute now,
+//!     `rows = 1`, ACT's weighted average of every chunk this connection predicted for the step. The history
+//!     belongs to the connection: a new connection, or a request with `reset: true`, starts a new episode.
+//! - `gates`: for routed (MAQ) policies, the N router gates of the chunk predicted for this request, as a
+//!   plain msgpack list of floats: `ActionChunkBroker` slices every ndarray of the result by the step
+//!   (`x[step]`), which would turn an `(N,)` ndarray into one gate, and fail once the step reaches N.
+//! - `server_timing`: `infer_ms` (the policy's forward, normalization included), `decode_ms` (msgpack and
+//!   observation → tensors) and, from the second request on, `prev_total_ms` (the previous request from
+//!   receipt to reply sent), as openpi reports it.
+//!
+//! One thread per connection; the policy sits behind a mutex, so concurrent clients take turns at the model.
+//! Memory is bounded by `max_connections × max_message_size` plus each request's decoded tensors.
+//! [`PolicyServer::serve`] returns once the [`ShutdownHandle`] is triggered, after every in-flight request
+//! has been answered and every client has been sent a close frame (1001, going away).
+
+pub mod msgpack;
+pub mod observation;
+
+use std::io::{ErrorKind, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use candle_core::IndexOp;
+use maq::Feature;
+use tungstenite::protocol::frame::coding::CloseCode;
+use tungstenite::protocol::{CloseFrame, Role, WebSocketConfig};
+use tungstenite::{Message, WebSocket};
+
+use crate::executor::{ChunkExecutor, OpenLoopExecutor, TemporalEnsembler};
+use crate::rollout::{ChunkPolicy, Execution};
+pub use observation::{describe_inputs, parse_request, CameraMap, Request};
+
+/// How often an idle connection and the accept loop look at the shutdown flag.
+const POLL: Duration = Duration::from_millis(50);
+/// A client that does not read its reply for this long is dropped (its thread would otherwise hang).
+const WRITE_TIMEOUT: Duration = Duration::from_secs(30);
+/// The HTTP upgrade request must arrive within this time and size.
+const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+const MAX_HTTP_HEAD: usize = 16 * 1024;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error("cannot listen on {addr}")]
+    Bind { addr: String, source: std::io::Error },
+    #[error("invalid server setting: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    pub host: String,
+    /// 0 picks a free port (see [`PolicyServer::local_addr`]).
+    pub port: u16,
+    /// `None`: reply with the raw chunk.
+    pub execution: Option<Execution>,
+    pub cameras: CameraMap,
+    /// The largest request accepted, in bytes (frame and message alike: clients send one frame).
+    pub max_message_size: usize,
+    /// Connections served at once; more are answered `503` and closed.
+    pub max_connections: usize,
+    /// One line per connection and per error on stderr.
+    pub log: bool,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self { host: "127.0.0.1".into(), port: 8000, execution: None, cameras: CameraMap::default(), max_message_size: 64 << 20, max_connections: 16, log: true }
+    }
+}
+
+/// Stops a running [`PolicyServer::serve`] (from a signal handler or another thread).
+#[derive(Debug, Clone, Default)]
+pub struct ShutdownHandle(Arc<AtomicBool>);
+
+impl ShutdownHandle {
+    pub fn shutdown(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+    pub fn is_shutdown(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
+/// What a finished [`PolicyServer::serve`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ServeStats {
+    pub connections: usize,
+    pub requests: usize,
+    pub errors: usize,
+}
+
+/// State every connection thread shares.
+struct Shared<P> {
+    policy: Mutex<P>,
+    inputs: Vec<Feature>,
+    chunk_size: usize,
+    config: ServerConfig,
+    metadata_frame: Vec<u8>,
+    shutdown: ShutdownHandle,
+    active: AtomicUsize,
+    requests: AtomicUsize,
+    errors: AtomicUsize,
+}
+
+pub struct PolicyServer<P> {
+    shared: Arc<Shared<P>>,
+    listener: TcpListener,
+    metadata: rmpv::Value,
+}
+
+impl<P: ChunkPolicy + Send + 'static> PolicyServer<P> {
+    /// Binds the listening socket. `metadata` (a msgpack map) is sent to every client on connect, with the
+    /// server's own entries added: `execution`, `action_rows`, `observation` (the accepted keys) and
+    /// `max_message_size`.
+    pub fn bind(policy: P, mut config: ServerConfig, metadata: rmpv::Value) -> Result<Self, ServerError> {
+        let inputs = policy.inputs().to_vec();
+        let chunk_size = policy.chunk_size();
+        config.cameras = std::mem::take(&mut config.cameras).with_defaults(&inputs).map_err(ServerError::Config)?;
+        if config.max_message_size == 0 || config.max_connections == 0 {
+            return Err(ServerError::Config("max_message_size and max_connections must be at least 1".into()));
+        }
+        let (execution, rows) = match config.execution {
+            None => ("chunk".to_string(), chunk_size),
+            Some(e) => {
+                new_executor(e, chunk_size).map_err(ServerError::Config)?;
+                match e {
+                    Execution::OpenLoop(k) => (format!("open_loop (n_action_steps = {k})"), k),
+                    Execution::TemporalEnsemble(m) => (format!("temporal_ensemble (m = {m})"), 1),
+                }
+            }
+        };
+        let mut entries = match metadata {
+            rmpv::Value::Map(entries) => entries,
+            rmpv::Value::Nil => Vec::new(),
+            other => return Err(ServerError::Config(format!("server metadata must be a map, got {other}"))),
+        };
+        entries.push(("execution".into(), execution.into()));
+        entries.push(("action_rows".into(), (rows as u64).into()));
+        entries.push(("observation".into(), describe_inputs(&inputs, &config.cameras).into()));
+        entries.push(("max_message_size".into(), (config.max_message_size as u64).into()));
+        let metadata = rmpv::Value::Map(entries);
+        let mut metadata_frame = Vec::new();
+        rmpv::encode::write_value(&mut metadata_frame, &metadata).map_err(|e| ServerError::Config(format!("cannot encode the metadata: {e}")))?;
+        // (host, port) rather than "host:port", so that IPv6 literals such as ::1 work too.
+        let listener = TcpListener::bind((config.host.as_str(), config.port))
+            .map_err(|source| ServerError::Bind { addr: format!("{}:{}", config.host, config.port), source })?;
+        // Non-blocking so that the accept loop notices a shutdown within POLL.
+        listener.set_nonblocking(true)?;
+        let shared = Shared {
+            policy: Mutex::new(policy),
+            inputs,
+            chunk_size,
+            config,
+            metadata_frame,
+            shutdown: ShutdownHandle::default(),
+            active: AtomicUsize::new(0),
+            requests: AtomicUsize::new(0),
+            errors: AtomicUsize::new(0),
+        };
+        Ok(Self { shared: Arc::new(shared), listener, metadata })
+    }
+
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.listener.local_addr()
+    }
+
+    /// The metadata frame every client receives on connect.
+    pub fn metadata(&self) -> &rmpv::Value {
+        &self.metadata
+    }
+
+    pub fn shutdown_handle(&self) -> ShutdownHandle {
+        self.shared.shutdown.clone()
+    }
+
+    /// Serves until shut down; then finishes in-flight requests, closes every connection and returns.
+    pub fn serve(self) -> Result<ServeStats, ServerError> {
+        let mut threads: Vec<JoinHandle<()>> = Vec::new();
+        let mut connections = 0;
+        while !self.shared.shutdown.is_shutdown() {
+            match self.listener.accept() {
+                Ok((stream, peer)) => {
+                    threads.retain(|t| !t.is_finished());
+                    connections += 1;
+                    if self.shared.active.load(Ordering::SeqCst) >= self.shared.config.max_connections {
+                        let _ = stream.set_nonblocking(false);
+                        let _ = stream.set_write_timeout(Some(POLL));
+                        let _ = (&stream).write_all(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 21\r\nConnection: close\r\n\r\ntoo many connections\n");
+                        self.shared.log(&format!("{peer}: refused (already {} connections)", self.shared.config.max_connections));
+                        continue;
+                    }
+                    self.shared.active.fetch_add(1, Ordering::SeqCst);
+                    let shared = self.shared.clone();
+                    let spawned = std::thread::Builder::new().name(format!("maq-serve {peer}")).spawn(move || {
+                        shared.connection(stream, peer);
+                        shared.active.fetch_sub(1, Ordering::SeqCst);
+                    });
+                    match spawned {
+                        Ok(t) => threads.push(t),
+                        Err(e) => {
+                            self.shared.active.fetch_sub(1, Ordering::SeqCst);
+                            self.shared.log(&format!("{peer}: cannot start a thread: {e}"));
+                        }
+                    }
+                }
+                Err(e) if e.kind() == ErrorKind::WouldBlock => std::thread::sleep(POLL),
+                // A client that reset before accept, or out of file descriptors: keep serving the others.
+                Err(e) => {
+                    self.shared.log(&format!("accept: {e}"));
+                    std::thread::sleep(POLL);
+                }
+            }
+        }
+        for t in threads {
+            // A panicked connection thread already dropped its client; nothing more to do for it.
+            let _ = t.join();
+        }
+        Ok(ServeStats { connections, requests: self.shared.requests.load(Ordering::SeqCst), errors: self.shared.errors.load(Ordering::SeqCst) })
+    }
+}
+
+fn new_executor(e: Execution, chunk_size: usize) -> Result<Box<dyn ChunkExecutor + Send>, String> {
+    Ok(match e {
+        Execution::OpenLoop(k) => Box::new(OpenLoopExecutor::new(chunk_size, k).map_err(|e| e.to_string())?),
+        Execution::TemporalEnsemble(m) => Box::new(TemporalEnsembler::new(m, chunk_size).map_err(|e| e.to_string())?),
+    })
+}
+
+/// Reads an HTTP request head (through the blank line); returns it and any bytes read past it.
+fn read_http_head(stream: &mut TcpStream, shutdown: &ShutdownHandle) -> std::io::Result<(Vec<u8>, Vec<u8>)> {
+    let started = Instant::now();
+    let mut buf = Vec::with_capacity(1024);
+    let mut chunk = [0u8; 4096];
+    loop {
+        if let Some(end) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
+            let rest = buf.split_off(end + 4);
+            return Ok((buf, rest));
+        }
+        if buf.len() > MAX_HTTP_HEAD {
+            return Err(std::io::Error::new(ErrorKind::InvalidData, format!("HTTP request head over {MAX_HTTP_HEAD} bytes")));
+        }
+        if started.elapsed() > HANDSHAKE_TIMEOUT || shutdown.is_shutdown() {
+            return Err(std::io::Error::new(ErrorKind::TimedOut, "no complete HTTP request"));
+        }
+        match stream.read(&mut chunk) {
+            Ok(0) => return Err(std::io::Error::new(ErrorKind::UnexpectedEof, "closed before the HTTP request ended")),
+            Ok(n) => buf.extend_from_slice(&chunk[..n]),
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {}
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+fn http_response(stream: &mut TcpStream, status: &str, body: &str) {
+    let response = format!("HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
+    let _ = stream.write_all(response.as_bytes());
+    let _ = stream.flush();
+}
+
+/// What ended a connection's request loop.
+enum End {
+    /// The client closed or vanished.
+    Gone,
+    /// Tell the client why, then close with this code.
+    Error(String, CloseCode),
+    /// Shutdown: close with 1001.
+    Shutdown,
+}
+
+impl<P: ChunkPolicy> Shared<P> {
+    fn log(&self, line: &str) {
+        if self.config.log {
+            eprintln!("maq serve: {line}");
+        }
+    }
+
+    fn connection(&self, mut stream: TcpStream, peer: SocketAddr) {
+        // Accepted sockets may inherit the listener's non-blocking mode on some platforms.
+        let setup = stream.set_nonblocking(false).and_then(|_| stream.set_nodelay(true)).and_then(|_| stream.set_read_timeout(Some(POLL))).and_then(|_| stream.set_write_timeout(Some(WRITE_TIMEOUT)));
+        if let Err(e) = setup {
+            self.log(&format!("{peer}: socket setup failed: {e}"));
+            return;
+        }
+        let (head, rest) = match read_http_head(&mut stream, &self.shutdown) {
+            Ok(h) => h,
+            Err(e) => {
+                self.log(&format!("{peer}: dropped: {e}"));
+                return;
+            }
+        };
+        let mut headers = [httparse::EMPTY_HEADER; 64];
+        let mut request = httparse::Request::new(&mut headers);
+        if !matches!(request.parse(&head), Ok(httparse::Status::Complete(_))) {
+            http_response(&mut stream, "400 Bad Request", "not an HTTP request\n");
+            return;
+        }
+        let header = |name: &str| request.headers.iter().find(|h| h.name.eq_ignore_ascii_case(name)).map(|h| String::from_utf8_lossy(h.value).to_string());
+        if request.method == Some("GET") && request.path == Some("/healthz") {
+            http_response(&mut stream, "200 OK", "OK\n");
+            return;
+        }
+        let upgrade = header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket"));
+        let Some(key) = header("sec-websocket-key").filter(|_| upgrade && request.method == Some("GET")) else {
+            http_response(&mut stream, "426 Upgrade Required", "this is an openpi websocket policy server: connect with a websocket client, or GET /healthz\n");
+            return;
+        };
+        if header("sec-websocket-version").as_deref() != Some("13") {
+            http_response(&mut stream, "400 Bad Request", "Sec-WebSocket-Version must be 13\n");
+            return;
+        }
+        let accept = tungstenite::handshake::derive_accept_key(key.trim().as_bytes());
+        let response = format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n\r\n");
+        if stream.write_all(response.as_bytes()).is_err() {
+            return;
+        }
+        let limit = self.config.max_message_size;
+        // Reads in 1 MiB steps: a 480×640 camera is 0.9 MB, so one request is a few reads, not dozens.
+        let ws_config = WebSocketConfig::default().max_message_size(Some(limit)).max_frame_size(Some(limit)).read_buffer_size(1 << 20);
+        let mut ws = WebSocket::from_partially_read(stream, rest, Role::Server, Some(ws_config));
+        self.log(&format!("{peer}: connected"));
+        let end = self.requests(&mut ws);
+        let (code, reason) = match end {
+            End::Gone => {
+                self.log(&format!("{peer}: disconnected"));
+                return;
+            }
+            End::Error(message, code) => {
+                self.errors.fetch_add(1, Ordering::SeqCst);
+                self.log(&format!("{peer}: error: {message}"));
+                // openpi's client raises the text frame's message; the close frame says what kind of failure.
+                if ws.send(Message::text(message)).is_err() {
+                    return;
+                }
+                (code, "error: see the previous text frame")
+            }
+            End::Shutdown => (CloseCode::Away, "server shutting down"),
+        };
+        let _ = ws.close(Some(CloseFrame { code, reason: reason.into() }));
+        // Wait briefly for the client's close reply so that it sees a clean close, not a reset.
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while Instant::now() < deadline {
+            match ws.read() {
+                Ok(_) => {}
+                Err(tungstenite::Error::Io(e)) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {}
+                Err(_) => break,
+            }
+        }
+        self.log(&format!("{peer}: closed ({})", u16::from(code)));
+    }
+
+    /// The request loop of one websocket connection.
+    fn requests(&self, ws: &mut WebSocket<TcpStream>) -> End {
+        if ws.send(Message::binary(self.metadata_frame.clone())).is_err() {
+            return End::Gone;
+        }
+        let mut executor = match self.config.execution.map(|e| new_executor(e, self.chunk_size)).transpose() {
+            Ok(e) => e,
+            Err(e) => return End::Error(e, CloseCode::Error),
+        };
+        let mut prev_total_ms = None;
+        loop {
+            let frame = match ws.read() {
+                Ok(Message::Binary(bytes)) => bytes,
+                Ok(Message::Text(_)) => return End::Error("requests are msgpack in binary frames, not text".into(), CloseCode::Error),
+                Ok(Message::Close(_)) => {
+                    // Reading on sends tungstenite's close reply and ends with ConnectionClosed.
+                    while ws.read().is_ok() {}
+                    return End::Gone;
+                }
+                // Pings are answered by tungstenite itself on the next read or write.
+                Ok(_) => continue,
+                Err(tungstenite::Error::Io(e)) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
+                    if self.shutdown.is_shutdown() {
+                        return End::Shutdown;
+                    }
+                    continue;
+                }
+                Err(tungstenite::Error::Capacity(e)) => {
+                    return End::Error(format!("request too large ({e}); the server accepts up to {} bytes (--max-message-size)", self.config.max_message_size), CloseCode::Size)
+                }
+                Err(tungstenite::Error::Protocol(e)) => return End::Error(format!("websocket protocol error: {e}"), CloseCode::Protocol),
+                Err(_) => return End::Gone,
+            };
+            let received = Instant::now();
+            let reply = match self.reply(&frame, &mut executor, prev_total_ms) {
+                Ok(r) => r,
+                Err(e) => return End::Error(e, CloseCode::Error),
+            };
+            drop(frame);
+            if ws.send(Message::binary(reply)).is_err() {
+                return End::Gone;
+            }
+            self.requests.fetch_add(1, Ordering::SeqCst);
+            prev_total_ms = Some(received.elapsed().as_secs_f64() * 1e3);
+            // A client sending back to back never lets the read time out: look at the flag here too.
+            if self.shutdown.is_shutdown() {
+                return End::Shutdown;
+            }
+        }
+    }
+
+    /// Decodes one request, runs the policy and encodes the reply.
+    fn reply(&self, frame: &[u8], executor: &mut Option<Box<dyn ChunkExecutor + Send>>, prev_total_ms: Option<f64>) -> Result<Vec<u8>, String> {
+        let started = Instant::now();
+        let value = msgpack::decode(frame).map_err(|e| format!("the request is not msgpack: {e}"))?;
+        let request = parse_request(&value, &self.inputs, &self.config.cameras)?;
+        let decode_ms = started.elapsed().as_secs_f64() * 1e3;
+        let infer_started = Instant::now();
+        let (chunk, gates) = {
+            // A panic in another client's forward poisons the lock but leaves the policy usable.
+            let mut policy = self.policy.lock().unwrap_or_else(|e| e.into_inner());
+            policy.predict(&request.batch).map_err(|e| format!("policy: {e}"))?
+        };
+        let infer_ms = infer_started.elapsed().as_secs_f64() * 1e3;
+        let chunk = chunk.i(0).and_then(|c| c.to_vec2::<f32>()).map_err(|e| format!("policy output: {e}"))?;
+        let gates = gates.map(|g| g.i(0).and_then(|g| g.to_vec1::<f32>())).transpose().map_err(|e| format!("policy gates: {e}"))?;
+        let rows: Vec<Vec<f32>> = match executor {
+            None => chunk,
+            Some(ex) => {
+                if request.reset {
+                    ex.reset();
+                }
+                ex.push_chunk(&chunk).map_err(|e| e.to_string())?;
+                let mut rows = vec![ex.next_action().map_err(|e| e.to_string())?];
+                // Open loop: every action of the chunk that is to be executed, not just the first.
+                while !ex.needs_chunk() && !matches!(self.config.execution, Some(Execution::TemporalEnsemble(_))) {
+                    rows.push(ex.next_action().map_err(|e| e.to_string())?);
+                }
+                rows
+            }
+        };
+        Ok(encode_reply(&rows, gates.as_deref(), infer_ms, decode_ms, prev_total_ms))
+    }
+}
+
+/// `{"actions": ndarray f32 (rows, A), "gates": [N floats], "server_timing": {...}}`.
+pub fn encode_reply(rows: &[Vec<f32>], gates: Option<&[f32]>, infer_ms: f64, decode_ms: f64, prev_total_ms: Option<f64>) -> Vec<u8> {
+    let a = rows.first().map_or(0, |r| r.len());
+    let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+    let mut out = Vec::with_capacity(flat.len() * 4 + 256);
+    let w = "writing to a Vec cannot fail";
+    rmp::encode::write_map_len(&mut out, 2 + gates.is_some() as u32).expect(w);
+    rmp::encode::write_str(&mut out, "actions").expect(w);
+    msgpack::write_f32_ndarray(&mut out, &[rows.len(), a], &flat);
+    if let Some(gates) = gates {
+        rmp::encode::write_str(&mut out, "gates").expect(w);
+        rmp::encode::write_array_len(&mut out, gates.len() as u32).expect(w);
+        for g in gates {
+            rmp::encode::write_f32(&mut out, *g).expect(w);
+        }
+    }
+    rmp::encode::write_str(&mut out, "server_timing").expect(w);
+    rmp::encode::write_map_len(&mut out, 2 + prev_total_ms.is_some() as u32).expect(w);
+    for (k, v) in [("infer_ms", Some(infer_ms)), ("decode_ms", Some(decode_ms)), ("prev_total_ms", prev_total_ms)] {
+        if let Some(v) = v {
+            rmp::encode::write_str(&mut out, k).expect(w);
+            rmp::encode::write_f64(&mut out, v).expect(w);
+        }
+    }
+    out
+}

@@ -1,0 +1,112 @@
+//! `maq serve`: a checkpoint behind openpi's websocket policy protocol (see `maq_eval::server`).
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use candle_core::Device;
+use clap::Args;
+use maq::{Policy, QueryConfig};
+use maq_eval::server::{CameraMap, PolicyServer, ServerConfig};
+use maq_eval::Execution;
+
+use crate::backbones;
+use crate::eval::ActChunkPolicy;
+
+#[derive(Args)]
+#[command(after_help = "Reply to each request (msgpack map):
+  actions        float32 ndarray (rows, action_dim), un-normalized:
+                   default             the whole chunk (rows = chunk size)
+                   --n-action-steps K  the K actions to execute before the next request
+                   --temporal-ensemble M
+                                       one request per control step; the one action to execute now,
+                                       ACT's ensemble of the chunks this connection predicted
+                                       (send \"reset\": true, or reconnect, at a new episode)
+  gates          MAQ policies: the N router gates of this request's chunk (list of floats)
+  server_timing  infer_ms, decode_ms, prev_total_ms
+
+Observation keys: LeRobot's feature names (observation.state, observation.images.top, ...) or openpi's
+ALOHA layout (state, images.cam_high or {\"images\": {\"cam_high\": ...}}); images uint8 (3, H, W) or
+(H, W, 3) at the policy's size. cam_high maps to observation.images.top (or the only camera) unless
+--camera-map says otherwise. Errors come back as a text frame, then close 1011.
+
+Example (Python, openpi-client 0.1.2):
+  from openpi_client.websocket_client_policy import WebsocketClientPolicy
+  policy = WebsocketClientPolicy(\"127.0.0.1\", 8000)
+  actions = policy.infer({\"state\": state, \"images\": {\"cam_high\": top_uint8_hwc}})[\"actions\"]")]
+pub struct ServeArgs {
+    /// Policy directory (or a `maq train` output directory: its newest checkpoint is used)
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Address to listen on (0.0.0.0 to accept other machines: there is no authentication)
+    #[arg(long, default_value = "127.0.0.1")]
+    host: String,
+    /// Port to listen on (openpi's default; 0 picks a free one, printed at start)
+    #[arg(long, default_value_t = 8000)]
+    port: u16,
+    /// Server-side temporal ensembling with coefficient m (ACT's 0.01): one request per control step,
+    /// one action per reply
+    #[arg(long, conflicts_with = "n_action_steps")]
+    temporal_ensemble: Option<f64>,
+    /// Reply with the first K actions of each chunk (open loop) instead of the whole chunk
+    #[arg(long)]
+    n_action_steps: Option<usize>,
+    /// Map a request camera to a policy camera, e.g. cam_high=observation.images.top (repeatable)
+    #[arg(long = "camera-map", value_name = "CAM=FEATURE", value_parser = CameraMap::parse_entry)]
+    camera_map: Vec<(String, String)>,
+    /// Largest request accepted, in MiB
+    #[arg(long, default_value_t = 64)]
+    max_message_size: usize,
+    /// Clients served at once (more are refused with 503); the model serves them in turn
+    #[arg(long, default_value_t = 16)]
+    max_connections: usize,
+    /// No per-connection log lines on stderr
+    #[arg(long)]
+    quiet: bool,
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let dir = backbones::policy_dir(&args.checkpoint)?;
+    let policy = backbones::load_policy(&args.checkpoint, &Device::Cpu)?;
+    let spec = policy.spec().clone();
+    let queries = &policy.config().queries;
+    let mut metadata = vec![
+        ("policy".into(), rmpv::Value::from(spec.backbone.as_str())),
+        ("queries".into(), queries.kind().into()),
+        ("checkpoint".into(), dir.display().to_string().into()),
+        ("action_dim".into(), (spec.action_dim as u64).into()),
+        ("chunk_size".into(), (spec.chunk_size as u64).into()),
+        (
+            "inputs".into(),
+            rmpv::Value::Map(spec.inputs.iter().map(|f| (f.name.as_str().into(), rmpv::Value::Array(f.shape.iter().map(|d| (*d as u64).into()).collect()))).collect()),
+        ),
+    ];
+    if let QueryConfig::Mixture(m) = queries {
+        metadata.push(("num_queries".into(), (m.num_queries as u64).into()));
+    }
+    let execution = match (args.temporal_ensemble, args.n_action_steps) {
+        (Some(m), _) => Some(Execution::TemporalEnsemble(m)),
+        (None, Some(k)) => Some(Execution::OpenLoop(k)),
+        (None, None) => None,
+    };
+    let config = ServerConfig {
+        host: args.host.clone(),
+        port: args.port,
+        execution,
+        cameras: CameraMap(args.camera_map),
+        max_message_size: args.max_message_size.checked_mul(1 << 20).context("--max-message-size is too large")?,
+        max_connections: args.max_connections,
+        log: !args.quiet,
+    };
+    let server = PolicyServer::bind(ActChunkPolicy::new(policy), config, rmpv::Value::Map(metadata)).context("cannot start the server")?;
+    let addr = server.local_addr()?;
+    let shutdown = server.shutdown_handle();
+    // SIGINT and SIGTERM (the `termination` feature) stop accepting, finish in-flight requests and close.
+    ctrlc::set_handler(move || shutdown.shutdown()).context("cannot install the SIGINT/SIGTERM handler")?;
+    println!("maq serve: listening on ws://{addr} (GET http://{addr}/healthz)");
+    println!("metadata: {}", server.metadata());
+    use std::io::Write;
+    std::io::stdout().flush()?;
+    let stats = server.serve()?;
+    println!("maq serve: stopped after {} connections, {} requests, {} errors", stats.connections, stats.requests, stats.errors);
+    Ok(())
+}
