@@ -309,7 +309,7 @@ fn serve_maq_gates_and_server_side_execution() {
     let reply = infer(&mut ws, &obs.openpi());
     assert_close(&rows(&reply), &chunk, "maq chunk");
     let got: Vec<f32> = get(&reply, "gates").expect("gates").as_array().unwrap().iter().map(|g| g.as_f64().unwrap() as f32).collect();
-    assert_close(&[got.clone()], &[gates.clone()], "gates");
+    assert_close(std::slice::from_ref(&got), std::slice::from_ref(&gates), "gates");
     assert!((got.iter().sum::<f32>() - 1.0).abs() < 1e-5);
     drop(server);
 
