@@ -87,9 +87,22 @@ pub(crate) fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
     anyhow::bail!("`maq {command}` is not built yet ({issue})")
 }
 
+/// Lets a closed stdout (`maq eval | head`) end the process quietly, as Unix tools do, instead of a panic
+/// in `println!`. Not for `maq serve`: there a client hanging up must cost an error on its socket only.
+fn exit_quietly_on_closed_stdout() {
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of one signal, before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() {
     alloc::keep_freed_memory();
     let cli = Cli::parse();
+    if !matches!(cli.command, Command::Serve(_)) {
+        exit_quietly_on_closed_stdout();
+    }
     let result = match cli.command {
         Command::Train(args) => train::run(args),
         Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
