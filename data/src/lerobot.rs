@@ -14,7 +14,6 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::fs::File;
-use std::io::Cursor;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
@@ -31,7 +30,7 @@ use parquet::record::{Field, Row};
 use parquet::schema::types::Type;
 use serde::{Deserialize, Serialize};
 
-use crate::{compute_stats, Episode, EpisodeDataset, Error, FrameValues, InMemoryDataset, Result};
+use crate::{compute_stats, frame_png, Episode, EpisodeDataset, Error, FrameValues, InMemoryDataset, Result};
 
 const INFO: &str = "meta/info.json";
 const TASKS: &str = "meta/tasks.parquet";
@@ -654,27 +653,6 @@ fn info_feature(f: &Feature) -> Result<InfoFeature> {
     }
 }
 
-fn png(values: &FrameValues, frame: usize, shape: &[usize]) -> Result<Vec<u8>> {
-    let (h, w) = (shape[1], shape[2]);
-    let n = 3 * h * w;
-    let px = |i: usize| -> u8 {
-        match values {
-            FrameValues::U8(v) => v[frame * n + i],
-            FrameValues::F32(v) => (v[frame * n + i].clamp(0.0, 1.0) * 255.0).round() as u8,
-        }
-    };
-    let mut rgb = vec![0u8; n];
-    for c in 0..3 {
-        for p in 0..h * w {
-            rgb[p * 3 + c] = px(c * h * w + p);
-        }
-    }
-    let img = image::RgbImage::from_raw(w as u32, h as u32, rgb).expect("sized buffer");
-    let mut out = Vec::new();
-    img.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png).map_err(|e| invalid(format!("png: {e}")))?;
-    Ok(out)
-}
-
 fn write_json(path: &Path, value: &serde_json::Value) -> Result<()> {
     let text = serde_json::to_string_pretty(value).expect("json serializes");
     std::fs::write(path, text).map_err(|e| invalid(format!("{}: cannot write: {e}", path.display())))
@@ -737,7 +715,7 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
         for f in &features {
             let values = &ep.values.iter().find(|(name, _)| *name == f.name).ok_or_else(|| invalid(format!("episode {e} lacks feature '{}'", f.name)))?.1;
             columns.push(if f.kind == FeatureKind::Visual {
-                Column::Image((0..n).map(|k| png(values, k, &f.shape)).collect::<Result<_>>()?)
+                Column::Image((0..n).map(|k| frame_png(values, k, &f.shape)).collect::<Result<_>>()?)
             } else {
                 let v: Vec<f32> = match values {
                     FrameValues::F32(v) => v.clone(),

@@ -42,6 +42,30 @@ pub enum FrameValues {
     U8(Vec<u8>),
 }
 
+/// Frame `frame` of an image feature `(3, H, W)` (u8, or f32 in [0, 1]) encoded as PNG: the one encoding
+/// both episode-file writers (MCAP, LeRobot) store cameras in.
+pub(crate) fn frame_png(values: &FrameValues, frame: usize, shape: &[usize]) -> Result<Vec<u8>> {
+    let (h, w) = (shape[1], shape[2]);
+    let n = 3 * h * w;
+    let px = |i: usize| -> u8 {
+        match values {
+            FrameValues::U8(v) => v[frame * n + i],
+            FrameValues::F32(v) => (v[frame * n + i].clamp(0.0, 1.0) * 255.0).round() as u8,
+        }
+    };
+    // CHW → interleaved RGB.
+    let mut rgb = vec![0u8; n];
+    for c in 0..3 {
+        for p in 0..h * w {
+            rgb[p * 3 + c] = px(c * h * w + p);
+        }
+    }
+    let img = image::RgbImage::from_raw(w as u32, h as u32, rgb).expect("sized buffer");
+    let mut out = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png).map_err(|e| Error::Invalid(format!("png: {e}")))?;
+    Ok(out)
+}
+
 impl FrameValues {
     fn len(&self) -> usize {
         match self {

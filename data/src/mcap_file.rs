@@ -56,25 +56,6 @@ fn file_error(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::Invalid(format!("{}: {msg}", path.display()))
 }
 
-/// Pixels of frame `frame` of an image feature `(3, H, W)` as interleaved RGB8.
-fn rgb8(values: &FrameValues, frame: usize, shape: &[usize]) -> Vec<u8> {
-    let (h, w) = (shape[1], shape[2]);
-    let n = 3 * h * w;
-    let px = |i: usize| -> u8 {
-        match values {
-            FrameValues::U8(v) => v[frame * n + i],
-            FrameValues::F32(v) => (v[frame * n + i].clamp(0.0, 1.0) * 255.0).round() as u8,
-        }
-    };
-    let mut out = vec![0u8; n];
-    for c in 0..3 {
-        for p in 0..h * w {
-            out[p * 3 + c] = px(c * h * w + p);
-        }
-    }
-    out
-}
-
 /// Writes every episode of `dataset` into one MCAP file, atomically.
 pub fn write_mcap(path: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
     let features = dataset.features().to_vec();
@@ -116,9 +97,7 @@ pub fn write_mcap(path: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
             for f in &features {
                 let values = &ep.values.iter().find(|(n, _)| *n == f.name).expect("validated feature").1;
                 let data = if f.kind == FeatureKind::Visual {
-                    let mut png = Vec::new();
-                    let img = image::RgbImage::from_raw(f.shape[2] as u32, f.shape[1] as u32, rgb8(values, k, &f.shape)).expect("sized buffer");
-                    img.write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| file_error(path, e))?;
+                    let png = crate::frame_png(values, k, &f.shape).map_err(|e| file_error(path, e))?;
                     CompressedImage { header: Header::at_nanos(t), format: "png".into(), data: png }.encode()
                 } else {
                     let d: usize = f.shape.iter().product();
