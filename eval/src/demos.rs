@@ -130,12 +130,6 @@ pub fn generate_demos(cfg: &DemoConfig, progress: &mut dyn FnMut()) -> Result<(I
     Ok((dataset, DemoSummary { per_task }))
 }
 
-/// The task an episode of a simulator dataset belongs to, from its instruction.
-pub fn task_of(episode: &Episode) -> Option<Task> {
-    let text = episode.task.as_deref()?;
-    Task::ALL.into_iter().find(|t| t.instruction() == text)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -149,7 +143,7 @@ mod tests {
         assert_eq!((ds.num_episodes(), count), (4, 4));
         assert_eq!(summary.per_task.iter().map(|(_, kept, _)| kept).sum::<usize>(), 4);
         let ep = ds.episode(3).unwrap();
-        assert_eq!(task_of(&ep), Some(Task::Insertion));
+        assert_eq!(ep.task.as_deref(), Some(Task::Insertion.instruction()));
         let stages = ep.stages.as_ref().unwrap();
         assert_eq!(stages.first().map(String::as_str), Some("approach"));
         assert_eq!(stages.last().map(String::as_str), Some("insert"));

@@ -174,7 +174,6 @@ pub struct Env {
     /// Transfer-cube: `[cube]`; insertion: `[peg, socket]`.
     pub bodies: Vec<Body>,
     image_size: Option<(usize, usize)>,
-    steps: usize,
     max_reward: u8,
 }
 
@@ -204,15 +203,11 @@ impl Env {
             }
         };
         let arms = HOME.map(|pos| Arm { pos, grip: 1.0 });
-        Self { task, arms, bodies, image_size, steps: 0, max_reward: 0 }
+        Self { task, arms, bodies, image_size, max_reward: 0 }
     }
 
     pub fn task(&self) -> Task {
         self.task
-    }
-
-    pub fn steps(&self) -> usize {
-        self.steps
     }
 
     /// The highest reward reached so far this episode.
@@ -222,10 +217,6 @@ impl Env {
 
     pub fn success(&self) -> bool {
         self.max_reward == 4
-    }
-
-    pub fn image_size(&self) -> Option<(usize, usize)> {
-        self.image_size
     }
 
     pub fn observation(&self) -> Observation {
@@ -257,7 +248,6 @@ impl Env {
             }
         }
         self.settle();
-        self.steps += 1;
         let reward = self.reward();
         self.max_reward = self.max_reward.max(reward);
         reward
