@@ -116,10 +116,10 @@ pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>, p
 
 /// The policy directory `path` names: itself, or for a `maq train` output directory its newest checkpoint.
 pub fn policy_dir(path: &Path) -> anyhow::Result<std::path::PathBuf> {
-    let latest = path.join("checkpoints").join("LATEST");
-    if !path.join("config.json").is_file() && latest.is_file() {
-        let name = std::fs::read_to_string(&latest).with_context(|| format!("cannot read {}", latest.display()))?;
-        return Ok(path.join("checkpoints").join(name.trim()));
+    if !path.join("config.json").is_file() {
+        if let Some((_, dir)) = maq::trainer::latest_checkpoint(path)? {
+            return Ok(dir);
+        }
     }
     Ok(maq_act::checkpoint::resolve_dir(path))
 }

@@ -69,6 +69,19 @@ const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 const STATE_FILE: &str = "trainer_state.json";
 const METRICS_FILE: &str = "metrics.csv";
 
+/// The newest checkpoint a training run wrote into `out` (`checkpoints/LATEST`): (steps done, directory).
+pub fn latest_checkpoint(out: &Path) -> Result<Option<(usize, PathBuf)>> {
+    let checkpoints = out.join("checkpoints");
+    let latest = checkpoints.join("LATEST");
+    if !latest.is_file() {
+        return Ok(None);
+    }
+    let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
+    let dir = checkpoints.join(name.trim());
+    let state: TrainerState = crate::io::read_json(&dir.join(STATE_FILE))?;
+    Ok(Some((state.step, dir)))
+}
+
 impl Trainer {
     pub fn new(cfg: TrainerConfig, out: &Path, device: &Device) -> Result<Self> {
         if cfg.steps == 0 {
@@ -90,14 +103,7 @@ impl Trainer {
 
     /// The newest checkpoint: (steps done, directory).
     pub fn latest_checkpoint(&self) -> Result<Option<(usize, PathBuf)>> {
-        let latest = self.checkpoints().join("LATEST");
-        if !latest.is_file() {
-            return Ok(None);
-        }
-        let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
-        let dir = self.checkpoints().join(name.trim());
-        let state: TrainerState = crate::io::read_json(&dir.join(STATE_FILE))?;
-        Ok(Some((state.step, dir)))
+        latest_checkpoint(&self.out)
     }
 
     fn save_checkpoint<P: Policy>(&self, policy: &P, opt: &AdamW, step: usize) -> Result<PathBuf> {
