@@ -4,7 +4,8 @@
 use std::collections::{HashMap, HashSet};
 
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Tensor, Var};
+use candle_core::{CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Storage, Tensor, Var};
+use rayon::prelude::*;
 
 use crate::{Error, Result};
 
@@ -69,8 +70,10 @@ impl AdamW {
                 if !seen.insert(name.clone()) {
                     return Err(Error::Config(format!("variable '{name}' is in more than one parameter group")));
                 }
-                let zeros = var.as_tensor().zeros_like()?.to_dtype(DType::F32)?;
-                params.push(ParamState { name, var, exp_avg: zeros.clone(), exp_avg_sq: zeros });
+                // Two allocations: the moments are updated in place, so they must not share storage.
+                let zeros = || Tensor::zeros(var.shape(), DType::F32, var.device());
+                let (exp_avg, exp_avg_sq) = (zeros()?, zeros()?);
+                params.push(ParamState { name, var, exp_avg, exp_avg_sq });
             }
             states.push(GroupState { lr: g.lr, weight_decay: g.weight_decay, params });
         }
@@ -91,19 +94,29 @@ impl AdamW {
         let bias2_sqrt = (1.0 - beta2.powi(t)).sqrt();
         for group in &mut self.groups {
             let lr = group.lr * lr_factor;
+            let update = ParamUpdate { decay: 1.0 - lr * group.weight_decay, step_size: lr / bias1, bias2_sqrt, eps };
             for p in &mut group.params {
                 let Some(grad) = grads.get(p.var.as_tensor()) else { continue };
-                let dtype = p.var.dtype();
                 // Detached: a gradient carries the backward graph, which the moments would otherwise keep
                 // alive from step to step.
-                let grad = grad.detach().to_dtype(DType::F32)?;
-                let theta = p.var.as_tensor().detach().to_dtype(DType::F32)?;
-                let theta = (theta * (1.0 - lr * group.weight_decay))?;
+                let grad = grad.detach();
+                if fused_update_applies(p, &grad) {
+                    // In place, one pass per tensor: the op-by-op version below allocates ten temporaries
+                    // per variable, which was 12 % of an ACT training step on the CPU.
+                    let grad = grad.contiguous()?;
+                    p.exp_avg.inplace_op2(&grad, &MomentUpdate { beta: beta1, squared: false })?;
+                    p.exp_avg_sq.inplace_op2(&grad, &MomentUpdate { beta: beta2, squared: true })?;
+                    p.var.as_tensor().inplace_op3(&p.exp_avg, &p.exp_avg_sq, &update)?;
+                    continue;
+                }
+                let dtype = p.var.dtype();
+                let grad = grad.to_dtype(DType::F32)?;
+                let theta = (p.var.as_tensor().detach().to_dtype(DType::F32)? * update.decay)?;
                 p.exp_avg = ((&p.exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?.detach();
                 p.exp_avg_sq = ((&p.exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?.detach();
                 let denom = ((p.exp_avg_sq.sqrt()? / bias2_sqrt)? + eps)?;
-                let update = ((&p.exp_avg / &denom)? * (lr / bias1))?;
-                p.var.set(&(theta - update)?.to_dtype(dtype)?)?;
+                let step = ((&p.exp_avg / &denom)? * update.step_size)?;
+                p.var.set(&(theta - step)?.to_dtype(dtype)?)?;
             }
         }
         Ok(())
@@ -114,12 +127,13 @@ impl AdamW {
         self.groups.iter().flat_map(|g| g.params.iter().map(|p| p.var.clone())).collect()
     }
 
-    /// Optimizer state for a checkpoint: `<var>.exp_avg`, `<var>.exp_avg_sq` and `__step__`.
+    /// Optimizer state for a checkpoint: `<var>.exp_avg`, `<var>.exp_avg_sq` and `__step__`. Copies, since
+    /// the moments change in place at the next step.
     pub fn state_tensors(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
         for p in self.groups.iter().flat_map(|g| &g.params) {
-            out.insert(format!("{}.exp_avg", p.name), p.exp_avg.clone());
-            out.insert(format!("{}.exp_avg_sq", p.name), p.exp_avg_sq.clone());
+            out.insert(format!("{}.exp_avg", p.name), p.exp_avg.copy()?);
+            out.insert(format!("{}.exp_avg_sq", p.name), p.exp_avg_sq.copy()?);
         }
         let device = self.groups.iter().flat_map(|g| &g.params).next().map(|p| p.var.device().clone());
         let device = device.unwrap_or(candle_core::Device::Cpu);
@@ -139,12 +153,115 @@ impl AdamW {
                 if t.dims() != slot.dims() {
                     return Err(Error::shape(format!("optimizer state '{key}'"), format!("{:?}", slot.dims()), t.dims()));
                 }
-                *slot = t.to_dtype(DType::F32)?.to_device(slot.device())?;
+                // A copy of our own: the moments are updated in place.
+                *slot = t.to_dtype(DType::F32)?.to_device(slot.device())?.copy()?;
             }
         }
         self.step = step.max(0) as usize;
         Ok(())
     }
+}
+
+/// Whether [`AdamW::step`] can update `p` in place: f32 on the CPU, variable and moments contiguous.
+fn fused_update_applies(p: &ParamState, grad: &Tensor) -> bool {
+    let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+    [p.var.as_tensor(), &p.exp_avg, &p.exp_avg_sq].iter().all(|t| cpu_f32(t) && t.is_contiguous()) && cpu_f32(grad)
+}
+
+/// Below this many elements a tensor is updated on one thread: splitting costs more than it saves.
+const PARALLEL_MIN: usize = 1 << 16;
+
+fn cpu_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
+        _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
+    }
+}
+
+fn cpu_f32_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a mut [f32]> {
+    match (storage, layout.contiguous_offsets()) {
+        (CpuStorage::F32(data), Some((start, end))) => Ok(&mut data[start..end]),
+        _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
+    }
+}
+
+/// Runs `f` over matching chunks of `dst` and the sources, in parallel for large tensors.
+fn zip_chunks<const N: usize>(dst: &mut [f32], srcs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) {
+    let chunk = if dst.len() < PARALLEL_MIN { dst.len().max(1) } else { dst.len().div_ceil(rayon::current_num_threads()) };
+    dst.par_chunks_mut(chunk).enumerate().for_each(|(i, d)| {
+        let start = i * chunk;
+        f(d, srcs.map(|s| &s[start..start + d.len()]))
+    });
+}
+
+/// `m ← β·m + (1 − β)·g` (or `g²`): one of Adam's moment estimates, in place.
+struct MomentUpdate {
+    beta: f64,
+    squared: bool,
+}
+
+impl InplaceOp2 for MomentUpdate {
+    fn name(&self) -> &'static str {
+        "adamw-moment"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
+        let (moment, grad) = (cpu_f32_mut(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
+        if moment.len() != grad.len() {
+            candle_core::bail!("{}: {} moments for {} gradients", self.name(), moment.len(), grad.len())
+        }
+        let (beta, rest) = (self.beta as f32, (1.0 - self.beta) as f32);
+        let squared = self.squared;
+        zip_chunks(moment, [grad], |m, [g]| {
+            for (m, &g) in m.iter_mut().zip(g) {
+                *m = *m * beta + (if squared { g * g } else { g }) * rest;
+            }
+        });
+        Ok(())
+    }
+}
+
+/// `θ ← θ·decay − step_size · m / (√v / bias2_sqrt + eps)`: decoupled weight decay and the Adam step.
+struct ParamUpdate {
+    decay: f64,
+    step_size: f64,
+    bias2_sqrt: f64,
+    eps: f64,
+}
+
+impl InplaceOp3 for ParamUpdate {
+    fn name(&self) -> &'static str {
+        "adamw-param"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<()> {
+        let theta = cpu_f32_mut(s1, l1, self.name())?;
+        let (m, v) = (cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
+        if m.len() != theta.len() || v.len() != theta.len() {
+            candle_core::bail!("{}: {} parameters for {}/{} moments", self.name(), theta.len(), m.len(), v.len())
+        }
+        let (decay, step_size, bias2_sqrt, eps) = (self.decay as f32, self.step_size as f32, self.bias2_sqrt as f32, self.eps as f32);
+        zip_chunks(theta, [m, v], |t, [m, v]| {
+            for ((t, &m), &v) in t.iter_mut().zip(m).zip(v) {
+                *t = *t * decay - step_size * (m / (v.sqrt() / bias2_sqrt + eps));
+            }
+        });
+        Ok(())
+    }
+}
+
+/// `Σ g²` in f64, without materializing a converted copy for CPU f32 tensors.
+fn sum_of_squares(g: &Tensor) -> Result<f64> {
+    if g.device().is_cpu() && g.dtype() == DType::F32 {
+        let g = g.contiguous()?;
+        let (storage, layout) = g.storage_and_layout();
+        if let Storage::Cpu(storage) = &*storage {
+            let values = cpu_f32(storage, layout, "sum of squares")?;
+            let chunk = PARALLEL_MIN;
+            return Ok(values.par_chunks(chunk).map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>()).sum());
+        }
+    }
+    Ok(g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?)
 }
 
 /// Scales the gradients of `vars` so that their global L2 norm is at most `max_norm`, exactly as
@@ -154,7 +271,7 @@ pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Res
     let mut sum_sq = 0f64;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sum_sq += g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+            sum_sq += sum_of_squares(g)?;
         }
     }
     let norm = sum_sq.sqrt();
@@ -241,6 +358,41 @@ mod tests {
         )?;
         fresh.load_state_tensors(&state)?;
         assert_eq!(fresh.step_count(), 2);
+        Ok(())
+    }
+
+    /// The in-place CPU update (f32) and the op-by-op one (taken for f64) agree over several steps,
+    /// with weight decay, two groups, a large tensor (split across threads) and a schedule factor.
+    #[test]
+    fn in_place_update_equals_op_by_op() -> Result<()> {
+        let dev = Device::Cpu;
+        let n = PARALLEL_MIN * 2 + 3;
+        let init: Vec<f32> = (0..n).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 0.999).collect();
+        let run = |dtype: DType| -> Result<Vec<f32>> {
+            let big = Var::from_tensor(&Tensor::new(init.as_slice(), &dev)?.to_dtype(dtype)?)?;
+            let small = Var::from_tensor(&Tensor::new(&[0.5f32, -1.5, 2.0], &dev)?.to_dtype(dtype)?)?;
+            let mut opt = AdamW::new(
+                vec![
+                    ParamGroup { name: "a".into(), lr: 0.01, weight_decay: 0.1, vars: vec![("big".into(), big.clone())] },
+                    ParamGroup { name: "b".into(), lr: 0.05, weight_decay: 0.0, vars: vec![("small".into(), small.clone())] },
+                ],
+                AdamWConfig::default(),
+            )?;
+            for step in 0..4 {
+                // loss = Σ sin(θ)·θ + Σ θ³: gradients that change with θ.
+                let loss = ((big.as_tensor().sin()? * big.as_tensor())?.sum_all()? + small.as_tensor().powf(3.0)?.sum_all()?)?;
+                let grads = loss.backward()?;
+                opt.step(&grads, 1.0 - 0.1 * step as f64)?;
+            }
+            let mut out = big.as_tensor().to_dtype(DType::F32)?.to_vec1::<f32>()?;
+            out.extend(small.as_tensor().to_dtype(DType::F32)?.to_vec1::<f32>()?);
+            Ok(out)
+        };
+        let (fused, reference) = (run(DType::F32)?, run(DType::F64)?);
+        let worst = fused.iter().zip(&reference).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-5, "in-place and op-by-op AdamW differ by {worst}");
+        let moved = fused.iter().zip(init.iter().chain(&[0.5, -1.5, 2.0])).filter(|(a, b)| a != b).count();
+        assert_eq!(moved, n + 3, "every parameter moves");
         Ok(())
     }
 

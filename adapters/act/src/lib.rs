@@ -7,6 +7,7 @@
 //! Tensor names follow LeRobot's `model.safetensors` (without the `model.` prefix inside [`Act`]).
 
 pub mod audit;
+mod channel_ops;
 pub mod checkpoint;
 pub mod config;
 mod im2col;

@@ -3,18 +3,24 @@
 //! no `fc`), as ACT uses it. Written here because candle-transformers' ResNet pools globally and its stem
 //! max-pool has no backward.
 
-use candle_core::{Module, Result, Tensor};
+use std::sync::Arc;
+
+use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use crate::channel_ops::{AffineAct, AffineAddRelu, ChannelAffine};
 use crate::im2col::Im2Col;
 
 /// torchvision's `FrozenBatchNorm2d`: `x · w/√(var + eps) + (b − mean · w/√(var + eps))` with all four
 /// tensors as buffers (never trained). The affine map is folded once at construction and applied over the
-/// channel (last) axis of channels-last maps.
+/// channel (last) axis of channels-last maps, fused with the ReLU (and residual add) that follows it: one
+/// custom op on the CPU (see [`crate::channel_ops`]), tensor ops elsewhere.
 #[derive(Debug, Clone)]
 struct FrozenBatchNorm2d {
     scale: Tensor,
     shift: Tensor,
+    /// The same map as host vectors, for the fused CPU ops (f32 only).
+    cpu: Option<ChannelAffine>,
 }
 
 impl FrozenBatchNorm2d {
@@ -26,13 +32,34 @@ impl FrozenBatchNorm2d {
         }
         let scale = (w / (var + 1e-5)?.sqrt()?)?.detach();
         let shift = (b - (mean * &scale)?)?.detach();
-        Ok(Self { scale, shift })
+        let cpu = if scale.device().is_cpu() && scale.dtype() == DType::F32 {
+            Some(ChannelAffine { scale: Arc::new(scale.to_vec1()?), shift: Arc::new(shift.to_vec1()?) })
+        } else {
+            None
+        };
+        Ok(Self { scale, shift, cpu })
     }
-}
 
-impl Module for FrozenBatchNorm2d {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        xs.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)
+    /// The fused CPU op applies to `x` (f32 on the CPU).
+    fn fused_for(&self, x: &Tensor) -> Option<&ChannelAffine> {
+        self.cpu.as_ref().filter(|_| x.device().is_cpu() && x.dtype() == DType::F32)
+    }
+
+    /// `relu?(bn(x))`.
+    fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
+        if let Some(affine) = self.fused_for(x) {
+            return x.contiguous()?.apply_op1(AffineAct { affine: affine.clone(), relu });
+        }
+        let y = x.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)?;
+        if relu { y.relu() } else { Ok(y) }
+    }
+
+    /// `relu(bn(x) + skip)`.
+    fn forward_add_relu(&self, x: &Tensor, skip: &Tensor) -> Result<Tensor> {
+        if let Some(affine) = self.fused_for(x) {
+            return x.contiguous()?.apply_op2(&skip.contiguous()?, AffineAddRelu { affine: affine.clone() });
+        }
+        (x.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)? + skip)?.relu()
     }
 }
 
@@ -144,13 +171,12 @@ impl BasicBlock {
 
 impl Module for BasicBlock {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let y = self.bn1.forward(&self.conv1.forward(xs)?)?.relu()?;
-        let y = self.bn2.forward(&self.conv2.forward(&y)?)?;
+        let y = self.bn1.forward(&self.conv1.forward(xs)?, true)?;
         let skip = match &self.downsample {
-            Some((c, bn)) => bn.forward(&c.forward(xs)?)?,
+            Some((c, bn)) => bn.forward(&c.forward(xs)?, false)?,
             None => xs.clone(),
         };
-        (y + skip)?.relu()
+        self.bn2.forward_add_relu(&self.conv2.forward(&y)?, &skip)
     }
 }
 
@@ -204,7 +230,7 @@ impl ResNet18 {
 
 impl Module for ResNet18 {
     fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let mut x = self.bn1.forward(&self.conv1.forward(xs)?)?.relu()?;
+        let mut x = self.bn1.forward(&self.conv1.forward(xs)?, true)?;
         x = max_pool_3x3_s2(&x)?;
         for layer in &self.layers {
             for block in layer {
@@ -226,6 +252,42 @@ mod tests {
     }
     fn nchw(x: &Tensor) -> Result<Tensor> {
         x.permute((0, 3, 1, 2))?.contiguous()
+    }
+
+    /// The fused CPU batch-norm ops equal the tensor-op version, forward and backward.
+    #[test]
+    fn fused_batch_norm_matches_tensor_ops() -> Result<()> {
+        let dev = Device::Cpu;
+        let c = 5;
+        let stats = std::collections::HashMap::from([
+            ("weight".to_string(), Tensor::randn(1f32, 0.3, c, &dev)?),
+            ("bias".to_string(), Tensor::randn(0f32, 0.3, c, &dev)?),
+            ("running_mean".to_string(), Tensor::randn(0f32, 0.3, c, &dev)?),
+            ("running_var".to_string(), (Tensor::randn(0f32, 0.3, c, &dev)?.abs()? + 0.5)?),
+        ]);
+        let fused = FrozenBatchNorm2d::new(c, VarBuilder::from_tensors(stats, DType::F32, &dev), &mut Vec::new())?;
+        assert!(fused.cpu.is_some());
+        let plain = FrozenBatchNorm2d { cpu: None, ..fused.clone() };
+        // Larger than one thread's share, so the parallel split is exercised too.
+        let x = Var::randn(0f32, 1.0, (2, 70, 50, c), &dev)?;
+        let skip = Var::randn(0f32, 1.0, (2, 70, 50, c), &dev)?;
+        let target = Tensor::randn(0f32, 1.0, (2, 70, 50, c), &dev)?;
+        let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+        for relu in [false, true] {
+            let (a, b) = (fused.forward(x.as_tensor(), relu)?, plain.forward(x.as_tensor(), relu)?);
+            assert!(max_diff(&a, &b)? < 1e-6, "relu {relu}: forward");
+            let (ga, gb) = ((&a * &target)?.sum_all()?.backward()?, (&b * &target)?.sum_all()?.backward()?);
+            assert!(max_diff(ga.get(&x).unwrap(), gb.get(&x).unwrap())? < 1e-6, "relu {relu}: gradient");
+        }
+        let (a, b) = (fused.forward_add_relu(x.as_tensor(), skip.as_tensor())?, plain.forward_add_relu(x.as_tensor(), skip.as_tensor())?);
+        assert!(max_diff(&a, &b)? < 1e-6, "add-relu forward");
+        let (ga, gb) = ((&a * &target)?.sum_all()?.backward()?, (&b * &target)?.sum_all()?.backward()?);
+        for v in [&x, &skip] {
+            let (da, db) = (ga.get(v).unwrap(), gb.get(v).unwrap());
+            assert!(max_diff(da, db)? < 1e-6, "add-relu gradient");
+            assert!(da.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        }
+        Ok(())
     }
 
     #[test]
