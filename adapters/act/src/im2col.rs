@@ -48,24 +48,34 @@ impl CustomOp1 for Im2Col {
         let (ho, wo) = self.out_size(h, w);
         let kk = self.k * self.k;
         let row = kk * c;
-        let mut out = vec![0f32; b * ho * wo * row];
-        out.par_chunks_mut(wo * row).enumerate().for_each(|(by, dst)| {
+        let total = b * ho * wo * row;
+        // Every entry is written exactly once below (zero outside the map), so the buffer is not zero-filled
+        // first: that fill was a pass as large as the whole im2col.
+        let mut out: Vec<f32> = Vec::with_capacity(total);
+        let zeros = vec![0f32; c];
+        out.spare_capacity_mut()[..total].par_chunks_mut(wo * row).enumerate().for_each(|(by, dst)| {
             let (bi, oy) = (by / ho, by % ho);
-            for ox in 0..wo {
-                let out_row = &mut dst[ox * row..(ox + 1) * row];
+            let mut sources: Vec<&[f32]> = vec![&zeros; kk];
+            for (ox, out_row) in dst.chunks_exact_mut(row).enumerate() {
                 for ky in 0..self.k {
                     for kx in 0..self.k {
-                        if let Some((iy, ix)) = self.source(oy, ox, ky, kx, h, w) {
-                            let src = &x[((bi * h + iy) * w + ix) * c..][..c];
-                            let offset = ky * self.k + kx;
-                            for (ci, v) in src.iter().enumerate() {
-                                out_row[ci * kk + offset] = *v;
-                            }
-                        }
+                        sources[ky * self.k + kx] = match self.source(oy, ox, ky, kx, h, w) {
+                            Some((iy, ix)) => &x[((bi * h + iy) * w + ix) * c..][..c],
+                            None => &zeros,
+                        };
+                    }
+                }
+                // Entry `ci·k² + offset`: written in order, reading the k² source pixels side by side.
+                for (ci, entries) in out_row.chunks_exact_mut(kk).enumerate() {
+                    for (entry, src) in entries.iter_mut().zip(&sources) {
+                        entry.write(src[ci]);
                     }
                 }
             }
         });
+        // SAFETY: the chunks above cover `out[..total]` (b·ho rows of wo·row entries each), and each entry
+        // of each chunk is written once.
+        unsafe { out.set_len(total) };
         Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, row))))
     }
 
