@@ -1,13 +1,18 @@
-//! im2col for channels-last maps as a candle custom op with a backward pass (col2im), for the CPU.
+//! The convolution of ResNet on channels-last f32 maps on the CPU, as one candle custom op: im2col, then one
+//! gemm with the weight as stored; backward by gemms and col2im.
 //!
-//! Output row `(b, oy, ox)` holds entry `c·k² + ky·k + kx` = channel `c` of input pixel
+//! im2col row `(b, oy, ox)` holds entry `c·k² + ky·k + kx` = channel `c` of input pixel
 //! `(oy·s + ky − p, ox·s + kx − p)` (zero outside): PyTorch's `(out, in, kh, kw)` weight order, so the
-//! convolution is one matmul with the weight as stored, viewed `(out, in·k²)` and transposed — no per-pass
-//! weight copy (which would cost as much as the convolution itself at small image sizes). candle's own
-//! conv2d on CPU works on channels-first maps and transposes its result; this keeps activations
-//! channels-last (token-major for ACT's encoder) throughout.
+//! convolution multiplies by the weight viewed `(out, in·k²)` and transposed — no per-pass weight copy
+//! (which would cost as much as the convolution itself at small image sizes). candle's own conv2d on CPU
+//! works on channels-first maps and transposes its result; this keeps activations channels-last
+//! (token-major for ACT's encoder) throughout.
+//!
+//! One op rather than im2col + matmul nodes: candle's backward gives every node a zero-filled gradient
+//! accumulator and adds into it, which for the im2col matrix (k² times the input) was two extra passes
+//! over the largest buffer of the step. Here the column gradient goes straight into col2im.
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 #[derive(Debug, Clone, Copy)]
@@ -29,22 +34,9 @@ impl Im2Col {
         let ix = (ox * self.stride + kx).checked_sub(self.padding)?;
         (iy < h && ix < w).then_some((iy, ix))
     }
-}
 
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = storage else { candle_core::bail!("{op}: only f32 is supported") };
-    let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("{op}: the input must be contiguous") };
-    Ok(&data[start..end])
-}
-
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "im2col-nhwc"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(storage, layout, self.name())?;
-        let (b, h, w, c) = layout.shape().dims4()?;
+    /// The `(b·ho·wo, k²·c)` im2col matrix of the contiguous `(b, h, w, c)` map `x`.
+    fn columns(&self, x: &[f32], (b, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
         let (ho, wo) = self.out_size(h, w);
         let kk = self.k * self.k;
         let row = kk * c;
@@ -76,13 +68,26 @@ impl CustomOp1 for Im2Col {
         // SAFETY: the chunks above cover `out[..total]` (b·ho rows of wo·row entries each), and each entry
         // of each chunk is written once.
         unsafe { out.set_len(total) };
-        Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, row))))
+        out
+    }
+}
+
+fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else { candle_core::bail!("{op}: only f32 is supported") };
+    let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("{op}: the input must be contiguous") };
+    Ok(&data[start..end])
+}
+
+impl CustomOp1 for Im2Col {
+    fn name(&self) -> &'static str {
+        "im2col-nhwc"
     }
 
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        let (b, h, w, c) = arg.dims4()?;
-        let col2im = Col2Im { op: *self, b, h, w, c };
-        Ok(Some(grad_res.contiguous()?.apply_op1_no_bwd(&col2im)?))
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(storage, layout, self.name())?;
+        let (b, h, w, c) = layout.shape().dims4()?;
+        let (ho, wo) = self.out_size(h, w);
+        Ok((CpuStorage::F32(self.columns(x, (b, h, w, c))), Shape::from((b * ho * wo, self.k * self.k * c))))
     }
 }
 
@@ -127,5 +132,83 @@ impl CustomOp1 for Col2Im {
             }
         });
         Ok((CpuStorage::F32(out), Shape::from((b, h, w, c))))
+    }
+}
+
+/// `(B, H, W, in) ⊛ (out, in, k, k) → (B, ho, wo, out)`: a bias-free convolution of a contiguous channels-last
+/// f32 map with a contiguous PyTorch-layout weight.
+#[derive(Debug, Clone, Copy)]
+pub struct Conv2dNhwc {
+    pub geometry: Im2Col,
+}
+
+/// `dst (m, n) = lhs (m, k) · rhsᵀ` where `rhs` is `(n, k)` row-major: the convolution's product with the
+/// weight as stored. `dst` is fully written (gemm with `read_dst = false`).
+fn matmul_weight_t(lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Result<Vec<f32>> {
+    if lhs.len() != m * k || rhs.len() != n * k {
+        candle_core::bail!("conv2d-nhwc: {} and {} values for ({m}, {k})·({n}, {k})ᵀ", lhs.len(), rhs.len())
+    }
+    let mut dst: Vec<f32> = Vec::with_capacity(m * n);
+    let threads = rayon::current_num_threads();
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the pointers cover (m, k), (n, k) and (m, n) row-major buffers (checked above, and `dst` has
+    // capacity m·n); with `read_dst = false` gemm only writes dst, every entry of it, before `set_len`.
+    unsafe {
+        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, false, lhs.as_ptr(), 1, k as isize, rhs.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, parallelism);
+        dst.set_len(m * n);
+    }
+    Ok(dst)
+}
+
+impl CustomOp2 for Conv2dNhwc {
+    fn name(&self) -> &'static str {
+        "conv2d-nhwc"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, weight) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        let (b, h, w, c) = l1.shape().dims4()?;
+        let (cout, cin, kh, kw) = l2.shape().dims4()?;
+        let k = self.geometry.k;
+        if (cin, kh, kw) != (c, k, k) {
+            candle_core::bail!("{}: weight {:?} for a {k}×{k} convolution of {c} channels", self.name(), l2.shape())
+        }
+        let (ho, wo) = self.geometry.out_size(h, w);
+        let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
+        let owned;
+        let cols: &[f32] = if pointwise {
+            x
+        } else {
+            owned = self.geometry.columns(x, (b, h, w, c));
+            &owned
+        };
+        let out = matmul_weight_t(cols, weight, b * ho * wo, cout, k * k * c)?;
+        Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, cout))))
+    }
+
+    fn bwd(&self, x: &Tensor, weight: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (b, h, w, c) = x.dims4()?;
+        let (cout, _, k, _) = weight.dims4()?;
+        let (ho, wo) = self.geometry.out_size(h, w);
+        let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
+        // The input's gradient only where something upstream needs it (not for the image into the stem).
+        let needs_input_grad = x.track_op();
+        let grad = grad.contiguous()?.reshape((b * ho * wo, cout))?;
+        // The columns are recomputed rather than kept from the forward pass: one im2col is cheaper than
+        // holding k² copies of every input map for the whole step.
+        let x = x.contiguous()?;
+        let cols = if pointwise { x.reshape((b * h * w, c))? } else { x.apply_op1_no_bwd(&self.geometry)? };
+        let grad_weight = grad.t()?.matmul(&cols)?.reshape(weight.dims())?;
+        let grad_x = if needs_input_grad {
+            let grad_cols = grad.matmul(&weight.reshape((cout, k * k * c))?)?;
+            Some(if pointwise {
+                grad_cols.reshape((b, h, w, c))?
+            } else {
+                grad_cols.apply_op1_no_bwd(&Col2Im { op: self.geometry, b, h, w, c })?
+            })
+        } else {
+            None
+        };
+        Ok((grad_x, Some(grad_weight)))
     }
 }

@@ -9,7 +9,7 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::channel_ops::{AffineAct, AffineAddRelu, ChannelAffine};
-use crate::im2col::Im2Col;
+use crate::im2col::{Conv2dNhwc, Im2Col};
 
 /// torchvision's `FrozenBatchNorm2d`: `x · w/√(var + eps) + (b − mean · w/√(var + eps))` with all four
 /// tensors as buffers (never trained). The affine map is folded once at construction and applied over the
@@ -105,7 +105,7 @@ fn window(xp: &Tensor, dy: usize, dx: usize, ho: usize, wo: usize, stride: usize
     }
 }
 
-/// A bias-free convolution on channels-last maps: im2col (see [`Im2Col`]) and one matmul with PyTorch's
+/// A bias-free convolution on channels-last maps: im2col and one matmul with PyTorch's
 /// `(out, in, kh, kw)` weight viewed as `(in·kh·kw, out)`. Output `(B, ho, wo, out)` comes out
 /// channels-last, with no layout copy.
 #[derive(Debug, Clone)]
@@ -125,20 +125,14 @@ impl Conv {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, h, w, cin) = x.dims4()?;
-        let cout = self.weight.dim(0)?;
-        let k = self.k;
-        let op = Im2Col { k, stride: self.stride, padding: self.padding };
-        let (ho, wo) = op.out_size(h, w);
-        if !x.device().is_cpu() || x.dtype() != candle_core::DType::F32 {
-            // The im2col op is CPU/f32 only: elsewhere use candle's conv2d on channels-first maps.
+        let geometry = Im2Col { k: self.k, stride: self.stride, padding: self.padding };
+        if !x.device().is_cpu() || x.dtype() != DType::F32 {
+            // The channels-last op is CPU/f32 only: elsewhere use candle's conv2d on channels-first maps.
             let cfg = candle_nn::Conv2dConfig { padding: self.padding, stride: self.stride, dilation: 1, groups: 1, cudnn_fwd_algo: None };
             let y = candle_nn::Conv2d::new(self.weight.clone(), None, cfg).forward(&x.permute((0, 3, 1, 2))?.contiguous()?)?;
             return y.permute((0, 2, 3, 1))?.contiguous();
         }
-        let weight = self.weight.reshape((cout, cin * k * k))?.t()?; // (in·kh·kw, out), a view
-        let cols = if k == 1 && self.stride == 1 { x.clone() } else { x.contiguous()?.apply_op1(op)? };
-        cols.reshape((b * ho * wo, k * k * cin))?.matmul(&weight)?.reshape((b, ho, wo, cout))
+        x.contiguous()?.apply_op2(&self.weight.contiguous()?, Conv2dNhwc { geometry })
     }
 }
 
