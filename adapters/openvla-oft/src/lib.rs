@@ -12,17 +12,20 @@
 //! towers, projector and LLM can carry a LoRA adapter (`maq-lora`), as OpenVLA-OFT fine-tunes with r = 32.
 
 pub mod audit;
+pub mod checkpoint;
 pub mod config;
 pub mod llama;
 pub mod model;
 pub mod policy;
+pub mod preprocess;
 pub mod tokenizer;
 pub mod vit;
 
 pub use config::{LlamaConfig, OftConfig, PromptTokens, VitConfig};
 pub use model::{fuse_camera_images, OftInputs, OftOutput, OpenVlaOft};
 pub use policy::OftPolicy;
-pub use tokenizer::{prompt_text, ByteLevelTokenizer, PromptTokenizer};
+pub use checkpoint::{load_checkpoint, HfLoadOptions, OftCheckpoint};
+pub use tokenizer::{prompt_text, ByteLevelTokenizer, HfTokenizer, PromptTokenizer};
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
@@ -36,6 +39,8 @@ pub enum Error {
     Config(String),
     #[error("OpenVLA-OFT input: {0}")]
     Input(String),
+    #[error("OpenVLA-OFT checkpoint: {0}")]
+    Checkpoint(String),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

@@ -15,6 +15,7 @@ use maq::{Batch, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, Polic
 use serde::{Deserialize, Serialize};
 
 use crate::audit::is_film;
+use crate::checkpoint::{load_checkpoint, HfLoadOptions};
 use crate::config::OftConfig;
 use crate::model::{fuse_camera_images, OftInputs, OpenVlaOft, QUERY_PREFIX};
 use crate::tokenizer::{ByteLevelTokenizer, PromptTokenizer};
@@ -77,6 +78,26 @@ impl OftPolicy {
         let varmap = VarMap::new();
         let vb = maq::params::seeded_var_builder(&varmap, seed, DType::F32, device);
         Self::from_varmap(cfg, normalizer, tokenizer, varmap, vb)
+    }
+
+    /// An OpenVLA-OFT checkpoint in its Hugging Face layout (see [`crate::checkpoint`]) for inference in f32 on
+    /// `device`: actions and proprio normalized with the chosen dataset's q01/q99 and mask (`BOUNDS_Q99`),
+    /// prompts tokenized by the checkpoint's `tokenizer.json`, the LoRA adapter applied when asked for. Its
+    /// weights are constants (memory-mapped on CPU): such a policy has no trainable variables and is not
+    /// re-saved by [`Policy::save`].
+    pub fn from_hf_checkpoint(dir: &Path, options: &HfLoadOptions, device: &Device) -> Result<Self> {
+        let ckpt = load_checkpoint(dir, options, DType::F32, device)?;
+        let lora = match (&ckpt.lora_adapter, options.apply_lora_adapter) {
+            (Some(adapter), true) => Some(maq_lora::LoraBuilder::from_adapter(adapter, DType::F32, device)?),
+            _ => None,
+        };
+        let model = OpenVlaOft::new(&ckpt.config, ckpt.weights.clone(), lora.as_ref())?;
+        if let Some(lora) = &lora {
+            lora.finish()?;
+        }
+        let normalizer = ckpt.statistics.normalizer(&ckpt.config, device)?;
+        let cfg = ckpt.config;
+        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer: Box::new(ckpt.tokenizer), varmap: VarMap::new() })
     }
 
     /// The features a policy of `cfg` normalizes, for building its [`Normalizer`].
@@ -143,7 +164,14 @@ impl OftPolicy {
         }
         let pixel_values = fuse_camera_images(&self.cfg, &images)?; // (B, 6·n, S, S)
         let proprio = match self.cfg.proprio_dim {
-            Some(p) => Some(self.normalizer.normalize(STATE_KEY, &self.input(batch, STATE_KEY, &[p])?)?),
+            Some(p) => {
+                let state = self.normalizer.normalize(STATE_KEY, &self.input(batch, STATE_KEY, &[p])?)?;
+                // OpenVLA-OFT clips bounds-normalized proprio to [-1, 1] (training data and `normalize_proprio`).
+                match self.normalizer.norm_map().get("STATE") {
+                    Some(NormMode::MinMax | NormMode::Quantiles) => Some(state.clamp(-1f32, 1f32)?),
+                    _ => Some(state),
+                }
+            }
             None => None,
         };
         let prompt_ids = batch.instructions.iter().map(|i| self.tokenizer.encode_prompt(i)).collect::<Result<Vec<_>>>()?;
@@ -179,6 +207,9 @@ impl OftPolicy {
     }
 
     fn save_dir(&self, dir: &Path) -> Result<()> {
+        if self.varmap.all_vars().is_empty() {
+            return Err(Error::Config("this policy's weights are a checkpoint's constants (from_hf_checkpoint): keep that directory instead".into()));
+        }
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
         let tensors: HashMap<String, Tensor> =
             self.varmap.data().lock().expect("varmap lock").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();

@@ -1,8 +1,9 @@
 //! The prompt and how it becomes token ids.
 //!
-//! Checkpoints ship Llama-2's SentencePiece tokenizer; loading it belongs with checkpoint loading. Until a
-//! policy has one, [`ByteLevelTokenizer`] gives random-weight models (the tiny preset) a deterministic,
-//! dependency-free tokenization so that the whole pipeline runs from instruction strings.
+//! Checkpoints ship Llama-2's tokenizer as `tokenizer.json`, read by [`HfTokenizer`] (the `tokenizers` crate,
+//! as transformers' `LlamaTokenizerFast` runs it). Random-weight models without one (the tiny preset) use
+//! [`ByteLevelTokenizer`], a deterministic, dependency-free tokenization, so that the whole pipeline runs
+//! from instruction strings.
 
 use crate::config::PromptTokens;
 use crate::{Error, Result};
@@ -56,6 +57,46 @@ impl PromptTokenizer for ByteLevelTokenizer {
     fn encode_prompt(&self, instruction: &str) -> Result<Vec<u32>> {
         let text = prompt_text(instruction);
         Ok(std::iter::once(self.bos).chain(text.bytes().map(|b| self.offset + b as u32)).collect())
+    }
+}
+
+/// A Hugging Face `tokenizer.json`; encodes with its special tokens (Llama's post-processor prepends `<s>`).
+pub struct HfTokenizer {
+    path: std::path::PathBuf,
+    inner: tokenizers::Tokenizer,
+}
+
+impl HfTokenizer {
+    pub fn from_file(path: &std::path::Path) -> Result<Self> {
+        if !path.is_file() {
+            return Err(Error::Checkpoint(format!("{}: missing (the checkpoint's tokenizer)", path.display())));
+        }
+        let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| Error::Checkpoint(format!("{}: cannot read the tokenizer: {e}", path.display())))?;
+        Ok(Self { path: path.to_path_buf(), inner })
+    }
+
+    /// The id of token `token`, added tokens included.
+    pub fn token_id(&self, token: &str) -> Option<u32> {
+        self.inner.token_to_id(token)
+    }
+
+    /// Ids in use, added tokens included.
+    pub fn vocab_size(&self) -> usize {
+        self.inner.get_vocab_size(true)
+    }
+}
+
+impl PromptTokenizer for HfTokenizer {
+    fn kind(&self) -> &'static str {
+        "tokenizer_json"
+    }
+
+    fn encode_prompt(&self, instruction: &str) -> Result<Vec<u32>> {
+        let encoding = self
+            .inner
+            .encode(prompt_text(instruction), true)
+            .map_err(|e| Error::Input(format!("{}: cannot tokenize {instruction:?}: {e}", self.path.display())))?;
+        Ok(encoding.get_ids().to_vec())
     }
 }
 

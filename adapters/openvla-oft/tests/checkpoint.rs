@@ -1,0 +1,188 @@
+//! Loading OpenVLA-OFT's Hugging Face checkpoint layout, against the tiny checkpoint and reference outputs of
+//! scripts/gen_oft_checkpoint.py (PyTorch / PEFT / transformers / TensorFlow on CPU).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use maq::Batch;
+use maq_openvla_oft::preprocess::{center_crop, resize_lanczos3, RgbImage};
+use maq_openvla_oft::{load_checkpoint, HfLoadOptions, OftConfig, OftPolicy, PromptTokenizer};
+
+const UNNORM_KEY: &str = "libero_spatial_no_noops";
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/openvla_oft_ckpt")
+}
+
+fn checkpoint_dir() -> PathBuf {
+    fixtures().join("checkpoint")
+}
+
+fn options(apply_lora_adapter: bool) -> HfLoadOptions {
+    HfLoadOptions { preset: Some(OftConfig::tiny()), unnorm_key: Some(UNNORM_KEY.into()), apply_lora_adapter }
+}
+
+fn reference() -> (HashMap<String, Tensor>, Vec<String>) {
+    let path = fixtures().join("reference.safetensors");
+    let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let instructions: Vec<String> = serde_json::from_str(&meta.metadata().as_ref().unwrap()["instructions"]).unwrap();
+    (tensors, instructions)
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+fn predict(policy: &OftPolicy, reference: &HashMap<String, Tensor>, instructions: &[String]) -> Tensor {
+    let raw = &reference["raw_images"]; // (B, cameras, 3, S, S)
+    let mut batch = Batch::new();
+    for (i, camera) in policy.config().cameras.iter().enumerate() {
+        batch.tensors.insert(camera.clone(), raw.narrow(1, i, 1).unwrap().squeeze(1).unwrap());
+    }
+    batch.tensors.insert("observation.state".into(), reference["proprio"].clone());
+    batch.instructions = instructions.to_vec();
+    policy.predict_chunk(&batch).unwrap()
+}
+
+#[test]
+fn tiny_hf_checkpoint_reproduces_the_reference_actions_and_tokens() {
+    let (reference, instructions) = reference();
+    let policy = OftPolicy::from_hf_checkpoint(&checkpoint_dir(), &options(false), &Device::Cpu).unwrap();
+    let cfg = policy.config();
+    // What the HF files do not say came from the preset; the rest from the tensors.
+    assert_eq!((cfg.chunk_size, cfg.action_dim, cfg.proprio_dim, cfg.llm.vocab_size, cfg.use_film), (3, 4, Some(5), 128, false));
+    for (i, instruction) in instructions.iter().enumerate() {
+        let want: Vec<u32> = reference[&format!("prompt_ids.{i}")].to_vec1::<i64>().unwrap().into_iter().map(|x| x as u32).collect();
+        let ids = maq_openvla_oft::HfTokenizer::from_file(&checkpoint_dir().join("tokenizer.json")).unwrap().encode_prompt(instruction).unwrap();
+        assert_eq!(ids, want, "token ids of {instruction:?}");
+    }
+    // Both samples in one padded batch; the reference ran them one at a time (batch 1, as OFT's eval does).
+    let actions = predict(&policy, &reference, &instructions);
+    let diff = max_abs_diff(&actions, &reference["actions"]);
+    assert!(diff <= 1e-4, "un-normalized actions differ from the reference by {diff}");
+
+    let with_lora = OftPolicy::from_hf_checkpoint(&checkpoint_dir(), &options(true), &Device::Cpu).unwrap();
+    let actions = predict(&with_lora, &reference, &instructions);
+    let diff = max_abs_diff(&actions, &reference["actions_with_lora_adapter"]);
+    assert!(diff <= 1e-4, "actions with the PEFT adapter differ from PEFT's by {diff}");
+}
+
+#[test]
+fn weights_load_in_the_requested_dtype() {
+    for dtype in [DType::BF16, DType::F16, DType::F32] {
+        let ckpt = load_checkpoint(&checkpoint_dir(), &options(false), dtype, &Device::Cpu).unwrap();
+        let t = ckpt.weights.get((128, 32), "language_model.model.embed_tokens.weight").unwrap();
+        assert_eq!(t.dtype(), dtype);
+        let head = ckpt.weights.get((4, 32), "action_head.model.fc2.weight").unwrap();
+        assert_eq!(head.dtype(), dtype, "the .pt modules too");
+        assert!(ckpt.lora_adapter.is_none(), "the merged shards need no adapter: it is read only when applied");
+        assert_eq!(ckpt.statistics.unnorm_key, UNNORM_KEY);
+        assert_eq!(ckpt.statistics.action.mask, vec![true, true, true, false]);
+    }
+}
+
+/// A copy of the fixture checkpoint to break.
+fn scratch() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let copy = |from: &Path, to: &Path| {
+        for entry in std::fs::read_dir(from).unwrap() {
+            let p = entry.unwrap().path();
+            if p.is_file() {
+                std::fs::copy(&p, to.join(p.file_name().unwrap())).unwrap();
+            }
+        }
+    };
+    copy(&checkpoint_dir(), dir.path());
+    std::fs::create_dir(dir.path().join("lora_adapter")).unwrap();
+    copy(&checkpoint_dir().join("lora_adapter"), &dir.path().join("lora_adapter"));
+    dir
+}
+
+fn load_error(dir: &Path, options: &HfLoadOptions) -> String {
+    match load_checkpoint(dir, options, DType::F32, &Device::Cpu) {
+        Ok(_) => panic!("loading {} must fail", dir.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn broken_checkpoints_are_rejected_with_the_file_and_key() {
+    let opts = options(false);
+    // Statistics of two datasets: unnorm_key must choose, and a wrong one lists the keys.
+    let err = load_error(&checkpoint_dir(), &HfLoadOptions { unnorm_key: None, ..opts.clone() });
+    assert!(err.contains("unnorm_key") && err.contains("libero_object_no_noops"), "{err}");
+    let err = load_error(&checkpoint_dir(), &HfLoadOptions { unnorm_key: Some("bridge".into()), ..opts.clone() });
+    assert!(err.contains("'bridge'") && err.contains(UNNORM_KEY), "{err}");
+    // Without a preset the chunk length cannot be known for 4-d actions.
+    let err = load_error(&checkpoint_dir(), &HfLoadOptions { preset: None, ..opts.clone() });
+    assert!(err.contains("4-d actions") && err.contains("preset"), "{err}");
+
+    let dir = scratch();
+    let shard = dir.path().join("model-00002-of-00002.safetensors");
+    let bytes = std::fs::read(&shard).unwrap();
+    std::fs::write(&shard, &bytes[..bytes.len() / 2]).unwrap();
+    let err = load_error(dir.path(), &opts);
+    assert!(err.contains("model-00002-of-00002.safetensors"), "a truncated shard is named: {err}");
+    std::fs::remove_file(&shard).unwrap();
+    let err = load_error(dir.path(), &opts);
+    assert!(err.contains("model-00002-of-00002.safetensors") && err.contains("missing"), "{err}");
+    std::fs::write(&shard, &bytes).unwrap();
+
+    // A tensor the index lists in another shard than the one holding it.
+    let index_path = dir.path().join("model.safetensors.index.json");
+    let index = std::fs::read_to_string(&index_path).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&index).unwrap();
+    let name = "language_model.model.norm.weight";
+    let listed = v["weight_map"][name].as_str().unwrap().to_string();
+    let other = if listed.contains("00001") { "model-00002-of-00002.safetensors" } else { "model-00001-of-00002.safetensors" };
+    v["weight_map"][name] = other.into();
+    std::fs::write(&index_path, v.to_string()).unwrap();
+    let err = load_error(dir.path(), &opts);
+    assert!(err.contains(name) && err.contains(other), "{err}");
+    std::fs::write(&index_path, index).unwrap();
+
+    // The head's pickle without a tensor, then a mis-shaped config (more layers than the shards hold).
+    let head = dir.path().join("action_head--150000_checkpoint.pt");
+    let head_bytes = std::fs::read(&head).unwrap();
+    std::fs::write(&head, b"not a zip").unwrap();
+    let err = load_error(dir.path(), &opts);
+    assert!(err.contains("action_head--150000_checkpoint.pt"), "{err}");
+    std::fs::write(&head, head_bytes).unwrap();
+    let mut preset = OftConfig::tiny();
+    preset.dino.num_heads = 3;
+    let err = load_error(dir.path(), &HfLoadOptions { preset: Some(preset), ..opts.clone() });
+    assert!(err.contains("heads"), "{err}");
+
+    std::fs::remove_file(dir.path().join("tokenizer.json")).unwrap();
+    let err = load_error(dir.path(), &opts);
+    assert!(err.contains("tokenizer.json") && err.contains("missing"), "{err}");
+    assert!(load_error(&dir.path().join("nope"), &opts).contains("not a checkpoint directory"));
+}
+
+#[test]
+fn preprocessing_matches_tensorflow() {
+    let path = fixtures().join("preprocess.safetensors");
+    let t = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let image = |name: &str| {
+        let x = &t[name];
+        let (h, w, _) = x.dims3().unwrap();
+        RgbImage::new(h, w, x.flatten_all().unwrap().to_vec1::<u8>().unwrap()).unwrap()
+    };
+    let mismatches = |a: &RgbImage, b: &RgbImage| -> (usize, u8) {
+        let d: Vec<u8> = a.pixels.iter().zip(&b.pixels).map(|(x, y)| x.abs_diff(*y)).collect();
+        (d.iter().filter(|&&x| x > 0).count(), d.into_iter().max().unwrap_or(0))
+    };
+    for case in ["down", "up"] {
+        let want = image(&format!("{case}.resized"));
+        let got = resize_lanczos3(&image(&format!("{case}.input")), want.height, want.width).unwrap();
+        // f32 sums in another order can move a value that sits on .5 by one level; nothing else may differ.
+        let (n, max) = mismatches(&got, &want);
+        assert!(max <= 1 && n * 100 <= want.pixels.len(), "{case}: resize differs in {n} values, by up to {max}");
+        let crop = center_crop(&want, 0.9).unwrap();
+        let (n, max) = mismatches(&crop, &image(&format!("{case}.cropped")));
+        assert!(max <= 1 && n * 100 <= want.pixels.len(), "{case}: center crop differs in {n} values, by up to {max}");
+    }
+}
