@@ -42,8 +42,9 @@ pub struct AuditArgs {
     /// Router of the mixture (default: the paper's choice for the backbone)
     #[arg(long, value_enum)]
     router: Option<RouterArg>,
-    /// Backbone config file (JSON) instead of the default geometry
-    #[arg(long)]
+    /// Backbone config file (JSON) or checkpoint directory (openvla-oft: also the Hugging Face layout, with
+    /// --preset for what its files do not store) instead of the default geometry
+    #[arg(long, visible_alias = "checkpoint")]
     config: Option<PathBuf>,
     /// Named geometry of the backbone (openvla-oft: libero, aloha or tiny; default libero)
     #[arg(long)]

@@ -4,9 +4,11 @@ use std::path::Path;
 
 use anyhow::{bail, Context};
 use clap::ValueEnum;
-use maq::{Audit, MixtureConfig, QueryConfig, RouterConfig};
+use candle_core::Tensor;
+use maq::{Audit, Batch, Feature, MixtureConfig, PolicySpec, QueryConfig, RouterConfig};
 use maq_act::{ActConfig, ActPolicy};
-use maq_openvla_oft::OftConfig;
+use maq_eval::ChunkPolicy;
+use maq_openvla_oft::{HfLoadOptions, OftConfig, OftPolicy};
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum Backbone {
@@ -77,8 +79,13 @@ fn oft_queries(cfg: &OftConfig, choice: &QueryChoice) -> anyhow::Result<QueryCon
     })
 }
 
-/// OpenVLA-OFT's geometry from a JSON config file or a preset (default: LIBERO).
+/// OpenVLA-OFT's geometry from a JSON config file, a checkpoint directory (Hugging Face layout, where
+/// `preset` fills in what its files do not store) or a preset (default: LIBERO).
 fn oft_config(config: Option<&Path>, preset: Option<&str>) -> anyhow::Result<OftConfig> {
+    if let Some(dir) = config.filter(|p| maq_openvla_oft::is_hf_checkpoint(p)) {
+        let preset = preset.map(OftConfig::preset).transpose()?;
+        return Ok(maq_openvla_oft::read_config(dir, &HfLoadOptions { preset, ..Default::default() })?);
+    }
     match (config, preset) {
         (Some(_), Some(_)) => bail!("give either --config or --preset, not both"),
         (Some(path), None) => {
@@ -122,6 +129,97 @@ pub fn policy_dir(path: &Path) -> anyhow::Result<std::path::PathBuf> {
         }
     }
     Ok(maq_act::checkpoint::resolve_dir(path))
+}
+
+/// How the command line loads an OpenVLA-OFT checkpoint in the Hugging Face layout.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct OftCheckpointArgs {
+    /// OpenVLA-OFT checkpoints: the dataset whose statistics un-normalize the actions (needed when
+    /// dataset_statistics.json holds several)
+    #[arg(long)]
+    pub unnorm_key: Option<String>,
+    /// OpenVLA-OFT checkpoints: the preset (libero, aloha, tiny) for what the files do not store (chunk
+    /// length, cameras, ViT heads); default: recognised from the action width (7: libero, 14: aloha)
+    #[arg(long)]
+    pub oft_preset: Option<String>,
+    /// OpenVLA-OFT checkpoints: apply lora_adapter/ on top of the shards. Released checkpoints already hold
+    /// the merged weights; use this only for shards that are the base model
+    #[arg(long)]
+    pub apply_lora_adapter: bool,
+}
+
+impl OftCheckpointArgs {
+    fn options(&self) -> anyhow::Result<HfLoadOptions> {
+        Ok(HfLoadOptions {
+            preset: self.oft_preset.as_deref().map(OftConfig::preset).transpose()?,
+            unnorm_key: self.unnorm_key.clone(),
+            apply_lora_adapter: self.apply_lora_adapter,
+        })
+    }
+}
+
+/// A policy of any adapter, as `maq infer` and `maq serve` run it.
+pub enum AnyPolicy {
+    Act(ActPolicy),
+    Oft(Box<OftPolicy>),
+}
+
+impl AnyPolicy {
+    pub fn spec(&self) -> &PolicySpec {
+        match self {
+            AnyPolicy::Act(p) => maq::Policy::spec(p),
+            AnyPolicy::Oft(p) => maq::Policy::spec(p.as_ref()),
+        }
+    }
+
+    pub fn queries(&self) -> &QueryConfig {
+        match self {
+            AnyPolicy::Act(p) => &p.config().queries,
+            AnyPolicy::Oft(p) => &p.config().queries,
+        }
+    }
+
+    /// The un-normalized chunk `(B, chunk, A)` and, for a routed ACT policy, the gates `(B, N)`.
+    pub fn predict_chunk(&self, batch: &Batch) -> anyhow::Result<(Tensor, Option<Tensor>)> {
+        Ok(match self {
+            AnyPolicy::Act(p) => {
+                let (chunk, routing) = p.predict_chunk(batch)?;
+                (chunk, routing.map(|r| r.gates))
+            }
+            AnyPolicy::Oft(p) => (p.predict_chunk(batch)?, None),
+        })
+    }
+}
+
+impl ChunkPolicy for AnyPolicy {
+    fn inputs(&self) -> &[Feature] {
+        &self.spec().inputs
+    }
+
+    fn chunk_size(&self) -> usize {
+        self.spec().chunk_size
+    }
+
+    fn predict(&mut self, batch: &Batch) -> maq_eval::Result<(Tensor, Option<Tensor>)> {
+        AnyPolicy::predict_chunk(self, batch).map_err(|e| maq_eval::Error::Policy(format!("{e:#}")))
+    }
+}
+
+/// Loads a policy directory of any adapter: an OpenVLA-OFT checkpoint in the Hugging Face layout (see
+/// `maq_openvla_oft::checkpoint`), or one `maq` saved (or a training output directory's newest checkpoint).
+pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_core::Device) -> anyhow::Result<AnyPolicy> {
+    if maq_openvla_oft::is_hf_checkpoint(path) {
+        let policy = OftPolicy::from_hf_checkpoint(path, &oft.options()?, device).with_context(|| format!("OpenVLA-OFT checkpoint {}", path.display()))?;
+        return Ok(AnyPolicy::Oft(Box::new(policy)));
+    }
+    let dir = policy_dir(path)?;
+    let config = dir.join("config.json");
+    let text = std::fs::read_to_string(&config).with_context(|| format!("{}: cannot read the policy config", config.display()))?;
+    let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", config.display()))?;
+    if value.get("type").and_then(|t| t.as_str()) == Some("openvla-oft") {
+        return Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir(&dir, device)?)));
+    }
+    Ok(AnyPolicy::Act(load_policy(path, device)?))
 }
 
 /// Loads a policy directory (or a training output directory's newest checkpoint), choosing the adapter

@@ -12,9 +12,15 @@ use crate::backbones;
 
 #[derive(Args)]
 pub struct InferArgs {
-    /// Policy directory: a LeRobot ACT policy (config.json + model.safetensors + processors) or a maq checkpoint
+    /// Policy directory: a LeRobot ACT policy (config.json + model.safetensors + processors), an OpenVLA-OFT
+    /// checkpoint in its Hugging Face layout, or a maq checkpoint
     #[arg(long)]
     checkpoint: PathBuf,
+    /// Task instruction of each sample, in batch order (language-conditioned policies: OpenVLA-OFT)
+    #[arg(long)]
+    instruction: Vec<String>,
+    #[command(flatten)]
+    oft: backbones::OftCheckpointArgs,
     /// Observation batch keyed by feature name: observation.state (B, S), observation.images.<cam>
     /// (B, 3, H, W) in [0, 1], observation.environment_state (B, E)
     #[arg(long)]
@@ -26,18 +32,19 @@ pub struct InferArgs {
 
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
     let device = Device::Cpu;
-    let policy = backbones::load_policy(&args.checkpoint, &device)?;
+    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &device)?;
     let observation = maq::io::load_safetensors(&args.observation, &device)?;
     let mut batch = Batch::new();
     for (k, v) in observation {
         batch = batch.with(k, v);
     }
+    batch.instructions = args.instruction.clone();
     let (action, routing) = policy.predict_chunk(&batch).with_context(|| format!("observation {}", args.observation.display()))?;
     let mut out: HashMap<String, Tensor> = HashMap::new();
     let dims = action.dims().to_vec();
     out.insert("action".into(), action.contiguous()?);
-    if let Some(r) = routing {
-        out.insert("gates".into(), r.gates.contiguous()?);
+    if let Some(gates) = routing {
+        out.insert("gates".into(), gates.contiguous()?);
     }
     maq::io::save_safetensors(&out, &args.out)?;
     eprintln!("wrote {} ({} × {} × {} actions{})", args.out.display(), dims[0], dims[1], dims[2], if out.contains_key("gates") { ", gates" } else { "" });

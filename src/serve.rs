@@ -5,12 +5,11 @@ use std::path::PathBuf;
 use anyhow::Context;
 use candle_core::Device;
 use clap::Args;
-use maq::{Policy, QueryConfig};
+use maq::QueryConfig;
 use maq_eval::server::{CameraMap, PolicyServer, ServerConfig};
 use maq_eval::Execution;
 
 use crate::backbones;
-use crate::eval::ActChunkPolicy;
 
 #[derive(Args)]
 #[command(after_help = "Reply to each request (msgpack map):
@@ -62,13 +61,15 @@ pub struct ServeArgs {
     /// No per-connection log lines on stderr
     #[arg(long)]
     quiet: bool,
+    #[command(flatten)]
+    oft: backbones::OftCheckpointArgs,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let dir = backbones::policy_dir(&args.checkpoint)?;
-    let policy = backbones::load_policy(&args.checkpoint, &Device::Cpu)?;
+    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &Device::Cpu)?;
     let spec = policy.spec().clone();
-    let queries = &policy.config().queries;
+    let queries = &policy.queries().clone();
     let mut metadata = vec![
         ("policy".into(), rmpv::Value::from(spec.backbone.as_str())),
         ("queries".into(), queries.kind().into()),
@@ -97,7 +98,7 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         max_connections: args.max_connections,
         log: !args.quiet,
     };
-    let server = PolicyServer::bind(ActChunkPolicy::new(policy), config, rmpv::Value::Map(metadata)).context("cannot start the server")?;
+    let server = PolicyServer::bind(policy, config, rmpv::Value::Map(metadata)).context("cannot start the server")?;
     let addr = server.local_addr()?;
     let shutdown = server.shutdown_handle();
     // SIGINT and SIGTERM (the `termination` feature) stop accepting, finish in-flight requests and close.

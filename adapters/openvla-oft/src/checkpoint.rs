@@ -371,10 +371,28 @@ fn platform_preset(action_dim: usize) -> Result<OftConfig> {
     }
 }
 
-/// Reads an OpenVLA-OFT checkpoint directory: its config, the frozen weights as a [`VarBuilder`] in `dtype`
-/// on `device` (memory-mapped), the LoRA adapter when there is one, the chosen dataset's statistics and the
-/// tokenizer. Every tensor the config implies must be there with its shape, and nothing else.
-pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device: &Device) -> Result<OftCheckpoint> {
+/// Whether `dir` holds an OpenVLA checkpoint in the Hugging Face layout (`config.json` with
+/// `model_type: "openvla"`), as opposed to a policy `maq` saved.
+pub fn is_hf_checkpoint(dir: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(dir.join(CONFIG_FILE)) else { return false };
+    serde_json::from_str::<Value>(&text).ok().and_then(|v| v.get("model_type").and_then(Value::as_str).map(|t| t == "openvla")).unwrap_or(false)
+}
+
+/// A checkpoint directory whose config has been derived and whose tensors have been checked against it.
+struct OpenedCheckpoint {
+    hf_config: Value,
+    config: OftConfig,
+    tensors: CheckpointTensors,
+    tokenizer: HfTokenizer,
+}
+
+/// The [`OftConfig`] of a checkpoint directory (config.json, tensor shapes, tokenizer, preset), its tensors
+/// checked against it; for audits, without the statistics or loading any weights.
+pub fn read_config(dir: &Path, options: &HfLoadOptions) -> Result<OftConfig> {
+    Ok(open_checkpoint(dir, options)?.config)
+}
+
+fn open_checkpoint(dir: &Path, options: &HfLoadOptions) -> Result<OpenedCheckpoint> {
     if !dir.is_dir() {
         return Err(file_error(dir, "not a checkpoint directory"));
     }
@@ -466,6 +484,16 @@ pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device
         return Err(file_error(&tokenizer_path, format!("{} tokens, more than the model's vocabulary of {}", tokenizer.vocab_size(), config.llm.vocab_size)));
     }
     check_tensors(&config, &tensors)?;
+    Ok(OpenedCheckpoint { hf_config: hf, config, tensors, tokenizer })
+}
+
+/// Reads an OpenVLA-OFT checkpoint directory: its config, the frozen weights as a [`VarBuilder`] in `dtype`
+/// on `device` (memory-mapped), the LoRA adapter when asked for, the chosen dataset's statistics and the
+/// tokenizer. Every tensor the config implies must be there with its shape, and nothing else.
+pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device: &Device) -> Result<OftCheckpoint> {
+    let OpenedCheckpoint { hf_config: hf, config, tensors, tokenizer } = open_checkpoint(dir, options)?;
+    let action_dim = config.action_dim;
+    let proprio_dim = config.proprio_dim;
 
     let statistics = read_statistics(dir, &hf, options.unnorm_key.as_deref())?;
     if statistics.action.q01.len() != action_dim {

@@ -178,11 +178,11 @@ fn preprocessing_matches_tensorflow() {
     for case in ["down", "up"] {
         let want = image(&format!("{case}.resized"));
         let got = resize_lanczos3(&image(&format!("{case}.input")), want.height, want.width).unwrap();
-        // f32 sums in another order can move a value that sits on .5 by one level; nothing else may differ.
+        // Same kernels, spans, f32 arithmetic and rounding as TensorFlow: identical bytes (measured), no tolerance.
         let (n, max) = mismatches(&got, &want);
-        assert!(max <= 1 && n * 100 <= want.pixels.len(), "{case}: resize differs in {n} values, by up to {max}");
+        assert!(n == 0, "{case}: resize (max diff {max}) differs in {n} values, by up to {max}");
         let crop = center_crop(&want, 0.9).unwrap();
         let (n, max) = mismatches(&crop, &image(&format!("{case}.cropped")));
-        assert!(max <= 1 && n * 100 <= want.pixels.len(), "{case}: center crop differs in {n} values, by up to {max}");
+        assert!(n == 0, "{case}: center (max diff {max}) crop differs in {n} values, by up to {max}");
     }
 }

@@ -1,0 +1,64 @@
+//! `maq infer` and `maq audit --checkpoint` on an OpenVLA-OFT checkpoint in its Hugging Face layout (the tiny
+//! one scripts/gen_oft_checkpoint.py writes, with the reference's actions).
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use candle_core::{Device, Tensor};
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/openvla_oft_ckpt")
+}
+
+fn maq(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_maq")).args(args).env("RAYON_NUM_THREADS", "1").output().expect("run maq")
+}
+
+#[test]
+fn infer_runs_an_oft_checkpoint_like_the_reference() {
+    let reference = candle_core::safetensors::load(fixtures().join("reference.safetensors"), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let raw = &reference["raw_images"]; // (B, 2 cameras, 3, S, S)
+    let mut obs: HashMap<String, Tensor> = HashMap::new();
+    for (i, camera) in ["observation.images.top", "observation.images.wrist"].iter().enumerate() {
+        obs.insert(camera.to_string(), raw.narrow(1, i, 1).unwrap().squeeze(1).unwrap().contiguous().unwrap());
+    }
+    obs.insert("observation.state".into(), reference["proprio"].clone());
+    let obs_path = dir.path().join("obs.safetensors");
+    candle_core::safetensors::save(&obs, &obs_path).unwrap();
+    let out_path = dir.path().join("out.safetensors");
+    let ckpt = fixtures().join("checkpoint");
+    let mut args = vec!["infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", out_path.to_str().unwrap()];
+    args.extend(["--oft-preset", "tiny", "--unnorm-key", "libero_spatial_no_noops"]);
+    args.extend(["--instruction", "pick up the black bowl and place it on the plate", "--instruction", "Open the top drawer"]);
+    let out = maq(&args);
+    assert!(out.status.success(), "maq infer failed: {}", String::from_utf8_lossy(&out.stderr));
+    let action = candle_core::safetensors::load(&out_path, &Device::Cpu).unwrap().remove("action").unwrap();
+    let diff = (action - &reference["actions"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff <= 1e-4, "maq infer differs from the reference by {diff}");
+
+    // Several datasets' statistics and no --unnorm-key: the error lists them.
+    let without_key: Vec<&str> = args.iter().copied().filter(|a| *a != "--unnorm-key" && *a != "libero_spatial_no_noops").collect();
+    let out = maq(&without_key);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("libero_object_no_noops"), "{err}");
+}
+
+#[test]
+fn audit_reads_the_geometry_of_an_oft_checkpoint() {
+    let ckpt = fixtures().join("checkpoint");
+    let out = maq(&["audit", "--backbone", "openvla-oft", "--checkpoint", ckpt.to_str().unwrap(), "--preset", "tiny", "--json"]);
+    assert!(out.status.success(), "maq audit failed: {}", String::from_utf8_lossy(&out.stderr));
+    let a: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // Every tensor of the shards and the two .pt modules, nothing else (the loader checks names and shapes).
+    let tensors: usize = ["model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"]
+        .iter()
+        .map(|f| candle_core::safetensors::load(ckpt.join(f), &Device::Cpu).unwrap().values().map(|t| t.elem_count()).sum::<usize>())
+        .sum();
+    let heads: usize = ["action_head--150000_checkpoint.pt", "proprio_projector--150000_checkpoint.pt"]
+        .iter()
+        .map(|f| candle_core::pickle::read_all(ckpt.join(f)).unwrap().iter().map(|(_, t)| t.elem_count()).sum::<usize>())
+        .sum();
+    assert_eq!(a["total_params"].as_u64().unwrap() as usize, tensors + heads);
+}
