@@ -215,6 +215,13 @@ def preprocess_fixture(gen):
 def main():
     from peft import LoraConfig, PeftModel, get_peft_model
 
+    global CKPT
+    # `--memory-probe DIR`: the same layout with a 155M-parameter LLM, written to DIR (never committed), for
+    # measuring the loader's peak memory; no reference outputs.
+    probe = sys.argv[sys.argv.index("--memory-probe") + 1] if "--memory-probe" in sys.argv else None
+    if probe:
+        CKPT = Path(probe)
+        TINY["llm"].update(hidden=1024, intermediate=2816, layers=12, heads=8, kv_heads=8)
     torch.manual_seed(0)
     gen = torch.Generator().manual_seed(4321)
     if CKPT.exists():
@@ -289,6 +296,10 @@ def main():
         pp[f"fc{i + 1}.weight"], pp[f"fc{i + 1}.bias"] = lin.weight.detach(), lin.bias.detach()
     torch.save(ddp(pp), CKPT / "proprio_projector--150000_checkpoint.pt")
 
+    if probe:
+        size = sum(f.stat().st_size for f in CKPT.rglob("*") if f.is_file())
+        print(f"{CKPT}: {size / 1e6:.1f} MB")
+        return
     # --- Reference outputs from the weights as stored (bf16 shards read back, f32 compute).
     stored = {}
     for f in sorted(CKPT.glob("model-*.safetensors")):

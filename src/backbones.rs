@@ -208,6 +208,13 @@ impl ChunkPolicy for AnyPolicy {
 /// Loads a policy directory of any adapter: an OpenVLA-OFT checkpoint in the Hugging Face layout (see
 /// `maq_openvla_oft::checkpoint`), or one `maq` saved (or a training output directory's newest checkpoint).
 pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_core::Device) -> anyhow::Result<AnyPolicy> {
+    let downloaded;
+    let path = if path.exists() {
+        path
+    } else {
+        downloaded = hub_checkpoint(path)?;
+        downloaded.as_path()
+    };
     if maq_openvla_oft::is_hf_checkpoint(path) {
         let policy = OftPolicy::from_hf_checkpoint(path, &oft.options()?, device).with_context(|| format!("OpenVLA-OFT checkpoint {}", path.display()))?;
         return Ok(AnyPolicy::Oft(Box::new(policy)));
@@ -220,6 +227,18 @@ pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_cor
         return Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir(&dir, device)?)));
     }
     Ok(AnyPolicy::Act(load_policy(path, device)?))
+}
+
+/// A path that does not exist, taken as a Hub repository id (`org/name`): downloaded with `--features hf-hub`.
+fn hub_checkpoint(path: &Path) -> anyhow::Result<std::path::PathBuf> {
+    let id = path.to_string_lossy();
+    #[cfg(feature = "hf-hub")]
+    {
+        eprintln!("{id}: not a local path, downloading it from the Hugging Face Hub into its cache");
+        Ok(maq_openvla_oft::checkpoint::download_checkpoint(&id)?)
+    }
+    #[cfg(not(feature = "hf-hub"))]
+    bail!("{id}: no such file or directory (Hub repository ids download only in a build with `--features hf-hub`)")
 }
 
 /// Loads a policy directory (or a training output directory's newest checkpoint), choosing the adapter

@@ -371,6 +371,38 @@ fn platform_preset(action_dim: usize) -> Result<OftConfig> {
     }
 }
 
+/// The files of a checkpoint repository that [`load_checkpoint`] reads.
+pub const CHECKPOINT_FILES: [&str; 9] = [
+    CONFIG_FILE,
+    INDEX_FILE,
+    "model*.safetensors",
+    STATISTICS_FILE,
+    "tokenizer*",
+    "special_tokens_map.json",
+    "action_head--*checkpoint.pt",
+    "proprio_projector--*checkpoint.pt",
+    "lora_adapter/*",
+];
+
+/// Downloads the checkpoint files of Hub repository `repo_id` (`org/name`) into the standard Hugging Face
+/// cache (`HF_HOME`, `HF_HUB_CACHE`, `HF_TOKEN` as `huggingface_hub` reads them) and returns the snapshot
+/// directory. Files already cached are not fetched again.
+#[cfg(feature = "hf-hub")]
+pub fn download_checkpoint(repo_id: &str) -> Result<PathBuf> {
+    let (owner, name) = repo_id
+        .split_once('/')
+        .filter(|(o, n)| !o.is_empty() && !n.is_empty() && !n.contains('/'))
+        .ok_or_else(|| Error::Checkpoint(format!("'{repo_id}' is neither a local directory nor a Hub repository id (org/name)")))?;
+    let hub = |e: hf_hub::HFError| Error::Checkpoint(format!("downloading {repo_id}: {e}"));
+    let client = hf_hub::HFClientSync::new().map_err(hub)?;
+    client
+        .model(owner, name)
+        .snapshot_download()
+        .allow_patterns(CHECKPOINT_FILES.iter().map(|p| p.to_string()).collect())
+        .send()
+        .map_err(hub)
+}
+
 /// Whether `dir` holds an OpenVLA checkpoint in the Hugging Face layout (`config.json` with
 /// `model_type: "openvla"`), as opposed to a policy `maq` saved.
 pub fn is_hf_checkpoint(dir: &Path) -> bool {
