@@ -66,10 +66,11 @@ pub struct ServeArgs {
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let dir = backbones::policy_dir(&args.checkpoint)?;
     let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &Device::Cpu)?;
+    // A Hub repository id (with --features hf-hub) is no local path: report it as given.
+    let dir = if args.checkpoint.exists() { backbones::policy_dir(&args.checkpoint)? } else { args.checkpoint.clone() };
     let spec = policy.spec().clone();
-    let queries = &policy.queries().clone();
+    let queries = policy.queries();
     let mut metadata = vec![
         ("policy".into(), rmpv::Value::from(spec.backbone.as_str())),
         ("queries".into(), queries.kind().into()),

@@ -186,3 +186,39 @@ fn preprocessing_matches_tensorflow() {
         assert!(n == 0, "{case}: center (max diff {max}) crop differs in {n} values, by up to {max}");
     }
 }
+
+#[test]
+fn a_single_model_safetensors_loads_and_bad_tensors_are_named() {
+    let (reference, instructions) = reference();
+    let dir = scratch();
+    let mut all: HashMap<String, Tensor> = HashMap::new();
+    for shard in ["model-00001-of-00002.safetensors", "model-00002-of-00002.safetensors"] {
+        all.extend(candle_core::safetensors::load(dir.path().join(shard), &Device::Cpu).unwrap());
+        std::fs::remove_file(dir.path().join(shard)).unwrap();
+    }
+    std::fs::remove_file(dir.path().join("model.safetensors.index.json")).unwrap();
+    let single = dir.path().join("model.safetensors");
+    let save = |tensors: &HashMap<String, Tensor>| candle_core::safetensors::save(tensors, &single).unwrap();
+    save(&all);
+    let policy = OftPolicy::from_hf_checkpoint(dir.path(), &options(false), &Device::Cpu).unwrap();
+    let diff = max_abs_diff(&predict(&policy, &reference, &instructions), &reference["actions"]);
+    assert!(diff <= 1e-4, "one model.safetensors: {diff}");
+
+    let mut extra = all.clone();
+    extra.insert("vision_backbone.featurizer.extra_token".into(), Tensor::zeros((2, 2), DType::BF16, &Device::Cpu).unwrap());
+    save(&extra);
+    let err = load_error(dir.path(), &options(false));
+    assert!(err.contains("model.safetensors") && err.contains("unexpected tensor 'vision_backbone.featurizer.extra_token'"), "{err}");
+
+    let mut misshaped = all.clone();
+    misshaped.insert("projector.fc3.bias".into(), Tensor::zeros(31, DType::BF16, &Device::Cpu).unwrap());
+    save(&misshaped);
+    let err = load_error(dir.path(), &options(false));
+    assert!(err.contains("'projector.fc3.bias' has shape [31], expected [32]"), "{err}");
+
+    let mut missing = all;
+    missing.remove("language_model.model.norm.weight");
+    save(&missing);
+    let err = load_error(dir.path(), &options(false));
+    assert!(err.contains("missing tensor 'language_model.model.norm.weight'"), "{err}");
+}
