@@ -450,3 +450,30 @@ fn serve_survives_bad_clients_and_stops_on_sigterm() {
     server.stdout.read_to_string(&mut rest).unwrap();
     assert!(rest.contains("stopped after") && rest.contains("errors"), "{rest}");
 }
+
+#[test]
+fn serve_runs_an_openvla_oft_checkpoint_with_the_prompt() {
+    // The tiny OpenVLA-OFT checkpoint in the Hugging Face layout and its PyTorch reference (gen_oft_checkpoint.py).
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/openvla_oft_ckpt");
+    let reference = candle_core::safetensors::load(fixtures.join("reference.safetensors"), &Device::Cpu).unwrap();
+    let server = Server::start(&fixtures.join("checkpoint"), &["--oft-preset", "tiny", "--unnorm-key", "libero_spatial_no_noops"]);
+    let (mut ws, metadata) = server.connect();
+    assert_eq!(get(&metadata, "policy").and_then(|p| p.as_str()), Some("openvla-oft"));
+    let images = reference["raw_images"].get(0).unwrap(); // (2 cameras, 3, 28, 28)
+    let image = |i: usize| {
+        let v = images.get(i).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        ndarray("<f4", &[3, 28, 28], v.iter().flat_map(|x| x.to_le_bytes()).collect())
+    };
+    let state = reference["proprio"].get(0).unwrap().to_vec1::<f32>().unwrap();
+    let obs = Value::Map(vec![
+        (Value::from("observation.images.top"), image(0)),
+        (Value::from("observation.images.wrist"), image(1)),
+        (Value::from("state"), f32_array(&state)),
+        (Value::from("prompt"), Value::from("pick up the black bowl and place it on the plate")),
+    ]);
+    let want = reference["actions"].get(0).unwrap().to_vec2::<f32>().unwrap();
+    let got = rows(&infer(&mut ws, &obs));
+    for (x, y) in got.iter().flatten().zip(want.iter().flatten()) {
+        assert!((x - y).abs() <= 1e-4, "served OpenVLA-OFT action {x} vs the reference {y}");
+    }
+}
