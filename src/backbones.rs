@@ -160,14 +160,14 @@ impl OftCheckpointArgs {
 
 /// A policy of any adapter, as `maq infer` and `maq serve` run it.
 pub enum AnyPolicy {
-    Act(ActPolicy),
+    Act(Box<ActPolicy>),
     Oft(Box<OftPolicy>),
 }
 
 impl AnyPolicy {
     pub fn spec(&self) -> &PolicySpec {
         match self {
-            AnyPolicy::Act(p) => maq::Policy::spec(p),
+            AnyPolicy::Act(p) => maq::Policy::spec(p.as_ref()),
             AnyPolicy::Oft(p) => maq::Policy::spec(p.as_ref()),
         }
     }
@@ -226,7 +226,7 @@ pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_cor
     if value.get("type").and_then(|t| t.as_str()) == Some("openvla-oft") {
         return Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir(&dir, device)?)));
     }
-    Ok(AnyPolicy::Act(load_policy(path, device)?))
+    Ok(AnyPolicy::Act(Box::new(load_policy(path, device)?)))
 }
 
 /// A path that does not exist, taken as a Hub repository id (`org/name`): downloaded with `--features hf-hub`.

@@ -45,7 +45,8 @@ impl RgbImage {
 
 /// TensorFlow's Lanczos kernel (`sampling_kernels.h`) with radius 3.
 fn lanczos3(x: f32) -> f32 {
-    const PI: f32 = 3.14159265359;
+    // TensorFlow's kPI = 3.14159265359 rounds to this same f32.
+    use std::f32::consts::PI;
     let x = x.abs();
     if x > 3.0 {
         return 0.0;
