@@ -61,12 +61,11 @@ LINEAR_REGEX = (r"vision_backbone\.(featurizer|fused_featurizer)\.(blocks\.\d+\.
 
 def train_tokenizer():
     """A Llama-2-style tokenizer (SentencePiece BPE conventions as HF's converter writes them) on a few words."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors, trainers
+    from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
 
     tok = Tokenizer(models.BPE(unk_token="<unk>", byte_fallback=True, fuse_unk=True))
-    # Pieces start at "▁" word boundaries, as SentencePiece's do.
+    # Trained with pieces that start at "▁" word boundaries, as SentencePiece's do.
     tok.pre_tokenizer = pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="first", split=True)
-    tok.decoder = decoders.Sequence([decoders.Metaspace(replacement="▁", prepend_scheme="first", split=True), decoders.ByteFallback(), decoders.Fuse()])
     tasks = ["pick up the black bowl", "place it on the plate", "open the top drawer", "put the cream cheese in the bowl",
              "turn on the stove", "push the plate to the front", "put the wine bottle on top of the cabinet"]
     corpus = [f"In: What action should the robot take to {t}?\nOut:" for t in tasks] * 5
@@ -74,6 +73,12 @@ def train_tokenizer():
     trainer = trainers.BpeTrainer(vocab_size=120, special_tokens=["<unk>", "<s>", "</s>"], show_progress=False,
                                   initial_alphabet=["▁"])
     tok.train_from_iterator(corpus, trainer)
+    # Then exactly the structure transformers' LlamaConverter gives Llama-2's tokenizer.json: no
+    # pre-tokenizer, "▁" prepended and spaces replaced by the normalizer (the merges, learned within words,
+    # never cross a "▁"), and the SentencePiece-style decoder.
+    tok.normalizer = normalizers.Sequence([normalizers.Prepend("▁"), normalizers.Replace(" ", "▁")])
+    tok.pre_tokenizer = None
+    tok.decoder = decoders.Sequence([decoders.Replace("▁", " "), decoders.ByteFallback(), decoders.Fuse(), decoders.Strip(" ", 1, 0)])
     tok.post_processor = processors.TemplateProcessing(single="<s> $A", pair="<s> $A <s> $B", special_tokens=[("<s>", 1)])
     from transformers import LlamaTokenizerFast
 
