@@ -165,6 +165,27 @@ pub fn prepare_image(image: &RgbImage, size: usize, center_crop_enabled: bool, d
     ready.to_tensor(device)
 }
 
+/// [`prepare_image`] for a batch of camera images `(B, 3, H, W)`: uint8, or float in `[0, 1]` (taken as the
+/// uint8 pixels they came from, `round(x · 255)`, since the reference works on uint8 images). Returns
+/// `(B, 3, size, size)` f32 in `[0, 1]` on the input's device.
+pub fn prepare_images(images: &Tensor, size: usize, center_crop_enabled: bool) -> Result<Tensor> {
+    let (_, c, h, w) = images.dims4().map_err(|_| Error::Input(format!("camera images have shape {:?}, expected (B, 3, H, W)", images.dims())))?;
+    if c != 3 {
+        return Err(Error::Input(format!("camera images have {c} channels, expected 3 (RGB)")));
+    }
+    let bytes = match images.dtype() {
+        candle_core::DType::U8 => images.clone(),
+        _ => (images.to_dtype(candle_core::DType::F32)?.clamp(0f32, 1f32)? * 255.0)?.round()?.to_dtype(candle_core::DType::U8)?,
+    };
+    // (B, 3, H, W) → (B, H, W, 3) rows of pixels, as the reference's numpy images are laid out.
+    let hwc = bytes.permute((0, 2, 3, 1))?.contiguous()?.to_device(&Device::Cpu)?.flatten_all()?.to_vec1::<u8>()?;
+    let out = hwc
+        .chunks_exact(h * w * 3)
+        .map(|pixels| prepare_image(&RgbImage::new(h, w, pixels.to_vec())?, size, center_crop_enabled, images.device()))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::stack(&out, 0)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

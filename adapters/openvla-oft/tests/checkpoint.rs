@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use maq::Batch;
-use maq_openvla_oft::preprocess::{center_crop, resize_lanczos3, RgbImage};
+use maq_openvla_oft::preprocess::{center_crop, prepare_images, resize_lanczos3, RgbImage};
 use maq_openvla_oft::{load_checkpoint, HfLoadOptions, OftConfig, OftPolicy, PromptTokenizer};
 
 const UNNORM_KEY: &str = "libero_spatial_no_noops";
@@ -181,6 +181,11 @@ fn preprocessing_matches_tensorflow() {
         // Same kernels, spans, f32 arithmetic and rounding as TensorFlow: identical bytes (measured), no tolerance.
         let (n, max) = mismatches(&got, &want);
         assert!(n == 0, "{case}: resize (max diff {max}) differs in {n} values, by up to {max}");
+        // The batch entry point: (B, 3, H, W) in [0, 1] → resized, cropped, back in [0, 1].
+        let input = t[&format!("{case}.input")].permute((2, 0, 1)).unwrap().unsqueeze(0).unwrap();
+        let batch = prepare_images(&(input.to_dtype(DType::F32).unwrap() / 255.0).unwrap(), want.height, true).unwrap();
+        let expected = t[&format!("{case}.cropped")].permute((2, 0, 1)).unwrap().to_dtype(DType::F32).unwrap();
+        assert!(max_abs_diff(&batch.squeeze(0).unwrap(), &(expected / 255.0).unwrap()) < 1e-6, "{case}: prepare_images");
         let crop = center_crop(&want, 0.9).unwrap();
         let (n, max) = mismatches(&crop, &image(&format!("{case}.cropped")));
         assert!(n == 0, "{case}: center (max diff {max}) crop differs in {n} values, by up to {max}");
