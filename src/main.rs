@@ -63,7 +63,8 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Predict action chunks for a batch of observations
     #[command(long_about = "Read observations from a safetensors file, predict un-normalized action chunks (and MAQ \
-        gates) with a LeRobot ACT policy directory or a maq checkpoint, and write them to a safetensors file.")]
+        gates) with a LeRobot ACT policy directory, an OpenVLA-OFT checkpoint (Hugging Face layout) or a maq \
+        checkpoint, and write them to a safetensors file.")]
     Infer(infer::InferArgs),
     /// Count a backbone's parameters and what its query provider adds
     Audit(audit::AuditArgs),
