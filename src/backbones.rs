@@ -146,6 +146,18 @@ pub struct OftCheckpointArgs {
     /// the merged weights; use this only for shards that are the base model
     #[arg(long)]
     pub apply_lora_adapter: bool,
+    /// OpenVLA-OFT checkpoints: the statistics that bound actions and proprio; default: by the action width
+    /// (14: min-max, as ALOHA; otherwise quantiles, q01/q99)
+    #[arg(long, value_enum)]
+    pub oft_normalization: Option<OftNormalizationArg>,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum OftNormalizationArg {
+    /// q01/q99 (OpenVLA-OFT's BOUNDS_Q99: LIBERO)
+    Quantiles,
+    /// min/max (BOUNDS: ALOHA)
+    MinMax,
 }
 
 impl OftCheckpointArgs {
@@ -154,6 +166,10 @@ impl OftCheckpointArgs {
             preset: self.oft_preset.as_deref().map(OftConfig::preset).transpose()?,
             unnorm_key: self.unnorm_key.clone(),
             apply_lora_adapter: self.apply_lora_adapter,
+            normalization: self.oft_normalization.map(|n| match n {
+                OftNormalizationArg::Quantiles => maq_openvla_oft::BoundsNormalization::Quantiles,
+                OftNormalizationArg::MinMax => maq_openvla_oft::BoundsNormalization::MinMax,
+            }),
         })
     }
 }

@@ -6,8 +6,8 @@
 //!   OpenVLA-OFT's `finetune.py` saves these with the LoRA already **merged** into the base;
 //! - `action_head--*_checkpoint.pt`, `proprio_projector--*_checkpoint.pt`: `torch.save` state dicts, DDP's
 //!   `module.` prefix stripped, read as `action_head.*` / `proprio_projector.*`;
-//! - `dataset_statistics.json` (else `config.json`'s `norm_stats`): per dataset the action/proprio q01, q99
-//!   and mask, chosen by `unnorm_key`;
+//! - `dataset_statistics.json` (else `config.json`'s `norm_stats`): per dataset the action/proprio bounds
+//!   (q01/q99, or min/max for ALOHA) and mask, chosen by `unnorm_key`;
 //! - `tokenizer.json` (Llama-2's tokenizer, read with the `tokenizers` crate);
 //! - `lora_adapter/` (PEFT): the adapter relative to the *unmerged* base (`openvla/openvla-7b`). Since the
 //!   shards already contain it, it is read and applied only on request (for shards that are the base).
@@ -56,14 +56,51 @@ pub struct HfLoadOptions {
     /// Apply `lora_adapter/` on top of the shards. OpenVLA-OFT's shards are already merged: only set this
     /// for shards that are the base model.
     pub apply_lora_adapter: bool,
+    /// Which statistics bound actions and proprio. `None`: by the action width, as `constants.py` picks
+    /// its platform (14 → ALOHA's min/max, otherwise q01/q99).
+    pub normalization: Option<BoundsNormalization>,
 }
 
-/// OpenVLA-OFT's `BOUNDS_Q99` statistics of one feature: `x_norm = 2 (x − q01) / (q99 − q01 + 1e-8) − 1`
-/// where `mask` is set, `x` unchanged elsewhere.
+/// OpenVLA-OFT's `ACTION_PROPRIO_NORMALIZATION_TYPE`: `x_norm = 2 (x − low) / (high − low + 1e-8) − 1` with
+/// `(low, high)` the q01/q99 (`BOUNDS_Q99`: LIBERO, Bridge) or the min/max (`BOUNDS`: ALOHA).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BoundsNormalization {
+    Quantiles,
+    MinMax,
+}
+
+impl BoundsNormalization {
+    /// The platform default of `constants.py` for an action width.
+    pub fn for_action_dim(action_dim: usize) -> Self {
+        if action_dim == 14 {
+            BoundsNormalization::MinMax
+        } else {
+            BoundsNormalization::Quantiles
+        }
+    }
+
+    /// The statistics' names in `dataset_statistics.json` (and in [`maq::Normalizer`]).
+    fn stat_names(self) -> (&'static str, &'static str) {
+        match self {
+            BoundsNormalization::Quantiles => ("q01", "q99"),
+            BoundsNormalization::MinMax => ("min", "max"),
+        }
+    }
+
+    fn norm_mode(self) -> maq::NormMode {
+        match self {
+            BoundsNormalization::Quantiles => maq::NormMode::Quantiles,
+            BoundsNormalization::MinMax => maq::NormMode::MinMax,
+        }
+    }
+}
+
+/// The bounds of one feature (see [`BoundsNormalization`]), applied where `mask` is set; the other dims
+/// (the gripper) pass unchanged.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BoundsStats {
-    pub q01: Vec<f32>,
-    pub q99: Vec<f32>,
+    pub low: Vec<f32>,
+    pub high: Vec<f32>,
     pub mask: Vec<bool>,
 }
 
@@ -71,6 +108,7 @@ pub struct BoundsStats {
 #[derive(Debug, Clone)]
 pub struct DatasetStatistics {
     pub unnorm_key: String,
+    pub normalization: BoundsNormalization,
     pub action: BoundsStats,
     pub proprio: Option<BoundsStats>,
 }
@@ -306,30 +344,31 @@ fn llama_config(text: Option<&Value>, shapes: &ShapeReader) -> Result<LlamaConfi
     })
 }
 
-fn bounds_stats(path: &Path, key: &str, v: &Value) -> Result<BoundsStats> {
+fn bounds_stats(path: &Path, key: &str, v: &Value, normalization: BoundsNormalization) -> Result<BoundsStats> {
     let floats = |stat: &str| -> Result<Vec<f32>> {
         let arr = v.get(stat).and_then(Value::as_array).ok_or_else(|| file_error(path, format!("'{key}.{stat}' is missing")))?;
         arr.iter()
             .map(|x| x.as_f64().map(|f| f as f32).ok_or_else(|| file_error(path, format!("'{key}.{stat}' holds a non-number {x}"))))
             .collect()
     };
-    let (q01, q99) = (floats("q01")?, floats("q99")?);
+    let (lo, hi) = normalization.stat_names();
+    let (low, high) = (floats(lo)?, floats(hi)?);
     let mask = match v.get("mask").and_then(Value::as_array) {
         Some(m) => m.iter().map(|x| x.as_bool().ok_or_else(|| file_error(path, format!("'{key}.mask' holds a non-boolean {x}")))).collect::<Result<Vec<_>>>()?,
-        None => vec![true; q01.len()],
+        None => vec![true; low.len()],
     };
-    if q99.len() != q01.len() || mask.len() != q01.len() {
-        return Err(file_error(path, format!("'{key}': q01, q99 and mask have {}, {} and {} entries", q01.len(), q99.len(), mask.len())));
+    if high.len() != low.len() || mask.len() != low.len() {
+        return Err(file_error(path, format!("'{key}': {lo}, {hi} and mask have {}, {} and {} entries", low.len(), high.len(), mask.len())));
     }
-    if q01.iter().chain(&q99).any(|x| !x.is_finite()) {
-        return Err(file_error(path, format!("'{key}' has a non-finite quantile")));
+    if low.iter().chain(&high).any(|x| !x.is_finite()) {
+        return Err(file_error(path, format!("'{key}' has a non-finite {lo}/{hi}")));
     }
-    Ok(BoundsStats { q01, q99, mask })
+    Ok(BoundsStats { low, high, mask })
 }
 
 /// `dataset_statistics.json` (or `config.json`'s `norm_stats`), the dataset chosen as OpenVLA's
 /// `_check_unnorm_key` does.
-fn read_statistics(dir: &Path, config: &Value, unnorm_key: Option<&str>) -> Result<DatasetStatistics> {
+fn read_statistics(dir: &Path, config: &Value, unnorm_key: Option<&str>, normalization: BoundsNormalization) -> Result<DatasetStatistics> {
     let path = dir.join(STATISTICS_FILE);
     let (path, all) = if path.is_file() {
         let v = read_json(&path)?;
@@ -351,12 +390,12 @@ fn read_statistics(dir: &Path, config: &Value, unnorm_key: Option<&str>) -> Resu
     };
     let entry = &datasets[&key];
     let action = entry.get("action").ok_or_else(|| file_error(&path, format!("'{key}' has no 'action' statistics")))?;
-    let action = bounds_stats(&path, &format!("{key}.action"), action)?;
+    let action = bounds_stats(&path, &format!("{key}.action"), action, normalization)?;
     let proprio = match entry.get("proprio") {
-        Some(p) => Some(bounds_stats(&path, &format!("{key}.proprio"), p)?),
+        Some(p) => Some(bounds_stats(&path, &format!("{key}.proprio"), p, normalization)?),
         None => None,
     };
-    Ok(DatasetStatistics { unnorm_key: key, action, proprio })
+    Ok(DatasetStatistics { unnorm_key: key, normalization, action, proprio })
 }
 
 /// The preset for what the files do not say, as `constants.py` picks its platform.
@@ -527,13 +566,14 @@ pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device
     let action_dim = config.action_dim;
     let proprio_dim = config.proprio_dim;
 
-    let statistics = read_statistics(dir, &hf, options.unnorm_key.as_deref())?;
-    if statistics.action.q01.len() != action_dim {
-        return Err(file_error(&dir.join(STATISTICS_FILE), format!("'{}' action statistics have {} dims, the head predicts {action_dim}", statistics.unnorm_key, statistics.action.q01.len())));
+    let normalization = options.normalization.unwrap_or_else(|| BoundsNormalization::for_action_dim(action_dim));
+    let statistics = read_statistics(dir, &hf, options.unnorm_key.as_deref(), normalization)?;
+    if statistics.action.low.len() != action_dim {
+        return Err(file_error(&dir.join(STATISTICS_FILE), format!("'{}' action statistics have {} dims, the head predicts {action_dim}", statistics.unnorm_key, statistics.action.low.len())));
     }
     if let (Some(p), Some(s)) = (proprio_dim, &statistics.proprio) {
-        if s.q01.len() != p {
-            return Err(file_error(&dir.join(STATISTICS_FILE), format!("'{}' proprio statistics have {} dims, the projector reads {p}", statistics.unnorm_key, s.q01.len())));
+        if s.low.len() != p {
+            return Err(file_error(&dir.join(STATISTICS_FILE), format!("'{}' proprio statistics have {} dims, the projector reads {p}", statistics.unnorm_key, s.low.len())));
         }
     }
     if proprio_dim.is_some() && statistics.proprio.is_none() {
@@ -574,22 +614,24 @@ fn check_tensors(config: &OftConfig, tensors: &CheckpointTensors) -> Result<()> 
 }
 
 impl DatasetStatistics {
-    /// A [`maq::Normalizer`] with OpenVLA-OFT's `BOUNDS_Q99` (LeRobot's `QUANTILES`) for the action and the
-    /// state. Unmasked dims (the gripper) get the bounds (−1, 1), on which the formula is the identity, as
-    /// OpenVLA-OFT leaves them; OFT's `+ 1e-8` on the range is below f32 resolution for real ranges.
+    /// A [`maq::Normalizer`] with OpenVLA-OFT's bounds (LeRobot's `QUANTILES` or `MIN_MAX`) for the action
+    /// and the state. Unmasked dims (the gripper) get the bounds (−1, 1), on which the formula is the identity,
+    /// as OpenVLA-OFT leaves them; OFT's `+ 1e-8` on the range is below f32 resolution for real ranges.
     pub fn normalizer(&self, cfg: &OftConfig, device: &Device) -> Result<maq::Normalizer> {
         let mut stats = HashMap::new();
         let mut insert = |feature: &str, s: &BoundsStats| -> Result<()> {
             let pick = |v: &[f32], identity: f32| -> Vec<f32> { v.iter().zip(&s.mask).map(|(x, m)| if *m { *x } else { identity }).collect() };
-            stats.insert(format!("{feature}.q01"), Tensor::new(pick(&s.q01, -1.0), device)?);
-            stats.insert(format!("{feature}.q99"), Tensor::new(pick(&s.q99, 1.0), device)?);
+            let (lo, hi) = self.normalization.stat_names();
+            stats.insert(format!("{feature}.{lo}"), Tensor::new(pick(&s.low, -1.0), device)?);
+            stats.insert(format!("{feature}.{hi}"), Tensor::new(pick(&s.high, 1.0), device)?);
             Ok(())
         };
         insert(crate::policy::ACTION_KEY, &self.action)?;
-        let mut map = BTreeMap::from([("ACTION".to_string(), maq::NormMode::Quantiles)]);
+        let mode = self.normalization.norm_mode();
+        let mut map = BTreeMap::from([("ACTION".to_string(), mode)]);
         if let Some(p) = &self.proprio {
             insert(crate::policy::STATE_KEY, p)?;
-            map.insert("STATE".to_string(), maq::NormMode::Quantiles);
+            map.insert("STATE".to_string(), mode);
         }
         Ok(maq::Normalizer::new(1e-8, map, &crate::OftPolicy::features(cfg), &stats)?)
     }

@@ -24,7 +24,7 @@ pub mod vit;
 pub use config::{LlamaConfig, OftConfig, PromptTokens, VitConfig};
 pub use model::{fuse_camera_images, OftInputs, OftOutput, OpenVlaOft};
 pub use policy::OftPolicy;
-pub use checkpoint::{is_hf_checkpoint, load_checkpoint, read_config, HfLoadOptions, OftCheckpoint};
+pub use checkpoint::{is_hf_checkpoint, load_checkpoint, read_config, BoundsNormalization, HfLoadOptions, OftCheckpoint};
 pub use tokenizer::{prompt_text, ByteLevelTokenizer, HfTokenizer, PromptTokenizer};
 
 #[derive(Debug, thiserror::Error)]

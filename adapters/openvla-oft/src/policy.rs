@@ -81,7 +81,7 @@ impl OftPolicy {
     }
 
     /// An OpenVLA-OFT checkpoint in its Hugging Face layout (see [`crate::checkpoint`]) for inference in f32 on
-    /// `device`: actions and proprio normalized with the chosen dataset's q01/q99 and mask (`BOUNDS_Q99`),
+    /// `device`: actions and proprio normalized with the chosen dataset's bounds and mask,
     /// prompts tokenized by the checkpoint's `tokenizer.json`, the LoRA adapter applied when asked for. Its
     /// weights are constants (memory-mapped on CPU): such a policy has no trainable variables and is not
     /// re-saved by [`Policy::save`].

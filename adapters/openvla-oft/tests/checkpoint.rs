@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 use maq::Batch;
 use maq_openvla_oft::preprocess::{center_crop, prepare_images, resize_lanczos3, RgbImage};
-use maq_openvla_oft::{load_checkpoint, HfLoadOptions, OftConfig, OftPolicy, PromptTokenizer};
+use maq_openvla_oft::{load_checkpoint, BoundsNormalization, HfLoadOptions, OftConfig, OftPolicy, PromptTokenizer};
 
 const UNNORM_KEY: &str = "libero_spatial_no_noops";
 
@@ -20,7 +20,7 @@ fn checkpoint_dir() -> PathBuf {
 }
 
 fn options(apply_lora_adapter: bool) -> HfLoadOptions {
-    HfLoadOptions { preset: Some(OftConfig::tiny()), unnorm_key: Some(UNNORM_KEY.into()), apply_lora_adapter }
+    HfLoadOptions { preset: Some(OftConfig::tiny()), unnorm_key: Some(UNNORM_KEY.into()), apply_lora_adapter, normalization: None }
 }
 
 fn reference() -> (HashMap<String, Tensor>, Vec<String>) {
@@ -82,6 +82,14 @@ fn weights_load_in_the_requested_dtype() {
         assert_eq!(ckpt.statistics.unnorm_key, UNNORM_KEY);
         assert_eq!(ckpt.statistics.action.mask, vec![true, true, true, false]);
     }
+    // 4-d actions: q01/q99 by default (BOUNDS_Q99); min/max (ALOHA's BOUNDS) when asked for.
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(checkpoint_dir().join("dataset_statistics.json")).unwrap()).unwrap();
+    let values = |stat: &str| -> Vec<f32> { json[UNNORM_KEY]["action"][stat].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect() };
+    let ckpt = load_checkpoint(&checkpoint_dir(), &options(false), DType::F32, &Device::Cpu).unwrap();
+    assert_eq!((ckpt.statistics.normalization, &ckpt.statistics.action.low), (BoundsNormalization::Quantiles, &values("q01")));
+    let min_max = HfLoadOptions { normalization: Some(BoundsNormalization::MinMax), ..options(false) };
+    let ckpt = load_checkpoint(&checkpoint_dir(), &min_max, DType::F32, &Device::Cpu).unwrap();
+    assert_eq!((&ckpt.statistics.action.low, &ckpt.statistics.action.high), (&values("min"), &values("max")));
 }
 
 /// A copy of the fixture checkpoint to break.
