@@ -31,7 +31,7 @@ tf.image.crop_and_resize back to the size and convert_image_dtype to uint8.
 Setup (CPU only, never committed):
     python3.11 -m venv .venv-oft
     .venv-oft/bin/pip install torch==2.10.0 timm==0.9.16 transformers==4.57.6 peft==0.22.0 tokenizers==0.22.2 \
-        safetensors numpy tensorflow-cpu==2.21.0
+        safetensors numpy tensorflow-cpu==2.22.0
     .venv-oft/bin/python scripts/gen_oft_checkpoint.py
 """
 
