@@ -21,9 +21,17 @@ pub struct EvalArgs {
     /// Policy directory (or a `maq train` output directory: its newest checkpoint is used)
     #[arg(long)]
     checkpoint: PathBuf,
-    /// Environment: builtin:transfer-cube, builtin:insertion, builtin:all, or a comma-separated list
+    /// Environment: builtin:transfer-cube, builtin:insertion, builtin:all, or a comma-separated list; or
+    /// aloha:transfer-cube / aloha:insertion for the real gym-aloha benchmark (MuJoCo), which runs the
+    /// Python harness eval/aloha/benchmark.py against this policy served by `maq serve`
     #[arg(long, default_value = "builtin:all")]
     env: String,
+    /// Python of the gym-aloha harness venv (see the README's gym-aloha section)
+    #[arg(long, env = "MAQ_ALOHA_PYTHON", default_value = ".venv-sim/bin/python")]
+    aloha_python: PathBuf,
+    /// The gym-aloha harness script
+    #[arg(long, env = "MAQ_ALOHA_HARNESS", default_value = "eval/aloha/benchmark.py")]
+    aloha_harness: PathBuf,
     /// Evaluation episodes per task (each from its own seeded initial state)
     #[arg(long, default_value_t = 50)]
     episodes: usize,
@@ -193,6 +201,9 @@ pub fn execution(temporal_ensemble: Option<f64>, n_action_steps: Option<usize>) 
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    if let Some(task) = args.env.strip_prefix("aloha:") {
+        return run_aloha(&args, task);
+    }
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
     if args.episodes == 0 || args.seeds == 0 {
         anyhow::bail!("--episodes and --seeds must be at least 1");
@@ -228,6 +239,44 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         if let Some(dir) = &args.out {
             println!("wrote {}", dir.join("eval.json").display());
         }
+    }
+    Ok(())
+}
+
+/// `--env aloha:<task>`: the gym-aloha harness rolls the policy out through `maq serve` (this binary) and
+/// reports success and rewards; with `--out` it also writes `DIR/eval.json`.
+fn run_aloha(args: &EvalArgs, task: &str) -> anyhow::Result<()> {
+    const TASKS: [&str; 2] = ["transfer-cube", "insertion"];
+    if !TASKS.contains(&task) {
+        anyhow::bail!("unknown gym-aloha task '{task}': use aloha:transfer-cube or aloha:insertion");
+    }
+    if args.seeds != 1 {
+        anyhow::bail!("--seeds applies to the built-in simulator; for gym-aloha, episode i uses seed --seed + i");
+    }
+    let venv_hint = "create it with `python3.11 -m venv .venv-sim && .venv-sim/bin/pip install gym-aloha==0.1.5 openpi-client==0.1.2 mcap` \
+                     (README, gym-aloha section), or point --aloha-python / MAQ_ALOHA_PYTHON at one";
+    if !args.aloha_python.exists() {
+        anyhow::bail!("the gym-aloha harness needs its Python venv, and {} does not exist: {venv_hint}", args.aloha_python.display());
+    }
+    if !args.aloha_harness.is_file() {
+        anyhow::bail!("gym-aloha harness {} not found: run from the repository root or pass --aloha-harness", args.aloha_harness.display());
+    }
+    let maq = std::env::current_exe().context("locating the maq binary for `maq serve`")?;
+    let mut cmd = std::process::Command::new(&args.aloha_python);
+    cmd.arg(&args.aloha_harness).arg("eval").arg("--maq").arg(&maq).arg("--checkpoint").arg(&args.checkpoint);
+    cmd.args(["--task", task, "--episodes", &args.episodes.to_string(), "--seed", &args.seed.to_string()]);
+    match (args.n_action_steps, args.temporal_ensemble) {
+        (Some(k), _) => cmd.args(["--n-action-steps", &k.to_string()]),
+        (None, Some(m)) => cmd.args(["--temporal-ensemble", &m.to_string()]),
+        (None, None) => &mut cmd,
+    };
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        cmd.arg("--json").arg(dir.join("eval.json"));
+    }
+    let status = cmd.status().with_context(|| format!("running {} {}", args.aloha_python.display(), args.aloha_harness.display()))?;
+    if !status.success() {
+        anyhow::bail!("the gym-aloha harness failed ({status})");
     }
     Ok(())
 }

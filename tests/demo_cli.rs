@@ -106,4 +106,10 @@ fn eval_rejects_what_it_cannot_run() {
     support::policy_dir(&support::fixtures_root().join("two_cameras_prenorm_gelu"), &policy, support::Layout::Processors).unwrap();
     let e = err(&["eval", "--checkpoint", policy.to_str().unwrap(), "--episodes", "1"]);
     assert!(e.contains("'observation.state' of shape [4]") && e.contains("[8]"), "{e}");
+    // gym-aloha: an unknown task, and a missing harness venv, each say what to do.
+    let p = policy.to_str().unwrap();
+    assert!(err(&["eval", "--checkpoint", p, "--env", "aloha:stack"]).contains("aloha:transfer-cube or aloha:insertion"));
+    let no_venv = dir.path().join("no-venv/bin/python");
+    let e = err(&["eval", "--checkpoint", p, "--env", "aloha:insertion", "--aloha-python", no_venv.to_str().unwrap()]);
+    assert!(e.contains("no-venv") && e.contains("pip install gym-aloha"), "{e}");
 }
