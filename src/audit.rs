@@ -51,6 +51,13 @@ pub struct AuditArgs {
     /// Print one JSON object instead of a table
     #[arg(long)]
     json: bool,
+    /// openvla-oft: also project the memory of LoRA fine-tuning (bf16 base weights; f32 LoRA and heads with
+    /// their gradients and AdamW state; activations not included)
+    #[arg(long)]
+    memory: bool,
+    /// LoRA rank for --memory
+    #[arg(long, default_value_t = 32)]
+    lora_rank: usize,
 }
 
 pub fn run(args: AuditArgs) -> anyhow::Result<()> {
@@ -67,12 +74,44 @@ pub fn run(args: AuditArgs) -> anyhow::Result<()> {
         anyhow::bail!("--router only applies with --queries maq");
     }
     let audit = backbones::audit(args.backbone, &queries, args.config.as_deref(), args.preset.as_deref())?;
+    let memory = match args.memory {
+        true => Some(backbones::finetune_memory(args.backbone, &queries, args.config.as_deref(), args.preset.as_deref(), args.lora_rank)?),
+        false => None,
+    };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&audit)?);
+        let mut value = serde_json::to_value(&audit)?;
+        if let Some(m) = &memory {
+            value["finetune_memory"] = serde_json::to_value(m)?;
+        }
+        println!("{}", serde_json::to_string_pretty(&value)?);
     } else {
         print!("{}", table(&audit));
+        if let Some(m) = &memory {
+            print!("{}", memory_table(m, args.lora_rank));
+        }
     }
     Ok(())
+}
+
+fn memory_table(m: &maq_openvla_oft::finetune::FinetuneMemory, rank: usize) -> String {
+    let gib = |b: usize| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64);
+    let trainable = m.lora_params + m.trained_in_full_params;
+    let rows = [
+        (format!("base weights ({}, frozen)", m.base_dtype), thousands(m.base_params), gib(m.base_bytes)),
+        (format!("LoRA r={rank} + heads/FiLM/queries (f32)"), thousands(trainable), gib(m.trainable_weight_bytes)),
+        ("their gradients (f32)".into(), thousands(trainable), gib(m.gradient_bytes)),
+        ("AdamW moments (2 × f32)".into(), thousands(2 * trainable), gib(m.optimizer_bytes)),
+    ];
+    let mut out = "
+projected LoRA fine-tuning memory (activations not included)
+".to_string();
+    for (name, n, b) in rows {
+        out += &format!("  {name:<44} {n:>15}  {b:>10}
+");
+    }
+    out += &format!("  {:<44} {:>15}  {:>10}
+", "total", "", gib(m.total_bytes));
+    out
 }
 
 fn router_name(r: RouterArg) -> &'static str {

@@ -114,6 +114,22 @@ pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>, p
     }
 }
 
+/// The projected memory of LoRA fine-tuning (rank `lora_rank`, bf16 base) of the audited geometry.
+pub fn finetune_memory(
+    backbone: Backbone,
+    queries: &QueryChoice,
+    config: Option<&Path>,
+    preset: Option<&str>,
+    lora_rank: usize,
+) -> anyhow::Result<maq_openvla_oft::finetune::FinetuneMemory> {
+    if !matches!(backbone, Backbone::OpenvlaOft) {
+        bail!("--memory projects LoRA fine-tuning, which maq offers for openvla-oft");
+    }
+    let mut cfg = oft_config(config, preset)?;
+    cfg.queries = oft_queries(&cfg, queries)?;
+    Ok(maq_openvla_oft::finetune::finetune_memory(&cfg, lora_rank, candle_core::DType::BF16)?)
+}
+
 /// The policy directory `path` names: itself, or for a `maq train` output directory its newest checkpoint.
 pub fn policy_dir(path: &Path) -> anyhow::Result<std::path::PathBuf> {
     if !path.join("config.json").is_file() {
@@ -124,15 +140,27 @@ pub fn policy_dir(path: &Path) -> anyhow::Result<std::path::PathBuf> {
     Ok(maq_act::checkpoint::resolve_dir(path))
 }
 
-/// Loads a policy directory (or a training output directory's newest checkpoint), choosing the adapter
-/// from `config.json`'s `type`.
-pub fn load_policy(path: &Path, device: &candle_core::Device) -> anyhow::Result<ActPolicy> {
+/// The `type` in a policy directory's `config.json` (`act` when absent, as in LeRobot's older layouts), and
+/// the directory itself.
+pub fn policy_type(path: &Path) -> anyhow::Result<(String, std::path::PathBuf)> {
     let dir = policy_dir(path)?;
     let config = dir.join("config.json");
     let text = std::fs::read_to_string(&config).with_context(|| format!("{}: cannot read the policy config", config.display()))?;
     let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", config.display()))?;
-    match value.get("type").and_then(|t| t.as_str()) {
-        Some("act") | None => Ok(ActPolicy::load_dir(&dir, device)?),
-        Some(other) => bail!("{}: policy type '{other}' is not supported (supported: act)", config.display()),
+    Ok((value.get("type").and_then(|t| t.as_str()).unwrap_or("act").to_string(), dir))
+}
+
+/// Loads a policy directory (or a training output directory's newest checkpoint), choosing the adapter
+/// from `config.json`'s `type`.
+pub fn load_policy(path: &Path, device: &candle_core::Device) -> anyhow::Result<ActPolicy> {
+    match policy_type(path)? {
+        (kind, dir) if kind == "act" => Ok(ActPolicy::load_dir(&dir, device)?),
+        (other, dir) => bail!("{}: policy type '{other}' is not supported here (supported: act)", dir.join("config.json").display()),
     }
+}
+
+/// Loads an OpenVLA-OFT policy directory (trained or LoRA fine-tuned), or a run's newest checkpoint.
+pub fn load_oft_policy(path: &Path, device: &candle_core::Device) -> anyhow::Result<maq_openvla_oft::OftPolicy> {
+    let (_, dir) = policy_type(path)?;
+    Ok(maq_openvla_oft::OftPolicy::load_dir(&dir, device)?)
 }

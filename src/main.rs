@@ -10,6 +10,7 @@ mod backbones;
 mod data;
 mod demo;
 mod eval;
+mod finetune;
 mod infer;
 mod inspect;
 mod serve;
@@ -17,21 +18,12 @@ mod train;
 
 use clap::{Parser, Subcommand};
 
-
-
 #[derive(Parser)]
 #[command(name = "maq", version, about, long_about = None, propagate_version = true)]
 #[command(after_help = "Start with `maq audit --backbone act --queries maq` to see what MAQ adds to a backbone.")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
-}
-
-/// Arguments of a subcommand that has not been built yet: accepted, so that it can say so plainly.
-#[derive(clap::Args)]
-pub struct Pending {
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
-    args: Vec<String>,
 }
 
 #[derive(Subcommand)]
@@ -42,11 +34,17 @@ enum Command {
         CSV, atomic checkpoints in LeRobot's policy layout (fixed-query ones load in LeRobot as is) and --resume to the \
         same result as an uninterrupted run.")]
     Train(train::TrainArgs),
-    /// Fine-tune a pretrained VLA with LoRA (OpenVLA-OFT) [not built yet]
-    #[command(long_about = "Fine-tune a pretrained vision-language-action model with LoRA on all linear layers, \
-        swapping its placeholder action tokens for a Mixture of Action Queries. Not built yet: arrives with the \
-        OpenVLA-OFT adapter (issue 5).")]
-    Finetune(Pending),
+    /// Fine-tune a VLA (OpenVLA-OFT) with LoRA, optionally with a Mixture of Action Queries
+    #[command(long_about = "Fine-tune OpenVLA-OFT with LoRA on all linear layers (vision towers, projector, LLM) \
+        while the base weights stay frozen; the proprio projector, the L1 action head, FiLM and the action queries \
+        (OpenVLA-OFT's zero placeholders, or a Mixture of Action Queries with --queries maq) train in full. L1 loss \
+        (+ load balancing for MAQ), AdamW, gradient clipping and accumulation, a progress bar, a metrics CSV, atomic \
+        checkpoints with the optimizer state and --resume. Each checkpoint holds a PEFT-format lora_adapter/, the \
+        heads, the normalization stats and a config that `maq infer` loads; --merge also writes the base with LoRA \
+        folded in as safetensors shards.",
+        after_help = "Example:\n  maq data generate --env builtin:all --episodes 20 --image 64x80 --out demos.mcap\n  \
+        maq finetune --backbone openvla-oft --lora --preset tiny --dataset demos.mcap --out runs/oft --steps 200 --batch-size 4")]
+    Finetune(finetune::FinetuneArgs),
     /// Evaluate a checkpoint in the built-in simulator
     #[command(long_about = "Roll a checkpoint out in the built-in bimanual simulator (transfer-cube, insertion) with \
         temporal ensembling (default, m = 0.01) or open-loop chunks, many episodes in lockstep. Reports per task the \
@@ -83,10 +81,6 @@ enum Command {
     Inspect(inspect::InspectArgs),
 }
 
-pub(crate) fn not_built(command: &str, issue: &str) -> anyhow::Result<()> {
-    anyhow::bail!("`maq {command}` is not built yet ({issue})")
-}
-
 /// Lets a closed stdout (`maq eval | head`) end the process quietly, as Unix tools do, instead of a panic
 /// in `println!`. Not for `maq serve`: there a client hanging up must cost an error on its socket only.
 fn exit_quietly_on_closed_stdout() {
@@ -105,7 +99,7 @@ fn main() {
     }
     let result = match cli.command {
         Command::Train(args) => train::run(args),
-        Command::Finetune(_) => not_built("finetune", "arrives with the OpenVLA-OFT adapter, issue 5"),
+        Command::Finetune(args) => finetune::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Serve(args) => serve::run(args),
         Command::Infer(args) => infer::run(args),

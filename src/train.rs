@@ -9,7 +9,7 @@ use anyhow::{bail, Context};
 use candle_core::Device;
 use clap::{Args, ValueEnum};
 use maq::trainer::{Trainer, TrainerConfig};
-use maq::{NormMode, Normalizer, QueryConfig};
+use maq::{BatchSource, NormMode, Normalizer, Policy, QueryConfig};
 use maq_act::{ActConfig, ActPolicy};
 use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
 
@@ -151,17 +151,33 @@ pub fn train_act(dataset: Arc<dyn EpisodeDataset>, job: &ActTraining, label: &st
         grad_clip_norm: Some(10.0),
         lr_schedule: maq::LrSchedule::Constant,
         checkpoint_every: job.checkpoint_every,
+        grad_accum: 1,
     };
     let trainer = Trainer::new(trainer_cfg, &job.out, &device)?;
-    let start = if job.resume { trainer.latest_checkpoint()?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
-    let bar = indicatif::ProgressBar::new(job.steps as u64).with_position(start as u64).with_prefix(label.to_string());
+    let started = Instant::now();
+    let (_, last) = run_with_progress(&trainer, policy, &mut sampler, job.steps, job.resume, label)?;
+    let (_, checkpoint) = trainer.latest_checkpoint()?.context("training wrote no checkpoint")?;
+    Ok(Trained { checkpoint, last, seconds: started.elapsed().as_secs_f64() })
+}
+
+/// Runs `trainer` with a progress bar labelled `label` (loss, loss terms, steps/s, checkpoints); returns
+/// the trained policy and the steps done and last loss of this invocation (`None`: nothing left to do).
+pub fn run_with_progress<P: Policy>(
+    trainer: &Trainer,
+    policy: P,
+    data: &mut dyn BatchSource,
+    steps: usize,
+    resume: bool,
+    label: &str,
+) -> anyhow::Result<(P, Option<(usize, f64)>)> {
+    let start = if resume { trainer.latest_checkpoint()?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
+    let bar = indicatif::ProgressBar::new(steps as u64).with_position(start as u64).with_prefix(label.to_string());
     bar.set_style(
         indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}")
             .expect("valid template"),
     );
-    let started = Instant::now();
     let mut last = None;
-    trainer.run(policy, &mut sampler, job.resume, &mut |r| {
+    let policy = trainer.run(policy, data, resume, &mut |r| {
         let terms: Vec<String> = r.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
         bar.set_message(format!("loss {:.4} ({})", r.loss, terms.join(", ")));
         bar.inc(1);
@@ -171,8 +187,7 @@ pub fn train_act(dataset: Arc<dyn EpisodeDataset>, job: &ActTraining, label: &st
         last = Some((r.step + 1, r.loss as f64));
     })?;
     bar.finish_and_clear();
-    let (_, checkpoint) = trainer.latest_checkpoint()?.context("training wrote no checkpoint")?;
-    Ok(Trained { checkpoint, last, seconds: started.elapsed().as_secs_f64() })
+    Ok((policy, last))
 }
 
 pub fn run(args: TrainArgs) -> anyhow::Result<()> {

@@ -94,19 +94,6 @@ fn audit_reads_a_lerobot_config_file() {
 }
 
 #[test]
-fn unbuilt_subcommands_say_so_and_fail() {
-    for cmd in ["finetune"] {
-        let out = maq(&[cmd, "--anything"]);
-        assert!(!out.status.success(), "maq {cmd} must fail until it is built");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains("not built yet"), "maq {cmd}: {err}");
-        assert!(out.stdout.is_empty(), "maq {cmd} printed output it did not compute");
-        let help = maq(&[cmd, "--help"]);
-        assert!(help.status.success() && !help.stdout.is_empty(), "maq {cmd} --help");
-    }
-}
-
-#[test]
 fn infer_reproduces_lerobot_chunks_and_rejects_bad_input() {
     let fixture = support::fixtures_root().join("env_state_camera");
     let (inputs, expected) = support::e2e(&fixture).unwrap();

@@ -77,6 +77,7 @@ fn trainer_config(steps: usize) -> TrainerConfig {
         grad_clip_norm: Some(10.0),
         lr_schedule: maq::LrSchedule::Constant,
         checkpoint_every: 3,
+        grad_accum: 1,
     }
 }
 

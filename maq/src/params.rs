@@ -1,6 +1,6 @@
 //! Variable builders: a shape-recording one for parameter audits and a seeded one for reproducible training.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Device, Shape, Tensor, Var};
@@ -168,12 +168,51 @@ pub fn is_under(name: &str, prefix: &str) -> bool {
 /// seeded with `seed`. Construction order is deterministic, so the same seed gives the same model —
 /// candle's own CPU RNG cannot be seeded.
 pub fn seeded_var_builder(varmap: &VarMap, seed: u64, dtype: DType, device: &Device) -> VarBuilder<'static> {
-    let backend = SeededInit { varmap: varmap.clone(), rng: Mutex::new(rand::rngs::StdRng::seed_from_u64(seed)) };
+    let backend = SeededInit { store: Store::Vars(varmap.clone()), rng: Mutex::new(rand::rngs::StdRng::seed_from_u64(seed)) };
     VarBuilder::from_backend(Box::new(backend), dtype, device.clone())
 }
 
+/// Like [`seeded_var_builder`], but the tensors are constants, not variables: frozen random base weights
+/// (a LoRA fine-tuning run from a random-weight preset), which no optimizer sees and backward never tracks.
+/// The same seed and construction order give the same tensors.
+pub fn seeded_frozen_builder(seed: u64, dtype: DType, device: &Device) -> VarBuilder<'static> {
+    let backend = SeededInit { store: Store::Frozen(Mutex::new(HashMap::new())), rng: Mutex::new(rand::rngs::StdRng::seed_from_u64(seed)) };
+    VarBuilder::from_backend(Box::new(backend), dtype, device.clone())
+}
+
+/// Where a seeded builder keeps what it created, so that asking twice gives the same tensor.
+enum Store {
+    Vars(VarMap),
+    Frozen(Mutex<HashMap<String, Tensor>>),
+}
+
+impl Store {
+    fn get(&self, name: &str) -> Option<Tensor> {
+        match self {
+            Store::Vars(vm) => vm.data().lock().expect("varmap lock").get(name).map(|v| v.as_tensor().clone()),
+            Store::Frozen(m) => m.lock().expect("frozen store lock").get(name).cloned(),
+        }
+    }
+
+    /// Stores freshly drawn values and returns the tensor the model uses.
+    fn insert(&self, name: &str, values: Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Store::Vars(vm) => {
+                let var = Var::from_tensor(&values)?;
+                let tensor = var.as_tensor().clone();
+                vm.data().lock().expect("varmap lock").insert(name.to_string(), var);
+                Ok(tensor)
+            }
+            Store::Frozen(m) => {
+                m.lock().expect("frozen store lock").insert(name.to_string(), values.clone());
+                Ok(values)
+            }
+        }
+    }
+}
+
 struct SeededInit {
-    varmap: VarMap,
+    store: Store,
     rng: Mutex<rand::rngs::StdRng>,
 }
 
@@ -210,29 +249,25 @@ impl SeededInit {
 
 impl SimpleBackend for SeededInit {
     fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        if let Some(var) = self.varmap.data().lock().expect("varmap lock").get(name) {
-            let t = var.as_tensor();
+        if let Some(t) = self.store.get(name) {
             if t.shape() != &s {
                 candle_core::bail!("{name}: shape mismatch, the variable has {:?} but {:?} was requested", t.dims(), s.dims())
             }
             return t.to_dtype(dtype);
         }
         let values = self.sample(&s, h);
-        let var = Var::from_tensor(&Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?)?;
-        let tensor = var.as_tensor().clone();
-        self.varmap.data().lock().expect("varmap lock").insert(name.to_string(), var);
-        Ok(tensor)
+        self.store.insert(name, Tensor::from_vec(values, s, dev)?.to_dtype(dtype)?)
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
-        match self.varmap.data().lock().expect("varmap lock").get(name) {
-            Some(v) => v.as_tensor().to_dtype(dtype),
+        match self.store.get(name) {
+            Some(t) => t.to_dtype(dtype),
             None => candle_core::bail!("{name} does not exist and has no shape to initialize it with"),
         }
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap.data().lock().expect("varmap lock").contains_key(name)
+        self.store.get(name).is_some()
     }
 }
 

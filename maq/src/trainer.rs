@@ -14,6 +14,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use candle_core::backprop::GradStore;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
@@ -38,6 +39,15 @@ pub struct TrainerConfig {
     pub lr_schedule: LrSchedule,
     /// Save a checkpoint every this many steps (and always after the last step); 0 = only at the end.
     pub checkpoint_every: usize,
+    /// Micro-batches per optimizer step: their gradients add up (each loss scaled by 1/grad_accum), so one
+    /// step sees `grad_accum × batch` samples at the memory of one batch. Micro-batch `m` of step `s` is the
+    /// source's batch `s · grad_accum + m`.
+    #[serde(default = "one")]
+    pub grad_accum: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// What one step did.
@@ -89,6 +99,9 @@ impl Trainer {
         }
         if !(cfg.lr > 0.0) || cfg.group_lr.values().any(|lr| !(*lr >= 0.0)) || !(cfg.weight_decay >= 0.0) {
             return Err(Error::Config(format!("learning rates must be positive and weight decay non-negative ({cfg:?})")));
+        }
+        if cfg.grad_accum == 0 {
+            return Err(Error::Config("grad_accum must be at least 1".into()));
         }
         if cfg.grad_clip_norm.is_some_and(|c| !(c > 0.0)) {
             return Err(Error::Config("grad_clip_norm must be positive".into()));
@@ -184,22 +197,49 @@ impl Trainer {
         let metrics_path = self.out.join(METRICS_FILE);
         for step in start..self.cfg.steps {
             let t0 = Instant::now();
-            let batch = data.batch(step)?;
-            let out = policy.forward(&batch, Mode::Train { step, seed: self.cfg.seed })?;
-            let loss = out.total_loss()?;
-            let mut grads = loss.backward()?;
+            let accum = self.cfg.grad_accum;
+            let mut grads: Option<GradStore> = None;
+            let mut loss = 0f32;
+            let mut terms: Vec<(String, f32)> = Vec::new();
+            for micro in 0..accum {
+                let batch = data.batch(step * accum + micro)?;
+                // Micro-batches after the first draw their dropout from a seed of their own.
+                let seed = self.cfg.seed.wrapping_add(micro as u64 * 0x9E37_79B9_7F4A_7C15);
+                let out = policy.forward(&batch, Mode::Train { step, seed })?;
+                let total = out.total_loss()?;
+                let scaled = if accum == 1 { total.clone() } else { (&total / accum as f64)? };
+                let g = scaled.backward()?;
+                grads = Some(match grads {
+                    None => g,
+                    Some(mut acc) => {
+                        for var in &vars {
+                            if let Some(new) = g.get(var.as_tensor()) {
+                                let sum = match acc.get(var.as_tensor()) {
+                                    Some(old) => (old + new)?,
+                                    None => new.clone(),
+                                };
+                                acc.insert(var.as_tensor(), sum);
+                            }
+                        }
+                        acc
+                    }
+                });
+                loss += total.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / accum as f32;
+                for (i, (n, t)) in out.losses.iter().enumerate() {
+                    let v = t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / accum as f32;
+                    match terms.get_mut(i) {
+                        Some((_, acc)) => *acc += v,
+                        None => terms.push((n.clone(), v)),
+                    }
+                }
+            }
+            let mut grads = grads.expect("grad_accum ≥ 1");
             let grad_norm = match self.cfg.grad_clip_norm {
                 Some(max) => clip_grad_norm(&mut grads, &vars, max)?,
                 None => clip_grad_norm(&mut grads, &vars, f64::INFINITY)?,
             };
             let lr_factor = self.cfg.lr_schedule.factor(step);
             opt.step(&grads, lr_factor)?;
-            let terms = out
-                .losses
-                .iter()
-                .map(|(n, t)| Ok((n.clone(), t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?)))
-                .collect::<Result<Vec<_>>>()?;
-            let loss = loss.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?;
             if !loss.is_finite() {
                 return Err(Error::Config(format!("step {step}: the loss is {loss}; lower the learning rate or check the data")));
             }

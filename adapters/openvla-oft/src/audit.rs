@@ -18,7 +18,7 @@ use crate::config::OftConfig;
 use crate::model::{OpenVlaOft, QUERY_PREFIX};
 
 /// Where an audited model's LoRA tensors are recorded.
-const LORA_PREFIX: &str = "lora";
+pub(crate) const LORA_PREFIX: &str = "lora";
 
 /// OpenVLA-OFT's LoRA: `all-linear`, α = 16 (the count does not depend on α).
 pub fn oft_lora_config(rank: usize) -> LoraConfig {

@@ -13,6 +13,7 @@
 
 pub mod audit;
 pub mod config;
+pub mod finetune;
 pub mod llama;
 pub mod model;
 pub mod policy;
@@ -20,6 +21,7 @@ pub mod tokenizer;
 pub mod vit;
 
 pub use config::{LlamaConfig, OftConfig, PromptTokens, VitConfig};
+pub use finetune::{prepare_cameras, BaseWeights, FinetuneBatches};
 pub use model::{fuse_camera_images, OftInputs, OftOutput, OpenVlaOft};
 pub use policy::OftPolicy;
 pub use tokenizer::{prompt_text, ByteLevelTokenizer, PromptTokenizer};

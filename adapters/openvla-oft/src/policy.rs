@@ -11,11 +11,13 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
-use maq::{Batch, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, TrainableGroup};
+use maq::{Batch, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, Routing, TrainableGroup};
+use maq_lora::{LoraBuilder, LoraConfig, PeftAdapter};
 use serde::{Deserialize, Serialize};
 
 use crate::audit::is_film;
 use crate::config::OftConfig;
+use crate::finetune::{finetune_var_builder, is_lora, is_trained_in_full, BaseWeights, FrozenTensors};
 use crate::model::{fuse_camera_images, OftInputs, OpenVlaOft, QUERY_PREFIX};
 use crate::tokenizer::{ByteLevelTokenizer, PromptTokenizer};
 use crate::{Error, Result};
@@ -25,6 +27,8 @@ pub const ACTION_KEY: &str = "action";
 const CONFIG_FILE: &str = "config.json";
 const WEIGHTS_FILE: &str = "model.safetensors";
 const STATS_FILE: &str = "normalizer.safetensors";
+/// The PEFT adapter directory of a fine-tuned policy.
+pub const LORA_DIR: &str = "lora_adapter";
 
 /// What `config.json` of a saved policy holds.
 #[derive(Debug, Serialize, Deserialize)]
@@ -35,6 +39,24 @@ struct SavedPolicy {
     tokenizer: String,
     norm_eps: f64,
     norm_map: BTreeMap<String, NormMode>,
+    /// Set for a LoRA fine-tuned policy: its weights file then holds only the modules trained in full, the
+    /// adapter is in `lora_adapter/`, and the base weights are rebuilt from here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    finetune: Option<SavedFinetune>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct SavedFinetune {
+    lora: LoraConfig,
+    base: BaseWeights,
+}
+
+/// What a LoRA fine-tuned policy keeps besides its trainable variables.
+struct Finetune {
+    lora: LoraConfig,
+    base: BaseWeights,
+    /// The base tensors the network reads (for `--merge`).
+    frozen: FrozenTensors,
 }
 
 pub struct OftPolicy {
@@ -43,7 +65,10 @@ pub struct OftPolicy {
     normalizer: Normalizer,
     tokenizer: Box<dyn PromptTokenizer>,
     spec: PolicySpec,
+    /// The trainable tensors: all of them for a fully trained policy; for a fine-tuned one the LoRA
+    /// matrices and the modules trained in full (the base is not in here).
     varmap: VarMap,
+    finetune: Option<Finetune>,
 }
 
 /// The inputs and output a config implies, in LeRobot's vocabulary.
@@ -68,7 +93,99 @@ fn to_maq(e: Error) -> maq::Error {
 impl OftPolicy {
     fn from_varmap(cfg: OftConfig, normalizer: Normalizer, tokenizer: Box<dyn PromptTokenizer>, varmap: VarMap, vb: VarBuilder) -> Result<Self> {
         let model = OpenVlaOft::new(&cfg, vb, None)?;
-        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer, varmap })
+        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer, varmap, finetune: None })
+    }
+
+    /// A policy for LoRA fine-tuning on top of frozen base weights: `base_vb` serves the base tensors in
+    /// the names [`OpenVlaOft::new`] reads (a checkpoint's, or [`BaseWeights::var_builder`]'s), and `base`
+    /// says where they came from. LoRA (`lora`, on all linear layers), FiLM, the proprio projector, the
+    /// action head and the query provider train; they start from `adapter` / the base weights where those
+    /// hold them, and from `seed` otherwise.
+    #[allow(clippy::too_many_arguments)]
+    pub fn for_finetuning(
+        cfg: OftConfig,
+        normalizer: Normalizer,
+        tokenizer: Box<dyn PromptTokenizer>,
+        base_vb: VarBuilder<'static>,
+        base: BaseWeights,
+        lora: LoraConfig,
+        adapter: Option<&PeftAdapter>,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let varmap = VarMap::new();
+        let lora = match adapter {
+            Some(a) => {
+                let mut data = varmap.data().lock().expect("varmap lock");
+                for (name, t) in &a.tensors {
+                    data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+                }
+                a.config.clone()
+            }
+            None => lora,
+        };
+        let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, base, lora, varmap, seed, device)?;
+        if let Some(a) = adapter {
+            let adapted: std::collections::BTreeSet<String> = policy.model_adapted_modules();
+            let unused: Vec<String> = a.module_paths().into_iter().filter(|m| !adapted.contains(m)).collect();
+            if !unused.is_empty() {
+                return Err(Error::Config(format!("{}: adapters for modules this model does not build: {unused:?}", a.dir.display())));
+            }
+        }
+        Ok(policy)
+    }
+
+    /// Module paths with a LoRA adapter.
+    fn model_adapted_modules(&self) -> std::collections::BTreeSet<String> {
+        self.varmap.data().lock().expect("varmap lock").keys().filter_map(|k| k.strip_suffix(".lora_A.weight").map(str::to_string)).collect()
+    }
+
+    /// Builds a fine-tuned network over `base_vb`; variables already in `varmap` are used as they are.
+    #[allow(clippy::too_many_arguments)]
+    fn build_finetuned(
+        cfg: OftConfig,
+        normalizer: Normalizer,
+        tokenizer: Box<dyn PromptTokenizer>,
+        base_vb: VarBuilder<'static>,
+        base: BaseWeights,
+        lora: LoraConfig,
+        varmap: VarMap,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let trainable = maq::params::seeded_var_builder(&varmap, seed, DType::F32, device);
+        let (vb, frozen) = finetune_var_builder(base_vb, trainable.clone(), &varmap, device);
+        let builder = LoraBuilder::fresh(lora.clone(), trainable)?;
+        let model = OpenVlaOft::new(&cfg, vb, Some(&builder))?;
+        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer, varmap, finetune: Some(Finetune { lora, base, frozen }) })
+    }
+
+    /// Whether this policy is LoRA fine-tuned over frozen base weights.
+    pub fn is_finetuned(&self) -> bool {
+        self.finetune.is_some()
+    }
+
+    /// The LoRA matrices, keyed `<module path>.lora_{A,B}.weight` (empty unless fine-tuned).
+    pub fn lora_tensors(&self) -> HashMap<String, Tensor> {
+        maq_lora::adapter_tensors(&self.varmap)
+    }
+
+    /// The base weights with every LoRA adapter folded in (`W + (α/r) · B A`), by checkpoint name: what
+    /// `--merge` writes. Only for fine-tuned policies.
+    pub fn merged_base_weights(&self) -> Result<BTreeMap<String, Tensor>> {
+        let ft = self.finetune.as_ref().ok_or_else(|| Error::Config("merge: this policy is not LoRA fine-tuned".into()))?;
+        let lora = self.lora_tensors();
+        let scale = ft.lora.scale();
+        let frozen = ft.frozen.lock().expect("frozen lock");
+        let mut out = BTreeMap::new();
+        for (name, w) in frozen.iter() {
+            let merged = match name.strip_suffix(".weight").map(|m| (lora.get(&format!("{m}.lora_A.weight")), lora.get(&format!("{m}.lora_B.weight")))) {
+                Some((Some(a), Some(b))) => (w.to_dtype(DType::F32)? + (b.matmul(a)? * scale)?)?.to_dtype(w.dtype())?,
+                _ => w.clone(),
+            };
+            out.insert(name.clone(), merged);
+        }
+        Ok(out)
     }
 
     /// A randomly initialized policy (weights from `seed`) with the byte-level stand-in tokenizer.
@@ -174,15 +291,30 @@ impl OftPolicy {
 
     /// The un-normalized chunk `(B, chunk, A)` for raw observations.
     pub fn predict_chunk(&self, batch: &Batch) -> Result<Tensor> {
+        Ok(self.predict(batch)?.0)
+    }
+
+    /// The un-normalized chunk `(B, chunk, A)` and, for MAQ, its routing.
+    pub fn predict(&self, batch: &Batch) -> Result<(Tensor, Option<Routing>)> {
         let out = self.forward_inner(batch, Mode::Eval)?;
-        Ok(self.normalizer.unnormalize(ACTION_KEY, &out.actions)?)
+        Ok((self.normalizer.unnormalize(ACTION_KEY, &out.actions)?, out.routing))
     }
 
     fn save_dir(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
-        let tensors: HashMap<String, Tensor> =
-            self.varmap.data().lock().expect("varmap lock").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
+        let tensors: HashMap<String, Tensor> = self
+            .varmap
+            .data()
+            .lock()
+            .expect("varmap lock")
+            .iter()
+            .filter(|(k, _)| !is_lora(k))
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
         maq::io::save_safetensors(&tensors, &dir.join(WEIGHTS_FILE))?;
+        if let Some(ft) = &self.finetune {
+            maq_lora::save_adapter(&dir.join(LORA_DIR), &ft.lora, Some(&ft.base.name()), &self.lora_tensors())?;
+        }
         maq::io::save_safetensors(&self.normalizer.flat_stats(), &dir.join(STATS_FILE))?;
         let saved = SavedPolicy {
             kind: "openvla-oft".into(),
@@ -190,9 +322,16 @@ impl OftPolicy {
             tokenizer: self.tokenizer.kind().into(),
             norm_eps: self.normalizer.eps(),
             norm_map: self.normalizer.norm_map().clone(),
+            finetune: self.finetune.as_ref().map(|ft| SavedFinetune { lora: ft.lora.clone(), base: ft.base.clone() }),
         };
         maq::io::write_json(&saved, &dir.join(CONFIG_FILE))?;
         Ok(())
+    }
+
+    /// The model config of a policy directory written by [`Policy::save`].
+    pub fn saved_config(dir: &Path) -> Result<OftConfig> {
+        let saved: SavedPolicy = maq::io::read_json(&dir.join(CONFIG_FILE))?;
+        Ok(saved.config)
     }
 
     /// Reads a policy written by [`Policy::save`]: every tensor the config builds must be in the file with
@@ -208,7 +347,10 @@ impl OftPolicy {
         let cfg = saved.config;
         let weights_path = dir.join(WEIGHTS_FILE);
         let weights = maq::io::load_safetensors(&weights_path, device)?;
-        let expected = crate::audit::count(&cfg, None)?;
+        let mut expected = crate::audit::count(&cfg, None)?;
+        if saved.finetune.is_some() {
+            expected = expected.filter(is_trained_in_full);
+        }
         let mut missing: Vec<&String> = expected.shapes().keys().filter(|n| !weights.contains_key(*n)).collect();
         missing.sort();
         let mut unexpected: Vec<&String> = weights.keys().filter(|n| !expected.shapes().contains_key(*n)).collect();
@@ -226,8 +368,43 @@ impl OftPolicy {
         let stats = maq::io::load_safetensors(&dir.join(STATS_FILE), device)?;
         let normalizer = Normalizer::new(saved.norm_eps, saved.norm_map, &Self::features(&cfg), &stats)?;
         let tokenizer = Box::new(ByteLevelTokenizer::new(&cfg.prompt, cfg.llm.vocab_size)?);
-        let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        Self::from_varmap(cfg, normalizer, tokenizer, varmap, vb)
+        let Some(ft) = saved.finetune else {
+            let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
+            return Self::from_varmap(cfg, normalizer, tokenizer, varmap, vb);
+        };
+        // Fine-tuned: the adapter joins the trained modules; the base is rebuilt from where it came from.
+        let adapter = maq_lora::load_adapter(&dir.join(LORA_DIR), device)?;
+        if adapter.config.r != ft.lora.r || adapter.config.alpha != ft.lora.alpha {
+            return Err(Error::Config(format!(
+                "{}: the adapter has r = {}, alpha = {} but the policy config says r = {}, alpha = {}",
+                dir.join(LORA_DIR).display(),
+                adapter.config.r,
+                adapter.config.alpha,
+                ft.lora.r,
+                ft.lora.alpha
+            )));
+        }
+        {
+            let mut data = varmap.data().lock().expect("varmap lock");
+            for (name, t) in &adapter.tensors {
+                data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+            }
+        }
+        let loaded = varmap.data().lock().expect("varmap lock").len();
+        let base_vb = ft.base.var_builder(device)?;
+        let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, ft.base, ft.lora, varmap, 0, device)?;
+        // Building must have found every LoRA matrix in the file and created nothing new.
+        let built = policy.varmap.data().lock().expect("varmap lock").len();
+        let adapted = policy.model_adapted_modules();
+        let unused: Vec<String> = adapter.module_paths().into_iter().filter(|m| !adapted.contains(m)).collect();
+        if built != loaded || !unused.is_empty() {
+            return Err(Error::Config(format!(
+                "{}: the adapter does not match the model: {} LoRA matrices missing, adapters for unknown modules {unused:?}",
+                dir.join(LORA_DIR).display(),
+                built - loaded.min(built)
+            )));
+        }
+        Ok(policy)
     }
 }
 
@@ -253,7 +430,10 @@ impl Policy for OftPolicy {
         let mut names: Vec<&String> = data.keys().filter(|n| !unused.iter().any(|p| is_under(n, p))).collect();
         names.sort();
         let mut groups: Vec<TrainableGroup> =
-            ["backbone", "heads", "queries"].iter().map(|g| TrainableGroup { name: g.to_string(), vars: Vec::new() }).collect();
+            [if self.is_finetuned() { "lora" } else { "backbone" }, "heads", "queries"]
+                .iter()
+                .map(|g| TrainableGroup { name: g.to_string(), vars: Vec::new() })
+                .collect();
         for name in names {
             let group = if is_under(name, QUERY_PREFIX) {
                 2

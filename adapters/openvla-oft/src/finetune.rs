@@ -1,0 +1,244 @@
+//! LoRA fine-tuning of OpenVLA-OFT: the base network stays frozen and is never copied; what trains is
+//! LoRA on every linear layer (towers, projector, LLM), the proprio projector, the action head, FiLM and
+//! the query provider (placeholders or MAQ) — OpenVLA-OFT's recipe.
+//!
+//! The network is built once on a [`VarBuilder`] whose backend routes each tensor by name: the trainable
+//! modules become variables in the policy's `VarMap` (initialized from the base weights when those hold
+//! them, e.g. a released OFT checkpoint's action head), everything else is read from the base builder as
+//! a constant (a memory-mapped checkpoint, or seeded random weights for the presets). Nothing frozen is a
+//! `Var`, so no optimizer state and no gradient is ever allocated for the 7 B base weights.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Device, Shape, Tensor, Var};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+use maq::params::is_under;
+use maq::Batch;
+use serde::{Deserialize, Serialize};
+
+use crate::audit::is_film;
+use crate::config::OftConfig;
+use crate::model::QUERY_PREFIX;
+use crate::{Error, Result};
+
+/// Where the frozen base weights of a fine-tuned policy come from; saved with the policy so that it can
+/// be rebuilt (resume, inference) without copying the base.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum BaseWeights {
+    /// Random weights drawn by [`maq::params::seeded_frozen_builder`] with this seed (the presets).
+    Seeded { seed: u64 },
+    /// A Hugging Face OpenVLA(-OFT) checkpoint directory.
+    Checkpoint { dir: PathBuf },
+}
+
+impl BaseWeights {
+    /// The builder over the frozen base weights, in the names [`crate::OpenVlaOft::new`] reads.
+    pub fn var_builder(&self, device: &Device) -> Result<VarBuilder<'static>> {
+        match self {
+            BaseWeights::Seeded { seed } => Ok(maq::params::seeded_frozen_builder(*seed, DType::F32, device)),
+            // The checkpoint loader (config, base VarBuilder, adapter, stats, tokenizer) plugs in here.
+            BaseWeights::Checkpoint { dir } => Err(Error::Config(format!(
+                "{}: loading base weights from an OpenVLA-OFT checkpoint is not wired into fine-tuning yet; use a preset",
+                dir.display()
+            ))),
+        }
+    }
+
+    /// For `adapter_config.json`'s `base_model_name_or_path`.
+    pub fn name(&self) -> String {
+        match self {
+            BaseWeights::Seeded { seed } => format!("maq-random-base-seed-{seed}"),
+            BaseWeights::Checkpoint { dir } => dir.display().to_string(),
+        }
+    }
+}
+
+/// The modules that train in full (not through LoRA): FiLM, the proprio projector, the action head and
+/// the query provider. Everything else is base weight.
+pub fn is_trained_in_full(name: &str) -> bool {
+    is_film(name) || is_under(name, "proprio_projector") || is_under(name, "action_head") || is_under(name, QUERY_PREFIX)
+}
+
+/// Whether `name` is a LoRA matrix (`<module>.lora_{A,B}.weight`).
+pub fn is_lora(name: &str) -> bool {
+    name.ends_with(".lora_A.weight") || name.ends_with(".lora_B.weight")
+}
+
+/// The base tensors a fine-tuned network was built from, by name (shared, not copied: a `Tensor` is a
+/// reference to its storage).
+pub type FrozenTensors = Arc<Mutex<BTreeMap<String, Tensor>>>;
+
+/// Routes each tensor the model asks for: trained-in-full modules to `trainable` (variables in `varmap`),
+/// the rest to the frozen `base`, remembering what it served for merging.
+struct FinetuneBackend {
+    base: VarBuilder<'static>,
+    trainable: VarBuilder<'static>,
+    varmap: VarMap,
+    frozen: FrozenTensors,
+}
+
+impl SimpleBackend for FinetuneBackend {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        if is_trained_in_full(name) {
+            let known = self.varmap.data().lock().expect("varmap lock").contains_key(name);
+            if !known && self.base.contains_tensor(name) {
+                // Start from the checkpoint's module (e.g. a released action head), as a variable.
+                let t = self.base.get_with_hints_dtype(s.clone(), name, h, DType::F32)?;
+                self.varmap.data().lock().expect("varmap lock").insert(name.to_string(), Var::from_tensor(&t)?);
+            }
+            return self.trainable.get_with_hints_dtype(s, name, h, dtype);
+        }
+        let t = self.base.get_with_hints_dtype(s, name, h, dtype)?.detach();
+        self.frozen.lock().expect("frozen lock").insert(name.to_string(), t.clone());
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("{name} ({dtype:?}) was requested without a shape; OpenVLA-OFT builds every tensor with one")
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap.data().lock().expect("varmap lock").contains_key(name) || self.base.contains_tensor(name)
+    }
+}
+
+/// The builder a fine-tuned network is built on (see the module doc), and the map of frozen tensors it
+/// fills. `trainable` creates missing variables in `varmap` (a seeded builder over it).
+pub(crate) fn finetune_var_builder(
+    base: VarBuilder<'static>,
+    trainable: VarBuilder<'static>,
+    varmap: &VarMap,
+    device: &Device,
+) -> (VarBuilder<'static>, FrozenTensors) {
+    let frozen: FrozenTensors = Arc::new(Mutex::new(BTreeMap::new()));
+    let backend = FinetuneBackend { base, trainable, varmap: varmap.clone(), frozen: frozen.clone() };
+    (VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone()), frozen)
+}
+
+/// Brings a batch's camera images to the towers' input size. A plain nearest-neighbour resize: this is
+/// the one place where OpenVLA-OFT's reference preprocessing (resize to 224 + 90 % center crop) belongs.
+pub fn prepare_cameras(cfg: &OftConfig, mut batch: Batch) -> Result<Batch> {
+    let s = cfg.dino.image_size;
+    for camera in &cfg.cameras {
+        if let Some(image) = batch.tensors.get(camera) {
+            if image.rank() != 4 || image.dim(1)? != 3 {
+                return Err(Error::Input(format!("'{camera}' has shape {:?}, expected (B, 3, H, W)", image.dims())));
+            }
+            if image.dim(2)? != s || image.dim(3)? != s {
+                let resized = image.to_dtype(DType::F32)?.upsample_nearest2d(s, s)?;
+                batch.tensors.insert(camera.clone(), resized);
+            }
+        }
+    }
+    Ok(batch)
+}
+
+/// The training batches of a fine-tuning run: the dataset's batches with the cameras resized, only the
+/// features the policy reads, and a clear error for samples without a task instruction.
+pub struct FinetuneBatches {
+    inner: Box<dyn maq::BatchSource>,
+    cfg: OftConfig,
+}
+
+impl FinetuneBatches {
+    pub fn new(inner: Box<dyn maq::BatchSource>, cfg: &OftConfig) -> Self {
+        Self { inner, cfg: cfg.clone() }
+    }
+}
+
+impl maq::BatchSource for FinetuneBatches {
+    fn batch(&mut self, step: usize) -> maq::Result<Batch> {
+        let mut batch = self.inner.batch(step)?;
+        if let Some(i) = batch.instructions.iter().position(|t| t.trim().is_empty()) {
+            return Err(maq::Error::Context(format!(
+                "sample {i} of batch {step} has no task instruction: OpenVLA-OFT is prompted with the episode's task (`/task` in MCAP files, tasks.parquet in LeRobot datasets)"
+            )));
+        }
+        let keep: Vec<&str> =
+            self.cfg.cameras.iter().map(|c| c.as_str()).chain([crate::policy::STATE_KEY, crate::policy::ACTION_KEY, "action_is_pad"]).collect();
+        batch.tensors.retain(|k, _| keep.contains(&k.as_str()));
+        if self.cfg.proprio_dim.is_none() {
+            batch.tensors.remove(crate::policy::STATE_KEY);
+        }
+        prepare_cameras(&self.cfg, batch).map_err(|e| maq::Error::Context(e.to_string()))
+    }
+}
+
+/// Writes `tensors` as Hugging Face safetensors shards of at most `shard_bytes` each
+/// (`model-0000i-of-0000n.safetensors`) and `model.safetensors.index.json`; returns the files written.
+pub fn write_shards(dir: &Path, tensors: &BTreeMap<String, Tensor>, shard_bytes: usize) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
+    let bytes = |t: &Tensor| t.elem_count() * t.dtype().size_in_bytes();
+    let mut shards: Vec<Vec<&String>> = vec![Vec::new()];
+    let mut filled = 0;
+    for (name, t) in tensors {
+        if filled > 0 && filled + bytes(t) > shard_bytes {
+            shards.push(Vec::new());
+            filled = 0;
+        }
+        shards.last_mut().expect("one shard").push(name);
+        filled += bytes(t);
+    }
+    let n = shards.len();
+    let mut weight_map = BTreeMap::new();
+    let mut files = Vec::with_capacity(n + 1);
+    for (i, names) in shards.iter().enumerate() {
+        let file = format!("model-{:05}-of-{n:05}.safetensors", i + 1);
+        let part: std::collections::HashMap<String, Tensor> = names.iter().map(|k| ((*k).clone(), tensors[*k].clone())).collect();
+        maq::io::save_safetensors(&part, &dir.join(&file))?;
+        for k in names {
+            weight_map.insert((*k).clone(), file.clone());
+        }
+        files.push(dir.join(file));
+    }
+    let total: usize = tensors.values().map(bytes).sum();
+    let index = serde_json::json!({ "metadata": { "total_size": total }, "weight_map": weight_map });
+    let index_path = dir.join("model.safetensors.index.json");
+    maq::io::write_json(&index, &index_path)?;
+    files.push(index_path);
+    Ok(files)
+}
+
+/// The projected memory of LoRA fine-tuning, from the parameter counts of the real constructor (nothing
+/// allocated): frozen base weights in `base_dtype`; LoRA and the modules trained in full in f32 with an
+/// f32 gradient and AdamW's two f32 moments each. Activations (which grow with batch and sequence length)
+/// are not included.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FinetuneMemory {
+    pub base_params: usize,
+    pub lora_params: usize,
+    /// FiLM, proprio projector, action head, query provider.
+    pub trained_in_full_params: usize,
+    pub base_dtype: String,
+    pub base_bytes: usize,
+    pub trainable_weight_bytes: usize,
+    pub gradient_bytes: usize,
+    pub optimizer_bytes: usize,
+    pub total_bytes: usize,
+}
+
+/// [`FinetuneMemory`] for `cfg` with LoRA of rank `lora_rank` on all linear layers.
+pub fn finetune_memory(cfg: &OftConfig, lora_rank: usize, base_dtype: DType) -> Result<FinetuneMemory> {
+    let count = crate::audit::count(cfg, Some(lora_rank))?;
+    let lora_params = count.under(crate::audit::LORA_PREFIX);
+    let trained_in_full_params = count.filter(|n| !is_under(n, crate::audit::LORA_PREFIX) && is_trained_in_full(n)).total();
+    let base_params = count.total() - lora_params - trained_in_full_params;
+    let trainable = lora_params + trained_in_full_params;
+    let base_bytes = base_params * base_dtype.size_in_bytes();
+    let (trainable_weight_bytes, gradient_bytes, optimizer_bytes) = (4 * trainable, 4 * trainable, 8 * trainable);
+    Ok(FinetuneMemory {
+        base_params,
+        lora_params,
+        trained_in_full_params,
+        base_dtype: format!("{base_dtype:?}").to_lowercase(),
+        base_bytes,
+        trainable_weight_bytes,
+        gradient_bytes,
+        optimizer_bytes,
+        total_bytes: base_bytes + trainable_weight_bytes + gradient_bytes + optimizer_bytes,
+    })
+}

@@ -1,0 +1,198 @@
+//! `maq finetune --backbone openvla-oft --lora` end to end on the tiny preset: an MCAP episode file → L1
+//! falls → PEFT adapter + heads → `--resume` equals an uninterrupted run → `--merge` → `maq infer`
+//! reproduces the fine-tuned policy's actions; bad input fails with a clear message.
+
+use std::collections::HashMap;
+use std::path::Path;
+use std::process::Command;
+
+use candle_core::{Device, Tensor};
+use maq::{Batch, Feature, FeatureKind};
+use maq_data::{write_mcap, Episode, FrameValues, InMemoryDataset};
+
+fn maq(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_maq")).args(args).env("RAYON_NUM_THREADS", "2").output().expect("run maq")
+}
+
+fn ok(args: &[&str]) -> String {
+    let out = maq(args);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    assert!(out.status.success(), "maq {args:?} failed: {err}");
+    err
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = maq(args);
+    assert!(!out.status.success(), "maq {args:?} should fail");
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
+/// Two tasks whose actions follow the state (learnable), a 24×32 top camera; `action_dim` wide actions.
+fn dataset(action_dim: usize, camera: bool, task: bool) -> InMemoryDataset {
+    let mut features = vec![Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![3] }];
+    if camera {
+        features.push(Feature { name: "observation.images.top".into(), kind: FeatureKind::Visual, shape: vec![3, 24, 32] });
+    }
+    features.push(Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![action_dim] });
+    let episodes = (0..4)
+        .map(|e| {
+            let n = 16;
+            let state: Vec<f32> = (0..n * 3).map(|i| ((e * 17 + i) as f32 * 0.21).sin()).collect();
+            let sign = if e % 2 == 0 { 1.0 } else { -1.0 };
+            let action: Vec<f32> = (0..n * action_dim).map(|i| sign * state[(i / action_dim) * 3 + i % 3] * 0.8 + 0.1).collect();
+            let mut values = vec![("observation.state".into(), FrameValues::F32(state))];
+            if camera {
+                values.push(("observation.images.top".into(), FrameValues::U8((0..n * 3 * 24 * 32).map(|i| ((i * 7 + e * 40) % 256) as u8).collect())));
+            }
+            values.push(("action".into(), FrameValues::F32(action)));
+            let task = task.then(|| if e % 2 == 0 { "push the block left".to_string() } else { "push the block right".to_string() });
+            Episode { frames: n, task, stages: None, values }
+        })
+        .collect();
+    InMemoryDataset::new(features, 50.0, episodes).unwrap()
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        if entry.path().is_dir() {
+            copy_dir(&entry.path(), &to.join(entry.file_name()));
+        } else {
+            std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
+        }
+    }
+}
+
+fn read(path: &Path) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(path, &Device::Cpu).unwrap()
+}
+
+fn column(csv: &str, name: &str) -> Vec<f64> {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let i = header.iter().position(|h| *h == name).unwrap_or_else(|| panic!("no column {name} in {header:?}"));
+    lines.map(|l| l.split(',').nth(i).unwrap().parse().unwrap()).collect()
+}
+
+#[test]
+fn finetune_resume_merge_and_infer() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("demos.mcap");
+    write_mcap(&data, &dataset(2, true, true)).unwrap();
+    let d = data.to_str().unwrap();
+    let full = dir.path().join("full");
+    let split = dir.path().join("split");
+    let args = |out: &Path, steps: &'static str| -> Vec<String> {
+        [
+            "finetune", "--backbone", "openvla-oft", "--lora", "--lora-rank", "4", "--preset", "tiny", "--queries", "maq", "--num-queries", "3",
+            "--dataset", d, "--out", out.to_str().unwrap(), "--steps", steps, "--batch-size", "4", "--lr", "3e-3", "--save-every", "12",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+    };
+    let run = |a: Vec<String>, extra: &[&str]| ok(&a.iter().map(|s| s.as_str()).chain(extra.iter().copied()).collect::<Vec<_>>());
+
+    // Uninterrupted, with merge.
+    run(args(&full, "24"), &["--merge"]);
+    let csv = std::fs::read_to_string(full.join("metrics.csv")).unwrap();
+    let l1 = column(&csv, "l1");
+    assert_eq!(l1.len(), 24);
+    assert!(column(&csv, "load_balance").iter().all(|v| v.is_finite()));
+    let (first, last) = (l1[..4].iter().sum::<f64>() / 4.0, l1[20..].iter().sum::<f64>() / 4.0);
+    assert!(last < 0.8 * first, "L1 did not fall: first {first:.4}, last {last:.4} ({l1:?})");
+    let ckpt = full.join("checkpoints/step_00000024");
+    let adapter = read(&ckpt.join("lora_adapter/adapter_model.safetensors"));
+    let cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ckpt.join("lora_adapter/adapter_config.json")).unwrap()).unwrap();
+    assert_eq!((cfg["peft_type"].as_str(), cfg["r"].as_u64(), cfg["target_modules"].as_str()), (Some("LORA"), Some(4), Some("all-linear")));
+    let q_b = &adapter["base_model.model.language_model.model.layers.0.self_attn.q_proj.lora_B.weight"];
+    assert!(q_b.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0, "LoRA B trained");
+    for f in ["model.safetensors", "normalizer.safetensors", "config.json", "optimizer.safetensors"] {
+        assert!(ckpt.join(f).is_file(), "{f} missing from the checkpoint");
+    }
+    let index: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(full.join("merged/model.safetensors.index.json")).unwrap()).unwrap();
+    assert!(index["weight_map"]["language_model.model.layers.0.self_attn.q_proj.weight"].is_string());
+
+    // A run killed after its step-12 checkpoint (LATEST still names it), resumed to 24: the same
+    // weights, bit for bit.
+    std::fs::create_dir_all(split.join("checkpoints")).unwrap();
+    let step12 = "step_00000012";
+    copy_dir(&full.join("checkpoints").join(step12), &split.join("checkpoints").join(step12));
+    std::fs::write(split.join("checkpoints/LATEST"), step12).unwrap();
+    std::fs::copy(full.join("metrics.csv"), split.join("metrics.csv")).unwrap();
+    run(args(&split, "24"), &["--resume"]);
+    let resumed = std::fs::read_to_string(split.join("metrics.csv")).unwrap();
+    assert_eq!(column(&resumed, "loss"), column(&csv, "loss"), "the resumed run's losses differ");
+    for file in ["lora_adapter/adapter_model.safetensors", "model.safetensors"] {
+        let (a, b) = (read(&ckpt.join(file)), read(&split.join("checkpoints/step_00000024").join(file)));
+        assert_eq!(a.len(), b.len());
+        for (k, t) in &a {
+            let diff = (t - &b[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert_eq!(diff, 0.0, "{file} {k}: resumed run differs by {diff}");
+        }
+    }
+
+    // `maq infer` on the run directory: the adapter reloads and gives the fine-tuned policy's actions.
+    let s = Tensor::new(&[[0.1f32, -0.2, 0.3], [0.5, 0.0, -0.4]], &Device::Cpu).unwrap();
+    let img = Tensor::rand(0f32, 1.0, (2, 3, 24, 32), &Device::Cpu).unwrap();
+    let obs: HashMap<String, Tensor> = [("observation.state".to_string(), s.clone()), ("observation.images.top".to_string(), img.clone())].into();
+    let obs_path = dir.path().join("obs.safetensors");
+    candle_core::safetensors::save(&obs, &obs_path).unwrap();
+    let pred = dir.path().join("pred.safetensors");
+    let (o, p) = (obs_path.to_str().unwrap(), pred.to_str().unwrap());
+    ok(&["infer", "--checkpoint", full.to_str().unwrap(), "--observation", o, "--out", p, "--instruction", "push the block left"]);
+    let out = read(&pred);
+    assert_eq!(out["action"].dims(), [2, 3, 2]);
+    assert_eq!(out["gates"].dims(), [2, 3]);
+    let policy = maq_openvla_oft::OftPolicy::load_dir(&ckpt, &Device::Cpu).unwrap();
+    let mut batch = Batch::new().with("observation.state", s).with("observation.images.top", img);
+    batch.instructions = vec!["push the block left".into(); 2];
+    let batch = maq_openvla_oft::prepare_cameras(policy.config(), batch).unwrap();
+    let expected = policy.predict_chunk(&batch).unwrap();
+    let diff = (&out["action"] - &expected).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert_eq!(diff, 0.0, "maq infer differs from the reloaded policy by {diff}");
+    let e = fails(&["infer", "--checkpoint", full.to_str().unwrap(), "--observation", o, "--out", p]);
+    assert!(e.contains("--instruction"), "{e}");
+
+    // Resuming on a dataset with another action width names the mismatch.
+    let wide = dir.path().join("wide.mcap");
+    write_mcap(&wide, &dataset(3, true, true)).unwrap();
+    let mut a = args(&split, "30");
+    let i = a.iter().position(|s| s == d).unwrap();
+    a[i] = wide.to_str().unwrap().to_string();
+    let e = fails(&a.iter().map(|s| s.as_str()).chain(["--resume"]).collect::<Vec<_>>());
+    assert!(e.contains("action dim 2") && e.contains("3"), "{e}");
+}
+
+#[test]
+fn bad_input_is_rejected_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let no_camera = dir.path().join("state_only.mcap");
+    write_mcap(&no_camera, &dataset(2, false, true)).unwrap();
+    let no_task = dir.path().join("no_task.mcap");
+    write_mcap(&no_task, &dataset(2, true, false)).unwrap();
+    let out = dir.path().join("run");
+    let o = out.to_str().unwrap();
+    let common = |data: &Path| -> Vec<String> {
+        ["finetune", "--backbone", "openvla-oft", "--preset", "tiny", "--dataset", data.to_str().unwrap(), "--out", o, "--steps", "2", "--batch-size", "2"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let with = |base: Vec<String>, extra: &[&str]| fails(&base.iter().map(|s| s.as_str()).chain(extra.iter().copied()).collect::<Vec<_>>());
+
+    let e = with(common(&no_task), &[]);
+    assert!(e.contains("--lora"), "{e}");
+    let e = with(common(&no_camera), &["--lora"]);
+    assert!(e.contains("no camera feature") && e.contains("state_only.mcap"), "{e}");
+    let e = with(common(&no_task), &["--lora"]);
+    assert!(e.contains("no task instruction"), "{e}");
+    let nt = no_task.to_str().unwrap();
+    let e = fails(&["finetune", "--backbone", "openvla-oft", "--lora", "--preset", "huge", "--dataset", nt, "--out", o]);
+    assert!(e.contains("unknown preset 'huge'"), "{e}");
+    let e = fails(&["finetune", "--backbone", "openvla-oft", "--lora", "--checkpoint", "/no/such/dir", "--dataset", nt, "--out", o]);
+    assert!(e.contains("/no/such/dir") && e.contains("--preset"), "{e}");
+    let e = fails(&["finetune", "--backbone", "act", "--lora", "--preset", "tiny", "--dataset", nt, "--out", o]);
+    assert!(e.contains("maq train"), "{e}");
+}
