@@ -175,9 +175,31 @@ impl LoraLinear {
         Ok(())
     }
 
+    /// `x Wᵀ + b` of the base layer. A frozen (non-`Var`) base weight on the CPU goes through
+    /// [`FrozenMatmul`], so that backward computes only the input's gradient: candle's own matmul backward
+    /// computes a gradient for both operands, constants included — for a frozen 7 B base, weight-sized
+    /// f32 gradients that are never used, and a third of the backward FLOPs.
+    fn base_forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
+        let w = self.base.weight();
+        if w.is_variable() || !xs.track_op() || !xs.device().is_cpu() || xs.dtype() != w.dtype() {
+            return self.base.forward(xs);
+        }
+        let (in_dim, out_dim) = (w.dim(1)?, w.dim(0)?);
+        let mut out_shape = xs.dims().to_vec();
+        let rows = xs.elem_count() / in_dim;
+        let x2 = xs.contiguous()?.reshape((rows, in_dim))?;
+        let y = x2.apply_op1(FrozenMatmul { weight: w.contiguous()? })?;
+        *out_shape.last_mut().expect("rank ≥ 1") = out_dim;
+        let y = y.reshape(out_shape)?;
+        match self.base.bias() {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+
     /// Forward pass; `rng` (training passes) enables the adapter dropout.
     pub fn forward_t(&self, xs: &Tensor, rng: Option<&maq::nn::TrainRng>) -> candle_core::Result<Tensor> {
-        let y = self.base.forward(xs)?;
+        let y = self.base_forward(xs)?;
         match (&self.adapter, self.merged) {
             (Some(ad), false) => {
                 let dtype = ad.a.weight().dtype();
@@ -194,5 +216,59 @@ impl LoraLinear {
 impl Module for LoraLinear {
     fn forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         self.forward_t(xs, None)
+    }
+}
+
+/// `x (N, in) ↦ x Wᵀ (N, out)` for a constant `W (out, in)`, whose backward yields only `∂x = ∂y W`.
+struct FrozenMatmul {
+    weight: Tensor,
+}
+
+impl candle_core::CustomOp1 for FrozenMatmul {
+    fn name(&self) -> &'static str {
+        "frozen-matmul"
+    }
+
+    fn cpu_fwd(&self, x: &candle_core::CpuStorage, x_l: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::backend::BackendStorage;
+        let (w, w_l) = self.weight.storage_and_layout();
+        let candle_core::Storage::Cpu(w) = &*w else { candle_core::bail!("frozen-matmul: the weight is not on the CPU") };
+        let (m, k) = x_l.shape().dims2()?;
+        let n = self.weight.dim(0)?;
+        let y = x.matmul(w, (1, m, n, k), x_l, &w_l.transpose(0, 1)?)?;
+        Ok((y, candle_core::Shape::from((m, n))))
+    }
+
+    fn bwd(&self, _x: &Tensor, _y: &Tensor, grad_y: &Tensor) -> candle_core::Result<Option<Tensor>> {
+        Ok(Some(grad_y.matmul(&self.weight)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn weight_sized_grads(grads: &candle_core::backprop::GradStore) -> usize {
+        grads.get_ids().filter_map(|id| grads.get_id(*id)).filter(|g| matches!(g.dims(), [5, 7] | [7, 5])).count()
+    }
+
+    #[test]
+    fn a_frozen_base_gives_the_same_output_and_input_gradient_without_a_weight_gradient() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let (w, b) = (Tensor::randn(0f32, 1.0, (5, 7), &dev)?, Tensor::randn(0f32, 1.0, 5, &dev)?);
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, 7), &dev)?)?;
+        let frozen = LoraLinear::plain(Linear::new(w.clone(), Some(b.clone())));
+        let y = frozen.forward(x.as_tensor())?;
+        let y_ref = Linear::new(w, Some(b)).forward(x.as_tensor())?;
+        assert_eq!(y.dims(), [2, 3, 5]);
+        assert!((&y - &y_ref)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-5);
+        let grads = y.sqr()?.sum_all()?.backward()?;
+        let grads_ref = y_ref.sqr()?.sum_all()?.backward()?;
+        let (gx, gx_ref) = (grads.get(x.as_tensor()).expect("input gradient"), grads_ref.get(x.as_tensor()).expect("input gradient"));
+        assert!((gx - gx_ref)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-4);
+        assert_eq!(weight_sized_grads(&grads_ref), 1, "candle's matmul backward computes the constant weight's gradient");
+        assert_eq!(weight_sized_grads(&grads), 0, "the frozen path must not");
+        Ok(())
     }
 }

@@ -37,7 +37,6 @@ fn mid() -> OftConfig {
     cfg.action_dim = 7;
     cfg.proprio_dim = Some(8);
     cfg.use_film = false;
-    cfg.prompt.pad_token_id = 32000;
     cfg
 }
 
@@ -88,10 +87,15 @@ fn child(name: &str, batch_size: usize, steps: usize) {
     let vars = opt.vars();
     let b = batch(&cfg, batch_size);
     let mut times = Vec::new();
+    let mut held_grad_mib = 0.0;
     for step in 0..=steps {
         let t = Instant::now();
         let out = policy.forward(&b, Mode::Train { step, seed: 0 }).unwrap();
         let mut grads = out.total_loss().unwrap().backward().unwrap();
+        // What backward left in the GradStore: candle computes a gradient for every input of a tracked op,
+        // frozen weights included, so this is far more than the trainable gradients.
+        let ids: Vec<_> = grads.get_ids().copied().collect();
+        held_grad_mib = ids.iter().filter_map(|id| grads.get_id(*id)).map(|g| g.elem_count() * g.dtype().size_in_bytes()).sum::<usize>() as f64 / (1 << 20) as f64;
         maq::train::clip_grad_norm(&mut grads, &vars, 1.0).unwrap();
         opt.step(&grads, 1.0).unwrap();
         if step > 0 {
@@ -103,7 +107,8 @@ fn child(name: &str, batch_size: usize, steps: usize) {
     println!(
         "{}",
         serde_json::json!({"config": name, "batch": batch_size, "frozen": frozen, "trainable": trainable, "build_s": build_s,
-            "rss_built_mib": rss_built, "step_s": median, "rss_peak_mib": peak_rss_mib(), "steps": steps})
+            "rss_built_mib": rss_built, "step_s": median, "rss_peak_mib": peak_rss_mib(), "steps": steps,
+            "held_grad_mib": held_grad_mib, "trainable_grad_mib": trainable as f64 * 4.0 / (1 << 20) as f64})
     );
 }
 
@@ -122,8 +127,8 @@ fn main() {
     }
     let exe = std::env::current_exe().unwrap();
     println!("LoRA fine-tuning step on CPU ({} threads), LoRA r = 32 on all linear layers, seeded random frozen base (f32)\n", rayon_threads());
-    println!("| config | batch | frozen params | trainable params | build s | RSS after build MiB | step s (median of {steps}) | peak RSS MiB |");
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("| config | batch | frozen params | trainable params | build s | RSS after build MiB | step s (median of {steps}) | peak RSS MiB | gradients held after backward MiB (trainable only) |");
+    println!("|---|---|---|---|---|---|---|---|---|");
     for (name, b) in runs {
         let out = std::process::Command::new(&exe).args(["--child", name, "--batch", &b.to_string(), "--steps", &steps.to_string()]).output().unwrap();
         if !out.status.success() {
@@ -132,9 +137,10 @@ fn main() {
         }
         let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
         println!(
-            "| {name} | {b} | {} | {} | {:.2} | {:.0} | {:.3} | {:.0} |",
+            "| {name} | {b} | {} | {} | {:.2} | {:.0} | {:.3} | {:.0} | {:.1} ({:.1}) |",
             v["frozen"], v["trainable"], v["build_s"].as_f64().unwrap(), v["rss_built_mib"].as_f64().unwrap(),
-            v["step_s"].as_f64().unwrap(), v["rss_peak_mib"].as_f64().unwrap()
+            v["step_s"].as_f64().unwrap(), v["rss_peak_mib"].as_f64().unwrap(),
+            v["held_grad_mib"].as_f64().unwrap(), v["trainable_grad_mib"].as_f64().unwrap()
         );
     }
     println!("\nProjected memory of LoRA fine-tuning, from the parameter counts (activations not included):\n");
