@@ -86,3 +86,18 @@ fn bad_openvla_oft_audit_requests_fail_clearly() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--preset only applies"));
 }
+
+#[test]
+fn memory_projection_of_lora_finetuning() {
+    let a = json(&["audit", "--backbone", "openvla-oft", "--preset", "libero", "--queries", "maq", "--memory", "--json"]);
+    let m = &a["finetune_memory"];
+    // OpenVLA's 7.54 B base stays frozen in bf16; LoRA r = 32 (110.7 M, the audit's LoRA row) and the
+    // modules trained in full carry f32 weights, gradients and two AdamW moments: 16 bytes each.
+    assert_eq!(m["base_params"], 7_541_237_184u64);
+    assert_eq!(m["lora_params"], 110_721_024u64);
+    assert_eq!(m["base_bytes"], 2 * 7_541_237_184u64);
+    let trainable = m["lora_params"].as_u64().unwrap() + m["trained_in_full_params"].as_u64().unwrap();
+    assert_eq!(m["total_bytes"].as_u64().unwrap(), 2 * 7_541_237_184u64 + 16 * trainable);
+    let e = String::from_utf8_lossy(&maq(&["audit", "--backbone", "act", "--memory"]).stderr).to_string();
+    assert!(e.contains("openvla-oft"), "{e}");
+}

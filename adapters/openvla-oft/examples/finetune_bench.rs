@@ -67,6 +67,17 @@ fn peak_rss_mib() -> f64 {
     status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok()).unwrap_or(f64::NAN) / 1024.0
 }
 
+/// CPU seconds (user + system, all threads) this process has used: less sensitive than wall time to other
+/// processes competing for the cores.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // Fields after the parenthesized command name: utime and stime are the 12th and 13th, in clock ticks.
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(f64::NAN);
+    (tick(11) + tick(12)) / 100.0
+}
+
 fn child(name: &str, batch_size: usize, steps: usize) {
     let cfg = config(name);
     let dev = Device::Cpu;
@@ -88,7 +99,11 @@ fn child(name: &str, batch_size: usize, steps: usize) {
     let b = batch(&cfg, batch_size);
     let mut times = Vec::new();
     let mut held_grad_mib = 0.0;
+    let mut cpu_start = 0.0;
     for step in 0..=steps {
+        if step == 1 {
+            cpu_start = cpu_seconds();
+        }
         let t = Instant::now();
         let out = policy.forward(&b, Mode::Train { step, seed: 0 }).unwrap();
         let mut grads = out.total_loss().unwrap().backward().unwrap();
@@ -102,13 +117,14 @@ fn child(name: &str, batch_size: usize, steps: usize) {
             times.push(t.elapsed().as_secs_f64()); // step 0 is warm-up
         }
     }
+    let cpu_per_step = (cpu_seconds() - cpu_start) / steps as f64;
     times.sort_by(|a, b| a.partial_cmp(b).unwrap());
     let median = times[times.len() / 2];
     println!(
         "{}",
         serde_json::json!({"config": name, "batch": batch_size, "frozen": frozen, "trainable": trainable, "build_s": build_s,
             "rss_built_mib": rss_built, "step_s": median, "rss_peak_mib": peak_rss_mib(), "steps": steps,
-            "held_grad_mib": held_grad_mib, "trainable_grad_mib": trainable as f64 * 4.0 / (1 << 20) as f64})
+            "held_grad_mib": held_grad_mib, "cpu_step_s": cpu_per_step, "trainable_grad_mib": trainable as f64 * 4.0 / (1 << 20) as f64})
     );
 }
 
@@ -127,8 +143,8 @@ fn main() {
     }
     let exe = std::env::current_exe().unwrap();
     println!("LoRA fine-tuning step on CPU ({} threads), LoRA r = 32 on all linear layers, seeded random frozen base (f32)\n", rayon_threads());
-    println!("| config | batch | frozen params | trainable params | build s | RSS after build MiB | step s (median of {steps}) | peak RSS MiB | gradients held after backward MiB (trainable only) |");
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("| config | batch | frozen params | trainable params | build s | RSS after build MiB | step s (median of {steps}) | step CPU s (mean) | peak RSS MiB | gradients held after backward MiB (trainable only) |");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for (name, b) in runs {
         let out = std::process::Command::new(&exe).args(["--child", name, "--batch", &b.to_string(), "--steps", &steps.to_string()]).output().unwrap();
         if !out.status.success() {
@@ -137,9 +153,9 @@ fn main() {
         }
         let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
         println!(
-            "| {name} | {b} | {} | {} | {:.2} | {:.0} | {:.3} | {:.0} | {:.1} ({:.1}) |",
+            "| {name} | {b} | {} | {} | {:.2} | {:.0} | {:.3} | {:.3} | {:.0} | {:.1} ({:.1}) |",
             v["frozen"], v["trainable"], v["build_s"].as_f64().unwrap(), v["rss_built_mib"].as_f64().unwrap(),
-            v["step_s"].as_f64().unwrap(), v["rss_peak_mib"].as_f64().unwrap(),
+            v["step_s"].as_f64().unwrap(), v["cpu_step_s"].as_f64().unwrap(), v["rss_peak_mib"].as_f64().unwrap(),
             v["held_grad_mib"].as_f64().unwrap(), v["trainable_grad_mib"].as_f64().unwrap()
         );
     }
