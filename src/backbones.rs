@@ -121,6 +121,22 @@ pub fn audit(backbone: Backbone, queries: &QueryChoice, config: Option<&Path>, p
     }
 }
 
+/// The projected memory of LoRA fine-tuning (rank `lora_rank`, bf16 base) of the audited geometry.
+pub fn finetune_memory(
+    backbone: Backbone,
+    queries: &QueryChoice,
+    config: Option<&Path>,
+    preset: Option<&str>,
+    lora_rank: usize,
+) -> anyhow::Result<maq_openvla_oft::finetune::FinetuneMemory> {
+    if !matches!(backbone, Backbone::OpenvlaOft) {
+        bail!("--memory projects LoRA fine-tuning, which maq offers for openvla-oft");
+    }
+    let mut cfg = oft_config(config, preset)?;
+    cfg.queries = oft_queries(&cfg, queries)?;
+    Ok(maq_openvla_oft::finetune::finetune_memory(&cfg, lora_rank, candle_core::DType::BF16)?)
+}
+
 /// The policy directory `path` names: itself, or for a `maq train` output directory its newest checkpoint.
 pub fn policy_dir(path: &Path) -> anyhow::Result<std::path::PathBuf> {
     if !path.join("config.json").is_file() {
@@ -195,14 +211,19 @@ impl AnyPolicy {
         }
     }
 
-    /// The un-normalized chunk `(B, chunk, A)` and, for a routed ACT policy, the gates `(B, N)`.
+    /// The un-normalized chunk `(B, chunk, A)` and, for a routed (MAQ) policy, the gates `(B, N)`; OpenVLA-OFT
+    /// camera images of another size are first brought to the towers' size.
     pub fn predict_chunk(&self, batch: &Batch) -> anyhow::Result<(Tensor, Option<Tensor>)> {
         Ok(match self {
             AnyPolicy::Act(p) => {
                 let (chunk, routing) = p.predict_chunk(batch)?;
                 (chunk, routing.map(|r| r.gates))
             }
-            AnyPolicy::Oft(p) => (p.predict_chunk(batch)?, None),
+            AnyPolicy::Oft(p) => {
+                let batch = maq_openvla_oft::prepare_cameras(p.config(), batch.clone())?;
+                let (chunk, routing) = p.predict(&batch)?;
+                (chunk, routing.map(|r| r.gates))
+            }
         })
     }
 }
@@ -235,14 +256,10 @@ pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_cor
         let policy = OftPolicy::from_hf_checkpoint(path, &oft.options()?, device).with_context(|| format!("OpenVLA-OFT checkpoint {}", path.display()))?;
         return Ok(AnyPolicy::Oft(Box::new(policy)));
     }
-    let dir = policy_dir(path)?;
-    let config = dir.join("config.json");
-    let text = std::fs::read_to_string(&config).with_context(|| format!("{}: cannot read the policy config", config.display()))?;
-    let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", config.display()))?;
-    if value.get("type").and_then(|t| t.as_str()) == Some("openvla-oft") {
-        return Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir(&dir, device)?)));
+    match policy_type(path)? {
+        (kind, dir) if kind == "openvla-oft" => Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir(&dir, device)?))),
+        _ => Ok(AnyPolicy::Act(Box::new(load_policy(path, device)?))),
     }
-    Ok(AnyPolicy::Act(Box::new(load_policy(path, device)?)))
 }
 
 /// A path that does not exist, taken as a Hub repository id (`org/name`): downloaded with `--features hf-hub`.
@@ -257,15 +274,21 @@ fn hub_checkpoint(path: &Path) -> anyhow::Result<std::path::PathBuf> {
     bail!("{id}: no such file or directory (Hub repository ids download only in a build with `--features hf-hub`)")
 }
 
-/// Loads a policy directory (or a training output directory's newest checkpoint), choosing the adapter
-/// from `config.json`'s `type`.
-pub fn load_policy(path: &Path, device: &candle_core::Device) -> anyhow::Result<ActPolicy> {
+/// The `type` in a policy directory's `config.json` (`act` when absent, as in LeRobot's older layouts), and
+/// the directory itself.
+pub fn policy_type(path: &Path) -> anyhow::Result<(String, std::path::PathBuf)> {
     let dir = policy_dir(path)?;
     let config = dir.join("config.json");
     let text = std::fs::read_to_string(&config).with_context(|| format!("{}: cannot read the policy config", config.display()))?;
     let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", config.display()))?;
-    match value.get("type").and_then(|t| t.as_str()) {
-        Some("act") | None => Ok(ActPolicy::load_dir(&dir, device)?),
-        Some(other) => bail!("{}: policy type '{other}' is not supported (supported: act)", config.display()),
+    Ok((value.get("type").and_then(|t| t.as_str()).unwrap_or("act").to_string(), dir))
+}
+
+/// Loads a policy directory (or a training output directory's newest checkpoint), choosing the adapter
+/// from `config.json`'s `type`.
+pub fn load_policy(path: &Path, device: &candle_core::Device) -> anyhow::Result<ActPolicy> {
+    match policy_type(path)? {
+        (kind, dir) if kind == "act" => Ok(ActPolicy::load_dir(&dir, device)?),
+        (other, dir) => bail!("{}: policy type '{other}' is not supported here (supported: act)", dir.join("config.json").display()),
     }
 }

@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use anyhow::Context;
+use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 use clap::Args;
 use maq::Batch;
@@ -16,8 +16,9 @@ pub struct InferArgs {
     /// checkpoint in its Hugging Face layout, or a maq checkpoint
     #[arg(long)]
     checkpoint: PathBuf,
-    /// Task instruction of each sample, in batch order (language-conditioned policies: OpenVLA-OFT)
-    #[arg(long)]
+    /// Task instruction for language-conditioned policies (OpenVLA-OFT): once for the whole batch, or once
+    /// per sample in batch order
+    #[arg(long, value_name = "TEXT")]
     instruction: Vec<String>,
     #[command(flatten)]
     oft: backbones::OftCheckpointArgs,
@@ -38,8 +39,20 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     for (k, v) in observation {
         batch = batch.with(k, v);
     }
-    batch.instructions = args.instruction.clone();
-    let (action, routing) = policy.predict_chunk(&batch).with_context(|| format!("observation {}", args.observation.display()))?;
+    let context = || format!("observation {}", args.observation.display());
+    let language_conditioned = matches!(policy, backbones::AnyPolicy::Oft(_));
+    if language_conditioned {
+        let b = batch.batch_size().with_context(context)?;
+        batch.instructions = match args.instruction.len() {
+            0 => bail!("this is a language-conditioned policy: pass its task with --instruction TEXT"),
+            1 => vec![args.instruction[0].clone(); b],
+            n if n == b => args.instruction.clone(),
+            n => bail!("{n} --instruction values for a batch of {b}: give one for all samples or one per sample"),
+        };
+    } else if !args.instruction.is_empty() {
+        bail!("--instruction is for language-conditioned policies; {} is not one", args.checkpoint.display());
+    }
+    let (action, routing) = policy.predict_chunk(&batch).with_context(context)?;
     let mut out: HashMap<String, Tensor> = HashMap::new();
     let dims = action.dims().to_vec();
     out.insert("action".into(), action.contiguous()?);

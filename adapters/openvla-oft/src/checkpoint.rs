@@ -590,6 +590,13 @@ pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device
     Ok(OftCheckpoint { dir: dir.to_path_buf(), config, weights, lora_adapter, statistics, tokenizer })
 }
 
+/// A checkpoint's frozen weights (memory-mapped, in `dtype` on `device`), without its statistics or adapter:
+/// what a fine-tuning run builds on, bringing its own statistics and training its own adapter.
+pub fn load_base_weights(dir: &Path, options: &HfLoadOptions, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
+    let OpenedCheckpoint { tensors, .. } = open_checkpoint(dir, options)?;
+    Ok(VarBuilder::from_backend(Box::new(tensors), dtype, device.clone()))
+}
+
 /// Compares the files' tensors with what `config` builds: missing, unexpected and mis-shaped names.
 fn check_tensors(config: &OftConfig, tensors: &CheckpointTensors) -> Result<()> {
     let expected = crate::audit::count(config, None)?;

@@ -14,6 +14,7 @@
 pub mod audit;
 pub mod checkpoint;
 pub mod config;
+pub mod finetune;
 pub mod llama;
 pub mod model;
 pub mod policy;
@@ -22,6 +23,7 @@ pub mod tokenizer;
 pub mod vit;
 
 pub use config::{LlamaConfig, OftConfig, PromptTokens, VitConfig};
+pub use finetune::{prepare_cameras, BaseWeights, FinetuneBatches};
 pub use model::{fuse_camera_images, OftInputs, OftOutput, OpenVlaOft};
 pub use policy::OftPolicy;
 pub use checkpoint::{is_hf_checkpoint, load_checkpoint, read_config, BoundsNormalization, HfLoadOptions, OftCheckpoint};
