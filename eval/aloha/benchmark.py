@@ -77,6 +77,204 @@ def cmd_demos(args):
     return summary
 
 
+# --- eval -------------------------------------------------------------------------------------------
+
+
+def wilson_interval(successes, n, z=1.959964):
+    """95 % Wilson score interval for a binomial proportion."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+class Server:
+    """`maq serve` as a subprocess on a free port: started, waited for (`GET /healthz`), stopped with SIGTERM."""
+
+    def __init__(self, maq, checkpoint, execution_args):
+        cmd = [maq, "serve", "--checkpoint", checkpoint, "--port", "0", "--quiet", *execution_args]
+        env = {**os.environ, "RAYON_NUM_THREADS": os.environ.get("RAYON_NUM_THREADS", "1")}
+        try:
+            self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        except OSError as e:
+            sys.exit(f"cannot start {maq}: {e}")
+        line = self.proc.stdout.readline()
+        if "ws://127.0.0.1:" not in line:
+            self.proc.kill()
+            err = self.proc.stderr.read().strip()
+            sys.exit(f"maq serve did not start ({' '.join(cmd)}): {err or line.strip() or 'no output'}")
+        self.port = int(line.split("ws://127.0.0.1:")[1].split()[0])
+        deadline = time.time() + 30
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/healthz", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            if time.time() > deadline or self.proc.poll() is not None:
+                self.stop()
+                sys.exit(f"maq serve on port {self.port} never answered /healthz")
+            time.sleep(0.05)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+
+def policy_camera(inputs):
+    """(H, W) of the policy's top camera, None without cameras; other cameras cannot be served by this env."""
+    camera = None
+    for name, shape in inputs.items():
+        if name == "observation.images.top":
+            camera = (int(shape[1]), int(shape[2]))
+        elif name.startswith("observation.images."):
+            sys.exit(f"the policy reads camera '{name}'; the gym-aloha benchmark renders only observation.images.top")
+        elif name not in ("observation.state", "observation.environment_state"):
+            sys.exit(f"the policy reads '{name}' {shape}, which the gym-aloha benchmark does not provide")
+    return camera
+
+
+def request(obs, inputs, camera):
+    out = {"observation.state": np.asarray(obs["qpos"], dtype=np.float32)}
+    if "observation.environment_state" in inputs:
+        out["observation.environment_state"] = np.asarray(obs["env_state"], dtype=np.float32)
+    if camera is not None:
+        out["observation.images.top"] = obs["top"]  # uint8 (H, W, 3); the server scales and transposes it
+    return out
+
+
+def rollout(policy, env, seed, inputs, camera, max_steps):
+    """One episode; stops early once reward 4 is reached (it cannot rise further, as gym-aloha terminates
+    there too). Returns (max reward, steps, round-trip ms list, infer ms list, dominant query per request)."""
+    obs = env.reset(seed)
+    max_reward, step, pending = 0.0, 0, []
+    round_trip, infer, dominant = [], [], []
+    first = True
+    while step < max_steps:
+        if not pending:
+            req = request(obs, inputs, camera)
+            if first:
+                req["reset"] = True  # a new episode: the server drops its temporal-ensemble history
+                first = False
+            t = time.perf_counter()
+            reply = policy.infer(req)
+            round_trip.append((time.perf_counter() - t) * 1e3)
+            infer.append(float(reply.get("server_timing", {}).get("infer_ms", float("nan"))))
+            if "gates" in reply:
+                dominant.append(int(np.argmax(reply["gates"])))
+            pending = list(np.asarray(reply["actions"], dtype=np.float64))
+        obs, reward = env.step(pending.pop(0))
+        step += 1
+        max_reward = max(max_reward, reward)
+        if max_reward >= aloha_sim.MAX_REWARD:
+            break
+    return max_reward, step, round_trip, infer, dominant
+
+
+def evaluate(maq, checkpoint, task, episodes, seed, execution_args, label=None, max_steps=aloha_sim.EPISODE_STEPS):
+    from openpi_client import websocket_client_policy
+
+    if seed < 0 or seed + episodes > DEMO_SEED_BASE:
+        sys.exit(f"eval seeds {seed}..{seed + episodes - 1} must lie in [0, {DEMO_SEED_BASE}): higher seeds are the demonstrations'")
+    server = Server(maq, checkpoint, execution_args)
+    started = time.time()
+    try:
+        policy = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+        meta = policy.get_server_metadata()
+        inputs = meta["inputs"]
+        camera = policy_camera(inputs)
+        env = aloha_sim.BenchmarkEnv(task, camera)
+        spec = aloha_sim.TASKS[task]
+        if inputs.get("observation.environment_state", [spec["env_state_dim"]])[0] != spec["env_state_dim"]:
+            sys.exit(f"the policy reads a {inputs['observation.environment_state'][0]}-d environment state; {task} has {spec['env_state_dim']}")
+        results, round_trip, infer, dominant = [], [], [], []
+        for i in range(episodes):
+            r, steps, rt, inf, dom = rollout(policy, env, seed + i, inputs, camera, max_steps)
+            results.append({"seed": seed + i, "max_reward": r, "steps": steps})
+            round_trip += rt
+            infer += inf
+            dominant += dom
+            progress(i + 1, episodes, f"{task} eval", started)
+    finally:
+        code = server.stop()
+    if code != 0:
+        sys.exit(f"maq serve exited with status {code}: {server.proc.stderr.read().strip()}")
+    rewards = [r["max_reward"] for r in results]
+    successes = sum(r == aloha_sim.MAX_REWARD for r in rewards)
+    lo, hi = wilson_interval(successes, episodes)
+    queries = meta.get("queries", "fixed")
+    summary = {
+        "label": label or (f"MAQ-ACT (N = {meta.get('num_queries')})" if queries == "maq" else "ACT (fixed query)"),
+        "task": task,
+        "gym_id": spec["gym_id"],
+        "checkpoint": meta.get("checkpoint", checkpoint),
+        "queries": queries,
+        "num_queries": meta.get("num_queries"),
+        "execution": meta.get("execution"),
+        "camera": list(camera) if camera else None,
+        "episodes": episodes,
+        "seeds": [seed, seed + episodes - 1],
+        "max_episode_steps": max_steps,
+        "successes": successes,
+        "success_rate": successes / episodes,
+        "success_wilson95": [lo, hi],
+        "mean_max_reward": float(np.mean(rewards)),
+        "max_reward_histogram": [sum(int(r) == k for r in rewards) for k in range(aloha_sim.MAX_REWARD + 1)],
+        "requests": len(round_trip),
+        "round_trip_ms_median": float(np.median(round_trip)),
+        "infer_ms_median": float(np.nanmedian(infer)),
+        "wall_s": round(time.time() - started, 1),
+        "episodes_detail": results,
+    }
+    if dominant:
+        summary["dominant_query_share"] = [dominant.count(k) / len(dominant) for k in range(int(meta["num_queries"]))]
+    return summary
+
+
+def markdown_header():
+    return "| policy | task | success % (95% CI) | mean max reward | max reward 0/1/2/3/4 |\n| --- | --- | --- | --- | --- |"
+
+
+def markdown_row(s):
+    lo, hi = s["success_wilson95"]
+    hist = "/".join(str(c) for c in s["max_reward_histogram"])
+    return f"| {s['label']} | {s['task']} | {100 * s['success_rate']:.1f} ({100 * lo:.1f}–{100 * hi:.1f}) | {s['mean_max_reward']:.2f} | {hist} |"
+
+
+def execution_args(args):
+    if args.n_action_steps is not None:
+        return ["--n-action-steps", str(args.n_action_steps)]
+    return ["--temporal-ensemble", str(args.temporal_ensemble)]
+
+
+def write_json(path, value):
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(value, f, indent=1)
+    os.replace(tmp, path)
+
+
+def cmd_eval(args):
+    summary = evaluate(args.maq, args.checkpoint, args.task, args.episodes, args.seed, execution_args(args))
+    if args.json:
+        write_json(args.json, summary)
+    print(markdown_header())
+    print(markdown_row(summary))
+    print(f"{summary['requests']} requests: median round trip {summary['round_trip_ms_median']:.2f} ms, median infer {summary['infer_ms_median']:.2f} ms; {summary['wall_s']} s")
+    return summary
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -88,6 +286,18 @@ def main(argv=None):
     d.add_argument("--image", type=parse_image, default=None, help="also record the top camera at HxW (e.g. 480x640); default: none")
     d.add_argument("--out", required=True, help="MCAP file to write (atomically)")
     d.set_defaults(func=cmd_demos)
+
+    e = sub.add_parser("eval", help="roll out a policy served by `maq serve` in the benchmark env")
+    e.add_argument("--maq", default="maq", help="the maq binary (default: maq on PATH)")
+    e.add_argument("--checkpoint", required=True, help="a policy directory or a `maq train --out` directory (its newest checkpoint)")
+    e.add_argument("--task", required=True, choices=list(aloha_sim.TASKS))
+    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--seed", type=int, default=0, help="episode i uses seed S + i, as gym's reset(seed=S + i)")
+    ex = e.add_mutually_exclusive_group()
+    ex.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M", help="ACT's temporal ensembling, w_i = exp(-M i) (default 0.01)")
+    ex.add_argument("--n-action-steps", type=int, default=None, metavar="K", help="execute K actions of each chunk open loop instead")
+    e.add_argument("--json", default=None, help="write the results (and every episode's max reward) here")
+    e.set_defaults(func=cmd_eval)
 
     args = ap.parse_args(argv)
     args.func(args)
