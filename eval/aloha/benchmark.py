@@ -54,7 +54,9 @@ def progress(done, total, label, started):
 
 def cmd_demos(args):
     spec = aloha_sim.TASKS[args.task]
-    features = [("observation.state", "STATE", [14]), ("observation.environment_state", "ENV", [spec["env_state_dim"]])]
+    features = [("observation.state", "STATE", [14])]
+    if not args.no_env_state:
+        features.append(("observation.environment_state", "ENV", [spec["env_state_dim"]]))
     if args.image:
         features.append(("observation.images.top", "VISUAL", [3, *args.image]))
     features.append(("action", "ACTION", [14]))
@@ -69,10 +71,12 @@ def cmd_demos(args):
             frames = {"observation.state": demo["state"], "observation.environment_state": demo["env_state"], "action": demo["action"]}
             if args.image:
                 frames["observation.images.top"] = demo["top"]
+            if args.max_frames:
+                frames = {k: v[: args.max_frames] for k, v in frames.items()}
             kept.append({"task": spec["instruction"], "frames": frames})
         progress(len(kept), args.episodes, f"{args.task} demos", started)
     n = episodes_mcap.write_episodes(args.out, features, kept, FPS)
-    summary = {"task": args.task, "episodes": n, "attempts": attempts, "failed": attempts - n, "frames": n * aloha_sim.EPISODE_STEPS, "seconds": round(time.time() - started, 1), "out": args.out}
+    summary = {"task": args.task, "episodes": n, "attempts": attempts, "failed": attempts - n, "frames": sum(len(ep["frames"]["action"]) for ep in kept), "seconds": round(time.time() - started, 1), "out": args.out}
     print(f"{args.task}: {n} expert episodes ({attempts - n} of {attempts} replays failed and were dropped), wrote {args.out} in {summary['seconds']} s")
     return summary
 
@@ -275,6 +279,133 @@ def cmd_eval(args):
     return summary
 
 
+# --- table: the whole study ---------------------------------------------------------------------
+
+
+POLICIES = {"act": ("fixed", None), "maq4": ("maq", 4), "maq8": ("maq", 8), "maq16": ("maq", 16)}
+PAPER_TABLE1 = {  # MAQ paper, Table 1 (temporal ensemble): success rate, mean ± deviation
+    "act": {"insertion": "0.50 ± 0.02", "transfer-cube": "1.00 ± 0.00"},
+    "maq4": {"insertion": "0.58 ± 0.03", "transfer-cube": "1.00 ± 0.00"},
+    "maq8": {"insertion": "0.73 ± 0.01", "transfer-cube": "0.99 ± 0.01"},
+    "maq16": {"insertion": "0.57 ± 0.01", "transfer-cube": "1.00 ± 0.00"},
+}
+LABELS = {"act": "ACT (fixed query)", "maq4": "MAQ-ACT (N = 4)", "maq8": "MAQ-ACT (N = 8)", "maq16": "MAQ-ACT (N = 16)"}
+
+
+def run_name(task, policy, train_seed):
+    return f"{task}-{'fixed' if policy == 'act' else policy}" + (f"-s{train_seed}" if train_seed else "")
+
+
+def training_cost(run_dir, steps_wanted):
+    """(steps, seconds) from the run's metrics.csv: steps trained up to `steps_wanted` and the sum of their
+    per-step times (a run launched for more steps and stopped later counts only its first `steps_wanted`)."""
+    path = os.path.join(run_dir, "metrics.csv")
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+        col = header.index("seconds")
+        steps, seconds = 0, 0.0
+        for line in f:
+            fields = line.strip().split(",")
+            if int(fields[0]) >= steps_wanted:
+                break
+            steps, seconds = int(fields[0]) + 1, seconds + float(fields[col])  # steps count from 0
+    return steps, seconds
+
+
+def train_command(args, task, policy, train_seed, run_dir):
+    queries, n = POLICIES[policy]
+    cmd = [args.maq, "train", "--queries", queries, "--dataset", os.path.join(args.out, f"demos-{task}.mcap"), "--config", args.config, "--out", run_dir, "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--seed", str(train_seed), "--checkpoint-every", "1000"]
+    if n:
+        cmd += ["--num-queries", str(n)]
+    if os.path.exists(os.path.join(run_dir, "checkpoints", "LATEST")):
+        cmd.append("--resume")
+    return cmd
+
+
+def cmd_table(args):
+    os.makedirs(args.out, exist_ok=True)
+    tasks, policies = args.tasks.split(","), args.policies.split(",")
+    for t in tasks:
+        if t not in aloha_sim.TASKS:
+            sys.exit(f"--tasks: unknown task '{t}' (expected {', '.join(aloha_sim.TASKS)})")
+    for p in policies:
+        if p not in POLICIES:
+            sys.exit(f"--policies: unknown policy '{p}' (expected {', '.join(POLICIES)})")
+    # 1. demonstrations (skipped when the file exists)
+    for task in tasks:
+        path = os.path.join(args.out, f"demos-{task}.mcap")
+        if not os.path.exists(path):
+            cmd_demos(argparse.Namespace(task=task, episodes=args.demos, seed=0, image=None, no_env_state=False, max_frames=None, out=path))
+    # 2. training, `--jobs` runs at a time (finished runs are skipped, cut ones resumed)
+    runs = [(task, policy, s) for policy in policies for task in tasks for s in range(args.train_seeds)]
+    todo = []
+    for task, policy, s in runs:
+        run_dir = os.path.join(args.out, run_name(task, policy, s))
+        if not os.path.isdir(os.path.join(run_dir, "checkpoints", f"step_{args.steps:08d}")):
+            todo.append((run_dir, train_command(args, task, policy, s, run_dir)))
+    env = {**os.environ, "RAYON_NUM_THREADS": os.environ.get("RAYON_NUM_THREADS", "1")}
+    running = []
+    while todo or running:
+        while todo and len(running) < args.jobs:
+            run_dir, cmd = todo.pop(0)
+            os.makedirs(run_dir, exist_ok=True)
+            print("training:", " ".join(cmd), file=sys.stderr, flush=True)
+            log = open(run_dir + ".train.log", "a")
+            running.append((run_dir, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
+        time.sleep(2)
+        for item in list(running):
+            run_dir, proc, log = item
+            if proc.poll() is not None:
+                log.close()
+                running.remove(item)
+                if proc.returncode != 0:
+                    sys.exit(f"training {run_dir} failed (status {proc.returncode}); see {run_dir}.train.log")
+    # 3. evaluation (an existing eval.json for the same protocol is reused)
+    results = []
+    for task, policy, s in runs:
+        run_dir = os.path.join(args.out, run_name(task, policy, s))
+        eval_path = os.path.join(run_dir, "eval.json")
+        protocol = {"episodes": args.episodes, "seeds": [args.seed, args.seed + args.episodes - 1], "execution": f"temporal_ensemble (m = {args.temporal_ensemble})"}
+        summary = None
+        if os.path.exists(eval_path):
+            with open(eval_path) as f:
+                old = json.load(f)
+            if all(old.get(k) == v for k, v in protocol.items()):
+                summary = old
+        if summary is None:
+            checkpoint = os.path.join(run_dir, "checkpoints", f"step_{args.steps:08d}")
+            summary = evaluate(args.maq, checkpoint, task, args.episodes, args.seed, ["--temporal-ensemble", str(args.temporal_ensemble)], label=LABELS[policy])
+            write_json(eval_path, summary)
+        summary["policy"], summary["train_seed"] = policy, s
+        summary["train_steps"], summary["train_seconds"] = training_cost(run_dir, args.steps)
+        results.append(summary)
+    write_json(os.path.join(args.out, "results.json"), results)
+    table = render_table(results, tasks, policies, args)
+    with open(os.path.join(args.out, "table.md"), "w") as f:
+        f.write(table)
+    print(table)
+
+
+def render_table(results, tasks, policies, args):
+    lines = [f"{args.episodes} evaluation episodes per task (seeds {args.seed}–{args.seed + args.episodes - 1}), temporal ensembling m = {args.temporal_ensemble}, {args.train_seeds} training seed(s), config {args.config}, {args.steps} steps at batch {args.batch_size}.", ""]
+    head = "| policy | " + " | ".join(f"{t}: success % (95% CI) | {t}: max reward 0/1/2/3/4 | {t}: paper success" for t in tasks) + " | training cost (steps, s per task) |"
+    lines += [head, "|" + " --- |" * (1 + 3 * len(tasks) + 1)]
+    for policy in policies:
+        cells = [LABELS[policy]]
+        costs = []
+        for task in tasks:
+            rs = [r for r in results if r["policy"] == policy and r["task"] == task]
+            succ = sum(r["successes"] for r in rs)
+            n = sum(r["episodes"] for r in rs)
+            lo, hi = wilson_interval(succ, n)
+            hist = [sum(r["max_reward_histogram"][k] for r in rs) for k in range(aloha_sim.MAX_REWARD + 1)]
+            cells += [f"{100 * succ / n:.1f} ({100 * lo:.1f}–{100 * hi:.1f})", "/".join(map(str, hist)), PAPER_TABLE1[policy][task]]
+            costs += [f"{task} {r['train_steps']}, {r['train_seconds']:.0f}" for r in rs]
+        cells.append("; ".join(costs))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -284,6 +415,8 @@ def main(argv=None):
     d.add_argument("--episodes", type=int, default=50, help="successful episodes to keep (default 50)")
     d.add_argument("--seed", type=int, default=0, help="first demonstration seed offset (poses use 1,000,000 + seed + i)")
     d.add_argument("--image", type=parse_image, default=None, help="also record the top camera at HxW (e.g. 480x640); default: none")
+    d.add_argument("--no-env-state", action="store_true", help="leave out observation.environment_state (the object poses): for image-based policies")
+    d.add_argument("--max-frames", type=int, default=None, help="keep only each episode's first frames (tiny files for pipeline checks)")
     d.add_argument("--out", required=True, help="MCAP file to write (atomically)")
     d.set_defaults(func=cmd_demos)
 
@@ -298,6 +431,22 @@ def main(argv=None):
     ex.add_argument("--n-action-steps", type=int, default=None, metavar="K", help="execute K actions of each chunk open loop instead")
     e.add_argument("--json", default=None, help="write the results (and every episode's max reward) here")
     e.set_defaults(func=cmd_eval)
+
+    t = sub.add_parser("table", help="the whole study: demos → train ACT and MAQ-ACT N = 4/8/16 → eval → table.md (skips finished work)")
+    t.add_argument("--maq", default="maq", help="the maq binary (default: maq on PATH)")
+    t.add_argument("--out", default="runs/aloha", help="working directory: demos, runs, eval.json, results.json, table.md")
+    t.add_argument("--tasks", default="transfer-cube,insertion")
+    t.add_argument("--policies", default="act,maq4,maq8,maq16")
+    t.add_argument("--config", default="configs/act_aloha_state.json", help="ACT architecture (default: the CPU-feasible state + object-state config)")
+    t.add_argument("--demos", type=int, default=50, help="expert episodes per task")
+    t.add_argument("--steps", type=int, default=3000)
+    t.add_argument("--batch-size", type=int, default=32)
+    t.add_argument("--train-seeds", type=int, default=1, help="training seeds per policy and task (0, 1, ...)")
+    t.add_argument("--jobs", type=int, default=2, help="training runs at a time (each single-threaded)")
+    t.add_argument("--episodes", type=int, default=50)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M")
+    t.set_defaults(func=cmd_table)
 
     args = ap.parse_args(argv)
     args.func(args)

@@ -133,6 +133,7 @@ def write_episodes(path, features, episodes, fps):
             meta_features = [{"name": name, "kind": kind, "shape": list(shape)} for name, kind, shape in features]
             writer.add_metadata("maq.dataset", {"fps": f"{fps:g}", "features": json.dumps(meta_features), "episodes": json.dumps(boundaries)})
             writer.finish()
+        os.chmod(tmp, 0o644)  # mkstemp makes it private; a dataset is meant to be shared
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
