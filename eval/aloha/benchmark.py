@@ -279,6 +279,39 @@ def cmd_eval(args):
     return summary
 
 
+# --- serve timing --------------------------------------------------------------------------------
+
+
+def cmd_serve_timing(args):
+    """Round trip vs the server's own `infer_ms` for real observations of the benchmark env."""
+    from openpi_client import websocket_client_policy
+
+    server = Server(args.maq, args.checkpoint, [])
+    try:
+        policy = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+        inputs = policy.get_server_metadata()["inputs"]
+        camera = policy_camera(inputs)
+        env = aloha_sim.BenchmarkEnv(args.task, camera)
+        obs = env.reset(args.seed)
+        req = request(obs, inputs, camera)
+        rows = []
+        for i in range(args.warmup + args.requests):
+            t = time.perf_counter()
+            reply = policy.infer(req)
+            rt = (time.perf_counter() - t) * 1e3
+            timing = reply["server_timing"]
+            if i >= args.warmup:
+                rows.append((rt, timing["infer_ms"], timing["decode_ms"]))
+    finally:
+        server.stop()
+    rt, infer, decode = (np.array(c) for c in zip(*rows))
+    over = rt - infer
+    print(f"{args.requests} requests (after {args.warmup} warm-up), observation: {', '.join(f'{k} {tuple(np.shape(v))} {np.asarray(v).dtype}' for k, v in req.items())}")
+    print("| ms | median | p90 | mean |\n| --- | --- | --- | --- |")
+    for name, v in [("round trip", rt), ("server infer_ms", infer), ("server decode_ms", decode), ("round trip − infer_ms", over)]:
+        print(f"| {name} | {np.median(v):.2f} | {np.percentile(v, 90):.2f} | {np.mean(v):.2f} |")
+
+
 # --- table: the whole study ---------------------------------------------------------------------
 
 
@@ -431,6 +464,15 @@ def main(argv=None):
     ex.add_argument("--n-action-steps", type=int, default=None, metavar="K", help="execute K actions of each chunk open loop instead")
     e.add_argument("--json", default=None, help="write the results (and every episode's max reward) here")
     e.set_defaults(func=cmd_eval)
+
+    st = sub.add_parser("serve-timing", help="time `maq serve` with a real observation: round trip vs the server's infer_ms")
+    st.add_argument("--maq", default="maq")
+    st.add_argument("--checkpoint", required=True)
+    st.add_argument("--task", default="insertion", choices=list(aloha_sim.TASKS))
+    st.add_argument("--requests", type=int, default=50)
+    st.add_argument("--warmup", type=int, default=3)
+    st.add_argument("--seed", type=int, default=0)
+    st.set_defaults(func=cmd_serve_timing)
 
     t = sub.add_parser("table", help="the whole study: demos → train ACT and MAQ-ACT N = 4/8/16 → eval → table.md (skips finished work)")
     t.add_argument("--maq", default="maq", help="the maq binary (default: maq on PATH)")
