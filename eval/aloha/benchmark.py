@@ -420,21 +420,25 @@ def cmd_table(args):
 
 
 def render_table(results, tasks, policies, args):
+    """One row per policy: per task success % (95 % Wilson CI), mean max reward and the max-reward histogram
+    (pooled over training seeds), the paper's Table 1 success, and each run's training cost."""
     lines = [f"{args.episodes} evaluation episodes per task (seeds {args.seed}–{args.seed + args.episodes - 1}), temporal ensembling m = {args.temporal_ensemble}, {args.train_seeds} training seed(s), config {args.config}, {args.steps} steps at batch {args.batch_size}.", ""]
-    head = "| policy | " + " | ".join(f"{t}: success % (95% CI) | {t}: max reward 0/1/2/3/4 | {t}: paper success" for t in tasks) + " | training cost (steps, s per task) |"
-    lines += [head, "|" + " --- |" * (1 + 3 * len(tasks) + 1)]
+    head = ["policy"]
+    for t in tasks:
+        head += [f"{t} success % (95% CI)", f"{t} mean max reward", f"{t} max reward 0/1/2/3/4"]
+    head += ["paper Table 1 success (" + " / ".join(tasks) + ")", "training s (" + " / ".join(tasks) + ")"]
+    lines += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for policy in policies:
-        cells = [LABELS[policy]]
-        costs = []
+        cells, costs = [LABELS[policy]], []
         for task in tasks:
             rs = [r for r in results if r["policy"] == policy and r["task"] == task]
-            succ = sum(r["successes"] for r in rs)
-            n = sum(r["episodes"] for r in rs)
+            succ, n = sum(r["successes"] for r in rs), sum(r["episodes"] for r in rs)
             lo, hi = wilson_interval(succ, n)
             hist = [sum(r["max_reward_histogram"][k] for r in rs) for k in range(aloha_sim.MAX_REWARD + 1)]
-            cells += [f"{100 * succ / n:.1f} ({100 * lo:.1f}–{100 * hi:.1f})", "/".join(map(str, hist)), PAPER_TABLE1[policy][task]]
-            costs += [f"{task} {r['train_steps']}, {r['train_seconds']:.0f}" for r in rs]
-        cells.append("; ".join(costs))
+            mean_reward = sum(r["mean_max_reward"] * r["episodes"] for r in rs) / n
+            cells += [f"{100 * succ / n:.1f} ({100 * lo:.1f}–{100 * hi:.1f})", f"{mean_reward:.2f}", "/".join(map(str, hist))]
+            costs.append(", ".join(f"{r['train_seconds']:.0f}" for r in rs))
+        cells += [" / ".join(PAPER_TABLE1[policy][t] for t in tasks), " / ".join(costs)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
