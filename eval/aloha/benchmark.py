@@ -1,9 +1,10 @@
 """gym-aloha benchmark for `maq` policies: scripted demonstrations, served rollouts, the ACT vs MAQ-ACT table.
 
-    benchmark.py demos --task transfer-cube|insertion --episodes N --seed S [--image HxW] --out F.mcap
+    benchmark.py demos --task transfer-cube|insertion --episodes N --seed S [--image HxW [--no-env-state]] --out F.mcap
     benchmark.py eval  --maq BIN --checkpoint DIR --task transfer-cube|insertion --episodes 50 --seed S
                        [--temporal-ensemble M | --n-action-steps K] [--json OUT]
     benchmark.py table --maq BIN [--out runs/aloha] ...   (the whole study: demos → train → eval → table)
+    benchmark.py serve-timing --maq BIN --checkpoint DIR [--requests 50]
 
 Seeds: episode i of `eval --seed S` uses object-pose seed S + i, exactly as
 `gym.make(<gym id>).reset(seed=S + i)` would; episode i of `demos --seed S` uses 1,000,000 + S + i, so
@@ -41,6 +42,16 @@ def parse_image(text):
     except ValueError:
         raise argparse.ArgumentTypeError(f"--image must be HxW with positive integers, e.g. 120x160, got '{text}'")
     return h, w
+
+
+def positive_int(text):
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got '{text}'")
+    return v
 
 
 def progress(done, total, label, started):
@@ -449,7 +460,7 @@ def main(argv=None):
 
     d = sub.add_parser("demos", help="scripted expert demonstrations as a maq MCAP episode file")
     d.add_argument("--task", required=True, choices=list(aloha_sim.TASKS))
-    d.add_argument("--episodes", type=int, default=50, help="successful episodes to keep (default 50)")
+    d.add_argument("--episodes", type=positive_int, default=50, help="successful episodes to keep (default 50)")
     d.add_argument("--seed", type=int, default=0, help="first demonstration seed offset (poses use 1,000,000 + seed + i)")
     d.add_argument("--image", type=parse_image, default=None, help="also record the top camera at HxW (e.g. 480x640); default: none")
     d.add_argument("--no-env-state", action="store_true", help="leave out observation.environment_state (the object poses): for image-based policies")
@@ -461,11 +472,11 @@ def main(argv=None):
     e.add_argument("--maq", default="maq", help="the maq binary (default: maq on PATH)")
     e.add_argument("--checkpoint", required=True, help="a policy directory or a `maq train --out` directory (its newest checkpoint)")
     e.add_argument("--task", required=True, choices=list(aloha_sim.TASKS))
-    e.add_argument("--episodes", type=int, default=50)
+    e.add_argument("--episodes", type=positive_int, default=50)
     e.add_argument("--seed", type=int, default=0, help="episode i uses seed S + i, as gym's reset(seed=S + i)")
     ex = e.add_mutually_exclusive_group()
     ex.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M", help="ACT's temporal ensembling, w_i = exp(-M i) (default 0.01)")
-    ex.add_argument("--n-action-steps", type=int, default=None, metavar="K", help="execute K actions of each chunk open loop instead")
+    ex.add_argument("--n-action-steps", type=positive_int, default=None, metavar="K", help="execute K actions of each chunk open loop instead")
     e.add_argument("--json", default=None, help="write the results (and every episode's max reward) here")
     e.set_defaults(func=cmd_eval)
 
@@ -473,7 +484,7 @@ def main(argv=None):
     st.add_argument("--maq", default="maq")
     st.add_argument("--checkpoint", required=True)
     st.add_argument("--task", default="insertion", choices=list(aloha_sim.TASKS))
-    st.add_argument("--requests", type=int, default=50)
+    st.add_argument("--requests", type=positive_int, default=50)
     st.add_argument("--warmup", type=int, default=3)
     st.add_argument("--seed", type=int, default=0)
     st.set_defaults(func=cmd_serve_timing)
@@ -489,7 +500,7 @@ def main(argv=None):
     t.add_argument("--batch-size", type=int, default=32)
     t.add_argument("--train-seeds", type=int, default=1, help="training seeds per policy and task (0, 1, ...)")
     t.add_argument("--jobs", type=int, default=2, help="training runs at a time (each single-threaded)")
-    t.add_argument("--episodes", type=int, default=50)
+    t.add_argument("--episodes", type=positive_int, default=50)
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M")
     t.set_defaults(func=cmd_table)
