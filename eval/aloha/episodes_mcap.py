@@ -117,9 +117,13 @@ def write_episodes(path, features, episodes, fps):
             for ep in episodes:
                 frames = ep["frames"]
                 n = len(frames[features[0][0]])
-                for name, _, _ in features:
-                    if len(frames[name]) != n:
-                        raise ValueError(f"episode {len(boundaries)}: feature '{name}' has {len(frames[name])} frames, '{features[0][0]}' has {n}")
+                for name, kind, shape in features:
+                    if name not in frames:
+                        raise ValueError(f"episode {len(boundaries)}: no frames for feature '{name}'")
+                    got = tuple(frames[name].shape)
+                    want = (n, shape[1], shape[2], 3) if kind == "VISUAL" else (n, *shape)
+                    if got != want:
+                        raise ValueError(f"episode {len(boundaries)}: feature '{name}' has frames of shape {got}, expected {want}")
                 boundaries.append([t0, n])
                 sequence += 1
                 writer.add_message(task_channel, log_time=t0, publish_time=t0, data=string_msg(ep["task"]), sequence=sequence)
