@@ -158,16 +158,17 @@ def _waypoints(task, start_left, start_right, objects, rng):
     The gripper value is gym-aloha's normalized opening (1 open, 0 closed). Small seeded jitter on grasp
     points and meeting point makes the demonstrations varied, as a human's would be.
     """
-    down_right = _axis_angle([0, 1, 0], -60)  # right hand tilted to reach down onto the object
-    down_left = _axis_angle([0, 1, 0], 60)
     jitter = lambda s: rng.uniform(-s, s, size=3)
     L0 = (start_left[:3], start_left[3:])
     R0 = (start_right[:3], start_right[3:])
+    # Hand orientations as rotations of the start pose (gym-aloha starts both hands level, quat identity).
+    down_right = _quat_mul(R0[1], _axis_angle([0, 1, 0], -60))  # right hand tilted to reach down onto the object
+    down_left = _quat_mul(L0[1], _axis_angle([0, 1, 0], 60))
     if task == "transfer-cube":
         cube = objects[:3]
         meet = np.array([0.0, 0.5, 0.25]) + jitter(0.01) * [1, 1, 0.5]
         grasp = cube + jitter(0.004) * [1, 1, 0]
-        facing = _axis_angle([1, 0, 0], 90)  # left hand turned to take the cube from the side
+        facing = _quat_mul(L0[1], _axis_angle([1, 0, 0], 90))  # left hand turned to take the cube from the side
         right = [
             (0, *R0, 1),
             (90, grasp + [0, 0, 0.08], down_right, 1),  # above the cube
