@@ -253,7 +253,7 @@ fn run_aloha(args: &EvalArgs, task: &str) -> anyhow::Result<()> {
     if args.seeds != 1 {
         anyhow::bail!("--seeds applies to the built-in simulator; for gym-aloha, episode i uses seed --seed + i");
     }
-    let venv_hint = "create it with `python3.11 -m venv .venv-sim && .venv-sim/bin/pip install gym-aloha==0.1.5 openpi-client==0.1.2 mcap` \
+    let venv_hint = "create it with `python3.11 -m venv .venv-sim && .venv-sim/bin/pip install gym-aloha==0.1.5 openpi-client==0.1.2 mcap typing_extensions` \
                      (README, gym-aloha section), or point --aloha-python / MAQ_ALOHA_PYTHON at one";
     if !args.aloha_python.exists() {
         anyhow::bail!("the gym-aloha harness needs its Python venv, and {} does not exist: {venv_hint}", args.aloha_python.display());
