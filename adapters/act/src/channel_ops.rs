@@ -11,14 +11,10 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::im2col::f32_slice;
+
 /// Below this many elements one thread does the pass: splitting costs more than it saves.
 const PARALLEL_MIN: usize = 1 << 15;
-
-fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = storage else { candle_core::bail!("{op}: only f32 is supported") };
-    let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("{op}: the input must be contiguous") };
-    Ok(&data[start..end])
-}
 
 /// Builds `out` pixel by pixel: `f(out_pixel, [input_pixel; N])` gets one pixel's `channels` values of the
 /// output and of each input (so that its loops over channels vectorize), in parallel for large maps.
