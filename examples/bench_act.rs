@@ -6,9 +6,9 @@
 
 use std::time::Instant;
 
-// The same allocator as the `maq` binary.
-#[path = "../src/alloc.rs"]
-mod alloc;
+// The same process settings (allocator, thread pools) as the `maq` binary.
+#[path = "../src/process.rs"]
+mod process;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -41,7 +41,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    alloc::keep_freed_memory();
+    process::configure();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let arg = |i: usize, default: &str| args.get(i).cloned().unwrap_or_else(|| default.to_string());
     let (name, mode, queries) = (arg(0, "small"), arg(1, "infer"), arg(2, "fixed"));

@@ -4,7 +4,7 @@
 //! Each subcommand lives in its own module and stays thin: parse, wire, report. This is the one place that
 //! maps a backbone name to its adapter (see `backbones.rs`).
 
-mod alloc;
+mod process;
 mod audit;
 mod backbones;
 mod data;
@@ -93,7 +93,7 @@ fn exit_quietly_on_closed_stdout() {
 }
 
 fn main() {
-    alloc::keep_freed_memory();
+    process::configure();
     let cli = Cli::parse();
     if !matches!(cli.command, Command::Serve(_)) {
         exit_quietly_on_closed_stdout();
