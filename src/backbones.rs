@@ -258,7 +258,8 @@ pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_cor
     }
     match policy_type(path)? {
         (kind, dir) if kind == "openvla-oft" => Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir(&dir, device)?))),
-        _ => Ok(AnyPolicy::Act(Box::new(load_policy(path, device)?))),
+        (kind, dir) if kind == "act" => Ok(AnyPolicy::Act(Box::new(ActPolicy::load_dir(&dir, device)?))),
+        (other, dir) => bail!("{}: policy type '{other}' is not supported (supported: act, openvla-oft)", dir.join("config.json").display()),
     }
 }
 

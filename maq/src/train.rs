@@ -7,6 +7,8 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Storage, Tensor, Var};
 use rayon::prelude::*;
 
+use crate::nn::cpu::{f32_values, f32_values_mut};
+
 use crate::{Error, Result};
 
 /// Variables optimized with one learning rate and weight decay (e.g. ACT's backbone vs the rest).
@@ -171,20 +173,6 @@ fn fused_update_applies(p: &ParamState, grad: &Tensor) -> bool {
 /// Below this many elements a tensor is updated on one thread: splitting costs more than it saves.
 const PARALLEL_MIN: usize = 1 << 16;
 
-fn cpu_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a [f32]> {
-    match (storage, layout.contiguous_offsets()) {
-        (CpuStorage::F32(data), Some((start, end))) => Ok(&data[start..end]),
-        _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
-    }
-}
-
-fn cpu_f32_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str) -> candle_core::Result<&'a mut [f32]> {
-    match (storage, layout.contiguous_offsets()) {
-        (CpuStorage::F32(data), Some((start, end))) => Ok(&mut data[start..end]),
-        _ => candle_core::bail!("{op}: needs a contiguous f32 tensor"),
-    }
-}
-
 /// Runs `f` over matching chunks of `dst` and the sources, in parallel for large tensors.
 fn zip_chunks<const N: usize>(dst: &mut [f32], srcs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) {
     let chunk = if dst.len() < PARALLEL_MIN { dst.len().max(1) } else { dst.len().div_ceil(rayon::current_num_threads()) };
@@ -206,7 +194,7 @@ impl InplaceOp2 for MomentUpdate {
     }
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
-        let (moment, grad) = (cpu_f32_mut(s1, l1, self.name())?, cpu_f32(s2, l2, self.name())?);
+        let (moment, grad) = (f32_values_mut(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
         if moment.len() != grad.len() {
             candle_core::bail!("{}: {} moments for {} gradients", self.name(), moment.len(), grad.len())
         }
@@ -235,8 +223,8 @@ impl InplaceOp3 for ParamUpdate {
     }
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<()> {
-        let theta = cpu_f32_mut(s1, l1, self.name())?;
-        let (m, v) = (cpu_f32(s2, l2, self.name())?, cpu_f32(s3, l3, self.name())?);
+        let theta = f32_values_mut(s1, l1, self.name())?;
+        let (m, v) = (f32_values(s2, l2, self.name())?, f32_values(s3, l3, self.name())?);
         if m.len() != theta.len() || v.len() != theta.len() {
             candle_core::bail!("{}: {} parameters for {}/{} moments", self.name(), theta.len(), m.len(), v.len())
         }
@@ -256,7 +244,7 @@ fn sum_of_squares(g: &Tensor) -> Result<f64> {
         let g = g.contiguous()?;
         let (storage, layout) = g.storage_and_layout();
         if let Storage::Cpu(storage) = &*storage {
-            let values = cpu_f32(storage, layout, "sum of squares")?;
+            let values = f32_values(storage, layout, "sum of squares")?;
             let chunk = PARALLEL_MIN;
             return Ok(values.par_chunks(chunk).map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>()).sum());
         }

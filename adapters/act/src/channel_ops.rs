@@ -11,7 +11,7 @@ use std::sync::Arc;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use crate::im2col::f32_slice;
+use maq::nn::cpu::f32_values;
 
 /// Below this many elements one thread does the pass: splitting costs more than it saves.
 const PARALLEL_MIN: usize = 1 << 15;
@@ -63,7 +63,7 @@ impl CustomOp1 for AffineAct {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(storage, layout, self.name())?;
+        let x = f32_values(storage, layout, self.name())?;
         let c = self.affine.check(layout, self.name())?;
         let (scale, shift, relu) = (&self.affine.scale, &self.affine.shift, self.relu);
         let out = map_pixels(c, [x], |out, [x]| {
@@ -93,7 +93,7 @@ impl CustomOp2 for AffineAddRelu {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, skip) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        let (x, skip) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
         if l1.shape() != l2.shape() {
             candle_core::bail!("{}: map {:?} and skip {:?} differ", self.name(), l1.shape(), l2.shape())
         }
@@ -128,7 +128,7 @@ impl CustomOp2 for GradThroughAffine {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (grad, out) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        let (grad, out) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
         if l1.shape() != l2.shape() {
             candle_core::bail!("{}: gradient {:?} and output {:?} differ", self.name(), l1.shape(), l2.shape())
         }

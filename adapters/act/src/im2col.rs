@@ -13,6 +13,7 @@
 //! over the largest buffer of the step. Here the column gradient goes straight into col2im.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use maq::nn::cpu::f32_values;
 use rayon::prelude::*;
 
 #[derive(Debug, Clone, Copy)]
@@ -72,20 +73,13 @@ impl Im2Col {
     }
 }
 
-/// The values of a contiguous f32 CPU tensor.
-pub(crate) fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = storage else { candle_core::bail!("{op}: only f32 is supported") };
-    let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("{op}: the input must be contiguous") };
-    Ok(&data[start..end])
-}
-
 impl CustomOp1 for Im2Col {
     fn name(&self) -> &'static str {
         "im2col-nhwc"
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_slice(storage, layout, self.name())?;
+        let x = f32_values(storage, layout, self.name())?;
         let (b, h, w, c) = layout.shape().dims4()?;
         let (ho, wo) = self.out_size(h, w);
         Ok((CpuStorage::F32(self.columns(x, (b, h, w, c))), Shape::from((b * ho * wo, self.k * self.k * c))))
@@ -107,7 +101,7 @@ impl CustomOp1 for Col2Im {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = f32_slice(storage, layout, self.name())?;
+        let g = f32_values(storage, layout, self.name())?;
         let Col2Im { op, b, h, w, c } = *self;
         let (ho, wo) = op.out_size(h, w);
         let kk = op.k * op.k;
@@ -167,7 +161,7 @@ impl CustomOp2 for Conv2dNhwc {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, weight) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        let (x, weight) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
         let (b, h, w, c) = l1.shape().dims4()?;
         let (cout, cin, kh, kw) = l2.shape().dims4()?;
         let k = self.geometry.k;

@@ -117,18 +117,14 @@ impl OftPolicy {
         let varmap = VarMap::new();
         let lora = match adapter {
             Some(a) => {
-                let mut data = varmap.data().lock().expect("varmap lock");
-                for (name, t) in &a.tensors {
-                    data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
-                }
+                insert_f32_vars(&varmap, &a.tensors)?;
                 a.config.clone()
             }
             None => lora,
         };
         let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, base, lora, varmap, seed, device)?;
         if let Some(a) = adapter {
-            let adapted: std::collections::BTreeSet<String> = policy.model_adapted_modules();
-            let unused: Vec<String> = a.module_paths().into_iter().filter(|m| !adapted.contains(m)).collect();
+            let unused = policy.adapter_modules_not_built(a);
             if !unused.is_empty() {
                 return Err(Error::Config(format!("{}: adapters for modules this model does not build: {unused:?}", a.dir.display())));
             }
@@ -136,9 +132,11 @@ impl OftPolicy {
         Ok(policy)
     }
 
-    /// Module paths with a LoRA adapter.
-    fn model_adapted_modules(&self) -> std::collections::BTreeSet<String> {
-        self.varmap.data().lock().expect("varmap lock").keys().filter_map(|k| k.strip_suffix(".lora_A.weight").map(str::to_string)).collect()
+    /// The modules `adapter` has LoRA weights for that this network does not build.
+    fn adapter_modules_not_built(&self, adapter: &PeftAdapter) -> Vec<String> {
+        let data = self.varmap.data().lock().expect("varmap lock");
+        let adapted: std::collections::BTreeSet<&str> = data.keys().filter_map(|k| k.strip_suffix(".lora_A.weight")).collect();
+        adapter.module_paths().into_iter().filter(|m| !adapted.contains(m.as_str())).collect()
     }
 
     /// Builds a fine-tuned network over `base_vb`; variables already in `varmap` are used as they are.
@@ -393,12 +391,7 @@ impl OftPolicy {
             return Err(Error::Config(format!("{}: missing tensors {missing:?}, unexpected tensors {unexpected:?}", weights_path.display())));
         }
         let varmap = VarMap::new();
-        {
-            let mut data = varmap.data().lock().expect("varmap lock");
-            for (name, t) in &weights {
-                data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
-            }
-        }
+        insert_f32_vars(&varmap, &weights)?;
         let stats = maq::io::load_safetensors(&dir.join(STATS_FILE), device)?;
         let normalizer = Normalizer::new(saved.norm_eps, saved.norm_map, &Self::features(&cfg), &stats)?;
         let Some(ft) = saved.finetune else {
@@ -417,19 +410,13 @@ impl OftPolicy {
                 ft.lora.alpha
             )));
         }
-        {
-            let mut data = varmap.data().lock().expect("varmap lock");
-            for (name, t) in &adapter.tensors {
-                data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
-            }
-        }
+        insert_f32_vars(&varmap, &adapter.tensors)?;
         let loaded = varmap.data().lock().expect("varmap lock").len();
         let base_vb = ft.base.var_builder(device)?;
         let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, ft.base, ft.lora, varmap, 0, device)?;
         // Building must have found every LoRA matrix in the file and created nothing new.
         let built = policy.varmap.data().lock().expect("varmap lock").len();
-        let adapted = policy.model_adapted_modules();
-        let unused: Vec<String> = adapter.module_paths().into_iter().filter(|m| !adapted.contains(m)).collect();
+        let unused = policy.adapter_modules_not_built(&adapter);
         if built != loaded || !unused.is_empty() {
             return Err(Error::Config(format!(
                 "{}: the adapter does not match the model: {} LoRA matrices missing, adapters for unknown modules {unused:?}",
@@ -439,6 +426,15 @@ impl OftPolicy {
         }
         Ok(policy)
     }
+}
+
+/// Adds `tensors` to `varmap` as f32 variables (saved trained modules, a LoRA adapter).
+fn insert_f32_vars(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    let mut data = varmap.data().lock().expect("varmap lock");
+    for (name, t) in tensors {
+        data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
+    }
+    Ok(())
 }
 
 impl Policy for OftPolicy {

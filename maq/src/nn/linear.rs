@@ -10,6 +10,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use super::cpu::f32_values;
+
 /// Sums a contiguous f32 `(n, m)` buffer over its rows into `(m)`.
 struct RowSum {
     m: usize,
@@ -21,10 +23,9 @@ impl CustomOp1 for RowSum {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let CpuStorage::F32(data) = storage else { candle_core::bail!("row-sum: only f32 is supported") };
-        let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("row-sum: the input must be contiguous") };
+        let data = f32_values(storage, layout, self.name())?;
         let mut acc = vec![0f32; self.m];
-        for row in data[start..end].chunks_exact(self.m) {
+        for row in data.chunks_exact(self.m) {
             for (a, x) in acc.iter_mut().zip(row) {
                 *a += x;
             }
@@ -55,12 +56,8 @@ impl CustomOp2 for RowOp {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (CpuStorage::F32(x), CpuStorage::F32(v)) = (s1, s2) else { candle_core::bail!("{}: only f32 is supported", self.name()) };
-        let (Some((x0, x1)), Some((v0, v1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
-            candle_core::bail!("{}: the inputs must be contiguous", self.name())
-        };
-        let v = &v[v0..v1];
-        let mut out = x[x0..x1].to_vec();
+        let (x, v) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
+        let mut out = x.to_vec();
         for row in out.chunks_exact_mut(v.len()) {
             match self {
                 RowOp::Add => row.iter_mut().zip(v).for_each(|(o, b)| *o += b),

@@ -5,6 +5,7 @@
 //! differentiable primitives instead, so it is safe to train.
 
 mod attention;
+pub mod cpu;
 mod linear;
 mod mlp_resnet;
 mod position;
