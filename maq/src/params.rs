@@ -12,6 +12,23 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::Result;
 
+/// A count of in-place parameter updates in this process, so that values derived from a `Var`'s contents
+/// (e.g. a convolution kernel in Winograd form) can be cached and known to be stale: a `Var` keeps its
+/// identity when updated in place. Every in-place update of parameter values in `maq` goes through
+/// [`crate::train::AdamW::step`], which bumps it.
+static PARAMETER_EPOCH: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// The current parameter epoch (see [`PARAMETER_EPOCH`]): a value cached from a `Var` at epoch `e` is valid
+/// while this still returns `e`.
+pub fn parameter_epoch() -> u64 {
+    PARAMETER_EPOCH.load(std::sync::atomic::Ordering::Acquire)
+}
+
+/// Marks every parameter-derived cache stale; called before parameters are updated in place.
+pub(crate) fn parameters_changing() {
+    PARAMETER_EPOCH.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+}
+
 /// Every tensor a model asked for while being built, by name, with its shape.
 ///
 /// Built by running the model's real constructor on a [`VarBuilder`] whose backend records each request and

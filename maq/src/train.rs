@@ -89,6 +89,7 @@ impl AdamW {
 
     /// One update; each group's rate is its `lr × lr_factor` (the schedule's multiplier).
     pub fn step(&mut self, grads: &GradStore, lr_factor: f64) -> Result<()> {
+        crate::params::parameters_changing();
         self.step += 1;
         let t = self.step as i32;
         let AdamWConfig { beta1, beta2, eps } = self.cfg;

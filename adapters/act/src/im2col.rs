@@ -12,9 +12,13 @@
 //! accumulator and adds into it, which for the im2col matrix (k² times the input) was two extra passes
 //! over the largest buffer of the step. Here the column gradient goes straight into col2im.
 
+use std::sync::Arc;
+
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use maq::nn::cpu::f32_values;
 use rayon::prelude::*;
+
+use crate::winograd::{Winograd, F2X2_3X3, F4X4_3X3};
 
 #[derive(Debug, Clone, Copy)]
 pub struct Im2Col {
@@ -130,11 +134,57 @@ impl CustomOp1 for Col2Im {
     }
 }
 
+/// How [`Conv2dNhwc`] computes: one im2col product, or Winograd tiles (stride-1, padding-1 3×3 only).
+#[derive(Debug, Clone, Copy)]
+pub enum ConvAlgorithm {
+    Im2Col,
+    Winograd(&'static Winograd),
+}
+
+impl ConvAlgorithm {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Im2Col => "im2col",
+            Self::Winograd(winograd) => winograd.name,
+        }
+    }
+
+    /// The cheaper algorithm for a convolution with `(b, ho, wo)` outputs; `transformed_each_pass` when the
+    /// weight is trained (a constant weight's Winograd form is kept by its layer).
+    ///
+    /// The cost model, in units of `in · out` multiply-adds: a product over `rows` rows with a `k² · in · out`
+    /// (im2col) or `α² · in · out` (Winograd) right-hand side costs `points · (rows + R)`, where `R` is the
+    /// per-row-equivalent of reading and packing that right-hand side (it dominates for small maps); rows
+    /// are output pixels for im2col and tiles for Winograd. Transforming a trained kernel adds `α² · τ`.
+    /// `R` and `τ` are fitted to `cargo run --release --example conv_bench` on ResNet18's layer shapes
+    /// (2 cores): the model picks the fastest measured algorithm or one within noise of it for each.
+    pub fn choose(geometry: Im2Col, (b, ho, wo): (usize, usize, usize), transformed_each_pass: bool) -> Self {
+        const R: usize = 24;
+        const TAU: usize = 75;
+        if (geometry.k, geometry.stride, geometry.padding) != (3, 1, 1) {
+            return Self::Im2Col;
+        }
+        let winograd_cost = |w: &Winograd| {
+            let (th, tw) = w.grid(ho, wo);
+            w.points() * (b * th * tw + R + if transformed_each_pass { TAU } else { 0 })
+        };
+        let best = [&F2X2_3X3, &F4X4_3X3].into_iter().min_by_key(|w| winograd_cost(w)).expect("two algorithms");
+        if winograd_cost(best) < 9 * (b * ho * wo + R) {
+            Self::Winograd(best)
+        } else {
+            Self::Im2Col
+        }
+    }
+}
+
 /// `(B, H, W, in) ⊛ (out, in, k, k) → (B, ho, wo, out)`: a bias-free convolution of a contiguous channels-last
 /// f32 map with a contiguous PyTorch-layout weight.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Conv2dNhwc {
     pub geometry: Im2Col,
+    pub algorithm: ConvAlgorithm,
+    /// The weight already in Winograd form (a constant weight's, transformed once and kept by its layer).
+    pub transformed_weight: Option<Arc<Vec<f32>>>,
 }
 
 /// `dst (m, n) = lhs (m, k) · rhsᵀ` where `rhs` is `(n, k)` row-major: the convolution's product with the
@@ -169,6 +219,17 @@ impl CustomOp2 for Conv2dNhwc {
             candle_core::bail!("{}: weight {:?} for a {k}×{k} convolution of {c} channels", self.name(), l2.shape())
         }
         let (ho, wo) = self.geometry.out_size(h, w);
+        if let ConvAlgorithm::Winograd(winograd) = self.algorithm {
+            let owned;
+            let u: &[f32] = match &self.transformed_weight {
+                Some(u) => u,
+                None => {
+                    owned = winograd.transform_weight(weight, cout, cin, false);
+                    &owned
+                }
+            };
+            return Ok((CpuStorage::F32(winograd.conv(x, (b, h, w, c), u, cout)), Shape::from((b, ho, wo, cout))));
+        }
         let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
         let owned;
         let cols: &[f32] = if pointwise {
@@ -185,9 +246,17 @@ impl CustomOp2 for Conv2dNhwc {
         let (b, h, w, c) = x.dims4()?;
         let (cout, _, k, _) = weight.dims4()?;
         let (ho, wo) = self.geometry.out_size(h, w);
-        let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
         // The input's gradient only where something upstream needs it (not for the image into the stem).
         let needs_input_grad = x.track_op();
+        if let ConvAlgorithm::Winograd(winograd) = self.algorithm {
+            let (x, weight, grad) = (x.contiguous()?, weight.contiguous()?, grad.contiguous()?);
+            let (grad_x, grad_weight) = with_f32(&x, |xv| {
+                with_f32(&weight, |wv| with_f32(&grad, |gv| winograd.conv_backward(xv, wv, gv, (b, h, w, c), cout, needs_input_grad)))
+            })???;
+            let grad_x = grad_x.map(|g| Tensor::from_vec(g, (b, h, w, c), x.device())).transpose()?;
+            return Ok((grad_x, Some(Tensor::from_vec(grad_weight, weight.dims(), weight.device())?)));
+        }
+        let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
         let grad = grad.contiguous()?.reshape((b * ho * wo, cout))?;
         // The columns are recomputed rather than kept from the forward pass: one im2col is cheaper than
         // holding k² copies of every input map for the whole step.
@@ -205,5 +274,14 @@ impl CustomOp2 for Conv2dNhwc {
             None
         };
         Ok((grad_x, Some(grad_weight)))
+    }
+}
+
+/// `f` of the values of a contiguous f32 CPU tensor.
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(s) => Ok(f(f32_values(s, layout, "conv2d-nhwc backward")?)),
+        _ => candle_core::bail!("conv2d-nhwc backward: the tensor is not on the CPU"),
     }
 }

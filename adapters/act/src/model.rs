@@ -406,7 +406,7 @@ impl Act {
         if let (Some(backbone), Some(proj)) = (&self.backbone, &self.encoder_img_feat_input_proj) {
             for img in &inputs.images {
                 // The backbone runs channels-last, so its map is already token-major.
-                let feat = backbone.forward(&img.permute((0, 2, 3, 1))?.contiguous()?)?; // (B, h, w, 512)
+                let feat = backbone.forward(&img.permute((0, 2, 3, 1))?.contiguous()?, train)?; // (B, h, w, 512)
                 let (_, h, w, _) = feat.dims4()?;
                 pos.push(self.camera_pos(h, w, dtype, &device)?);
                 tokens.push(proj.forward(&feat.flatten(1, 2)?)?); // (B, h·w, D)

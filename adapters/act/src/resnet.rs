@@ -3,13 +3,14 @@
 //! no `fc`), as ACT uses it. Written here because candle-transformers' ResNet pools globally and its stem
 //! max-pool has no backward.
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::channel_ops::{AffineAct, AffineAddRelu, ChannelAffine};
-use crate::im2col::{Conv2dNhwc, Im2Col};
+use crate::im2col::{Conv2dNhwc, ConvAlgorithm, Im2Col};
+use crate::winograd::Winograd;
 
 /// torchvision's `FrozenBatchNorm2d`: `x · w/√(var + eps) + (b − mean · w/√(var + eps))` with all four
 /// tensors as buffers (never trained). The affine map is folded once at construction and applied over the
@@ -114,6 +115,17 @@ struct Conv {
     k: usize,
     stride: usize,
     padding: usize,
+    /// The weight in Winograd form for inference passes, per tile size, with the parameter epoch it was made
+    /// at (valid while no optimizer step has run since): transforming the kernels costs as much as the
+    /// convolution of a small map. Training passes transform the weight they are given each time.
+    winograd_weights: Arc<Mutex<Vec<WinogradWeight>>>,
+}
+
+#[derive(Debug)]
+struct WinogradWeight {
+    tile: usize,
+    epoch: u64,
+    values: Arc<Vec<f32>>,
 }
 
 impl Conv {
@@ -121,10 +133,12 @@ impl Conv {
         // torchvision: kaiming_normal_(mode="fan_out", nonlinearity="relu").
         let std = (2.0 / (cout * k * k) as f64).sqrt();
         let weight = vb.get_with_hints((cout, cin, k, k), "weight", Init::Randn { mean: 0.0, stdev: std })?;
-        Ok(Self { weight, k, stride, padding })
+        Ok(Self { weight, k, stride, padding, winograd_weights: Arc::default() })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// The convolution of a channels-last map; `train` for a training pass (whose weight may have changed
+    /// since the last one, so a transformed weight is not kept).
+    fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let geometry = Im2Col { k: self.k, stride: self.stride, padding: self.padding };
         if !x.device().is_cpu() || x.dtype() != DType::F32 {
             // The channels-last op is CPU/f32 only: elsewhere use candle's conv2d on channels-first maps.
@@ -132,7 +146,28 @@ impl Conv {
             let y = candle_nn::Conv2d::new(self.weight.clone(), None, cfg).forward(&x.permute((0, 3, 1, 2))?.contiguous()?)?;
             return y.permute((0, 2, 3, 1))?.contiguous();
         }
-        x.contiguous()?.apply_op2(&self.weight.contiguous()?, Conv2dNhwc { geometry })
+        let (b, h, w, _) = x.dims4()?;
+        let (ho, wo) = geometry.out_size(h, w);
+        let weight = self.weight.contiguous()?;
+        let algorithm = ConvAlgorithm::choose(geometry, (b, ho, wo), train);
+        let transformed_weight = match algorithm {
+            ConvAlgorithm::Winograd(winograd) if !train => Some(self.winograd_weight(winograd, &weight)?),
+            _ => None,
+        };
+        x.contiguous()?.apply_op2(&weight, Conv2dNhwc { geometry, algorithm, transformed_weight })
+    }
+
+    fn winograd_weight(&self, winograd: &'static Winograd, weight: &Tensor) -> Result<Arc<Vec<f32>>> {
+        let epoch = maq::params::parameter_epoch();
+        let mut cache = self.winograd_weights.lock().expect("winograd weight cache poisoned");
+        cache.retain(|c| c.epoch == epoch);
+        if let Some(c) = cache.iter().find(|c| c.tile == winograd.tile()) {
+            return Ok(c.values.clone());
+        }
+        let (cout, cin, _, _) = weight.dims4()?;
+        let values = Arc::new(winograd.transform_weight(&weight.flatten_all()?.to_vec1::<f32>()?, cout, cin, false));
+        cache.push(WinogradWeight { tile: winograd.tile(), epoch, values: values.clone() });
+        Ok(values)
     }
 }
 
@@ -163,14 +198,14 @@ impl BasicBlock {
     }
 }
 
-impl Module for BasicBlock {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let y = self.bn1.forward(&self.conv1.forward(xs)?, true)?;
+impl BasicBlock {
+    fn forward(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.bn1.forward(&self.conv1.forward(xs, train)?, true)?;
         let skip = match &self.downsample {
-            Some((c, bn)) => bn.forward(&c.forward(xs)?, false)?,
+            Some((c, bn)) => bn.forward(&c.forward(xs, train)?, false)?,
             None => xs.clone(),
         };
-        self.bn2.forward_add_relu(&self.conv2.forward(&y)?, &skip)
+        self.bn2.forward_add_relu(&self.conv2.forward(&y, train)?, &skip)
     }
 }
 
@@ -222,13 +257,14 @@ impl ResNet18 {
     }
 }
 
-impl Module for ResNet18 {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let mut x = self.bn1.forward(&self.conv1.forward(xs)?, true)?;
+impl ResNet18 {
+    /// The layer4 map of channels-last images; `train` for a training pass.
+    pub fn forward(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
+        let mut x = self.bn1.forward(&self.conv1.forward(xs, train)?, true)?;
         x = max_pool_3x3_s2(&x)?;
         for layer in &self.layers {
             for block in layer {
-                x = block.forward(&x)?;
+                x = block.forward(&x, train)?;
             }
         }
         Ok(x)
@@ -309,8 +345,8 @@ mod tests {
         for (k, stride, padding, h, w) in [(7, 2, 3, 17, 22), (3, 1, 1, 9, 8), (3, 2, 1, 9, 10), (1, 2, 0, 9, 7), (1, 1, 0, 4, 4)] {
             let x = Var::randn(0f32, 1.0, (2, 5, h, w), &dev)?;
             let weight = Var::randn(0f32, 0.3, (6, 5, k, k), &dev)?;
-            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding };
-            let ours = nchw(&conv.forward(&nhwc(x.as_tensor())?)?)?;
+            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding, winograd_weights: Arc::default() };
+            let ours = nchw(&conv.forward(&nhwc(x.as_tensor())?, true)?)?;
             let cfg = candle_nn::Conv2dConfig { padding, stride, dilation: 1, groups: 1, cudnn_fwd_algo: None };
             let reference = candle_nn::Conv2d::new(weight.as_tensor().clone(), None, cfg).forward(x.as_tensor())?;
             assert_eq!(ours.dims(), reference.dims(), "k{k} s{stride} p{padding} {h}×{w}");
@@ -321,7 +357,7 @@ mod tests {
             let g = (&ours * &target)?.sum_all()?.backward()?;
             let gx = g.get(&x).expect("input gradient");
             let lhs = (&ours * &target)?.sum_all()?.to_scalar::<f32>()?;
-            let conv_of_x = |x: &Tensor| -> Result<f32> { (nchw(&conv.forward(&nhwc(x)?)?)? * &target)?.sum_all()?.to_scalar::<f32>() };
+            let conv_of_x = |x: &Tensor| -> Result<f32> { (nchw(&conv.forward(&nhwc(x)?, true)?)? * &target)?.sum_all()?.to_scalar::<f32>() };
             // Linearity in x: the loss equals <x, ∂loss/∂x>.
             let rhs = (x.as_tensor() * gx)?.sum_all()?.to_scalar::<f32>()?;
             assert!((lhs - rhs).abs() <= 1e-3 * lhs.abs().max(1.0), "k{k} s{stride} p{padding}: adjoint {lhs} vs {rhs}");
@@ -336,6 +372,37 @@ mod tests {
                     assert!(d < 1e-3, "k{k} s{stride} p{padding}: {name} gradient differs by {d}");
                 }
             }
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn inference_passes_follow_optimizer_steps() -> Result<()> {
+        // Maps large enough for Winograd (F(2×2) and F(4×4)), whose inference passes keep the transformed
+        // kernel: after an optimizer step the next inference pass must use the updated weight.
+        let dev = Device::Cpu;
+        for (h, w) in [(12, 12), (40, 40)] {
+            let weight = Var::randn(0f32, 0.3, (6, 5, 3, 3), &dev)?;
+            let conv = Conv { weight: weight.as_tensor().clone(), k: 3, stride: 1, padding: 1, winograd_weights: Arc::default() };
+            let geometry = Im2Col { k: 3, stride: 1, padding: 1 };
+            assert!(matches!(ConvAlgorithm::choose(geometry, (1, h, w), false), ConvAlgorithm::Winograd(_)), "{h}×{w}");
+            let x = Tensor::randn(0f32, 1.0, (1, h, w, 5), &dev)?;
+            let reference = |weight: &Var| -> Result<Tensor> {
+                let cfg = candle_nn::Conv2dConfig { padding: 1, stride: 1, dilation: 1, groups: 1, cudnn_fwd_algo: None };
+                nhwc(&candle_nn::Conv2d::new(weight.as_tensor().clone(), None, cfg).forward(&nchw(&x)?)?)
+            };
+            let differs = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+            assert!(differs(&conv.forward(&x, false)?, &reference(&weight)?)? < 1e-4);
+            let mut opt = maq::train::AdamW::new(
+                vec![maq::train::ParamGroup { name: "all".into(), lr: 0.1, weight_decay: 0.0, vars: vec![("w".into(), weight.clone())] }],
+                maq::train::AdamWConfig::default(),
+            )
+            .map_err(candle_core::Error::wrap)?;
+            let before = conv.forward(&x, false)?;
+            opt.step(&conv.forward(&x, true)?.sum_all()?.backward()?, 1.0).map_err(candle_core::Error::wrap)?;
+            let after = conv.forward(&x, false)?;
+            assert!(differs(&before, &after)? > 1e-2, "{h}×{w}: the step changed nothing");
+            assert!(differs(&after, &reference(&weight)?)? < 1e-4, "{h}×{w}: an inference pass used the weight from before the step");
         }
         Ok(())
     }
