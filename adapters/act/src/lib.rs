@@ -14,6 +14,7 @@ pub mod im2col;
 pub mod winograd;
 pub mod model;
 pub mod policy;
+mod pool;
 pub mod resnet;
 
 pub use config::{ActConfig, FeatureDef};

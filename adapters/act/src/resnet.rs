@@ -10,6 +10,7 @@ use candle_nn::{Init, VarBuilder};
 
 use crate::channel_ops::{AffineAct, AffineAddRelu, ChannelAffine};
 use crate::im2col::{Conv2dNhwc, ConvAlgorithm, Im2Col};
+use crate::pool::{pooled_size, MaxPool3x3S2};
 use crate::winograd::Winograd;
 
 /// torchvision's `FrozenBatchNorm2d`: `x · w/√(var + eps) + (b − mean · w/√(var + eps))` with all four
@@ -209,11 +210,18 @@ impl BasicBlock {
     }
 }
 
-/// 3×3, stride 2, padding 1 max-pool on channels-last maps, written with strided views and `maximum`,
-/// which (unlike candle's `max_pool2d`) has a backward pass, so the stem trains.
+/// 3×3, stride 2, padding 1 max-pool on channels-last maps, with a backward pass (unlike candle's
+/// `max_pool2d`), so the stem trains: one custom op on the CPU, strided views and `maximum` elsewhere.
 fn max_pool_3x3_s2(xs: &Tensor) -> Result<Tensor> {
+    if xs.device().is_cpu() && xs.dtype() == DType::F32 {
+        return xs.contiguous()?.apply_op1(MaxPool3x3S2);
+    }
+    max_pool_3x3_s2_tensor_ops(xs)
+}
+
+fn max_pool_3x3_s2_tensor_ops(xs: &Tensor) -> Result<Tensor> {
     let (_, h, w, _) = xs.dims4()?;
-    let (ho, wo) = ((h + 2 - 3) / 2 + 1, (w + 2 - 3) / 2 + 1);
+    let (ho, wo) = (pooled_size(h), pooled_size(w));
     let xp = pad_nhwc(xs, 1, 1, 2 * ho + 2, 2 * wo + 2, f32::NEG_INFINITY)?;
     let mut out: Option<Tensor> = None;
     for dy in 0..3 {
@@ -321,7 +329,7 @@ mod tests {
     }
 
     #[test]
-    fn max_pool_matches_candle_and_has_gradient() -> Result<()> {
+    fn max_pool_matches_candle_and_its_gradient_the_tensor_op_version() -> Result<()> {
         let dev = Device::Cpu;
         for (h, w) in [(8, 8), (7, 9), (15, 20), (1, 2)] {
             let x = Var::randn(0f32, 1.0, (2, 3, h, w), &dev)?;
@@ -332,9 +340,15 @@ mod tests {
             assert_eq!(ours.dims(), reference.dims(), "{h}×{w}");
             let d = (ours.clone() - reference)?.abs()?.max_all()?.to_scalar::<f32>()?;
             assert_eq!(d, 0.0, "{h}×{w}: max-pool differs by {d}");
-            let g = ours.sum_all()?.backward()?;
-            let total = g.get(&x).expect("max-pool input gets a gradient").sum_all()?.to_scalar::<f32>()?;
-            assert!(total > 0.0);
+            // The gradient of <pool(x), t>: with distinct values each window's maximum is unique, so the
+            // tensor-op version (candle's `maximum` backward) is an exact reference.
+            let t = Tensor::randn(0f32, 1.0, ours.dims(), &dev)?;
+            let g = (&ours * &t)?.sum_all()?.backward()?;
+            let tensor_ops = nchw(&max_pool_3x3_s2_tensor_ops(&nhwc(x.as_tensor())?)?)?;
+            let r = (&tensor_ops * &t)?.sum_all()?.backward()?;
+            let (a, b) = (g.get(&x).expect("max-pool input gets a gradient"), r.get(&x).expect("reference gradient"));
+            let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(d < 1e-6, "{h}×{w}: max-pool gradient differs by {d}");
         }
         Ok(())
     }
