@@ -65,7 +65,7 @@ fn main() -> candle_core::Result<()> {
             let fwd_const = median_ms(iters, || x.as_tensor().apply_op2_no_bwd(weight.as_tensor(), &op(constant.clone())).map(drop))?;
             let fwd = median_ms(iters, || x.as_tensor().apply_op2_no_bwd(weight.as_tensor(), &op(None)).map(drop))?;
             let fwd_bwd = median_ms(iters, || x.as_tensor().apply_op2(weight.as_tensor(), op(None))?.sum_all()?.backward().map(drop))?;
-            let mark = |trained| if ConvAlgorithm::choose(geometry, (b, h, w), trained).name() == algorithm.name() { "✓" } else { "" };
+            let mark = |trained| if ConvAlgorithm::choose(geometry, (c, c), (b, h, w), trained).name() == algorithm.name() { "✓" } else { "" };
             println!("| ({b}, {h}, {w}, {c}) | {} | {fwd_const:.2} {} | {fwd:.2} {} | {fwd_bwd:.2} {} |", algorithm.name(), mark(false), mark(true), mark(true));
         }
     }

@@ -149,27 +149,35 @@ impl ConvAlgorithm {
         }
     }
 
-    /// The cheaper algorithm for a convolution with `(b, ho, wo)` outputs; `transformed_each_pass` when the
-    /// weight is trained (a constant weight's Winograd form is kept by its layer).
+    /// The cheaper algorithm for a convolution of `cin → cout` channels with `(b, ho, wo)` outputs;
+    /// `transformed_each_pass` when the weight is trained (a constant weight's Winograd form is kept by its
+    /// layer).
     ///
     /// The cost model, in units of `in · out` multiply-adds: a product over `rows` rows with a `k² · in · out`
     /// (im2col) or `α² · in · out` (Winograd) right-hand side costs `points · (rows + R)`, where `R` is the
-    /// per-row-equivalent of reading and packing that right-hand side (it dominates for small maps); rows
-    /// are output pixels for im2col and tiles for Winograd. Transforming a trained kernel adds `α² · τ`.
-    /// `R` and `τ` are fitted to `cargo run --release --example conv_bench` on ResNet18's layer shapes
-    /// (2 cores): the model picks the fastest measured algorithm or one within noise of it for each.
-    pub fn choose(geometry: Im2Col, (b, ho, wo): (usize, usize, usize), transformed_each_pass: bool) -> Self {
-        const R: usize = 24;
-        const TAU: usize = 75;
+    /// row-equivalent of reading and packing that right-hand side — larger once it no longer fits in cache,
+    /// and dominant for small maps. Rows are output pixels for im2col and tiles for Winograd. Transforming a
+    /// trained kernel adds `points · τ`, also larger from memory. The constants are fitted to `cargo run --release --example
+    /// conv_bench` on ResNet18's layer shapes (2 cores, 32 MiB L3): the model picks the fastest measured
+    /// algorithm, or one within noise of it, for each.
+    pub fn choose(geometry: Im2Col, (cin, cout): (usize, usize), (b, ho, wo): (usize, usize, usize), transformed_each_pass: bool) -> Self {
+        // (R, τ) when the right-hand side fits in half the L3 cache, and when it streams from memory.
+        const IN_CACHE: (usize, usize) = (16, 40);
+        const FROM_MEMORY: (usize, usize) = (48, 75);
+        const CACHED_BYTES: usize = 16 << 20;
         if (geometry.k, geometry.stride, geometry.padding) != (3, 1, 1) {
             return Self::Im2Col;
         }
+        let cost = |points: usize, rows: usize, transformed: bool| {
+            let (r, tau) = if points * cin * cout * 4 < CACHED_BYTES { IN_CACHE } else { FROM_MEMORY };
+            points * (rows + r + if transformed { tau } else { 0 })
+        };
         let winograd_cost = |w: &Winograd| {
             let (th, tw) = w.grid(ho, wo);
-            w.points() * (b * th * tw + R + if transformed_each_pass { TAU } else { 0 })
+            cost(w.points(), b * th * tw, transformed_each_pass)
         };
         let best = [&F2X2_3X3, &F4X4_3X3].into_iter().min_by_key(|w| winograd_cost(w)).expect("two algorithms");
-        if winograd_cost(best) < 9 * (b * ho * wo + R) {
+        if winograd_cost(best) < cost(9, b * ho * wo, false) {
             Self::Winograd(best)
         } else {
             Self::Im2Col

@@ -150,7 +150,8 @@ impl Conv {
         let (b, h, w, _) = x.dims4()?;
         let (ho, wo) = geometry.out_size(h, w);
         let weight = self.weight.contiguous()?;
-        let algorithm = ConvAlgorithm::choose(geometry, (b, ho, wo), train);
+        let (cout, cin, _, _) = weight.dims4()?;
+        let algorithm = ConvAlgorithm::choose(geometry, (cin, cout), (b, ho, wo), train);
         let transformed_weight = match algorithm {
             ConvAlgorithm::Winograd(winograd) if !train => Some(self.winograd_weight(winograd, &weight)?),
             _ => None,
@@ -399,7 +400,7 @@ mod tests {
             let weight = Var::randn(0f32, 0.3, (6, 5, 3, 3), &dev)?;
             let conv = Conv { weight: weight.as_tensor().clone(), k: 3, stride: 1, padding: 1, winograd_weights: Arc::default() };
             let geometry = Im2Col { k: 3, stride: 1, padding: 1 };
-            assert!(matches!(ConvAlgorithm::choose(geometry, (1, h, w), false), ConvAlgorithm::Winograd(_)), "{h}×{w}");
+            assert!(matches!(ConvAlgorithm::choose(geometry, (5, 6), (1, h, w), false), ConvAlgorithm::Winograd(_)), "{h}×{w}");
             let x = Tensor::randn(0f32, 1.0, (1, h, w, 5), &dev)?;
             let reference = |weight: &Var| -> Result<Tensor> {
                 let cfg = candle_nn::Conv2dConfig { padding: 1, stride: 1, dilation: 1, groups: 1, cudnn_fwd_algo: None };
