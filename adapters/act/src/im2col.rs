@@ -1,5 +1,7 @@
 //! The convolution of ResNet on channels-last f32 maps on the CPU, as one candle custom op: im2col, then one
-//! gemm with the weight as stored; backward by gemms and col2im.
+//! gemm with the weight as stored, backward by gemms and col2im; or, for the stride-1 3×3 convolutions on
+//! maps large enough to pay for it, Winograd's algorithm ([`crate::winograd`]), as [`ConvAlgorithm::choose`]
+//! decides.
 //!
 //! im2col row `(b, oy, ox)` holds entry `c·k² + ky·k + kx` = channel `c` of input pixel
 //! `(oy·s + ky − p, ox·s + kx − p)` (zero outside): PyTorch's `(out, in, kh, kw)` weight order, so the
@@ -15,7 +17,7 @@
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use maq::nn::cpu::f32_values;
+use maq::nn::cpu::{f32_values, storage_f32_values};
 use rayon::prelude::*;
 
 use crate::winograd::{Winograd, F2X2_3X3, F4X4_3X3};
@@ -157,9 +159,9 @@ impl ConvAlgorithm {
     /// (im2col) or `α² · in · out` (Winograd) right-hand side costs `points · (rows + R)`, where `R` is the
     /// row-equivalent of reading and packing that right-hand side — larger once it no longer fits in cache,
     /// and dominant for small maps. Rows are output pixels for im2col and tiles for Winograd. Transforming a
-    /// trained kernel adds `points · τ`, also larger from memory. The constants are fitted to `cargo run --release --example
-    /// conv_bench` on ResNet18's layer shapes (2 cores, 32 MiB L3): the model picks the fastest measured
-    /// algorithm, or one within noise of it, for each.
+    /// trained kernel adds `points · τ`, also larger from memory. The constants are fitted to
+    /// `cargo run --release --example conv_bench` on ResNet18's layer shapes (2 cores, 32 MiB L3): the
+    /// model picks the fastest measured algorithm, or one within noise of it, for each.
     pub fn choose(geometry: Im2Col, (cin, cout): (usize, usize), (b, ho, wo): (usize, usize, usize), transformed_each_pass: bool) -> Self {
         // (R, τ) when the right-hand side fits in half the L3 cache, and when it streams from memory.
         const IN_CACHE: (usize, usize) = (16, 40);
@@ -228,9 +230,13 @@ impl CustomOp2 for Conv2dNhwc {
         }
         let (ho, wo) = self.geometry.out_size(h, w);
         if let ConvAlgorithm::Winograd(winograd) = self.algorithm {
+            if (k, self.geometry.stride, self.geometry.padding) != (3, 1, 1) {
+                candle_core::bail!("{}: Winograd computes 3×3 convolutions of stride 1 and padding 1, not {:?}", self.name(), self.geometry)
+            }
             let owned;
             let u: &[f32] = match &self.transformed_weight {
-                Some(u) => u,
+                Some(u) if u.len() == cout * winograd.points() * cin => u,
+                Some(u) => candle_core::bail!("{}: {} transformed weight values for a {:?} weight", self.name(), u.len(), l2.shape()),
                 None => {
                     owned = winograd.transform_weight(weight, cout, cin, false);
                     &owned
@@ -258,9 +264,10 @@ impl CustomOp2 for Conv2dNhwc {
         let needs_input_grad = x.track_op();
         if let ConvAlgorithm::Winograd(winograd) = self.algorithm {
             let (x, weight, grad) = (x.contiguous()?, weight.contiguous()?, grad.contiguous()?);
-            let (grad_x, grad_weight) = with_f32(&x, |xv| {
-                with_f32(&weight, |wv| with_f32(&grad, |gv| winograd.conv_backward(xv, wv, gv, (b, h, w, c), cout, needs_input_grad)))
-            })???;
+            let ((xs, xl), (ws, wl), (gs, gl)) = (x.storage_and_layout(), weight.storage_and_layout(), grad.storage_and_layout());
+            let op = "conv2d-nhwc backward";
+            let (xv, wv, gv) = (storage_f32_values(&xs, xl, op)?, storage_f32_values(&ws, wl, op)?, storage_f32_values(&gs, gl, op)?);
+            let (grad_x, grad_weight) = winograd.conv_backward(xv, wv, gv, (b, h, w, c), cout, needs_input_grad);
             let grad_x = grad_x.map(|g| Tensor::from_vec(g, (b, h, w, c), x.device())).transpose()?;
             return Ok((grad_x, Some(Tensor::from_vec(grad_weight, weight.dims(), weight.device())?)));
         }
@@ -282,14 +289,5 @@ impl CustomOp2 for Conv2dNhwc {
             None
         };
         Ok((grad_x, Some(grad_weight)))
-    }
-}
-
-/// `f` of the values of a contiguous f32 CPU tensor.
-fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    match &*storage {
-        candle_core::Storage::Cpu(s) => Ok(f(f32_values(s, layout, "conv2d-nhwc backward")?)),
-        _ => candle_core::bail!("conv2d-nhwc backward: the tensor is not on the CPU"),
     }
 }

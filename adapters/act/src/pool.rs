@@ -9,7 +9,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use maq::nn::cpu::f32_values;
+use maq::nn::cpu::{f32_values, storage_f32_values};
 
 /// Output side of the pool for an input side.
 pub fn pooled_size(side: usize) -> usize {
@@ -70,8 +70,7 @@ impl CustomOp2 for MaxPoolGrad {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, grad) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
         let (storage, layout) = self.pooled.storage_and_layout();
-        let candle_core::Storage::Cpu(storage) = &*storage else { candle_core::bail!("{}: the pooled map is not on the CPU", self.name()) };
-        let pooled = f32_values(storage, layout, self.name())?;
+        let pooled = storage_f32_values(&storage, layout, self.name())?;
         let (b, h, w, c) = l1.shape().dims4()?;
         let (ho, wo) = (pooled_size(h), pooled_size(w));
         if l2.shape().dims() != [b, ho, wo, c] || pooled.len() != grad.len() {

@@ -172,7 +172,8 @@ impl Winograd {
         self.m
     }
 
-    pub(crate) fn points(&self) -> usize {
+    /// α², the number of Winograd points (products per tile).
+    pub fn points(&self) -> usize {
         self.alpha * self.alpha
     }
 
