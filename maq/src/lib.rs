@@ -14,6 +14,7 @@
 //!   seeded initialization in [`params`], atomic file writes in [`io`].
 
 pub mod balance;
+pub mod device;
 pub mod error;
 pub mod io;
 pub mod normalize;
@@ -26,6 +27,7 @@ pub mod schedule;
 pub mod train;
 pub mod trainer;
 
+pub use device::{device_from_name, ComputeDtype};
 pub use error::{Error, Result};
 pub use normalize::{NormMode, Normalizer};
 pub use params::{Audit, AuditComponent, ParamCount};

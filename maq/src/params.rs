@@ -180,6 +180,82 @@ pub fn seeded_frozen_builder(seed: u64, dtype: DType, device: &Device) -> VarBui
     VarBuilder::from_backend(Box::new(backend), dtype, device.clone())
 }
 
+/// Like [`seeded_frozen_builder`], but drawn by `device`'s own random generator directly on the device and
+/// stored in `dtype`: for benchmarks of a 7 B geometry on a GPU, where drawing 7.5 B values on the host
+/// takes minutes and passes through host memory. Nothing is drawn or kept on the host beyond one tensor's
+/// f32 draw on the device before its cast. Not reproducible (candle's generators cannot be seeded), so
+/// never the base of a run that is saved and rebuilt.
+pub fn device_random_frozen_builder(dtype: DType, device: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(DeviceRandomInit { store: Mutex::new(HashMap::new()) }), dtype, device.clone())
+}
+
+/// The distribution an [`Init`] draws from for a tensor of `shape` (Kaiming's spread resolved).
+enum Draw {
+    Const(f64),
+    Normal { mean: f64, std: f64 },
+    Uniform { lo: f64, up: f64 },
+}
+
+impl Draw {
+    fn of(shape: &Shape, init: Init) -> Self {
+        match init {
+            Init::Const(c) => Draw::Const(c),
+            Init::Randn { mean, stdev } => Draw::Normal { mean, std: stdev },
+            Init::Uniform { lo, up } => Draw::Uniform { lo, up },
+            Init::Kaiming { dist, fan, non_linearity } => {
+                let fan = match fan {
+                    FanInOut::FanIn => FanInOut::FanIn.for_shape(shape),
+                    FanInOut::FanOut => FanInOut::FanOut.for_shape(shape),
+                };
+                let std = non_linearity.gain() / (fan.max(1) as f64).sqrt();
+                match dist {
+                    NormalOrUniform::Normal => Draw::Normal { mean: 0.0, std },
+                    NormalOrUniform::Uniform => {
+                        let bound = 3f64.sqrt() * std;
+                        Draw::Uniform { lo: -bound, up: bound }
+                    }
+                }
+            }
+        }
+    }
+}
+
+struct DeviceRandomInit {
+    store: Mutex<HashMap<String, Tensor>>,
+}
+
+impl SimpleBackend for DeviceRandomInit {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let mut store = self.store.lock().expect("device random store lock");
+        if let Some(t) = store.get(name) {
+            if t.shape() != &s {
+                candle_core::bail!("{name}: shape mismatch, the tensor has {:?} but {:?} was requested", t.dims(), s.dims())
+            }
+            return t.to_dtype(dtype);
+        }
+        let t = match Draw::of(&s, h) {
+            Draw::Const(c) if c == 0.0 => Tensor::zeros(s, dtype, dev)?,
+            Draw::Const(c) => (Tensor::ones(s, dtype, dev)? * c)?,
+            // candle's CUDA generator draws f32 (and f64) only: draw f32, then cast.
+            Draw::Normal { mean, std } => Tensor::randn(mean as f32, std as f32, s, dev)?.to_dtype(dtype)?,
+            Draw::Uniform { lo, up } => Tensor::rand(lo as f32, up as f32, s, dev)?.to_dtype(dtype)?,
+        };
+        store.insert(name.to_string(), t.clone());
+        Ok(t)
+    }
+
+    fn get_unchecked(&self, name: &str, dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        match self.store.lock().expect("device random store lock").get(name) {
+            Some(t) => t.to_dtype(dtype),
+            None => candle_core::bail!("{name} does not exist and has no shape to initialize it with"),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.store.lock().expect("device random store lock").contains_key(name)
+    }
+}
+
 /// Where a seeded builder keeps what it created, so that asking twice gives the same tensor.
 enum Store {
     Vars(VarMap),
@@ -225,24 +301,10 @@ impl SeededInit {
         };
         let uniform =
             |rng: &mut rand::rngs::StdRng, lo: f64, up: f64| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..=up) as f32).collect() };
-        match init {
-            Init::Const(c) => vec![c as f32; n],
-            Init::Randn { mean, stdev } => normal(&mut rng, mean, stdev),
-            Init::Uniform { lo, up } => uniform(&mut rng, lo, up),
-            Init::Kaiming { dist, fan, non_linearity } => {
-                let fan = match fan {
-                    FanInOut::FanIn => FanInOut::FanIn.for_shape(shape),
-                    FanInOut::FanOut => FanInOut::FanOut.for_shape(shape),
-                };
-                let std = non_linearity.gain() / (fan.max(1) as f64).sqrt();
-                match dist {
-                    NormalOrUniform::Normal => normal(&mut rng, 0.0, std),
-                    NormalOrUniform::Uniform => {
-                        let bound = 3f64.sqrt() * std;
-                        uniform(&mut rng, -bound, bound)
-                    }
-                }
-            }
+        match Draw::of(shape, init) {
+            Draw::Const(c) => vec![c as f32; n],
+            Draw::Normal { mean, std } => normal(&mut rng, mean, std),
+            Draw::Uniform { lo, up } => uniform(&mut rng, lo, up),
         }
     }
 }
@@ -288,6 +350,24 @@ mod tests {
         assert_eq!(count.under("small"), 8);
         assert_eq!(count.under("smal"), 0, "prefixes match whole path segments");
         assert_eq!(count.filter(|n| !n.ends_with("bias")).total(), 8192 * 6144 + 6);
+        Ok(())
+    }
+
+    /// The device-drawn builder makes tensors in the requested dtype with the init's spread, and hands back
+    /// the same tensor when asked twice.
+    #[test]
+    fn device_random_builder_draws_in_the_dtype_with_the_init_spread() -> Result<()> {
+        let vb = device_random_frozen_builder(DType::BF16, &Device::Cpu);
+        let w = vb.get_with_hints((256, 1024), "w", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+        assert_eq!(w.dtype(), DType::BF16);
+        let std = w.to_dtype(DType::F32)?.sqr()?.mean_all()?.sqrt()?.to_scalar::<f32>()?;
+        let want = 2f32.sqrt() / (1024f32).sqrt(); // candle's default: ReLU gain √2, fan-in 1024
+        assert!((std / want - 1.0).abs() < 0.05, "std {std}, expected {want}");
+        let ones = vb.get_with_hints(8, "ln", Init::Const(1.0))?;
+        assert_eq!(ones.to_dtype(DType::F32)?.to_vec1::<f32>()?, vec![1.0; 8]);
+        let again = vb.get_with_hints((256, 1024), "w", Init::Const(0.0))?;
+        assert_eq!((again - &w)?.abs()?.to_dtype(DType::F32)?.sum_all()?.to_scalar::<f32>()?, 0.0, "asked twice, the same tensor");
+        assert!(vb.get_with_hints((3, 3), "w", Init::Const(0.0)).is_err(), "another shape is an error");
         Ok(())
     }
 

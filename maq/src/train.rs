@@ -165,6 +165,8 @@ impl AdamW {
 }
 
 /// Whether [`AdamW::step`] can update `p` in place: f32 on the CPU, variable and moments contiguous.
+/// Anything else (a GPU's tensors, another dtype) takes the op-by-op update, which runs on the variable's
+/// own device and keeps its moments there.
 fn fused_update_applies(p: &ParamState, grad: &Tensor) -> bool {
     let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
     [p.var.as_tensor(), &p.exp_avg, &p.exp_avg_sq].iter().all(|t| cpu_f32(t) && t.is_contiguous()) && cpu_f32(grad)
@@ -238,29 +240,46 @@ impl InplaceOp3 for ParamUpdate {
     }
 }
 
-/// `Σ g²` in f64, without materializing a converted copy for CPU f32 tensors.
-fn sum_of_squares(g: &Tensor) -> Result<f64> {
-    if g.device().is_cpu() && g.dtype() == DType::F32 {
-        let g = g.contiguous()?;
-        let (storage, layout) = g.storage_and_layout();
-        if let Storage::Cpu(storage) = &*storage {
-            let values = f32_values(storage, layout, "sum of squares")?;
-            let chunk = PARALLEL_MIN;
-            return Ok(values.par_chunks(chunk).map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>()).sum());
-        }
+/// `Σ g²` in f64 of a CPU f32 tensor, without materializing a converted copy; `None` for other tensors.
+fn cpu_sum_of_squares(g: &Tensor) -> Result<Option<f64>> {
+    if !(g.device().is_cpu() && g.dtype() == DType::F32) {
+        return Ok(None);
     }
-    Ok(g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?)
+    let g = g.contiguous()?;
+    let (storage, layout) = g.storage_and_layout();
+    let Storage::Cpu(storage) = &*storage else { return Ok(None) };
+    let values = f32_values(storage, layout, "sum of squares")?;
+    Ok(Some(values.par_chunks(PARALLEL_MIN).map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>()).sum()))
 }
 
 /// Scales the gradients of `vars` so that their global L2 norm is at most `max_norm`, exactly as
 /// `torch.nn.utils.clip_grad_norm_` (coefficient `max_norm / (norm + 1e-6)`, capped at 1). Returns the
 /// norm before clipping.
+///
+/// CPU f32 gradients are summed on the host in f64. Gradients elsewhere (a GPU) are squared and summed in
+/// f32 on their device into one running scalar that is read back once, not once per variable: a LoRA
+/// model has hundreds of gradients and each read is a device synchronization.
 pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Result<f64> {
     let mut sum_sq = 0f64;
+    let mut on_device: Option<Tensor> = None;
     for v in vars {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sum_sq += sum_of_squares(g)?;
+        let Some(g) = grads.get(v.as_tensor()) else { continue };
+        if let Some(s) = cpu_sum_of_squares(g)? {
+            sum_sq += s;
+            continue;
         }
+        let s = g.to_dtype(DType::F32)?.sqr()?.sum_all()?;
+        on_device = Some(match on_device {
+            Some(acc) if acc.device().same_device(s.device()) => (acc + s)?,
+            Some(acc) => {
+                sum_sq += acc.to_scalar::<f32>()? as f64;
+                s
+            }
+            None => s,
+        });
+    }
+    if let Some(acc) = on_device {
+        sum_sq += acc.to_scalar::<f32>()? as f64;
     }
     let norm = sum_sq.sqrt();
     let coef = max_norm / (norm + 1e-6);
@@ -410,6 +429,16 @@ mod tests {
         assert!(((ga * ga + gb * gb).sqrt() - 1.0).abs() < 1e-5);
         let norm = clip_grad_norm(&mut grads, &[a, b], 10.0)?;
         assert!((norm - 1.0).abs() < 1e-4, "under the limit nothing changes");
+        // The path for gradients that are not CPU f32 (a GPU's, here an f64 one on the CPU) gives the same
+        // norm and clips the same way, together with a CPU f32 gradient.
+        let c = Var::from_vec(vec![6.0f64, 8.0], 2, &dev)?;
+        let d = Var::from_vec(vec![0.0f32], 1, &dev)?;
+        let loss = ((c.as_tensor().sqr()? * 0.5)?.sum_all()?.to_dtype(DType::F32)? + (d.as_tensor() * 24.0)?.sum_all()?)?;
+        let mut grads = loss.backward()?;
+        let norm = clip_grad_norm(&mut grads, &[c.clone(), d.clone()], 13.0)?;
+        assert!((norm - 26.0).abs() < 1e-4, "|(6, 8, 24)| = 26, got {norm}");
+        let gc = grads.get(c.as_tensor()).unwrap().to_vec1::<f64>()?;
+        assert!((gc[0] - 3.0).abs() < 1e-4 && (gc[1] - 4.0).abs() < 1e-4, "halved: {gc:?}");
         Ok(())
     }
 

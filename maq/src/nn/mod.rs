@@ -19,24 +19,54 @@ use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-/// Differentiable softmax over `dim`.
+/// `xs` in f32 when it is a 16-bit float (else as it is), for the steps that must not reduce in half precision.
+fn upcast_half(xs: &Tensor) -> Result<Tensor> {
+    if crate::device::is_half(xs.dtype()) {
+        xs.to_dtype(DType::F32)
+    } else {
+        Ok(xs.clone())
+    }
+}
+
+/// Differentiable softmax over `dim`, in `xs`'s dtype.
 ///
 /// The max subtracted for stability is detached: softmax is shift-invariant, so the gradient is exact
-/// and the backward graph stays small.
+/// and the backward graph stays small. A bf16/f16 input is exponentiated and normalized in f32 and the
+/// probabilities cast back, as PyTorch's Llama attention does (`softmax(..., dtype=float32).to(q.dtype)`):
+/// a bf16 sum over a few hundred keys keeps only 8 bits of mantissa.
 pub fn softmax<Dim: candle_core::shape::Dim>(xs: &Tensor, dim: Dim) -> Result<Tensor> {
     let dim = dim.to_index(xs.shape(), "softmax")?;
-    let max = xs.max_keepdim(dim)?.detach();
-    let exp = xs.broadcast_sub(&max)?.exp()?;
+    let x = upcast_half(xs)?;
+    let max = x.max_keepdim(dim)?.detach();
+    let exp = x.broadcast_sub(&max)?.exp()?;
     let sum = exp.sum_keepdim(dim)?;
-    exp.broadcast_div(&sum)
+    exp.broadcast_div(&sum)?.to_dtype(xs.dtype())
+}
+
+/// Scaled dot-product attention `softmax(q kᵀ · scale + bias) v` over the last two dimensions
+/// (`q (…, T_q, d)`, `k`, `v (…, T_k, d)`, `bias` broadcast to `(…, T_q, T_k)`, e.g. −∞ on padded keys),
+/// differentiable, in `v`'s dtype.
+///
+/// With bf16/f16 inputs the scores are computed from f32 copies of `q` and `k` and never rounded to half
+/// precision: a logit of 30 rounded to bf16 is off by up to 0.06, which moves its softmax weight by 6 %
+/// (fused attention kernels keep scores in f32 accumulators for the same reason). The probabilities are
+/// cast to `v`'s dtype for the value product, as PyTorch's attention does.
+pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f64, bias: Option<&Tensor>) -> Result<Tensor> {
+    let (q32, k32) = (upcast_half(q)?, upcast_half(k)?);
+    let mut scores = (q32.matmul(&k32.t()?)? * scale)?;
+    if let Some(bias) = bias {
+        scores = scores.broadcast_add(&bias.to_dtype(scores.dtype())?)?;
+    }
+    softmax(&scores, D::Minus1)?.to_dtype(v.dtype())?.matmul(v)
 }
 
 /// Layer normalization over the last dimension, composed of differentiable ops.
 ///
-/// Statistics are computed in f32 even for half-precision inputs, as PyTorch does.
+/// Statistics are computed in f32 even for half-precision inputs, as PyTorch does; the normalized values
+/// are cast back before the (input-dtype) affine.
 pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let dtype = xs.dtype();
-    let xs = if dtype == DType::F32 || dtype == DType::F64 { xs.clone() } else { xs.to_dtype(DType::F32)? };
+    let xs = upcast_half(xs)?;
     let mean = xs.mean_keepdim(D::Minus1)?;
     let centered = xs.broadcast_sub(&mean)?;
     let var = centered.sqr()?.mean_keepdim(D::Minus1)?;
@@ -177,6 +207,33 @@ mod tests {
             let g = grads.get(v).unwrap_or_else(|| panic!("{name} gets no gradient"));
             assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0, "{name} gradient is zero");
         }
+        Ok(())
+    }
+
+    /// bf16 in, bf16 out, f32 inside: within bf16's rounding (2⁻⁸ relative) of the f32 result, rows of
+    /// the softmax still summing to 1, and gradients reaching the bf16 input.
+    #[test]
+    fn half_precision_softmax_and_layer_norm_compute_in_f32() -> Result<()> {
+        let dev = Device::Cpu;
+        let x32 = Tensor::randn(0f32, 3.0, (4, 300), &dev)?;
+        let x = Var::from_tensor(&x32.to_dtype(DType::BF16)?)?;
+        let p = softmax(x.as_tensor(), D::Minus1)?;
+        assert_eq!(p.dtype(), DType::BF16);
+        let p_ref = softmax(&x.as_tensor().to_dtype(DType::F32)?, D::Minus1)?;
+        let rel = ((p.to_dtype(DType::F32)? - &p_ref)?.abs()? / (&p_ref + 1e-30)?)?.max_all()?.to_scalar::<f32>()?;
+        assert!(rel <= 1.0 / 256.0, "bf16 softmax is {rel} off relative to f32");
+        let row_sums = p.to_dtype(DType::F32)?.sum(D::Minus1)?.to_vec1::<f32>()?;
+        assert!(row_sums.iter().all(|s| (s - 1.0).abs() < 0.02), "{row_sums:?}");
+        let w = Tensor::ones(300, DType::BF16, &dev)?;
+        let y = layer_norm(x.as_tensor(), &w, None, 1e-5)?;
+        assert_eq!(y.dtype(), DType::BF16);
+        let y_ref = layer_norm(&x.as_tensor().to_dtype(DType::F32)?, &w.to_dtype(DType::F32)?, None, 1e-5)?;
+        let diff = (y.to_dtype(DType::F32)? - y_ref)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(diff < 0.05, "bf16 layer norm differs from f32 by {diff}");
+        let grads = ((p * 3.0)? + y)?.to_dtype(DType::F32)?.sqr()?.sum_all()?.backward()?;
+        let g = grads.get(x.as_tensor()).expect("the bf16 input gets a gradient");
+        assert_eq!(g.dtype(), DType::BF16);
+        assert!(g.to_dtype(DType::F32)?.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
         Ok(())
     }
 
