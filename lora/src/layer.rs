@@ -175,14 +175,23 @@ impl LoraLinear {
         Ok(())
     }
 
-    /// `x Wᵀ + b` of the base layer. A frozen (non-`Var`) base weight on the CPU goes through
-    /// [`FrozenMatmul`], so that backward computes only the input's gradient: candle's own matmul backward
-    /// computes a gradient for both operands, constants included — for a frozen 7 B base, weight-sized
-    /// f32 gradients that are never used, and a third of the backward FLOPs.
+    /// `x Wᵀ + b` of the base layer. A frozen (non-`Var`) base weight goes through [`FrozenMatmul`] on
+    /// every device and dtype, so that backward computes only the input's gradient: candle's own matmul
+    /// backward computes a gradient for both operands, constants included — for a frozen 7 B base,
+    /// weight-sized gradients that are never used, and a third of the backward FLOPs. Passes that track no
+    /// gradient (inference) take candle's plain linear.
     fn base_forward(&self, xs: &Tensor) -> candle_core::Result<Tensor> {
         let w = self.base.weight();
-        if w.is_variable() || !xs.track_op() || !xs.device().is_cpu() || xs.dtype() != w.dtype() {
+        if w.is_variable() || !xs.track_op() {
             return self.base.forward(xs);
+        }
+        if xs.dtype() != w.dtype() {
+            candle_core::bail!(
+                "lora linear {:?}: the input is {:?} but the base weight is {:?} (cast activations to the base dtype first)",
+                w.dims(),
+                xs.dtype(),
+                w.dtype()
+            )
         }
         let (in_dim, out_dim) = (w.dim(1)?, w.dim(0)?);
         let mut out_shape = xs.dims().to_vec();
@@ -220,8 +229,27 @@ impl Module for LoraLinear {
 }
 
 /// `x (N, in) ↦ x Wᵀ (N, out)` for a constant `W (out, in)`, whose backward yields only `∂x = ∂y W`.
+///
+/// The forward kernels are the backends' own matmul (gemm on the CPU — bf16 widened to f32 there — and
+/// cuBLAS on CUDA), called on `W`'s storage with a transposed layout, so no transposed copy is made.
 struct FrozenMatmul {
     weight: Tensor,
+}
+
+impl FrozenMatmul {
+    /// `(m, k, n)` and `Wᵀ`'s layout, after checking that `x`'s dtype is the weight's (candle's storage-level
+    /// matmul would otherwise fail with a less telling error).
+    fn geometry(&self, x_l: &candle_core::Layout, x_dtype: candle_core::DType) -> candle_core::Result<((usize, usize, usize), candle_core::Layout)> {
+        if x_dtype != self.weight.dtype() {
+            candle_core::bail!("frozen-matmul: the input is {x_dtype:?}, the weight {:?}", self.weight.dtype())
+        }
+        let (m, k) = x_l.shape().dims2()?;
+        let (n, w_k) = self.weight.dims2()?;
+        if w_k != k {
+            candle_core::bail!("frozen-matmul: the input has {k} features, the weight ({n}, {w_k}) reads {w_k}")
+        }
+        Ok(((m, k, n), self.weight.layout().transpose(0, 1)?))
+    }
 }
 
 impl candle_core::CustomOp1 for FrozenMatmul {
@@ -231,11 +259,20 @@ impl candle_core::CustomOp1 for FrozenMatmul {
 
     fn cpu_fwd(&self, x: &candle_core::CpuStorage, x_l: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use candle_core::backend::BackendStorage;
-        let (w, w_l) = self.weight.storage_and_layout();
-        let candle_core::Storage::Cpu(w) = &*w else { candle_core::bail!("frozen-matmul: the weight is not on the CPU") };
-        let (m, k) = x_l.shape().dims2()?;
-        let n = self.weight.dim(0)?;
-        let y = x.matmul(w, (1, m, n, k), x_l, &w_l.transpose(0, 1)?)?;
+        let ((m, k, n), wt_l) = self.geometry(x_l, x.dtype())?;
+        let (w, _) = self.weight.storage_and_layout();
+        let candle_core::Storage::Cpu(w) = &*w else { candle_core::bail!("frozen-matmul: the input is on the CPU, the weight is not") };
+        let y = x.matmul(w, (1, m, n, k), x_l, &wt_l)?;
+        Ok((y, candle_core::Shape::from((m, n))))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(&self, x: &candle_core::CudaStorage, x_l: &candle_core::Layout) -> candle_core::Result<(candle_core::CudaStorage, candle_core::Shape)> {
+        use candle_core::backend::BackendStorage;
+        let ((m, k, n), wt_l) = self.geometry(x_l, x.dtype())?;
+        let (w, _) = self.weight.storage_and_layout();
+        let candle_core::Storage::Cuda(w) = &*w else { candle_core::bail!("frozen-matmul: the input is on a CUDA device, the weight is not") };
+        let y = x.matmul(w, (1, m, n, k), x_l, &wt_l)?;
         Ok((y, candle_core::Shape::from((m, n))))
     }
 
@@ -247,7 +284,7 @@ impl candle_core::CustomOp1 for FrozenMatmul {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{DType, Device, Var};
 
     fn weight_sized_grads(grads: &candle_core::backprop::GradStore) -> usize {
         grads.get_ids().filter_map(|id| grads.get_id(*id)).filter(|g| matches!(g.dims(), [5, 7] | [7, 5])).count()
@@ -269,6 +306,39 @@ mod tests {
         assert!((gx - gx_ref)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-4);
         assert_eq!(weight_sized_grads(&grads_ref), 1, "candle's matmul backward computes the constant weight's gradient");
         assert_eq!(weight_sized_grads(&grads), 0, "the frozen path must not");
+        Ok(())
+    }
+
+    /// A bf16 base (f32 adapter) goes through the frozen path too: bf16 output, the input gradient of
+    /// candle's own bf16 linear, no weight-sized gradient, and the f32 adapter's gradients in f32.
+    #[test]
+    fn a_bf16_base_with_an_f32_adapter_has_no_weight_gradient() -> candle_core::Result<()> {
+        let dev = Device::Cpu;
+        let (w, b) = (Tensor::randn(0f32, 1.0, (5, 7), &dev)?.to_dtype(DType::BF16)?, Tensor::randn(0f32, 1.0, 5, &dev)?.to_dtype(DType::BF16)?);
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, 7), &dev)?.to_dtype(DType::BF16)?)?;
+        let (a_var, b_var) = (Var::randn(0f32, 0.3, (2, 7), &dev)?, Var::randn(0f32, 0.3, (5, 2), &dev)?);
+        let adapter = Adapter { a: Linear::new(a_var.as_tensor().clone(), None), b: Linear::new(b_var.as_tensor().clone(), None), scale: 0.5, dropout: 0.0 };
+        let layer = LoraLinear { base: Linear::new(w.clone(), Some(b.clone())), adapter: Some(adapter), merged: false };
+        let y = layer.forward(x.as_tensor())?;
+        assert_eq!((y.dtype(), y.dims()), (DType::BF16, &[2usize, 3, 5][..]));
+        let y_ref = (Linear::new(w, Some(b)).forward(x.as_tensor())?
+            + (x.as_tensor().to_dtype(DType::F32)?.broadcast_matmul(&a_var.as_tensor().t()?)?.broadcast_matmul(&b_var.as_tensor().t()?)? * 0.5)?.to_dtype(DType::BF16)?)?;
+        let to32 = |t: &Tensor| t.to_dtype(DType::F32);
+        let scale = to32(&y_ref)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        // Both sides round to bf16 (8 significant bits) after f32 accumulation: a few bf16 ulps apart.
+        assert!(to32(&(&y - &y_ref)?)?.abs()?.max_all()?.to_scalar::<f32>()? <= scale / 64.0);
+        let grads = to32(&y)?.sqr()?.sum_all()?.backward()?;
+        assert_eq!(weight_sized_grads(&grads), 0, "no gradient for the frozen bf16 weight");
+        let gx = grads.get(x.as_tensor()).expect("input gradient");
+        assert_eq!(gx.dtype(), DType::BF16);
+        for v in [&a_var, &b_var] {
+            let g = grads.get(v.as_tensor()).expect("adapter gradient");
+            assert_eq!(g.dtype(), DType::F32);
+            assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        }
+        // An input in another dtype than the base is refused with both dtypes named.
+        let err = layer.forward(&Var::randn(0f32, 1.0, (2, 7), &dev)?.as_tensor().clone()).unwrap_err().to_string();
+        assert!(err.contains("F32") && err.contains("BF16"), "{err}");
         Ok(())
     }
 }
