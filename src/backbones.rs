@@ -5,7 +5,7 @@ use std::path::Path;
 use anyhow::{bail, Context};
 use clap::ValueEnum;
 use candle_core::Tensor;
-use maq::{Audit, Batch, Feature, MixtureConfig, PolicySpec, QueryConfig, RouterConfig};
+use maq::{Audit, Batch, ComputeDtype, Feature, MixtureConfig, PolicySpec, QueryConfig, RouterConfig};
 use maq_act::{ActConfig, ActPolicy};
 use maq_eval::ChunkPolicy;
 use maq_openvla_oft::{HfLoadOptions, OftConfig, OftPolicy};
@@ -190,6 +190,29 @@ impl OftCheckpointArgs {
     }
 }
 
+/// Where and in which precision an OpenVLA-OFT policy runs (`maq finetune`, `maq infer`, `maq serve`).
+#[derive(clap::Args, Clone, Debug)]
+pub struct DeviceArgs {
+    /// Device: cpu, cuda (GPU 0) or cuda:N. CUDA needs a build with `--features cuda`; OpenVLA-OFT only
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// OpenVLA-OFT: dtype of the frozen base weights and the activations through them: f32, bf16 (keeps a
+    /// bf16 checkpoint as stored, half the memory) or f16. Trainable modules stay f32. Default: f32, or the
+    /// dtype a fine-tuned policy was trained in
+    #[arg(long, value_parser = parse_compute_dtype)]
+    pub dtype: Option<ComputeDtype>,
+}
+
+fn parse_compute_dtype(s: &str) -> Result<ComputeDtype, String> {
+    s.parse().map_err(|e: maq::Error| e.to_string())
+}
+
+impl DeviceArgs {
+    pub fn device(&self) -> anyhow::Result<candle_core::Device> {
+        Ok(maq::device_from_name(&self.device).context("--device")?)
+    }
+}
+
 /// A policy of any adapter, as `maq infer` and `maq serve` run it.
 pub enum AnyPolicy {
     Act(Box<ActPolicy>),
@@ -244,7 +267,10 @@ impl ChunkPolicy for AnyPolicy {
 
 /// Loads a policy directory of any adapter: an OpenVLA-OFT checkpoint in the Hugging Face layout (see
 /// `maq_openvla_oft::checkpoint`), or one `maq` saved (or a training output directory's newest checkpoint).
-pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_core::Device) -> anyhow::Result<AnyPolicy> {
+/// OpenVLA-OFT runs on `runtime`'s device and base dtype; ACT on the CPU in f32 only (its convolution is
+/// a CPU kernel).
+pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, runtime: &DeviceArgs) -> anyhow::Result<AnyPolicy> {
+    let device = &runtime.device()?;
     let downloaded;
     let path = if path.exists() {
         path
@@ -253,12 +279,19 @@ pub fn load_any_policy(path: &Path, oft: &OftCheckpointArgs, device: &candle_cor
         downloaded.as_path()
     };
     if maq_openvla_oft::is_hf_checkpoint(path) {
-        let policy = OftPolicy::from_hf_checkpoint(path, &oft.options()?, device).with_context(|| format!("OpenVLA-OFT checkpoint {}", path.display()))?;
+        let dtype = runtime.dtype.unwrap_or_default();
+        let policy =
+            OftPolicy::from_hf_checkpoint(path, &oft.options()?, dtype, device).with_context(|| format!("OpenVLA-OFT checkpoint {}", path.display()))?;
         return Ok(AnyPolicy::Oft(Box::new(policy)));
     }
     match policy_type(path)? {
-        (kind, dir) if kind == "openvla-oft" => Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir(&dir, device)?))),
-        (kind, dir) if kind == "act" => Ok(AnyPolicy::Act(Box::new(ActPolicy::load_dir(&dir, device)?))),
+        (kind, dir) if kind == "openvla-oft" => Ok(AnyPolicy::Oft(Box::new(OftPolicy::load_dir_with_base_dtype(&dir, device, runtime.dtype)?))),
+        (kind, dir) if kind == "act" => {
+            if !device.is_cpu() || runtime.dtype.is_some_and(|d| d != ComputeDtype::F32) {
+                bail!("{}: ACT runs on the CPU in f32 only (drop --device/--dtype)", dir.display());
+            }
+            Ok(AnyPolicy::Act(Box::new(ActPolicy::load_dir(&dir, device)?)))
+        }
         (other, dir) => bail!("{}: policy type '{other}' is not supported (supported: act, openvla-oft)", dir.join("config.json").display()),
     }
 }

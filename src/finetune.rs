@@ -7,7 +7,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use candle_core::Device;
 use clap::{Args, ValueEnum};
 use maq::trainer::{Trainer, TrainerConfig};
 use maq::{FeatureKind, LrSchedule, NormMode, Normalizer, QueryConfig};
@@ -101,6 +100,8 @@ pub struct FinetuneArgs {
     /// After training, also write the base weights with LoRA folded in as safetensors shards (+ index) in OUT/merged
     #[arg(long)]
     merge: bool,
+    #[command(flatten)]
+    runtime: crate::backbones::DeviceArgs,
 }
 
 /// Largest merged shard (Hugging Face's default `max_shard_size` is 5 GB; OpenVLA ships four ~4 GB shards).
@@ -173,6 +174,8 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     if !args.lora {
         bail!("pass --lora: `maq finetune` trains LoRA adapters on a frozen base (full fine-tuning of a 7B model is not offered)");
     }
+    // Before any work: a device this build cannot use is the first error.
+    let device = args.runtime.device()?;
     // The base model: seeded random weights of a preset, or a checkpoint (the preset then fills in what
     // its files do not store); it supplies the geometry, the frozen weights and the tokenizer.
     let base = match (&args.checkpoint, &args.preset) {
@@ -189,10 +192,10 @@ pub fn run(args: FinetuneArgs) -> anyhow::Result<()> {
     let stats = FeatureStats::flat(&compute_stats(dataset.as_ref())?)?;
     let normalizer = Normalizer::new(1e-8, oft_norm_map(), &OftPolicy::features(&cfg), &stats)?;
     let lora = LoraConfig { dropout: args.lora_dropout, ..LoraConfig::new(args.lora_rank, args.lora_alpha, TargetModules::AllLinear) };
-    let device = Device::Cpu;
+    let base_dtype = args.runtime.dtype.unwrap_or_default();
 
     let tokenizer = base.tokenizer(&cfg)?;
-    let base_vb = base.var_builder(&device).with_context(|| base.name())?;
+    let base_vb = base.var_builder(base_dtype.dtype(), &device).with_context(|| base.name())?;
     let policy = OftPolicy::for_finetuning(cfg.clone(), normalizer, tokenizer, base_vb, base, lora, None, args.seed.wrapping_add(1), &device)?;
 
     let sampler = ChunkSampler::new(dataset, cfg.chunk_size, args.batch_size, args.seed)?;

@@ -22,6 +22,8 @@ pub struct InferArgs {
     instruction: Vec<String>,
     #[command(flatten)]
     oft: backbones::OftCheckpointArgs,
+    #[command(flatten)]
+    runtime: backbones::DeviceArgs,
     /// Observation batch keyed by feature name: observation.state (B, S), observation.images.<cam>
     /// (B, 3, H, W) in [0, 1], observation.environment_state (B, E)
     #[arg(long)]
@@ -32,9 +34,9 @@ pub struct InferArgs {
 }
 
 pub fn run(args: InferArgs) -> anyhow::Result<()> {
-    let device = Device::Cpu;
-    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &device)?;
-    let observation = maq::io::load_safetensors(&args.observation, &device)?;
+    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &args.runtime)?;
+    // Read on the host; the policy moves its inputs to its device.
+    let observation = maq::io::load_safetensors(&args.observation, &Device::Cpu)?;
     let mut batch = Batch::new();
     for (k, v) in observation {
         batch = batch.with(k, v);

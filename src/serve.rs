@@ -3,7 +3,6 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use candle_core::Device;
 use clap::Args;
 use maq::QueryConfig;
 use maq_eval::server::{CameraMap, PolicyServer, ServerConfig};
@@ -63,10 +62,12 @@ pub struct ServeArgs {
     quiet: bool,
     #[command(flatten)]
     oft: backbones::OftCheckpointArgs,
+    #[command(flatten)]
+    runtime: backbones::DeviceArgs,
 }
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &Device::Cpu)?;
+    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &args.runtime)?;
     // A Hub repository id (with --features hf-hub) is no local path: report it as given.
     let dir = if args.checkpoint.exists() { backbones::policy_dir(&args.checkpoint)? } else { args.checkpoint.clone() };
     let spec = policy.spec().clone();

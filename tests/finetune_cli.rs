@@ -165,9 +165,10 @@ fn finetune_resume_merge_and_infer() {
     assert!(e.contains("action dim 2") && e.contains("3"), "{e}");
 }
 
-/// Fine-tuning from a checkpoint in the Hugging Face layout (the tiny one the generator writes): its
-/// weights and tokenizer are the base, the action head and proprio projector of another width start
-/// fresh, and the saved policy reloads from the checkpoint to the same actions.
+/// Fine-tuning from a checkpoint in the Hugging Face layout (the tiny one the generator writes) with its
+/// bf16 shards kept in bf16 (`--dtype bf16`): its weights and tokenizer are the base, the action head and
+/// proprio projector of another width start fresh, and the saved policy reloads from the checkpoint in
+/// bf16 to the same actions.
 #[test]
 fn finetune_from_a_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
@@ -178,12 +179,15 @@ fn finetune_from_a_checkpoint() {
     ok(&[
         "finetune", "--backbone", "openvla-oft", "--lora", "--lora-rank", "4", "--checkpoint", checkpoint.to_str().unwrap(), "--preset", "tiny",
         "--dataset", data.to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", "6", "--batch-size", "2", "--save-every", "6",
+        "--dtype", "bf16",
     ]);
     let ckpt = out.join("checkpoints/step_00000006");
     let saved: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ckpt.join("config.json")).unwrap()).unwrap();
     assert_eq!(saved["finetune"]["base"]["kind"], "checkpoint", "{saved}");
     assert_eq!(saved["tokenizer"], "tokenizer_json", "the checkpoint's tokenizer is used");
-    assert_eq!(column(&std::fs::read_to_string(out.join("metrics.csv")).unwrap(), "l1").len(), 6);
+    assert_eq!(saved["finetune"]["base_dtype"], "bf16", "{saved}");
+    let l1 = column(&std::fs::read_to_string(out.join("metrics.csv")).unwrap(), "l1");
+    assert!(l1.len() == 6 && l1.iter().all(|l| l.is_finite()), "{l1:?}");
 
     let s = Tensor::new(&[[0.1f32, -0.2, 0.3]], &Device::Cpu).unwrap();
     let img = Tensor::rand(0f32, 1.0, (1, 3, 24, 32), &Device::Cpu).unwrap();
@@ -193,6 +197,7 @@ fn finetune_from_a_checkpoint() {
     let pred = dir.path().join("pred.safetensors");
     ok(&["infer", "--checkpoint", out.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", pred.to_str().unwrap(), "--instruction", "push the block left"]);
     let policy = maq_openvla_oft::OftPolicy::load_dir(&ckpt, &Device::Cpu).unwrap();
+    assert_eq!(policy.network().dtype(), candle_core::DType::BF16, "the base is rebuilt in the dtype it was trained in");
     let mut batch = Batch::new().with("observation.state", s).with("observation.images.top", img);
     batch.instructions = vec!["push the block left".into()];
     let batch = maq_openvla_oft::prepare_cameras(policy.config(), batch).unwrap();
@@ -233,4 +238,12 @@ fn bad_input_is_rejected_clearly() {
     assert!(e.contains("/no/such/dir"), "{e}");
     let e = fails(&["finetune", "--backbone", "act", "--lora", "--preset", "tiny", "--dataset", nt, "--out", o]);
     assert!(e.contains("maq train"), "{e}");
+    let e = with(common(&no_task), &["--lora", "--device", "tpu"]);
+    assert!(e.contains("'tpu'") && e.contains("cpu, cuda, cuda:N"), "{e}");
+    let e = with(common(&no_task), &["--lora", "--dtype", "int8"]);
+    assert!(e.contains("int8") && e.contains("bf16"), "{e}");
+    if !candle_core::utils::cuda_is_available() {
+        let e = with(common(&no_task), &["--lora", "--device", "cuda:0"]);
+        assert!(e.contains("--features cuda"), "{e}");
+    }
 }

@@ -38,6 +38,16 @@ fn infer_runs_an_oft_checkpoint_like_the_reference() {
     let diff = (action - &reference["actions"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
     assert!(diff <= 1e-4, "maq infer differs from the reference by {diff}");
 
+    // `--dtype bf16` runs the stored bf16 shards as they are: the actions stay within bf16's drift of the
+    // reference (relative L2 below 2⁻⁴, as the adapter's bf16 tests allow; measured ≈ 1.5 %).
+    let bf16_args: Vec<&str> = args.iter().copied().chain(["--dtype", "bf16"]).collect();
+    let out = maq(&bf16_args);
+    assert!(out.status.success(), "maq infer --dtype bf16 failed: {}", String::from_utf8_lossy(&out.stderr));
+    let action = candle_core::safetensors::load(&out_path, &Device::Cpu).unwrap().remove("action").unwrap();
+    let norm = |t: &Tensor| t.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap();
+    let relative = norm(&(&action - &reference["actions"]).unwrap()) / norm(&reference["actions"]);
+    assert!(relative > 0.0 && relative < 1.0 / 16.0, "bf16 actions are {relative} (relative L2) from the f32 reference");
+
     // Several datasets' statistics and no --unnorm-key: the error lists them.
     let without_key: Vec<&str> = args.iter().copied().filter(|a| *a != "--unnorm-key" && *a != "libero_spatial_no_noops").collect();
     let out = maq(&without_key);

@@ -87,7 +87,7 @@ fn child(name: &str, batch_size: usize, steps: usize) {
     let stats = HashMap::new();
     let normalizer = Normalizer::new(1e-8, BTreeMap::new(), &OftPolicy::features(&cfg), &stats).unwrap();
     let lora = LoraConfig::new(32, 16.0, TargetModules::AllLinear);
-    let policy = OftPolicy::for_finetuning(cfg.clone(), normalizer, tokenizer, base.var_builder(&dev).unwrap(), base, lora, None, 1, &dev).unwrap();
+    let policy = OftPolicy::for_finetuning(cfg.clone(), normalizer, tokenizer, base.var_builder(DType::F32, &dev).unwrap(), base, lora, None, 1, &dev).unwrap();
     let build_s = t0.elapsed().as_secs_f64();
     let rss_built = peak_rss_mib();
     let groups = policy.trainable_groups();

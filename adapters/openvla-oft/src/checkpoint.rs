@@ -2,7 +2,10 @@
 //!
 //! - `config.json`: the `OpenVLAConfig` (`vision_backbone_id`, `text_config`, `pad_token_id`, `norm_stats`);
 //! - `model-0000i-of-0000n.safetensors` + `model.safetensors.index.json`, or one `model.safetensors`:
-//!   memory-mapped, bf16/f16/f32 converted to the requested dtype tensor by tensor when the model reads it.
+//!   memory-mapped, bf16/f16/f32 converted to the requested dtype tensor by tensor when the model reads it
+//!   (no conversion, hence no copy in another dtype, when the requested dtype is the stored one). The
+//!   modules that train in full (action head, proprio projector, FiLM, queries) are always read in f32:
+//!   they are small, and they are the f32 master weights of a fine-tuning run;
 //!   OpenVLA-OFT's `finetune.py` saves these with the LoRA already **merged** into the base;
 //! - `action_head--*_checkpoint.pt`, `proprio_projector--*_checkpoint.pt`: `torch.save` state dicts, DDP's
 //!   `module.` prefix stripped, read as `action_head.*` / `proprio_projector.*`;
@@ -145,7 +148,9 @@ impl CheckpointTensors {
         self.file_of.keys()
     }
 
+    /// `name` on `dev`, in `dtype` for base weights and in f32 for the modules that train in full.
     fn load(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let dtype = if crate::finetune::is_trained_in_full(name) { DType::F32 } else { dtype };
         let t = match self.pickled.get(name) {
             Some(t) => t.clone(),
             None => self.shards.load(name, dev).map_err(|e| e.context(format!("{}: tensor '{name}'", self.file(name))))?,
@@ -559,7 +564,7 @@ fn open_checkpoint(dir: &Path, options: &HfLoadOptions) -> Result<OpenedCheckpoi
 }
 
 /// Reads an OpenVLA-OFT checkpoint directory: its config, the frozen weights as a [`VarBuilder`] in `dtype`
-/// on `device` (memory-mapped), the LoRA adapter when asked for, the chosen dataset's statistics and the
+/// on `device` (memory-mapped; the modules trained in full in f32), the LoRA adapter when asked for, the chosen dataset's statistics and the
 /// tokenizer. Every tensor the config implies must be there with its shape, and nothing else.
 pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device: &Device) -> Result<OftCheckpoint> {
     let OpenedCheckpoint { hf_config: hf, config, tensors, tokenizer } = open_checkpoint(dir, options)?;

@@ -7,6 +7,10 @@
 //! them, e.g. a released OFT checkpoint's action head), everything else is read from the base builder as
 //! a constant (a memory-mapped checkpoint, or seeded random weights for the presets). Nothing frozen is a
 //! `Var`, so no optimizer state and no gradient is ever allocated for the 7 B base weights.
+//!
+//! The base keeps the dtype its builder serves (bf16 for a bf16 checkpoint read with `dtype = bf16`: no
+//! f32 copy of 7 B weights), while every trainable tensor — LoRA matrices and the modules trained in full
+//! — is an f32 variable (the master weights AdamW updates).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -46,11 +50,13 @@ impl BaseWeights {
         Ok(crate::HfLoadOptions { preset: preset.as_deref().map(OftConfig::preset).transpose()?, ..Default::default() })
     }
 
-    /// The builder over the frozen base weights, in the names [`crate::OpenVlaOft::new`] reads.
-    pub fn var_builder(&self, device: &Device) -> Result<VarBuilder<'static>> {
+    /// The builder over the frozen base weights in `dtype` on `device`, in the names [`crate::OpenVlaOft::new`]
+    /// reads. Seeded weights are drawn in f32 on the host (reproducibly) and cast; a checkpoint's are read
+    /// in `dtype` from its memory-mapped shards.
+    pub fn var_builder(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
         match self {
-            BaseWeights::Seeded { seed } => Ok(maq::params::seeded_frozen_builder(*seed, DType::F32, device)),
-            BaseWeights::Checkpoint { dir, preset } => crate::checkpoint::load_base_weights(dir, &Self::load_options(preset)?, DType::F32, device),
+            BaseWeights::Seeded { seed } => Ok(maq::params::seeded_frozen_builder(*seed, dtype, device)),
+            BaseWeights::Checkpoint { dir, preset } => crate::checkpoint::load_base_weights(dir, &Self::load_options(preset)?, dtype, device),
         }
     }
 
@@ -123,7 +129,8 @@ impl SimpleBackend for FinetuneBackend {
                     self.varmap.data().lock().expect("varmap lock").insert(name.to_string(), Var::from_tensor(&t)?);
                 }
             }
-            return self.trainable.get_with_hints_dtype(s, name, h, dtype);
+            // f32 whatever the base dtype: these are master weights.
+            return self.trainable.get_with_hints_dtype(s, name, h, DType::F32);
         }
         let t = self.base.get_with_hints_dtype(s, name, h, dtype)?.detach();
         self.frozen.lock().expect("frozen lock").insert(name.to_string(), t.clone());
@@ -140,7 +147,8 @@ impl SimpleBackend for FinetuneBackend {
 }
 
 /// The builder a fine-tuned network is built on (see the module doc), and the map of frozen tensors it
-/// fills. `trainable` creates missing variables in `varmap` (a seeded builder over it).
+/// fills. `trainable` creates missing variables in `varmap` (a seeded builder over it). The builder's
+/// dtype is the base's, so that the frozen tensors are served as the base holds them.
 pub(crate) fn finetune_var_builder(
     base: VarBuilder<'static>,
     trainable: VarBuilder<'static>,
@@ -148,8 +156,9 @@ pub(crate) fn finetune_var_builder(
     device: &Device,
 ) -> (VarBuilder<'static>, FrozenTensors) {
     let frozen: FrozenTensors = Arc::new(Mutex::new(BTreeMap::new()));
+    let dtype = base.dtype();
     let backend = FinetuneBackend { base, trainable, varmap: varmap.clone(), frozen: frozen.clone() };
-    (VarBuilder::from_backend(Box::new(backend), DType::F32, device.clone()), frozen)
+    (VarBuilder::from_backend(Box::new(backend), dtype, device.clone()), frozen)
 }
 
 /// Brings a batch's camera images to the towers' input size with OpenVLA-OFT's reference resize

@@ -6,7 +6,7 @@
 
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Embedding, Init, VarBuilder};
-use maq::nn::{softmax, TrainRng};
+use maq::nn::{scaled_dot_product_attention, TrainRng};
 use maq_lora::{LoraBuilder, LoraLinear};
 
 use crate::config::LlamaConfig;
@@ -33,7 +33,9 @@ impl RmsNorm {
 }
 
 /// Rotary tables for positions `0..len`: `cos`, `sin` of shape `(len, head_dim)`, each frequency twice
-/// (`transformers`' half-split layout, rotated with `rotate_half`).
+/// (`transformers`' half-split layout, rotated with `rotate_half`). The angles are computed in f32 and only
+/// the cosines and sines cast to `dtype`, as `LlamaRotaryEmbedding` does: a bf16 angle `position · freq`
+/// would be off by up to a radian at position 500.
 pub fn rotary_tables(len: usize, head_dim: usize, theta: f64, dtype: DType, device: &Device) -> Result<(Tensor, Tensor)> {
     let half = head_dim / 2;
     let inv_freq: Vec<f32> = (0..half).map(|i| (1.0 / theta.powf(2.0 * i as f64 / head_dim as f64)) as f32).collect();
@@ -77,7 +79,7 @@ impl SelfAttention {
         })
     }
 
-    /// `x (B, S, D)`; `key_bias (B, 1, 1, S)` is 0 for real tokens and −∞ for padding.
+    /// `x (B, S, D)`; `key_bias (B, 1, 1, S)` (f32) is 0 for real tokens and −∞ for padding.
     fn forward(&self, x: &Tensor, cos: &Tensor, sin: &Tensor, key_bias: &Tensor, rng: Option<&TrainRng>) -> Result<Tensor> {
         let (b, s, d) = x.dims3()?;
         let heads = |t: Tensor, n: usize| -> Result<Tensor> { Ok(t.reshape((b, s, n, self.head_dim))?.transpose(1, 2)?.contiguous()?) };
@@ -93,8 +95,7 @@ impl SelfAttention {
             Ok(t.unsqueeze(2)?.broadcast_as((b, self.num_kv_heads, group, s, self.head_dim))?.reshape((b, self.num_heads, s, self.head_dim))?)
         };
         let (k, v) = (repeat(k)?, repeat(v)?);
-        let scores = (q.matmul(&k.t()?)? * (self.head_dim as f64).powf(-0.5))?.broadcast_add(key_bias)?; // (B, H, S, S)
-        let out = softmax(&scores, D::Minus1)?.matmul(&v.contiguous()?)?; // (B, H, S, hd)
+        let out = scaled_dot_product_attention(&q, &k, &v.contiguous()?, (self.head_dim as f64).powf(-0.5), Some(key_bias))?; // (B, H, S, hd)
         Ok(self.o_proj.forward_t(&out.transpose(1, 2)?.reshape((b, s, d))?, rng)?)
     }
 }
@@ -159,6 +160,11 @@ impl Llama {
         Ok(Self { cfg: cfg.clone(), embed_tokens: Embedding::new(embeddings, d), layers, norm })
     }
 
+    /// The dtype of the weights (the token embedding's), which the hidden states carry.
+    pub fn dtype(&self) -> DType {
+        self.embed_tokens.embeddings().dtype()
+    }
+
     /// Input embeddings of token ids `(B, S)` or `(S)`.
     pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
         Ok(self.embed_tokens.forward(ids)?)
@@ -170,9 +176,10 @@ impl Llama {
         let (b, s, _d) = embeds.dims3()?;
         let dtype = embeds.dtype();
         let (cos, sin) = rotary_tables(s, self.cfg.head_dim(), self.cfg.rope_theta, dtype, embeds.device())?;
+        // f32, as the attention scores it is added to are (see `scaled_dot_product_attention`).
         let pad = valid.to_dtype(DType::U8)?.eq(0u8)?.reshape((b, 1, 1, s))?;
-        let zeros = Tensor::zeros((b, 1, 1, s), dtype, embeds.device())?;
-        let key_bias = pad.where_cond(&Tensor::full(f32::NEG_INFINITY, (b, 1, 1, s), embeds.device())?.to_dtype(dtype)?, &zeros)?;
+        let zeros = Tensor::zeros((b, 1, 1, s), DType::F32, embeds.device())?;
+        let key_bias = pad.where_cond(&Tensor::full(f32::NEG_INFINITY, (b, 1, 1, s), embeds.device())?, &zeros)?;
         let mut x = embeds.clone();
         for layer in &self.layers {
             let h = layer.self_attn.forward(&layer.input_layernorm.forward(&x)?, &cos, &sin, &key_bias, rng)?;

@@ -1,12 +1,18 @@
 //! The OpenVLA-OFT network: Prismatic's fused vision backbone and projector, the proprio token, the
 //! bidirectional Llama-2, the action placeholders from a [`QueryProvider`] and the MLPResNet L1 head.
 //!
+//! Precision: the frozen base (towers, projector, LLM) computes in the dtype its weights were loaded in
+//! (f32, or bf16/f16 as the checkpoint stores them — see [`OpenVlaOft::dtype`]); the modules that train in
+//! full (proprio projector, FiLM, query provider, action head) always hold f32 weights, and activations
+//! are cast at the boundaries between the two. Reductions that half precision cannot carry (norm
+//! statistics, the attention softmax) run in f32 inside `maq::nn` and the Llama RMSNorm.
+//!
 //! Tensor names follow the Hugging Face checkpoint (`vision_backbone.*`, `projector.*`, `language_model.*`),
 //! with the separately saved modules under `proprio_projector.*` and `action_head.model.*` (the names in
 //! `proprio_projector--*.pt` / `action_head--*.pt` without DDP's `module.`), and the query provider under
 //! `action_queries.*`.
 
-use candle_core::{Module, Tensor};
+use candle_core::{DType, Module, Tensor};
 use candle_nn::VarBuilder;
 use maq::nn::{MlpResNet, TrainRng};
 use maq::{build_query_provider, QueryContext, QueryOutput, QueryProvider};
@@ -136,6 +142,11 @@ impl OpenVlaOft {
         self.queries.as_ref()
     }
 
+    /// The dtype of the frozen base's weights and of the activations through it (the token embedding's).
+    pub fn dtype(&self) -> DType {
+        self.llm.dtype()
+    }
+
     /// Module paths whose tensors the action path never reads: the last block, final norm and SigLIP pooling
     /// head of each tower (Prismatic reads block depth−2), and the LM head (OFT regresses from hidden states).
     pub fn unused_prefixes(&self) -> Vec<String> {
@@ -195,11 +206,12 @@ impl OpenVlaOft {
         // The mean embedding of each sample's text (BOS, prompt, stop): FiLM's conditioning and the router's
         // language token. OpenVLA-OFT averages the non-action embeddings of its padded batch, pads included;
         // per sample, as here, it is the same at inference (batch 1) and independent of the batch in training.
+        // Averaged in f32: it feeds f32 modules (FiLM, the router), and a bf16 mean rounds at every add.
         let language = prompt_embeds
             .iter()
-            .map(|e| Ok(Tensor::cat(&[e, &stop_embed], 0)?.mean_keepdim(0)?))
+            .map(|e| Ok(Tensor::cat(&[e, &stop_embed], 0)?.to_dtype(DType::F32)?.mean_keepdim(0)?))
             .collect::<Result<Vec<_>>>()?;
-        let language = Tensor::cat(&language, 0)?; // (B, D)
+        let language = Tensor::cat(&language, 0)?; // (B, D), f32
 
         // Vision: each image through both towers, features concatenated per patch, images along the patches.
         let film = cfg.use_film.then_some(&language);
@@ -217,7 +229,7 @@ impl OpenVlaOft {
                 if p.dims() != [b, want] {
                     return Err(Error::Input(format!("proprio has shape {:?}, expected ({b}, {want})", p.dims())));
                 }
-                Some(proj.forward(&p.to_dtype(patches.dtype())?)?.unsqueeze(1)?) // (B, 1, D)
+                Some(proj.forward(&p.to_dtype(DType::F32)?)?.unsqueeze(1)?) // (B, 1, D), f32
             }
             (Some(_), None) => return Err(Error::Input("this model has a proprio token: pass the proprioceptive state".into())),
             (None, Some(_)) => return Err(Error::Input("this model has no proprio projector (proprio_dim is unset), yet proprio was given".into())),
@@ -229,7 +241,8 @@ impl OpenVlaOft {
             Some(step) => QueryContext::training(step),
             None => QueryContext::inference(),
         };
-        ctx = ctx.with_group("vision", patches.clone())?;
+        // The provider's weights are f32: its context is cast up, its queries down to the base dtype.
+        ctx = ctx.with_group("vision", patches.to_dtype(DType::F32)?)?;
         if let Some(p) = &proprio {
             ctx = ctx.with_group("proprio", p.clone())?;
         }
@@ -239,7 +252,7 @@ impl OpenVlaOft {
 
         // [BOS] + patches (+ proprio) + prompt + K placeholders + [STOP], right-padded to the longest sample.
         let vision_tokens = match &proprio {
-            Some(p) => Tensor::cat(&[&patches, p], 1)?,
+            Some(p) => Tensor::cat(&[&patches, &p.to_dtype(patches.dtype())?], 1)?,
             None => patches.clone(),
         };
         let k = cfg.action_tokens();
@@ -267,8 +280,9 @@ impl OpenVlaOft {
             &prompts.iter().enumerate().map(|(i, p)| hidden.get(i)?.narrow(0, nv + p.len() - 1, k)).collect::<candle_core::Result<Vec<_>>>()?,
             0,
         )?; // (B, K, D)
-        let per_step = action_hidden_states.reshape((b, cfg.chunk_size, cfg.action_dim * cfg.llm.hidden_size))?;
-        let actions = self.action_head.forward(&per_step)?; // (B, chunk, A)
+        // The L1 head (f32 weights) regresses in f32, and so does the loss after it.
+        let per_step = action_hidden_states.reshape((b, cfg.chunk_size, cfg.action_dim * cfg.llm.hidden_size))?.to_dtype(DType::F32)?;
+        let actions = self.action_head.forward(&per_step)?; // (B, chunk, A), f32
         Ok(OftOutput { actions, query, action_hidden_states })
     }
 }

@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
-use maq::{Batch, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, Routing, TrainableGroup};
+use maq::{Batch, ComputeDtype, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, Routing, TrainableGroup};
 use maq_lora::{LoraBuilder, LoraConfig, PeftAdapter};
 use serde::{Deserialize, Serialize};
 
@@ -50,18 +50,24 @@ struct SavedPolicy {
 struct SavedFinetune {
     lora: LoraConfig,
     base: BaseWeights,
+    /// The dtype the base was trained in, which reloading rebuilds it in (f32 for policies saved before it was recorded).
+    #[serde(default)]
+    base_dtype: ComputeDtype,
 }
 
 /// What a LoRA fine-tuned policy keeps besides its trainable variables.
 struct Finetune {
     lora: LoraConfig,
     base: BaseWeights,
+    base_dtype: ComputeDtype,
     /// The base tensors the network reads (for `--merge`).
     frozen: FrozenTensors,
 }
 
 pub struct OftPolicy {
     model: OpenVlaOft,
+    /// Where the network's tensors are: batches (built on the host by datasets and clients) move here.
+    device: Device,
     cfg: OftConfig,
     normalizer: Normalizer,
     tokenizer: Box<dyn PromptTokenizer>,
@@ -93,13 +99,14 @@ fn to_maq(e: Error) -> maq::Error {
 
 impl OftPolicy {
     fn from_varmap(cfg: OftConfig, normalizer: Normalizer, tokenizer: Box<dyn PromptTokenizer>, varmap: VarMap, vb: VarBuilder) -> Result<Self> {
+        let device = vb.device().clone();
         let model = OpenVlaOft::new(&cfg, vb, None)?;
-        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer, varmap, finetune: None })
+        Ok(Self { spec: spec_of(&cfg), model, device, cfg, normalizer, tokenizer, varmap, finetune: None })
     }
 
     /// A policy for LoRA fine-tuning on top of frozen base weights: `base_vb` serves the base tensors in
-    /// the names [`OpenVlaOft::new`] reads (a checkpoint's, or [`BaseWeights::var_builder`]'s), and `base`
-    /// says where they came from. LoRA (`lora`, on all linear layers), FiLM, the proprio projector, the
+    /// the names [`OpenVlaOft::new`] reads (a checkpoint's, or [`BaseWeights::var_builder`]'s) and in the
+    /// dtype the base computes in (its builder's; f32, bf16 or f16), and `base` says where they came from. LoRA (`lora`, on all linear layers), FiLM, the proprio projector, the
     /// action head and the query provider train; they start from `adapter` / the base weights where those
     /// hold them, and from `seed` otherwise.
     #[allow(clippy::too_many_arguments)]
@@ -152,11 +159,13 @@ impl OftPolicy {
         seed: u64,
         device: &Device,
     ) -> Result<Self> {
+        let base_dtype = ComputeDtype::try_from(base_vb.dtype())?;
         let trainable = maq::params::seeded_var_builder(&varmap, seed, DType::F32, device);
         let (vb, frozen) = finetune_var_builder(base_vb, trainable.clone(), &varmap, device);
         let builder = LoraBuilder::fresh(lora.clone(), trainable)?;
         let model = OpenVlaOft::new(&cfg, vb, Some(&builder))?;
-        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer, varmap, finetune: Some(Finetune { lora, base, frozen }) })
+        let finetune = Some(Finetune { lora, base, base_dtype, frozen });
+        Ok(Self { spec: spec_of(&cfg), model, device: device.clone(), cfg, normalizer, tokenizer, varmap, finetune })
     }
 
     /// Whether this policy is LoRA fine-tuned over frozen base weights.
@@ -195,13 +204,14 @@ impl OftPolicy {
         Self::from_varmap(cfg, normalizer, tokenizer, varmap, vb)
     }
 
-    /// An OpenVLA-OFT checkpoint in its Hugging Face layout (see [`crate::checkpoint`]) for inference in f32 on
-    /// `device`: actions and proprio normalized with the chosen dataset's bounds and mask,
+    /// An OpenVLA-OFT checkpoint in its Hugging Face layout (see [`crate::checkpoint`]) for inference on
+    /// `device`, the base in `dtype` (f32; bf16 keeps released shards as stored) and the heads in f32:
+    /// actions and proprio normalized with the chosen dataset's bounds and mask,
     /// prompts tokenized by the checkpoint's `tokenizer.json`, the LoRA adapter applied when asked for. Its
     /// weights are constants (memory-mapped on CPU): such a policy has no trainable variables and is not
     /// re-saved by [`Policy::save`].
-    pub fn from_hf_checkpoint(dir: &Path, options: &HfLoadOptions, device: &Device) -> Result<Self> {
-        let ckpt = load_checkpoint(dir, options, DType::F32, device)?;
+    pub fn from_hf_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: ComputeDtype, device: &Device) -> Result<Self> {
+        let ckpt = load_checkpoint(dir, options, dtype.dtype(), device)?;
         let lora = match (&ckpt.lora_adapter, options.apply_lora_adapter) {
             (Some(adapter), true) => Some(maq_lora::LoraBuilder::from_adapter(adapter, DType::F32, device)?),
             _ => None,
@@ -212,7 +222,8 @@ impl OftPolicy {
         }
         let normalizer = ckpt.statistics.normalizer(&ckpt.config, device)?;
         let cfg = ckpt.config;
-        Ok(Self { spec: spec_of(&cfg), model, cfg, normalizer, tokenizer: Box::new(ckpt.tokenizer), varmap: VarMap::new(), finetune: None })
+        let tokenizer = Box::new(ckpt.tokenizer);
+        Ok(Self { spec: spec_of(&cfg), model, device: device.clone(), cfg, normalizer, tokenizer, varmap: VarMap::new(), finetune: None })
     }
 
     /// The features a policy of `cfg` normalizes, for building its [`Normalizer`].
@@ -226,6 +237,16 @@ impl OftPolicy {
         &self.model
     }
 
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// The base frozen tensors a fine-tuned policy was built on, by name (empty unless fine-tuned): shared
+    /// with the network, not copied.
+    pub fn frozen_base_tensors(&self) -> BTreeMap<String, Tensor> {
+        self.finetune.as_ref().map(|ft| ft.frozen.lock().expect("frozen lock").clone()).unwrap_or_default()
+    }
+
     pub fn config(&self) -> &OftConfig {
         &self.cfg
     }
@@ -235,7 +256,7 @@ impl OftPolicy {
         &self.varmap
     }
 
-    /// `name` as f32 `(B, ..shape)`, finite.
+    /// `name` as f32 `(B, ..shape)` on the policy's device, finite.
     fn input(&self, batch: &Batch, name: &str, shape: &[usize]) -> Result<Tensor> {
         let t = batch.get(name)?;
         if t.rank() != shape.len() + 1 || t.dims()[1..] != *shape {
@@ -243,7 +264,7 @@ impl OftPolicy {
             let hint = if t.rank() == 4 { " (resize and center-crop camera images to the towers' size first)" } else { "" };
             return Err(Error::Input(format!("'{name}' has shape {:?}, expected (B, {}){hint}", t.dims(), want.join(", "))));
         }
-        let t = t.to_dtype(DType::F32)?;
+        let t = t.to_device(&self.device)?.to_dtype(DType::F32)?;
         // One reduction instead of a host copy: the sum is finite only when every value is.
         if !t.sum_all()?.to_scalar::<f32>()?.is_finite() {
             return Err(Error::Input(format!("'{name}' contains NaN or infinite values")));
@@ -300,7 +321,7 @@ impl OftPolicy {
             let target = self.normalizer.normalize(ACTION_KEY, &self.input(batch, ACTION_KEY, &[k, a])?)?;
             let l1 = match batch.tensors.get("action_is_pad") {
                 Some(p) if p.dims() == [b, k] => {
-                    let valid = (1.0 - p.to_dtype(DType::F32)?)?;
+                    let valid = (1.0 - p.to_device(&self.device)?.to_dtype(DType::F32)?)?;
                     masked_l1_loss(&out.actions, &target, Some(&valid), L1Reduction::MeanOverValid)?
                 }
                 Some(p) => return Err(Error::Input(format!("'action_is_pad' has shape {:?}, expected ({b}, {k})", p.dims()))),
@@ -351,7 +372,7 @@ impl OftPolicy {
             tokenizer: self.tokenizer.kind().into(),
             norm_eps: self.normalizer.eps(),
             norm_map: self.normalizer.norm_map().clone(),
-            finetune: self.finetune.as_ref().map(|ft| SavedFinetune { lora: ft.lora.clone(), base: ft.base.clone() }),
+            finetune: self.finetune.as_ref().map(|ft| SavedFinetune { lora: ft.lora.clone(), base: ft.base.clone(), base_dtype: ft.base_dtype }),
         };
         maq::io::write_json(&saved, &dir.join(CONFIG_FILE))?;
         Ok(())
@@ -364,8 +385,14 @@ impl OftPolicy {
     }
 
     /// Reads a policy written by [`Policy::save`]: every tensor the config builds must be in the file with
-    /// its shape, and nothing else.
+    /// its shape, and nothing else. A fine-tuned policy's base is rebuilt in the dtype it was trained in.
     pub fn load_dir(dir: &Path, device: &Device) -> Result<Self> {
+        Self::load_dir_with_base_dtype(dir, device, None)
+    }
+
+    /// [`OftPolicy::load_dir`], a fine-tuned policy's base rebuilt in `base_dtype` when given (e.g. a run
+    /// trained in f32, served in bf16); ignored for policies without a frozen base.
+    pub fn load_dir_with_base_dtype(dir: &Path, device: &Device, base_dtype: Option<ComputeDtype>) -> Result<Self> {
         let saved: SavedPolicy = maq::io::read_json(&dir.join(CONFIG_FILE))?;
         if saved.kind != "openvla-oft" {
             return Err(Error::Config(format!("{}: policy type '{}' is not openvla-oft", dir.display(), saved.kind)));
@@ -412,7 +439,7 @@ impl OftPolicy {
         }
         insert_f32_vars(&varmap, &adapter.tensors)?;
         let loaded = varmap.data().lock().expect("varmap lock").len();
-        let base_vb = ft.base.var_builder(device)?;
+        let base_vb = ft.base.var_builder(base_dtype.unwrap_or(ft.base_dtype).dtype(), device)?;
         let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, ft.base, ft.lora, varmap, 0, device)?;
         // Building must have found every LoRA matrix in the file and created nothing new.
         let built = policy.varmap.data().lock().expect("varmap lock").len();

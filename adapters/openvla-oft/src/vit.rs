@@ -3,9 +3,9 @@
 //! ls2.scale_factor}`, `norm`, `attn_pool.*`). Prismatic renames LayerScale's `gamma` to `scale_factor`
 //! because Hugging Face rewrites parameters named `gamma` on load.
 
-use candle_core::{Module, Tensor, D};
+use candle_core::{Module, Tensor};
 use candle_nn::{Init, VarBuilder};
-use maq::nn::{softmax, Activation, LayerNorm, TrainRng};
+use maq::nn::{scaled_dot_product_attention, Activation, LayerNorm, TrainRng};
 use maq_lora::{LoraBuilder, LoraLinear};
 
 use crate::config::VitConfig;
@@ -39,8 +39,7 @@ impl Attention {
         // (B, T, 3D) → (3, B, H, T, hd), the order timm unbinds q, k, v in.
         let qkv = self.qkv.forward_t(x, rng)?.reshape((b, t, 3, self.num_heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-        let scores = (q.matmul(&k.t()?)? * (hd as f64).powf(-0.5))?; // (B, H, T, T)
-        let out = softmax(&scores, D::Minus1)?.matmul(&v)?; // (B, H, T, hd)
+        let out = scaled_dot_product_attention(&q, &k, &v, (hd as f64).powf(-0.5), None)?; // (B, H, T, hd)
         Ok(self.proj.forward_t(&out.transpose(1, 2)?.reshape((b, t, d))?, rng)?)
     }
 }
@@ -74,9 +73,12 @@ impl Film {
         Ok(Self { scale: candle_nn::linear(llm_dim, vision_dim, vb.pp("scale"))?, shift: candle_nn::linear(llm_dim, vision_dim, vb.pp("shift"))? })
     }
 
-    /// `(γ, β)`, each `(B, 1, D_vision)`, for the mean language embedding `(B, D_llm)`.
-    fn modulation(&self, language: &Tensor) -> Result<(Tensor, Tensor)> {
-        Ok((self.scale.forward(language)?.unsqueeze(1)?, self.shift.forward(language)?.unsqueeze(1)?))
+    /// `(γ, β)`, each `(B, 1, D_vision)` in `dtype` (the tower's), for the mean language embedding `(B, D_llm)`;
+    /// the projections compute in their own (f32) weights' dtype.
+    fn modulation(&self, language: &Tensor, dtype: candle_core::DType) -> Result<(Tensor, Tensor)> {
+        let language = language.to_dtype(self.scale.weight().dtype())?;
+        let project = |l: &candle_nn::Linear| -> Result<Tensor> { Ok(l.forward(&language)?.unsqueeze(1)?.to_dtype(dtype)?) };
+        Ok((project(&self.scale)?, project(&self.shift)?))
     }
 }
 
@@ -121,7 +123,7 @@ impl Block {
         };
         let mut x = (x + scaled(self.attn.forward(&self.norm1.forward(x)?, rng)?, &self.ls1)?)?;
         if let (Some(film), Some(language)) = (&self.film, language) {
-            let (gamma, beta) = film.modulation(language)?;
+            let (gamma, beta) = film.modulation(language, x.dtype())?;
             x = x.broadcast_mul(&(gamma + 1.0)?)?.broadcast_add(&beta)?;
         }
         Ok((&x + scaled(self.mlp.forward(&self.norm2.forward(&x)?, rng)?, &self.ls2)?)?)
@@ -179,6 +181,8 @@ impl VisionTransformer {
     pub fn forward(&self, images: &Tensor, language: Option<&Tensor>, rng: Option<&TrainRng>) -> Result<Tensor> {
         let (b, _c, _h, _w) = images.dims4()?;
         let (p, g, d) = (self.cfg.patch_size, self.cfg.grid(), self.cfg.width);
+        // Pixels arrive in f32; the tower computes in its weights' dtype.
+        let images = images.to_dtype(self.patch_weight.dtype())?;
         // (B, 3, g·p, g·p) → (B, g, g, 3, p, p) → (B, g², 3·p·p), the channel-major order of the conv weight.
         let patches = images.reshape(vec![b, 3, g, p, g, p])?.permute(vec![0, 2, 4, 1, 3, 5])?.reshape((b, g * g, 3 * p * p))?;
         let x = patches.broadcast_matmul(&self.patch_weight.t()?)?.broadcast_add(&self.patch_bias)?; // (B, N, D)

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use maq::Batch;
+use maq::{Batch, ComputeDtype};
 use maq_openvla_oft::preprocess::{center_crop, prepare_images, resize_lanczos3, RgbImage};
 use maq_openvla_oft::{load_checkpoint, BoundsNormalization, HfLoadOptions, OftConfig, OftPolicy, PromptTokenizer};
 
@@ -50,7 +50,7 @@ fn predict(policy: &OftPolicy, reference: &HashMap<String, Tensor>, instructions
 #[test]
 fn tiny_hf_checkpoint_reproduces_the_reference_actions_and_tokens() {
     let (reference, instructions) = reference();
-    let policy = OftPolicy::from_hf_checkpoint(&checkpoint_dir(), &options(false), &Device::Cpu).unwrap();
+    let policy = OftPolicy::from_hf_checkpoint(&checkpoint_dir(), &options(false), ComputeDtype::F32, &Device::Cpu).unwrap();
     let cfg = policy.config();
     // What the HF files do not say came from the preset; the rest from the tensors.
     assert_eq!((cfg.chunk_size, cfg.action_dim, cfg.proprio_dim, cfg.llm.vocab_size, cfg.use_film), (3, 4, Some(5), 128, false));
@@ -64,7 +64,7 @@ fn tiny_hf_checkpoint_reproduces_the_reference_actions_and_tokens() {
     let diff = max_abs_diff(&actions, &reference["actions"]);
     assert!(diff <= 1e-4, "un-normalized actions differ from the reference by {diff}");
 
-    let with_lora = OftPolicy::from_hf_checkpoint(&checkpoint_dir(), &options(true), &Device::Cpu).unwrap();
+    let with_lora = OftPolicy::from_hf_checkpoint(&checkpoint_dir(), &options(true), ComputeDtype::F32, &Device::Cpu).unwrap();
     let actions = predict(&with_lora, &reference, &instructions);
     let diff = max_abs_diff(&actions, &reference["actions_with_lora_adapter"]);
     assert!(diff <= 1e-4, "actions with the PEFT adapter differ from PEFT's by {diff}");
@@ -77,7 +77,7 @@ fn weights_load_in_the_requested_dtype() {
         let t = ckpt.weights.get((128, 32), "language_model.model.embed_tokens.weight").unwrap();
         assert_eq!(t.dtype(), dtype);
         let head = ckpt.weights.get((4, 32), "action_head.model.fc2.weight").unwrap();
-        assert_eq!(head.dtype(), dtype, "the .pt modules too");
+        assert_eq!(head.dtype(), DType::F32, "the modules trained in full (the .pt heads) stay f32 master weights");
         assert!(ckpt.lora_adapter.is_none(), "the merged shards need no adapter: it is read only when applied");
         assert_eq!(ckpt.statistics.unnorm_key, UNNORM_KEY);
         assert_eq!(ckpt.statistics.action.mask, vec![true, true, true, false]);
@@ -213,7 +213,7 @@ fn a_single_model_safetensors_loads_and_bad_tensors_are_named() {
     let single = dir.path().join("model.safetensors");
     let save = |tensors: &HashMap<String, Tensor>| candle_core::safetensors::save(tensors, &single).unwrap();
     save(&all);
-    let policy = OftPolicy::from_hf_checkpoint(dir.path(), &options(false), &Device::Cpu).unwrap();
+    let policy = OftPolicy::from_hf_checkpoint(dir.path(), &options(false), ComputeDtype::F32, &Device::Cpu).unwrap();
     let diff = max_abs_diff(&predict(&policy, &reference, &instructions), &reference["actions"]);
     assert!(diff <= 1e-4, "one model.safetensors: {diff}");
 

@@ -18,7 +18,7 @@ fn identity(cfg: &OftConfig) -> Normalizer {
 fn finetunable(cfg: &OftConfig, seed: u64) -> OftPolicy {
     let base = BaseWeights::Seeded { seed };
     let tokenizer = Box::new(ByteLevelTokenizer::new(&cfg.prompt, cfg.llm.vocab_size).unwrap());
-    let vb = base.var_builder(&Device::Cpu).unwrap();
+    let vb = base.var_builder(DType::F32, &Device::Cpu).unwrap();
     let lora = LoraConfig::new(4, 8.0, TargetModules::AllLinear);
     OftPolicy::for_finetuning(cfg.clone(), identity(cfg), tokenizer, vb, base, lora, None, seed + 1, &Device::Cpu).unwrap()
 }
