@@ -1,6 +1,12 @@
-//! Memory and speed of a LoRA fine-tuning step (CPU), and the projected memory of the 7B LIBERO preset.
+//! Memory and speed of a LoRA fine-tuning step (CPU), and the projected memory of the 7B LIBERO preset;
+//! or, with `--device`, chunk inference and a LoRA step of any preset on any device and base dtype.
 //!
 //! `cargo run --release -p maq-openvla-oft --example finetune_bench [-- --steps 5 --skip-mid]`
+//!
+//! On a GPU, the 7 B LIBERO geometry (random weights drawn on the GPU in bf16, ≈ 15 GB):
+//! `cargo run --release --features cuda -p maq-openvla-oft --example finetune_bench -- --device cuda --dtype bf16 --preset libero --batch 1 --steps 5`
+//! (`--preset` takes libero, aloha, tiny or mid; `--maq` for MAQ-OFT's queries; `--lora-rank` defaults to 32.) Prints a Markdown table of
+//! medians and one JSON line.
 //!
 //! Each configuration runs in a child process of its own, so that its peak RSS (VmHWM) is its own:
 //! building the policy (seeded random base, frozen, LoRA r = 32 on all linear layers) and then training
@@ -10,7 +16,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
-use maq::{Batch, Mode, Normalizer, Policy};
+use maq::{Batch, ComputeDtype, Mode, Normalizer, Policy};
 use maq_lora::{LoraConfig, TargetModules};
 use maq_openvla_oft::finetune::finetune_memory;
 use maq_openvla_oft::{BaseWeights, ByteLevelTokenizer, OftConfig, OftPolicy};
@@ -42,10 +48,47 @@ fn mid() -> OftConfig {
 
 fn config(name: &str) -> OftConfig {
     match name {
-        "tiny" => OftConfig::tiny(),
         "mid" => mid(),
-        other => panic!("unknown bench config {other}"),
+        preset => OftConfig::preset(preset).unwrap_or_else(|e| panic!("--preset: {e} (or mid)")),
     }
+}
+
+/// `--device`: inference and a LoRA training step on that device, base in `--dtype`, in this process.
+fn device_bench(args: &[String], flag: impl Fn(&str) -> Option<String>) {
+    let device = maq::device_from_name(&flag("--device").expect("--device")).unwrap_or_else(|e| panic!("{e}"));
+    let dtype: ComputeDtype = flag("--dtype").unwrap_or_else(|| "bf16".into()).parse().unwrap_or_else(|e| panic!("--dtype: {e}"));
+    let preset = flag("--preset").unwrap_or_else(|| "tiny".into());
+    let parse = |name: &str, default: usize| flag(name).map(|v| v.parse().unwrap_or_else(|_| panic!("{name} N"))).unwrap_or(default);
+    // `--maq`: the paper's MAQ-OFT queries (N = 10, mean pooling router) instead of the zero placeholders.
+    let maq = args.iter().any(|a| a == "--maq");
+    let mut cfg = config(&preset);
+    if maq {
+        cfg.queries = cfg.mixture_of_action_queries(10);
+    }
+    let bench = maq_openvla_oft::bench::DeviceBench {
+        cfg,
+        dtype,
+        batch_size: parse("--batch", 1),
+        lora_rank: parse("--lora-rank", 32),
+        repeats: parse("--steps", 5),
+    };
+    let r = bench.run(&device).unwrap_or_else(|e| panic!("bench failed: {e}"));
+    println!("OpenVLA-OFT on {} ({} base, f32 LoRA r = {} and heads), random weights drawn on the device; medians of {} after one warm-up\n", r.device, r.dtype, bench.lora_rank, bench.repeats);
+    println!("| preset | queries | batch | frozen params | trainable params | build s | chunk inference ms | LoRA train step ms | L1 first → last |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    println!(
+        "| {preset} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.4} → {:.4} |",
+        if maq { "MAQ N=10" } else { "placeholder" },
+        r.batch_size,
+        r.frozen_params,
+        r.trainable_params,
+        r.build_s,
+        r.inference_s * 1e3,
+        r.train_step_s * 1e3,
+        r.first_loss,
+        r.last_loss
+    );
+    println!("\n{}", serde_json::to_string(&r).expect("json"));
 }
 
 fn batch(cfg: &OftConfig, n: usize) -> Batch {
@@ -131,6 +174,10 @@ fn child(name: &str, batch_size: usize, steps: usize) {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let flag = |name: &str| args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).map(|s| s.to_string());
+    if flag("--device").is_some() {
+        device_bench(&args, flag);
+        return;
+    }
     let steps: usize = flag("--steps").map(|s| s.parse().expect("--steps N")).unwrap_or(5);
     if let Some(name) = flag("--child") {
         let b: usize = flag("--batch").expect("--batch").parse().unwrap();

@@ -12,6 +12,7 @@
 //! towers, projector and LLM can carry a LoRA adapter (`maq-lora`), as OpenVLA-OFT fine-tunes with r = 32.
 
 pub mod audit;
+pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod finetune;
