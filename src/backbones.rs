@@ -209,7 +209,7 @@ fn parse_compute_dtype(s: &str) -> Result<ComputeDtype, String> {
 
 impl DeviceArgs {
     pub fn device(&self) -> anyhow::Result<candle_core::Device> {
-        Ok(maq::device_from_name(&self.device).context("--device")?)
+        maq::device_from_name(&self.device).context("--device")
     }
 }
 

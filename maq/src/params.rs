@@ -234,8 +234,7 @@ impl SimpleBackend for DeviceRandomInit {
             return t.to_dtype(dtype);
         }
         let t = match Draw::of(&s, h) {
-            Draw::Const(c) if c == 0.0 => Tensor::zeros(s, dtype, dev)?,
-            Draw::Const(c) => (Tensor::ones(s, dtype, dev)? * c)?,
+            Draw::Const(c) => Tensor::ones(s, dtype, dev)?.affine(c, 0.0)?,
             // candle's CUDA generator draws f32 (and f64) only: draw f32, then cast.
             Draw::Normal { mean, std } => Tensor::randn(mean as f32, std as f32, s, dev)?.to_dtype(dtype)?,
             Draw::Uniform { lo, up } => Tensor::rand(lo as f32, up as f32, s, dev)?.to_dtype(dtype)?,
