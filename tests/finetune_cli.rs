@@ -206,6 +206,13 @@ fn finetune_from_a_checkpoint() {
     assert_eq!(actions.dims(), [1, policy.config().chunk_size, 2]);
     let diff = (actions - &expected).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert_eq!(diff, 0.0, "maq infer differs from the reloaded policy by {diff}");
+
+    // `--dtype f32` rebuilds the bf16-trained base in f32: the same policy within bf16's drift.
+    ok(&["infer", "--checkpoint", out.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", pred.to_str().unwrap(), "--instruction", "push the block left", "--dtype", "f32"]);
+    let widened = &read(&pred)["action"];
+    let norm = |t: &Tensor| t.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap();
+    let relative = norm(&(widened - actions).unwrap()) / norm(actions);
+    assert!(relative > 0.0 && relative < 1.0 / 16.0, "f32 and bf16 bases give actions {relative} apart (relative L2)");
 }
 
 #[test]
