@@ -4,8 +4,9 @@
 //! Precision: the frozen base (towers, projector, LLM) computes in the dtype its weights were loaded in
 //! (f32, or bf16/f16 as the checkpoint stores them — see [`OpenVlaOft::dtype`]); the modules that train in
 //! full (proprio projector, FiLM, query provider, action head) always hold f32 weights, and activations
-//! are cast at the boundaries between the two. Reductions that half precision cannot carry (norm
-//! statistics, the attention softmax) run in f32 inside `maq::nn` and the Llama RMSNorm.
+//! are cast at the boundaries between the two. What half precision cannot carry (norm statistics,
+//! attention scores and their softmax, the language mean) runs in f32 inside `maq::nn`, the Llama RMSNorm
+//! and here; so do the L1 head and the loss.
 //!
 //! Tensor names follow the Hugging Face checkpoint (`vision_backbone.*`, `projector.*`, `language_model.*`),
 //! with the separately saved modules under `proprio_projector.*` and `action_head.model.*` (the names in

@@ -106,9 +106,10 @@ impl OftPolicy {
 
     /// A policy for LoRA fine-tuning on top of frozen base weights: `base_vb` serves the base tensors in
     /// the names [`OpenVlaOft::new`] reads (a checkpoint's, or [`BaseWeights::var_builder`]'s) and in the
-    /// dtype the base computes in (its builder's; f32, bf16 or f16), and `base` says where they came from. LoRA (`lora`, on all linear layers), FiLM, the proprio projector, the
-    /// action head and the query provider train; they start from `adapter` / the base weights where those
-    /// hold them, and from `seed` otherwise.
+    /// dtype the base computes in (its builder's: f32, bf16 or f16), and `base` says where they came from.
+    /// LoRA (`lora`, on all linear layers), FiLM, the proprio projector, the action head and the query
+    /// provider train, as f32 variables; they start from `adapter` / the base weights where those hold
+    /// them, and from `seed` otherwise.
     #[allow(clippy::too_many_arguments)]
     pub fn for_finetuning(
         cfg: OftConfig,
