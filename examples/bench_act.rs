@@ -1,8 +1,9 @@
 //! Times ACT / MAQ-ACT on CPU: chunk inference (batch 1) or one training step (forward with the CVAE,
-//! backward, AdamW). Prints one JSON line of timings; `scripts/bench_act.sh` runs it next to LeRobot on
+//! backward, AdamW). Prints one JSON line of timings per model; `scripts/bench_act.sh` runs it next to LeRobot on
 //! PyTorch and prints the comparison table.
 //!
-//! `cargo run --release --example bench_act -- <default|small> <infer|train> <fixed|maq> <iters> <batch>`
+//! `cargo run --release --example bench_act -- <default|small> <infer|train> <fixed|maq|both> <iters> <batch>`
+//! (`both`: ACT and MAQ-ACT alternately in one process, one line each).
 
 use std::time::Instant;
 
@@ -40,6 +41,47 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// One model under test with its optimizer and its per-iteration timings.
+struct Subject {
+    queries: String,
+    cfg: ActConfig,
+    act: Act,
+    opt: AdamW,
+    times: Vec<f64>,
+}
+
+impl Subject {
+    fn new(name: &str, queries: &str, dev: &Device) -> Result<Self, Box<dyn std::error::Error>> {
+        let cfg = config(name, queries);
+        let varmap = VarMap::new();
+        let act = Act::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, dev))?;
+        let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
+        let vars = varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+        let opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-5, weight_decay: 1e-4, vars }], AdamWConfig::default())?;
+        Ok(Self { queries: queries.into(), cfg, act, opt, times: Vec::new() })
+    }
+
+    /// One timed iteration: chunk inference, or a training step (forward with the CVAE, backward, clip, AdamW).
+    fn iteration(&mut self, inputs: &ActInputs, actions: &Tensor, train: bool, i: usize) -> Result<f64, Box<dyn std::error::Error>> {
+        let t0 = Instant::now();
+        if train {
+            let out = self.act.forward(inputs, Some(&maq::nn::TrainRng::for_step(0, i)), i)?;
+            let (mu, logvar) = out.latent.expect("VAE");
+            let mut loss = (masked_l1_loss(&out.actions, actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
+            if let Some(aux) = out.query.aux_loss {
+                loss = (loss + aux)?;
+            }
+            let mut grads = loss.backward()?;
+            maq::train::clip_grad_norm(&mut grads, &self.opt.vars(), 10.0)?;
+            self.opt.step(&grads, 1.0)?;
+        } else {
+            let out = self.act.forward(inputs, None, 0)?;
+            out.actions.to_vec3::<f32>()?;
+        }
+        Ok(t0.elapsed().as_secs_f64() * 1e3)
+    }
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     process::configure();
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -47,10 +89,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (name, mode, queries) = (arg(0, "small"), arg(1, "infer"), arg(2, "fixed"));
     let iters: usize = arg(3, "10").parse()?;
     let batch: usize = arg(4, "1").parse()?;
-    let cfg = config(&name, &queries);
     let dev = Device::Cpu;
-    let varmap = VarMap::new();
-    let act = Act::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, &dev))?;
+    // `both` alternates ACT and MAQ-ACT iteration by iteration in one process, so that the machine's drift
+    // hits both alike and the overhead compares like with like.
+    let kinds: Vec<&str> = if queries == "both" { vec!["fixed", "maq"] } else { vec![queries.as_str()] };
+    let mut subjects = kinds.iter().map(|q| Subject::new(&name, q, &dev)).collect::<Result<Vec<_>, _>>()?;
+    let cfg = subjects[0].cfg.clone();
     let (_, img) = cfg.image_features()[0];
     let state = Tensor::randn(0f32, 1.0, (batch, 14), &dev)?;
     let image = Tensor::randn(0f32, 1.0, (batch, img.shape[0], img.shape[1], img.shape[2]), &dev)?;
@@ -65,33 +109,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         action_is_pad: train.then_some(&is_pad),
         latent_noise: None,
     };
-    let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
-    let vars = varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
-    let mut opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-5, weight_decay: 1e-4, vars }], AdamWConfig::default())?;
-    let mut times = Vec::new();
     for i in 0..iters + 2 {
-        let t0 = Instant::now();
-        if train {
-            let out = act.forward(&inputs, Some(&maq::nn::TrainRng::for_step(0, i)), i)?;
-            let (mu, logvar) = out.latent.expect("VAE");
-            let mut loss = (masked_l1_loss(&out.actions, &actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
-            if let Some(aux) = out.query.aux_loss {
-                loss = (loss + aux)?;
+        for subject in &mut subjects {
+            let ms = subject.iteration(&inputs, &actions, train, i)?;
+            if i >= 2 {
+                subject.times.push(ms); // the first two are warm-up
             }
-            let mut grads = loss.backward()?;
-            maq::train::clip_grad_norm(&mut grads, &opt.vars(), 10.0)?;
-            opt.step(&grads, 1.0)?;
-        } else {
-            let out = act.forward(&inputs, None, 0)?;
-            out.actions.to_vec3::<f32>()?;
-        }
-        if i >= 2 {
-            times.push(t0.elapsed().as_secs_f64() * 1e3); // the first two are warm-up
         }
     }
-    println!(
-        "{{\"impl\": \"maq\", \"config\": \"{name}\", \"mode\": \"{mode}\", \"queries\": \"{queries}\", \"batch\": {batch}, \"median_ms\": {:.3}}}",
-        median(times)
-    );
+    // With both: the median over iterations of MAQ-ACT's time over ACT's in the same iteration, so that a
+    // burst of load on the shared machine hits the two sides of each ratio alike.
+    let paired = (subjects.len() == 2).then(|| median(subjects[1].times.iter().zip(&subjects[0].times).map(|(m, f)| m / f).collect()));
+    for (k, subject) in subjects.into_iter().enumerate() {
+        let ratio = match paired {
+            Some(r) if k == 1 => format!(", \"paired_ratio\": {r:.4}"),
+            _ => String::new(),
+        };
+        println!(
+            "{{\"impl\": \"maq\", \"config\": \"{name}\", \"mode\": \"{mode}\", \"queries\": \"{}\", \"batch\": {batch}, \"median_ms\": {:.3}{ratio}}}",
+            subject.queries,
+            median(subject.times)
+        );
+    }
     Ok(())
 }

@@ -15,17 +15,18 @@ cargo build --release -q --example bench_act
 bin=target/release/examples/bench_act
 py=.venv-ref/bin/python
 rows=()
-run() { rows+=("$("$@" 2>/dev/null | tail -1)"); }
+run() { while read -r line; do rows+=("$line"); done < <("$@" 2>/dev/null | grep '^{'); }
 for _ in $(seq "$rounds"); do
   for spec in "default infer 1 5" "small infer 1 40" "small train 8 8"; do
     set -- $spec
     iters=$(( $4 * scale ))
     run $py scripts/bench_act_torch.py "$1" "$2" "$iters" "$3"
-    run $bin "$1" "$2" fixed "$iters" "$3"
-    run $bin "$1" "$2" maq "$iters" "$3"
+    # ACT and MAQ-ACT alternate iteration by iteration in one process (one line each).
+    run $bin "$1" "$2" both "$iters" "$3"
   done
 done
 echo "threads: $threads, $rounds interleaved rounds, iteration scale $scale, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
+mkdir -p target && printf '%s\n' "${rows[@]}" > target/bench_act.jsonl  # the raw rows, for a closer look
 printf '%s\n' "${rows[@]}" | python3 -c '
 import json, statistics, sys
 rows = [json.loads(l) for l in sys.stdin if l.strip()]
@@ -35,5 +36,8 @@ print("| --- | --- | --- | --- | --- | --- | --- | --- |")
 for k in dict.fromkeys(key(r) for r in rows):
     med = lambda impl, q: statistics.median(r["median_ms"] for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == q)
     pt, fx, mq = med("pytorch", "fixed"), med("maq", "fixed"), med("maq", "maq")
-    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (mq / fx - 1):+.1f}% |")
+    # MAQ overhead: the median over rounds of each run's median per-iteration ratio (MAQ-ACT and ACT
+    # alternate in one process, so each ratio compares neighbouring iterations).
+    paired = statistics.median(r["paired_ratio"] for r in rows if key(r) == k and "paired_ratio" in r)
+    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (paired - 1):+.1f}% |")
 '
