@@ -36,7 +36,7 @@ print("| --- | --- | --- | --- | --- | --- | --- | --- |")
 for k in dict.fromkeys(key(r) for r in rows):
     med = lambda impl, q: statistics.median(r["median_ms"] for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == q)
     pt, fx, mq = med("pytorch", "fixed"), med("maq", "fixed"), med("maq", "maq")
-    # MAQ overhead: the median over rounds of each run's median per-iteration ratio (MAQ-ACT and ACT
+    # MAQ overhead: the median over rounds of the median per-iteration ratio of each run (MAQ-ACT and ACT
     # alternate in one process, so each ratio compares neighbouring iterations).
     paired = statistics.median(r["paired_ratio"] for r in rows if key(r) == k and "paired_ratio" in r)
     print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (paired - 1):+.1f}% |")

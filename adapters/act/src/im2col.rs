@@ -160,8 +160,10 @@ impl ConvAlgorithm {
     /// row-equivalent of reading and packing that right-hand side — larger once it no longer fits in cache,
     /// and dominant for small maps. Rows are output pixels for im2col and tiles for Winograd. Transforming a
     /// trained kernel adds `points · τ`, also larger from memory. The constants are fitted to
-    /// `cargo run --release --example conv_bench` on ResNet18's layer shapes (2 cores, 32 MiB L3): the
-    /// model picks the fastest measured algorithm, or one within noise of it, for each.
+    /// `cargo run --release --example conv_bench` on ResNet18's layer shapes (2 cores, 32 MiB L3): for the
+    /// shapes of batch-1 inference at 480×640 and 96×128 and of batch-8 training at 96×128 it picks the
+    /// fastest measured algorithm or one within 6 % of it; its worst pick there is 21 % slower than the best
+    /// (batch-8 inference of 6×8 layer3 maps).
     pub fn choose(geometry: Im2Col, (cin, cout): (usize, usize), (b, ho, wo): (usize, usize, usize), transformed_each_pass: bool) -> Self {
         // (R, τ) when the right-hand side fits in half the L3 cache, and when it streams from memory.
         const IN_CACHE: (usize, usize) = (16, 40);
