@@ -128,7 +128,7 @@ def bf16_round(module):
             p.copy_(p.to(torch.bfloat16).float())
 
 
-def write_shards(state, n_shards):
+def write_shards(state, n_shards, ckpt):
     """save_pretrained's layout: model-0000i-of-0000n.safetensors (metadata format=pt) + the index."""
     names = sorted(state)
     per = (len(names) + n_shards - 1) // n_shards
@@ -136,11 +136,11 @@ def write_shards(state, n_shards):
     for i in range(n_shards):
         shard = f"model-{i + 1:05d}-of-{n_shards:05d}.safetensors"
         part = {n: state[n].to(torch.bfloat16).contiguous() for n in names[i * per:(i + 1) * per]}
-        save_file(part, CKPT / shard, metadata={"format": "pt"})
+        save_file(part, ckpt / shard, metadata={"format": "pt"})
         for n, t in part.items():
             weight_map[n] = shard
             total += t.numel() * 2
-    (CKPT / "model.safetensors.index.json").write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2))
+    (ckpt / "model.safetensors.index.json").write_text(json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2))
 
 
 def stats_entry(dim, gen, mask=None):
@@ -167,8 +167,18 @@ def normalize_proprio(p, st):
     return torch.clamp(torch.where(mask, 2 * (p - lo) / (hi - lo + 1e-8) - 1, p), -1.0, 1.0)
 
 
-def predict(vla, proprio_proj, head, pixel_values, proprio_norm, ids, suffix_id):
-    """modeling_prismatic.predict_action with the L1 head, batch 1, no FiLM."""
+def film_features(vit, x, language):
+    """FiLMedVisionTransformer's features: patch tokens after block depth-2, each FiLM-wrapped block given the
+    mean language embedding (B, D_llm)."""
+    h = vit.norm_pre(vit.patch_drop(vit._pos_embed(vit.patch_embed(x))))
+    for blk in list(vit.blocks)[:len(vit.blocks) - 1]:
+        h = blk(h, language)
+    return h[:, vit.num_prefix_tokens:]
+
+
+def predict(vla, proprio_proj, head, pixel_values, proprio_norm, ids, suffix_id, film=False):
+    """modeling_prismatic.predict_action with the L1 head, batch 1. `film`: the towers' blocks are FiLM-wrapped
+    (scripts/gen_oft_film_checkpoint.py) and take the mean embedding of the non-action tokens (BOS, prompt, stop)."""
     T = TINY
     llm = vla.language_model
     k = T["chunk"] * T["action_dim"]
@@ -178,11 +188,14 @@ def predict(vla, proprio_proj, head, pixel_values, proprio_norm, ids, suffix_id)
         emb = llm.get_input_embeddings()
         text = emb(torch.tensor(ids))
         stop = emb(torch.tensor([2]))
+        language = torch.cat([text, stop]).mean(0, keepdim=True)
+        tower = (lambda vit, x: film_features(vit, x, language)) if film else vit_features
+        # FiLMedPrismaticVisionBackbone keeps the towers under its own `vision_backbone`.
+        backbone = vla.vision_backbone.vision_backbone if film else vla.vision_backbone
         feats = []
         for i in range(T["num_images"]):
             img = pixel_values[:, 6 * i: 6 * i + 6]
-            feats.append(torch.cat([vit_features(vla.vision_backbone.featurizer, img[:, :3]),
-                                    vit_features(vla.vision_backbone.fused_featurizer, img[:, 3:])], 2))
+            feats.append(torch.cat([tower(backbone.featurizer, img[:, :3]), tower(backbone.fused_featurizer, img[:, 3:])], 2))
         x = torch.cat(feats, 1)
         p = vla.projector
         x = p.fc3(F.gelu(p.fc2(F.gelu(p.fc1(x)))))
@@ -215,6 +228,47 @@ def preprocess_fixture(gen):
         out[f"{name}.resized"] = torch.from_numpy(resized.numpy())
         out[f"{name}.cropped"] = torch.from_numpy(crop.numpy())
     save_file({k: v.contiguous() for k, v in out.items()}, ROOT / "preprocess.safetensors")
+
+
+def write_config_and_statistics(tokenizer, llm_cfg, gen, ckpt):
+    """config.json (OpenVLAConfig's fields, norm_stats included) and dataset_statistics.json; returns the statistics."""
+    T = TINY
+    config = {
+        "architectures": ["OpenVLAForActionPrediction"],
+        "auto_map": {"AutoConfig": "configuration_prismatic.OpenVLAConfig", "AutoModelForVision2Seq": "modeling_prismatic.OpenVLAForActionPrediction"},
+        "model_type": "openvla", "arch_specifier": "no-align+fused-gelu-mlp", "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "llm_backbone_id": "llama2-7b-pure", "hf_llm_id": "meta-llama/Llama-2-7b-hf", "use_fused_vision_backbone": True,
+        "image_resize_strategy": "resize-naive", "image_sizes": [T["image_size"], T["image_size"]],
+        "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
+        "timm_override_act_layers": [None, None], "llm_max_length": 2048, "n_action_bins": 256,
+        "output_projector_states": False, "pad_to_multiple_of": 64, "pad_token_id": tokenizer.pad_token_id,
+        "torch_dtype": "bfloat16", "transformers_version": "4.40.1",
+        "text_config": {k: v for k, v in llm_cfg.to_dict().items() if k in (
+            "model_type", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
+            "num_key_value_heads", "rms_norm_eps", "rope_theta", "max_position_embeddings", "vocab_size", "pad_token_id", "torch_dtype")},
+    }
+    stats = {
+        UNNORM_KEY: {"action": stats_entry(T["action_dim"], gen, mask=[True] * (T["action_dim"] - 1) + [False]),
+                     "proprio": stats_entry(T["proprio_dim"], gen), "num_transitions": 1000, "num_trajectories": 10},
+        "libero_object_no_noops": {"action": stats_entry(T["action_dim"], gen), "proprio": stats_entry(T["proprio_dim"], gen),
+                                   "num_transitions": 900, "num_trajectories": 9},
+    }
+    config["norm_stats"] = stats
+    (ckpt / "config.json").write_text(json.dumps(config, indent=2))
+    (ckpt / "dataset_statistics.json").write_text(json.dumps(stats, indent=2))
+    return stats
+
+
+def save_heads(head, proprio_proj, ckpt):
+    """action_head-- and proprio_projector--150000_checkpoint.pt: torch.save of DDP state dicts (`module.`), bf16."""
+    def ddp(prefix_modules):
+        return {f"module.{n}": v.to(torch.bfloat16).contiguous() for n, v in prefix_modules.items()}
+
+    torch.save(ddp({"model." + n: v for n, v in head.state_dict().items()}), ckpt / "action_head--150000_checkpoint.pt")
+    pp = {}
+    for i, lin in enumerate(proprio_proj):
+        pp[f"fc{i + 1}.weight"], pp[f"fc{i + 1}.bias"] = lin.weight.detach(), lin.bias.detach()
+    torch.save(ddp(pp), ckpt / "proprio_projector--150000_checkpoint.pt")
 
 
 def main():
@@ -266,40 +320,10 @@ def main():
     peft_model.save_pretrained(CKPT / "lora_adapter")
     merged = peft_model.merge_and_unload()
     state = {n: t for n, t in merged.state_dict().items()}
-    write_shards(state, 2)
+    write_shards(state, 2, CKPT)
 
-    config = {
-        "architectures": ["OpenVLAForActionPrediction"],
-        "auto_map": {"AutoConfig": "configuration_prismatic.OpenVLAConfig", "AutoModelForVision2Seq": "modeling_prismatic.OpenVLAForActionPrediction"},
-        "model_type": "openvla", "arch_specifier": "no-align+fused-gelu-mlp", "vision_backbone_id": "dinosiglip-vit-so-224px",
-        "llm_backbone_id": "llama2-7b-pure", "hf_llm_id": "meta-llama/Llama-2-7b-hf", "use_fused_vision_backbone": True,
-        "image_resize_strategy": "resize-naive", "image_sizes": [T["image_size"], T["image_size"]],
-        "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
-        "timm_override_act_layers": [None, None], "llm_max_length": 2048, "n_action_bins": 256,
-        "output_projector_states": False, "pad_to_multiple_of": 64, "pad_token_id": tokenizer.pad_token_id,
-        "torch_dtype": "bfloat16", "transformers_version": "4.40.1",
-        "text_config": {k: v for k, v in llm_cfg.to_dict().items() if k in (
-            "model_type", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
-            "num_key_value_heads", "rms_norm_eps", "rope_theta", "max_position_embeddings", "vocab_size", "pad_token_id", "torch_dtype")},
-    }
-    stats = {
-        UNNORM_KEY: {"action": stats_entry(T["action_dim"], gen, mask=[True] * (T["action_dim"] - 1) + [False]),
-                     "proprio": stats_entry(T["proprio_dim"], gen), "num_transitions": 1000, "num_trajectories": 10},
-        "libero_object_no_noops": {"action": stats_entry(T["action_dim"], gen), "proprio": stats_entry(T["proprio_dim"], gen),
-                                   "num_transitions": 900, "num_trajectories": 9},
-    }
-    config["norm_stats"] = stats
-    (CKPT / "config.json").write_text(json.dumps(config, indent=2))
-    (CKPT / "dataset_statistics.json").write_text(json.dumps(stats, indent=2))
-
-    def ddp(prefix_modules):
-        return {f"module.{n}": v.to(torch.bfloat16).contiguous() for n, v in prefix_modules.items()}
-
-    torch.save(ddp({"model." + n: v for n, v in head.state_dict().items()}), CKPT / "action_head--150000_checkpoint.pt")
-    pp = {}
-    for i, lin in enumerate(proprio_proj):
-        pp[f"fc{i + 1}.weight"], pp[f"fc{i + 1}.bias"] = lin.weight.detach(), lin.bias.detach()
-    torch.save(ddp(pp), CKPT / "proprio_projector--150000_checkpoint.pt")
+    stats = write_config_and_statistics(tokenizer, llm_cfg, gen, CKPT)
+    save_heads(head, proprio_proj, CKPT)
 
     if probe:
         size = sum(f.stat().st_size for f in CKPT.rglob("*") if f.is_file())

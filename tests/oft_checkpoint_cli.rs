@@ -56,6 +56,33 @@ fn infer_runs_an_oft_checkpoint_like_the_reference() {
 }
 
 #[test]
+fn infer_runs_a_film_checkpoint_like_the_reference() {
+    // scripts/gen_oft_film_checkpoint.py's OFT+ layout: a vision_backbone--*_checkpoint.pt turns FiLM on.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/openvla_oft_film_ckpt");
+    let reference = candle_core::safetensors::load(root.join("reference.safetensors"), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let raw = &reference["raw_images"]; // (B, 2 cameras, 3, S, S)
+    let mut obs: HashMap<String, Tensor> = HashMap::new();
+    for (i, camera) in ["observation.images.top", "observation.images.wrist"].iter().enumerate() {
+        obs.insert(camera.to_string(), raw.narrow(1, i, 1).unwrap().squeeze(1).unwrap().contiguous().unwrap());
+    }
+    obs.insert("observation.state".into(), reference["proprio"].clone());
+    let obs_path = dir.path().join("obs.safetensors");
+    candle_core::safetensors::save(&obs, &obs_path).unwrap();
+    let out_path = dir.path().join("out.safetensors");
+    let ckpt = root.join("checkpoint");
+    let out = maq(&[
+        "infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", out_path.to_str().unwrap(),
+        "--oft-preset", "tiny", "--unnorm-key", "libero_spatial_no_noops",
+        "--instruction", "pick up the black bowl and place it on the plate", "--instruction", "Open the top drawer",
+    ]);
+    assert!(out.status.success(), "maq infer failed: {}", String::from_utf8_lossy(&out.stderr));
+    let action = candle_core::safetensors::load(&out_path, &Device::Cpu).unwrap().remove("action").unwrap();
+    let diff = (action - &reference["actions"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff <= 1e-4, "maq infer on the FiLM checkpoint differs from the reference by {diff}");
+}
+
+#[test]
 fn audit_reads_the_geometry_of_an_oft_checkpoint() {
     let ckpt = fixtures().join("checkpoint");
     let out = maq(&["audit", "--backbone", "openvla-oft", "--checkpoint", ckpt.to_str().unwrap(), "--preset", "tiny", "--json"]);

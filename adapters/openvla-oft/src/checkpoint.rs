@@ -13,7 +13,10 @@
 //!   (q01/q99, or min/max for ALOHA) and mask, chosen by `unnorm_key`;
 //! - `tokenizer.json` (Llama-2's tokenizer, read with the `tokenizers` crate);
 //! - `lora_adapter/` (PEFT): the adapter relative to the *unmerged* base (`openvla/openvla-7b`). Since the
-//!   shards already contain it, it is read and applied only on request (for shards that are the base).
+//!   shards already contain it, it is read and applied only on request (for shards that are the base);
+//! - `vision_backbone--*_checkpoint.pt` (FiLM, the OFT+ ALOHA release): the whole FiLM-wrapped vision
+//!   backbone, see [`read_film_backbone`]. Its presence turns FiLM on, and its tensors replace the shards'
+//!   vision backbone.
 //!
 //! What `config.json` does not store comes from the tensors' shapes (widths, depths, patches, registers, the
 //! vocabulary, key/value heads, the head's sizes, the proprio width) and, for the rest (ViT head counts, the
@@ -41,6 +44,11 @@ pub const SINGLE_WEIGHTS_FILE: &str = "model.safetensors";
 pub const STATISTICS_FILE: &str = "dataset_statistics.json";
 pub const TOKENIZER_FILE: &str = "tokenizer.json";
 pub const LORA_DIR: &str = "lora_adapter";
+/// The pickle of the FiLM-wrapped vision backbone (`vision_backbone--*_checkpoint.pt`).
+const FILM_PICKLE: &str = "vision_backbone";
+/// The α that OpenVLA-OFT's FiLM inference (`openvla_utils._apply_film_to_vla`) gives its LoRA of rank r:
+/// `lora_alpha = min(r, 16)`, as `finetune.py` trained it.
+const FILM_LORA_ALPHA_CAP: usize = 16;
 /// The only Prismatic vision backbone OpenVLA(-OFT) ships.
 const FUSED_BACKBONE: &str = "dinosiglip-vit-so-224px";
 
@@ -51,7 +59,8 @@ fn file_error(path: &Path, message: impl std::fmt::Display) -> Error {
 /// What the Hugging Face files leave open, and which optional parts to use.
 #[derive(Debug, Clone, Default)]
 pub struct HfLoadOptions {
-    /// Geometry the checkpoint does not store (ViT head counts, chunk length, cameras). `None`: recognised
+    /// Geometry the checkpoint does not store (ViT head counts, chunk length, cameras; not FiLM, which is on
+    /// exactly when the checkpoint has its `vision_backbone--*_checkpoint.pt`). `None`: recognised
     /// from the action width (7 → [`OftConfig::libero`], 14 → [`OftConfig::aloha`]).
     pub preset: Option<OftConfig>,
     /// The dataset whose statistics un-normalize the actions; may be left out when there is only one.
@@ -134,6 +143,8 @@ struct CheckpointTensors {
     /// Tensor name → the file it is in, for error messages.
     file_of: HashMap<String, PathBuf>,
     pickled: HashMap<String, Tensor>,
+    /// The FiLM vision backbone's pickle, where the vision tensors must come from.
+    film_file: Option<PathBuf>,
 }
 
 impl CheckpointTensors {
@@ -257,18 +268,111 @@ fn find_pickle(dir: &Path, pattern: &str) -> Result<Option<PathBuf>> {
     }
 }
 
-/// A `torch.save` state dict, DDP's `module.` stripped, under `prefix.`.
-fn read_pickle(path: &Path, prefix: &str) -> Result<HashMap<String, Tensor>> {
+/// A `torch.save` state dict, DDP's `module.` stripped.
+fn read_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>> {
     let tensors = candle_core::pickle::read_all(path).map_err(|e| file_error(path, format!("cannot read the PyTorch state dict: {e}")))?;
     if tensors.is_empty() {
         return Err(file_error(path, "holds no tensors"));
     }
-    let mut out = HashMap::new();
-    for (name, t) in tensors {
-        let name = name.strip_prefix("module.").unwrap_or(&name);
-        out.insert(format!("{prefix}.{name}"), t);
+    Ok(tensors.into_iter().map(|(name, t)| (name.strip_prefix("module.").map(str::to_string).unwrap_or(name), t)).collect())
+}
+
+/// A `torch.save` state dict, DDP's `module.` stripped, under `prefix.`.
+fn read_pickle(path: &Path, prefix: &str) -> Result<HashMap<String, Tensor>> {
+    Ok(read_state_dict(path)?.into_iter().map(|(name, t)| (format!("{prefix}.{name}"), t)).collect())
+}
+
+/// `vision_backbone--*_checkpoint.pt` under the model's names, its LoRA merged.
+///
+/// OpenVLA-OFT's `finetune.py` wraps the model in PEFT (`get_peft_model`, all linear layers) and *then* wraps the
+/// vision backbone in `FiLMedPrismaticVisionBackbone`, which puts each timm block under `block` beside its FiLM
+/// `scale` / `shift` projections; with FiLM on it saves `vision_backbone.state_dict()` of that wrapper. The keys
+/// are therefore `vision_backbone.{featurizer,fused_featurizer}.` followed by
+/// - `blocks.N.block.<timm name>` inside the blocks, `blocks.N.{scale,shift}.{weight,bias}` for FiLM;
+/// - for every linear layer, PEFT's `<module>.base_layer.{weight,bias}`, `<module>.lora_A.default.weight`
+///   `(r, in)` and `<module>.lora_B.default.weight` `(out, r)`; the other tensors under their timm names.
+///
+/// Because the wrapper changed the vision modules' paths, the adapter saved beside it does not match them
+/// when `finetune.py` merges it into the base for the shards: their vision backbone is the base's. Inference
+/// (`openvla_utils._apply_film_to_vla`) rebuilds the same wrappers over the merged shards (a fresh LoRA of
+/// rank r, α = min(r, 16), dropout 0) and loads this state dict strictly, so the vision backbone is entirely
+/// this file's, its LoRA applied as `W x + (α / r) B A x`, which is the merged `(W + (α / r) B A) x` computed
+/// here in f32 (the fresh LoRA on the LLM and projector starts with B = 0 and changes nothing).
+fn read_film_backbone(path: &Path) -> Result<HashMap<String, Tensor>> {
+    let err = |key: &str, message: &str| file_error(path, format!("'{key}': {message}"));
+    let mut plain: HashMap<String, (String, Tensor)> = HashMap::new();
+    // Module name (ours) → (key, lora_A) and (key, lora_B).
+    let mut lora: BTreeMap<String, [Option<(String, Tensor)>; 2]> = BTreeMap::new();
+    // Modules PEFT wrapped (`base_layer`): exactly those with a LoRA, as the strict load requires.
+    let mut wrapped: BTreeMap<String, String> = BTreeMap::new();
+    for (key, t) in read_state_dict(path)? {
+        let Some(rest) = key.strip_prefix("vision_backbone.") else {
+            return Err(err(&key, "not under vision_backbone. (the FiLM wrapper's state dict)"));
+        };
+        let tower = ["featurizer.", "fused_featurizer."].into_iter().find(|t| rest.starts_with(t));
+        let Some(tower) = tower else { return Err(err(&key, "neither in featurizer nor in fused_featurizer")) };
+        let mut name = rest[tower.len()..].to_string();
+        // `blocks.N.block.X` → `blocks.N.X`; FiLM's `blocks.N.{scale,shift}` keep their names.
+        if let Some(inner) = name.strip_prefix("blocks.") {
+            let (index, after) = inner.split_once('.').ok_or_else(|| err(&key, "a block without a tensor name"))?;
+            name = match after.strip_prefix("block.") {
+                Some(timm) => format!("blocks.{index}.{timm}"),
+                None if ["scale.", "shift."].iter().any(|f| after.starts_with(f)) => name,
+                None => return Err(err(&key, "a block tensor outside FiLMedVisionTransformerBlock's block/scale/shift")),
+            };
+        }
+        let ours = format!("vision_backbone.{tower}{name}");
+        let side = if let Some(m) = ours.strip_suffix(".lora_A.default.weight") {
+            Some((m.to_string(), 0))
+        } else {
+            ours.strip_suffix(".lora_B.default.weight").map(|m| (m.to_string(), 1))
+        };
+        if let Some((module, side)) = side {
+            lora.entry(module).or_default()[side] = Some((key, t));
+            continue;
+        }
+        if ours.contains(".lora_") {
+            return Err(err(&key, "a LoRA tensor other than lora_A / lora_B of the 'default' adapter"));
+        }
+        let ours = match ours.split_once(".base_layer.") {
+            Some((module, param)) => {
+                wrapped.insert(module.to_string(), key.clone());
+                format!("{module}.{param}")
+            }
+            None => ours,
+        };
+        if let Some((other, _)) = plain.insert(ours.clone(), (key.clone(), t)) {
+            return Err(err(&key, &format!("maps to '{ours}', as '{other}' does")));
+        }
     }
-    Ok(out)
+    if let Some((module, key)) = wrapped.iter().find(|(m, _)| !lora.contains_key(*m)) {
+        return Err(err(key, &format!("'{module}' is PEFT-wrapped but has no lora_A / lora_B")));
+    }
+    let mut rank = None;
+    for (module, [a, b]) in lora {
+        let (Some((a_key, a)), Some((b_key, b))) = (a, b) else {
+            return Err(file_error(path, format!("the LoRA of '{module}' lacks its lora_A or lora_B")));
+        };
+        let weight = format!("{module}.weight");
+        let Some((w_key, w)) = plain.get(&weight).filter(|_| wrapped.contains_key(&module)) else {
+            return Err(err(&a_key, &format!("a LoRA without its base layer '{module}.base_layer.weight'")));
+        };
+        let (out, inp) = w.dims2().map_err(|_| err(w_key, "not a linear weight"))?;
+        let r = a.dim(0).map_err(|e| err(&a_key, &e.to_string()))?;
+        if a.dims() != [r, inp] || b.dims() != [out, r] {
+            return Err(err(&a_key, &format!("LoRA shapes {:?} / {:?} do not fit the weight {:?}", a.dims(), b.dims(), w.dims())));
+        }
+        // One rank for the whole model: the reference's strict load into a LoRA of `--lora_rank` needs it.
+        if *rank.get_or_insert(r) != r {
+            return Err(err(&a_key, &format!("rank {r}, while other LoRA tensors have rank {}", rank.unwrap_or(r))));
+        }
+        let scale = FILM_LORA_ALPHA_CAP.min(r) as f64 / r as f64;
+        let f32 = |t: &Tensor, key: &str| t.to_dtype(DType::F32).map_err(|e| err(key, &e.to_string()));
+        let merged = (f32(w, w_key)? + (f32(&b, &b_key)?.matmul(&f32(&a, &a_key)?)? * scale)?)?;
+        let w_key = w_key.clone();
+        plain.insert(weight, (w_key, merged));
+    }
+    Ok(plain.into_iter().map(|(name, (_, t))| (name, t)).collect())
 }
 
 /// Number of `<prefix>.<i>.` blocks among `names`.
@@ -416,7 +520,7 @@ fn platform_preset(action_dim: usize) -> Result<OftConfig> {
 }
 
 /// The files of a checkpoint repository that [`load_checkpoint`] reads.
-pub const CHECKPOINT_FILES: [&str; 9] = [
+pub const CHECKPOINT_FILES: [&str; 10] = [
     CONFIG_FILE,
     INDEX_FILE,
     "model*.safetensors",
@@ -425,6 +529,7 @@ pub const CHECKPOINT_FILES: [&str; 9] = [
     "special_tokens_map.json",
     "action_head--*checkpoint.pt",
     "proprio_projector--*checkpoint.pt",
+    "vision_backbone--*checkpoint.pt",
     "lora_adapter/*",
 ];
 
@@ -482,10 +587,8 @@ fn open_checkpoint(dir: &Path, options: &HfLoadOptions) -> Result<OpenedCheckpoi
     if backbone != FUSED_BACKBONE {
         return Err(file_error(&config_path, format!("vision_backbone_id '{backbone}' is not supported (only {FUSED_BACKBONE})")));
     }
-    for (pattern, what) in [("vision_backbone", "FiLM (OFT+)"), ("noisy_action_projector", "the diffusion head")] {
-        if let Some(p) = find_pickle(dir, pattern)? {
-            return Err(file_error(&p, format!("{what} checkpoints are not supported yet")));
-        }
+    if let Some(p) = find_pickle(dir, "noisy_action_projector")? {
+        return Err(file_error(&p, "the diffusion head checkpoints are not supported yet"));
     }
 
     let (shards, mut file_of) = open_shards(dir)?;
@@ -500,7 +603,29 @@ fn open_checkpoint(dir: &Path, options: &HfLoadOptions) -> Result<OpenedCheckpoi
             pickled.insert(name, t);
         }
     }
-    let tensors = CheckpointTensors { shards, file_of, pickled };
+    let film_file = find_pickle(dir, FILM_PICKLE)?;
+    if let Some(path) = &film_file {
+        let vision = read_film_backbone(path)?;
+        // The reference loads this state dict strictly over the shards' vision backbone: every vision tensor
+        // of the shards must be in it, with the same shape, and the file's replace them.
+        let mut shard_vision: Vec<&String> = file_of.keys().filter(|n| n.starts_with("vision_backbone.")).collect();
+        shard_vision.sort();
+        for name in shard_vision {
+            let stored = shards.get(name).map_err(|e| file_error(&file_of[name], e))?.shape().to_vec();
+            match vision.get(name) {
+                None => return Err(file_error(path, format!("no tensor for '{name}' (the vision backbone is loaded whole from this file)"))),
+                Some(t) if t.dims() != stored => {
+                    return Err(file_error(path, format!("'{name}' has shape {:?}, {} holds {stored:?}", t.dims(), file_of[name].display())))
+                }
+                Some(_) => {}
+            }
+        }
+        for (name, t) in vision {
+            file_of.insert(name.clone(), path.clone());
+            pickled.insert(name, t);
+        }
+    }
+    let tensors = CheckpointTensors { shards, file_of, pickled, film_file };
     let shapes = ShapeReader { tensors: &tensors };
 
     let head_out = shapes.dims("action_head.model.fc2.weight", 2)?;
@@ -539,7 +664,8 @@ fn open_checkpoint(dir: &Path, options: &HfLoadOptions) -> Result<OpenedCheckpoi
         action_dim,
         head_hidden_dim: head_in[0],
         head_blocks: count_blocks(tensors.names(), "action_head.model.mlp_resnet_blocks"),
-        use_film: false,
+        // FiLM is what the checkpoint holds (its vision_backbone pickle), whatever the preset says.
+        use_film: tensors.film_file.is_some(),
         prompt: PromptTokens {
             bos_token_id: token("<s>")?,
             stop_token_id: token("</s>")?,
@@ -588,6 +714,11 @@ pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device
     let lora_dir = dir.join(LORA_DIR);
     let lora_adapter = match (options.apply_lora_adapter, lora_dir.is_dir()) {
         (false, _) => None,
+        // finetune.py saved that adapter from the FiLM-wrapped model: its vision keys name no module of the
+        // unwrapped one, and the vision LoRA is already in the vision_backbone pickle.
+        (true, true) if config.use_film => {
+            return Err(file_error(&lora_dir, "cannot be applied to a FiLM checkpoint: its vision LoRA comes from the vision_backbone pickle, and the shards are merged"))
+        }
         (true, true) => Some(maq_lora::load_adapter(&lora_dir, device)?),
         (true, false) => return Err(file_error(&lora_dir, "missing, yet applying the LoRA adapter was asked for")),
     };
@@ -608,7 +739,10 @@ fn check_tensors(config: &OftConfig, tensors: &CheckpointTensors) -> Result<()> 
     let mut problems = Vec::new();
     for (name, shape) in expected.shapes() {
         match tensors.shape(name) {
-            None => problems.push(format!("missing tensor '{name}' {shape:?}")),
+            None => match tensors.film_file.as_ref().filter(|_| name.starts_with("vision_backbone.")) {
+                Some(film) => problems.push(format!("{}: missing tensor '{name}' {shape:?}", film.display())),
+                None => problems.push(format!("missing tensor '{name}' {shape:?}")),
+            },
             Some(have) if &have != shape => problems.push(format!("{}: tensor '{name}' has shape {have:?}, expected {shape:?}", tensors.file(name))),
             Some(_) => {}
         }

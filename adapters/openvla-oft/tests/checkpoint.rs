@@ -1,7 +1,9 @@
 //! Loading OpenVLA-OFT's Hugging Face checkpoint layout, against the tiny checkpoint and reference outputs of
-//! scripts/gen_oft_checkpoint.py (PyTorch / PEFT / transformers / TensorFlow on CPU).
+//! scripts/gen_oft_checkpoint.py (PyTorch / PEFT / transformers / TensorFlow on CPU), and the FiLM (OFT+) one
+//! of scripts/gen_oft_film_checkpoint.py.
 
 use std::collections::HashMap;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
@@ -19,12 +21,26 @@ fn checkpoint_dir() -> PathBuf {
     fixtures().join("checkpoint")
 }
 
+fn film_fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/openvla_oft_film_ckpt")
+}
+
+fn film_dir() -> PathBuf {
+    film_fixtures().join("checkpoint")
+}
+
+const FILM_PICKLE: &str = "vision_backbone--150000_checkpoint.pt";
+
 fn options(apply_lora_adapter: bool) -> HfLoadOptions {
     HfLoadOptions { preset: Some(OftConfig::tiny()), unnorm_key: Some(UNNORM_KEY.into()), apply_lora_adapter, normalization: None }
 }
 
 fn reference() -> (HashMap<String, Tensor>, Vec<String>) {
-    let path = fixtures().join("reference.safetensors");
+    read_reference(&fixtures())
+}
+
+fn read_reference(root: &Path) -> (HashMap<String, Tensor>, Vec<String>) {
+    let path = root.join("reference.safetensors");
     let tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
     let bytes = std::fs::read(&path).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
@@ -94,6 +110,11 @@ fn weights_load_in_the_requested_dtype() {
 
 /// A copy of the fixture checkpoint to break.
 fn scratch() -> tempfile::TempDir {
+    scratch_of(&checkpoint_dir())
+}
+
+/// A copy of checkpoint directory `from` (and its `lora_adapter/`, if any).
+fn scratch_of(from: &Path) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     let copy = |from: &Path, to: &Path| {
         for entry in std::fs::read_dir(from).unwrap() {
@@ -103,9 +124,11 @@ fn scratch() -> tempfile::TempDir {
             }
         }
     };
-    copy(&checkpoint_dir(), dir.path());
-    std::fs::create_dir(dir.path().join("lora_adapter")).unwrap();
-    copy(&checkpoint_dir().join("lora_adapter"), &dir.path().join("lora_adapter"));
+    copy(from, dir.path());
+    if from.join("lora_adapter").is_dir() {
+        std::fs::create_dir(dir.path().join("lora_adapter")).unwrap();
+        copy(&from.join("lora_adapter"), &dir.path().join("lora_adapter"));
+    }
     dir
 }
 
@@ -234,4 +257,94 @@ fn a_single_model_safetensors_loads_and_bad_tensors_are_named() {
     save(&missing);
     let err = load_error(dir.path(), &options(false));
     assert!(err.contains("missing tensor 'language_model.model.norm.weight'"), "{err}");
+}
+
+#[test]
+fn film_checkpoint_reproduces_the_reference_actions() {
+    let (reference, instructions) = read_reference(&film_fixtures());
+    // The tiny preset only gives the head counts, chunk length and cameras; FiLM comes from the
+    // vision_backbone pickle, also when the preset says otherwise.
+    let mut preset = OftConfig::tiny();
+    preset.use_film = false;
+    let opts = HfLoadOptions { preset: Some(preset), ..options(false) };
+    let policy = OftPolicy::from_hf_checkpoint(&film_dir(), &opts, ComputeDtype::F32, &Device::Cpu).unwrap();
+    let cfg = policy.config();
+    assert!(cfg.use_film, "a vision_backbone--*_checkpoint.pt turns FiLM on");
+    assert_eq!((cfg.dino.width, cfg.siglip.width, cfg.dino.depth), (16, 16, 3), "widths from the tensors");
+    let diff = max_abs_diff(&predict(&policy, &reference, &instructions), &reference["actions"]);
+    println!("FiLM checkpoint: max |Δ| {diff:e} against the reference's actions");
+    assert!(diff <= 1e-4, "FiLM actions differ from the reference by {diff}");
+
+    // bf16: the merged vision weights in bf16 (the FiLM projections stay f32), within bf16's drift.
+    let half = OftPolicy::from_hf_checkpoint(&film_dir(), &opts, ComputeDtype::Bf16, &Device::Cpu).unwrap();
+    let actions = predict(&half, &reference, &instructions);
+    let norm = |t: &Tensor| t.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap();
+    let relative = norm(&(&actions - &reference["actions"]).unwrap()) / norm(&reference["actions"]);
+    assert!(relative < 1.0 / 16.0, "bf16 FiLM actions are {relative} (relative L2) from the reference");
+    let ckpt = load_checkpoint(&film_dir(), &opts, DType::BF16, &Device::Cpu).unwrap();
+    assert_eq!(ckpt.weights.get((16, 32), "vision_backbone.featurizer.blocks.0.scale.weight").unwrap().dtype(), DType::F32);
+    assert_eq!(ckpt.weights.get((48, 16), "vision_backbone.featurizer.blocks.0.attn.qkv.weight").unwrap().dtype(), DType::BF16);
+}
+
+/// `path` (a `torch.save` zip) with the key `from` renamed to `to` (as long, so that the pickle stays valid).
+fn rename_in_pickle(path: &Path, from: &str, to: &str) {
+    assert_eq!(from.len(), to.len());
+    let mut archive = zip::ZipArchive::new(std::io::Cursor::new(std::fs::read(path).unwrap())).unwrap();
+    let mut out = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    for i in 0..archive.len() {
+        let name = archive.by_index(i).unwrap().name().unwrap().to_string();
+        if name.ends_with("data.pkl") {
+            let mut pickle = Vec::new();
+            archive.by_index(i).unwrap().read_to_end(&mut pickle).unwrap();
+            let at: Vec<usize> = pickle.windows(from.len()).enumerate().filter(|(_, w)| *w == from.as_bytes()).map(|(i, _)| i).collect();
+            assert_eq!(at.len(), 1, "'{from}' once in the pickle");
+            pickle[at[0]..at[0] + to.len()].copy_from_slice(to.as_bytes());
+            let stored = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+            out.start_file(name, stored).unwrap();
+            out.write_all(&pickle).unwrap();
+        } else {
+            out.raw_copy_file(archive.by_index_raw(i).unwrap()).unwrap();
+        }
+    }
+    std::fs::write(path, out.finish().unwrap().into_inner()).unwrap();
+}
+
+#[test]
+fn film_checkpoints_with_bad_keys_are_rejected_with_the_file_and_key() {
+    let dir = scratch_of(&film_dir());
+    let pt = dir.path().join(FILM_PICKLE);
+    let original = std::fs::read(&pt).unwrap();
+    let opts = options(false);
+    // The rewritten archive itself loads: only the renamed key matters below.
+    rename_in_pickle(&pt, "vision_backbone.featurizer.blocks.1.scale.weight", "vision_backbone.featurizer.blocks.1.scale.weight");
+    load_checkpoint(dir.path(), &opts, DType::F32, &Device::Cpu).unwrap();
+    for (from, to, want) in [
+        // A FiLM projection under another name.
+        ("vision_backbone.featurizer.blocks.1.scale.weight", "vision_backbone.featurizer.blocks.1.scalX.weight", "blocks.1.scalX.weight"),
+        // A LoRA tensor of another kind than PEFT's lora_A / lora_B.
+        ("fused_featurizer.blocks.0.block.attn.qkv.lora_B", "fused_featurizer.blocks.0.block.attn.qkv.lora_C", "qkv.lora_C.default.weight"),
+        // A vision tensor of the shards that the file lacks (the reference loads the backbone whole from it).
+        ("vision_backbone.fused_featurizer.pos_embed", "vision_backbone.fused_featurizer.pos_embeX", "'vision_backbone.fused_featurizer.pos_embed'"),
+        // FiLM's shift bias missing (renamed away).
+        ("vision_backbone.featurizer.blocks.2.shift.bias", "vision_backbone.featurizer.blocks.2.shift.bia2", "missing tensor 'vision_backbone.featurizer.blocks.2.shift.bias'"),
+    ] {
+        std::fs::write(&pt, &original).unwrap();
+        rename_in_pickle(&pt, from, to);
+        let err = load_error(dir.path(), &opts);
+        assert!(err.contains(FILM_PICKLE) && err.contains(want), "{from} → {to}: {err}");
+    }
+    std::fs::write(&pt, &original).unwrap();
+    rename_in_pickle(&pt, "fused_featurizer.blocks.0.block.attn.qkv.lora_A", "fused_featurizer.blocks.0.block.attn.qkv.lora_Z");
+    let err = load_error(dir.path(), &opts);
+    assert!(err.contains(FILM_PICKLE) && err.contains("qkv.lora_Z"), "{err}");
+    // finetune.py's lora_adapter/ of a FiLM run names the wrapped vision modules: it is not applied.
+    std::fs::write(&pt, &original).unwrap();
+    std::fs::create_dir(dir.path().join("lora_adapter")).unwrap();
+    let err = load_error(dir.path(), &options(true));
+    assert!(err.contains("lora_adapter") && err.contains("FiLM"), "{err}");
+    // Two FiLM pickles: which one the reference would load is ambiguous.
+    std::fs::write(&pt, &original).unwrap();
+    std::fs::write(dir.path().join("vision_backbone--200000_checkpoint.pt"), &original).unwrap();
+    let err = load_error(dir.path(), &opts);
+    assert!(err.contains("several vision_backbone checkpoints"), "{err}");
 }
