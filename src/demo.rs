@@ -17,7 +17,7 @@ use maq_eval::sim::Task;
 use maq_eval::Execution;
 
 use crate::data::{parse_image_size, ImageSize};
-use crate::eval::{evaluate, table, write_outputs, ActChunkPolicy, EvalReport, EvalSettings};
+use crate::eval::{evaluate, table, write_outputs, EvalReport, EvalSettings};
 use crate::train::{train_act, ActTraining, TrainQueries};
 
 #[derive(Args)]
@@ -120,7 +120,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         let trained = train_act(dataset.clone() as Arc<dyn EpisodeDataset>, &job, name)?;
         eprintln!("    evaluate {name} ({eval_episodes} episodes per task, temporal ensembling 0.01)");
         let policy = crate::backbones::load_policy(&trained.checkpoint, &Device::Cpu)?;
-        let report = evaluate(&mut ActChunkPolicy::new(policy), &trained.checkpoint, &settings, name)?;
+        let report = evaluate(&mut crate::backbones::AnyPolicy::Act(Box::new(policy)), &trained.checkpoint, &settings, name)?;
         write_outputs(&report, &args.out.join(name).join("eval"))?;
         runs.push(PolicyRun { name, train_seconds: trained.seconds, final_loss: trained.last.map(|(_, l)| l), report });
     }

@@ -5,10 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use candle_core::{Device, Tensor};
 use clap::Args;
-use maq::{Batch, Feature, Policy};
-use maq_act::ActPolicy;
 use maq_eval::rollout::{rollout, routing_on_expert_episodes};
 use maq_eval::sim::Task;
 use maq_eval::{ChunkPolicy, Execution, RolloutConfig, RoutingTrace, StageAgreement, TaskReport};
@@ -18,7 +15,8 @@ use crate::backbones;
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Policy directory (or a `maq train` output directory: its newest checkpoint is used)
+    /// Policy directory, ACT or OpenVLA-OFT (or a `maq train` / `maq finetune` output directory: its newest
+    /// checkpoint is used)
     #[arg(long)]
     checkpoint: PathBuf,
     /// Environment: builtin:transfer-cube, builtin:insertion, builtin:all, or a comma-separated list; or
@@ -63,32 +61,6 @@ pub struct EvalArgs {
     json: bool,
 }
 
-/// An ACT policy as rollouts see it.
-pub struct ActChunkPolicy {
-    policy: ActPolicy,
-    inputs: Vec<Feature>,
-}
-
-impl ActChunkPolicy {
-    pub fn new(policy: ActPolicy) -> Self {
-        let inputs = policy.spec().inputs.clone();
-        Self { policy, inputs }
-    }
-}
-
-impl ChunkPolicy for ActChunkPolicy {
-    fn inputs(&self) -> &[Feature] {
-        &self.inputs
-    }
-    fn chunk_size(&self) -> usize {
-        self.policy.spec().chunk_size
-    }
-    fn predict(&mut self, batch: &Batch) -> maq_eval::Result<(Tensor, Option<Tensor>)> {
-        let (chunk, routing) = self.policy.predict_chunk(batch).map_err(|e| maq_eval::Error::Policy(e.to_string()))?;
-        Ok((chunk, routing.map(|r| r.gates)))
-    }
-}
-
 /// How an evaluation runs.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalSettings {
@@ -116,7 +88,7 @@ pub struct EvalReport {
 }
 
 /// Evaluates `policy` on every task of `settings`, with a progress bar labelled `label`.
-pub fn evaluate(policy: &mut ActChunkPolicy, checkpoint: &Path, settings: &EvalSettings, label: &str) -> anyhow::Result<EvalReport> {
+pub fn evaluate(policy: &mut dyn ChunkPolicy, checkpoint: &Path, settings: &EvalSettings, label: &str) -> anyhow::Result<EvalReport> {
     let started = Instant::now();
     let tasks: Vec<Task> = settings.tasks.iter().map(|t| Task::from_name(t).with_context(|| format!("unknown task {t}"))).collect::<anyhow::Result<_>>()?;
     let per_task = settings.episodes * settings.seeds.len();
@@ -208,8 +180,10 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if args.episodes == 0 || args.seeds == 0 {
         anyhow::bail!("--episodes and --seeds must be at least 1");
     }
-    let policy = backbones::load_policy(&args.checkpoint, &Device::Cpu)?;
-    let mut policy = ActChunkPolicy::new(policy);
+    // Any trained policy: ACT, or OpenVLA-OFT on the CPU in the dtype it was fine-tuned in (it reads the
+    // task's instruction, which every observation batch carries).
+    let cpu = backbones::DeviceArgs { device: "cpu".into(), dtype: None };
+    let mut policy = backbones::load_any_policy(&args.checkpoint, &backbones::OftCheckpointArgs::default(), &cpu)?;
     let settings = EvalSettings {
         tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
         episodes: args.episodes,

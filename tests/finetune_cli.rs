@@ -254,3 +254,25 @@ fn bad_input_is_rejected_clearly() {
         assert!(e.contains("--features cuda"), "{e}");
     }
 }
+
+/// A fine-tuned OpenVLA-OFT policy (MAQ) trained on the built-in simulator's demonstrations (top camera and
+/// task instruction) rolls out there with `maq eval`: every batch carries the task's instruction, and the
+/// router's gates are traced against the expert's stages.
+#[test]
+fn a_finetuned_policy_is_evaluated_in_the_builtin_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, run, eval) = (dir.path().join("demos.mcap"), dir.path().join("run"), dir.path().join("eval"));
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    ok(&["data", "generate", "--env", "builtin:transfer-cube", "--episodes", "1", "--image", "32x40", "--out", &s(&data)]);
+    ok(&[
+        "finetune", "--backbone", "openvla-oft", "--lora", "--lora-rank", "4", "--preset", "tiny", "--queries", "maq", "--num-queries", "3",
+        "--dataset", &s(&data), "--out", &s(&run), "--steps", "2", "--batch-size", "2",
+    ]);
+    ok(&["eval", "--checkpoint", &s(&run), "--env", "builtin:transfer-cube", "--episodes", "2", "--stage-episodes", "1", "--out", &s(&eval)]);
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(eval.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(report["tasks"][0]["task"], "transfer-cube");
+    assert_eq!(report["tasks"][0]["episodes"], 2);
+    assert!(report["stage_agreement_all_tasks"]["steps"].as_u64().unwrap() > 0, "MAQ's gates are traced: {report}");
+    let routing = std::fs::read_to_string(eval.join("routing.csv")).unwrap();
+    assert!(routing.lines().count() > 1, "rollout chunks' gates are written");
+}

@@ -54,6 +54,8 @@ pub fn sim_inputs(inputs: &[Feature]) -> Result<Option<(usize, usize)>> {
                 }
             }
             TOP_CAMERA if f.shape.len() == 3 && f.shape[0] == 3 => image = Some((f.shape[1], f.shape[2])),
+            // The task's instruction, which every batch carries.
+            _ if f.kind == maq::FeatureKind::Language => {}
             _ => {
                 return Err(Error::Sim(format!(
                     "the policy reads '{}' {:?}, which the built-in simulator does not provide (it gives {STATE}, {ENV_STATE}, {TOP_CAMERA})",
@@ -65,11 +67,13 @@ pub fn sim_inputs(inputs: &[Feature]) -> Result<Option<(usize, usize)>> {
     Ok(image)
 }
 
-/// A batch of the features `inputs` names from simulator observations (images scaled to [0, 1]).
-pub fn observation_batch(inputs: &[Feature], observations: &[&Observation]) -> Result<Batch> {
+/// A batch of the features `inputs` names from simulator observations (images scaled to [0, 1]), with
+/// `task`'s instruction for every observation (what language-conditioned policies read).
+pub fn observation_batch(inputs: &[Feature], observations: &[&Observation], task: Task) -> Result<Batch> {
     let b = observations.len();
     let mut batch = Batch::new();
-    for f in inputs {
+    batch.instructions = vec![task.instruction().to_string(); b];
+    for f in inputs.iter().filter(|f| f.kind != maq::FeatureKind::Language) {
         let tensor = match f.name.as_str() {
             STATE => Tensor::from_vec(observations.iter().flat_map(|o| o.state).collect::<Vec<f32>>(), (b, f.shape[0]), &Device::Cpu)?,
             ENV_STATE => Tensor::from_vec(observations.iter().flat_map(|o| o.env_state).collect::<Vec<f32>>(), (b, f.shape[0]), &Device::Cpu)?,
@@ -128,7 +132,7 @@ pub fn rollout(cfg: &RolloutConfig, policy: &mut dyn ChunkPolicy, trace: &mut Ro
             let needing: Vec<usize> = (0..envs.len()).filter(|&e| executors[e].needs_chunk()).collect();
             if !needing.is_empty() {
                 let observations: Vec<Observation> = needing.iter().map(|&e| envs[e].observation()).collect();
-                let batch = observation_batch(&inputs, &observations.iter().collect::<Vec<_>>())?;
+                let batch = observation_batch(&inputs, &observations.iter().collect::<Vec<_>>(), cfg.task)?;
                 let (chunks, gates) = policy.predict(&batch)?;
                 let chunks = chunks.to_vec3::<f32>()?;
                 let gates = gates.map(|g| g.to_vec2::<f32>()).transpose()?;
@@ -166,7 +170,7 @@ pub fn routing_on_expert_episodes(task: Task, episodes: usize, seed: u64, policy
     let inputs = policy.inputs().to_vec();
     for i in 0..episodes {
         let run = run_expert(task, episode_seed(SeedStream::Eval, seed, task, i), image_size);
-        let batch = observation_batch(&inputs, &run.observations.iter().collect::<Vec<_>>())?;
+        let batch = observation_batch(&inputs, &run.observations.iter().collect::<Vec<_>>(), task)?;
         let (_, gates) = policy.predict(&batch)?;
         let Some(gates) = gates else { return Ok(()) };
         for (t, g) in gates.to_vec2::<f32>()?.into_iter().enumerate() {
