@@ -110,16 +110,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         latent_noise: None,
     };
     for i in 0..iters + 2 {
-        for subject in &mut subjects {
+        // The order flips every iteration: whichever model runs second in an iteration was measured ~2 %
+        // slower (the first one's working set has just left the caches), which would bias the ratio.
+        let n = subjects.len();
+        for k in 0..n {
+            let subject = &mut subjects[if i % 2 == 0 { k } else { n - 1 - k }];
             let ms = subject.iteration(&inputs, &actions, train, i)?;
             if i >= 2 {
                 subject.times.push(ms); // the first two are warm-up
             }
         }
     }
-    // With both: the median over iterations of MAQ-ACT's time over ACT's in the same iteration, so that a
-    // burst of load on the shared machine hits the two sides of each ratio alike.
-    let paired = (subjects.len() == 2).then(|| median(subjects[1].times.iter().zip(&subjects[0].times).map(|(m, f)| m / f).collect()));
+    // With both: MAQ-ACT's time over ACT's within each two consecutive iterations (one in each order), so
+    // that a burst of load on the shared machine hits both sides of each ratio alike; the median of those.
+    let paired = (subjects.len() == 2).then(|| {
+        let pair_sums = |t: &[f64]| t.chunks_exact(2).map(|p| p[0] + p[1]).collect::<Vec<f64>>();
+        median(pair_sums(&subjects[1].times).iter().zip(pair_sums(&subjects[0].times)).map(|(m, f)| m / f).collect())
+    });
     for (k, subject) in subjects.into_iter().enumerate() {
         let ratio = match paired {
             Some(r) if k == 1 => format!(", \"paired_ratio\": {r:.4}"),
