@@ -271,6 +271,16 @@ def save_heads(head, proprio_proj, ckpt):
     torch.save(ddp(pp), ckpt / "proprio_projector--150000_checkpoint.pt")
 
 
+def print_sizes(root, note=""):
+    """Each fixture file's size and the total, to keep the committed fixtures small."""
+    total = 0
+    for f in sorted(root.rglob("*")):
+        if f.is_file():
+            total += f.stat().st_size
+            print(f"{f.relative_to(root)}: {f.stat().st_size / 1024:.1f} KB")
+    print(f"total {total / 1024:.0f} KB{note}")
+
+
 def main():
     from peft import LoraConfig, PeftModel, get_peft_model
 
@@ -367,12 +377,7 @@ def main():
               metadata={"instructions": json.dumps(INSTRUCTIONS), "unnorm_key": UNNORM_KEY, "suffix_id": str(suffix_id)})
 
     preprocess_fixture(gen)
-    total = 0
-    for f in sorted(ROOT.rglob("*")):
-        if f.is_file():
-            total += f.stat().st_size
-            print(f"{f.relative_to(ROOT)}: {f.stat().st_size / 1024:.1f} KB")
-    print(f"total {total / 1024:.0f} KB")
+    print_sizes(ROOT)
 
 
 if __name__ == "__main__":

@@ -181,12 +181,7 @@ def main():
 
     save_file({k: v.contiguous() for k, v in ref.items()}, ROOT / "reference.safetensors",
               metadata={"instructions": json.dumps(base.INSTRUCTIONS), "unnorm_key": base.UNNORM_KEY, "lora_rank": str(LORA_R)})
-    total = 0
-    for f in sorted(ROOT.rglob("*")):
-        if f.is_file():
-            total += f.stat().st_size
-            print(f"{f.relative_to(ROOT)}: {f.stat().st_size / 1024:.1f} KB")
-    print(f"total {total / 1024:.0f} KB; FiLM + vision LoRA move the actions by up to {gap:.3f}")
+    base.print_sizes(ROOT, f"; FiLM + vision LoRA move the actions by up to {gap:.3f}")
 
 
 if __name__ == "__main__":

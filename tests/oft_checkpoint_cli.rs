@@ -15,18 +15,24 @@ fn maq(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_maq")).args(args).env("RAYON_NUM_THREADS", "1").output().expect("run maq")
 }
 
-#[test]
-fn infer_runs_an_oft_checkpoint_like_the_reference() {
-    let reference = candle_core::safetensors::load(fixtures().join("reference.safetensors"), &Device::Cpu).unwrap();
-    let dir = tempfile::tempdir().unwrap();
+/// The reference's two camera images and proprio as a `maq infer` observation file in `dir`.
+fn write_observation(reference: &HashMap<String, Tensor>, dir: &Path) -> PathBuf {
     let raw = &reference["raw_images"]; // (B, 2 cameras, 3, S, S)
     let mut obs: HashMap<String, Tensor> = HashMap::new();
     for (i, camera) in ["observation.images.top", "observation.images.wrist"].iter().enumerate() {
         obs.insert(camera.to_string(), raw.narrow(1, i, 1).unwrap().squeeze(1).unwrap().contiguous().unwrap());
     }
     obs.insert("observation.state".into(), reference["proprio"].clone());
-    let obs_path = dir.path().join("obs.safetensors");
+    let obs_path = dir.join("obs.safetensors");
     candle_core::safetensors::save(&obs, &obs_path).unwrap();
+    obs_path
+}
+
+#[test]
+fn infer_runs_an_oft_checkpoint_like_the_reference() {
+    let reference = candle_core::safetensors::load(fixtures().join("reference.safetensors"), &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let obs_path = write_observation(&reference, dir.path());
     let out_path = dir.path().join("out.safetensors");
     let ckpt = fixtures().join("checkpoint");
     let mut args = vec!["infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", out_path.to_str().unwrap()];
@@ -61,14 +67,7 @@ fn infer_runs_a_film_checkpoint_like_the_reference() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/openvla_oft_film_ckpt");
     let reference = candle_core::safetensors::load(root.join("reference.safetensors"), &Device::Cpu).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let raw = &reference["raw_images"]; // (B, 2 cameras, 3, S, S)
-    let mut obs: HashMap<String, Tensor> = HashMap::new();
-    for (i, camera) in ["observation.images.top", "observation.images.wrist"].iter().enumerate() {
-        obs.insert(camera.to_string(), raw.narrow(1, i, 1).unwrap().squeeze(1).unwrap().contiguous().unwrap());
-    }
-    obs.insert("observation.state".into(), reference["proprio"].clone());
-    let obs_path = dir.path().join("obs.safetensors");
-    candle_core::safetensors::save(&obs, &obs_path).unwrap();
+    let obs_path = write_observation(&reference, dir.path());
     let out_path = dir.path().join("out.safetensors");
     let ckpt = root.join("checkpoint");
     let out = maq(&[

@@ -10,29 +10,21 @@
 //! error — this drifts by 1–3 % in relative L2 (‖a − b‖ / ‖b‖) of the actions, measured; f16 (11 bits) drifts
 //! ≈ 8× less, as rounding should. The tolerance is 2⁻⁴ (6 %) for bf16 and an eighth of it for f16.
 
-use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder};
-use maq::{Batch, ComputeDtype, Mode, Normalizer, Policy};
+use maq::{Batch, ComputeDtype, Mode, Policy};
 use maq_lora::{LoraConfig, TargetModules};
 use maq_openvla_oft::finetune::{is_lora, is_trained_in_full};
 use maq_openvla_oft::{BaseWeights, ByteLevelTokenizer, HfLoadOptions, OftConfig, OftPolicy};
 
+mod support;
+use support::{identity, maq_tiny};
+
 /// Relative L2 error allowed between bf16 and f32 outputs (see the module doc).
 const BF16_TOLERANCE: f32 = 1.0 / 16.0;
-
-fn identity(cfg: &OftConfig) -> Normalizer {
-    Normalizer::new(1e-8, BTreeMap::new(), &OftPolicy::features(cfg), &HashMap::new()).unwrap()
-}
-
-fn maq_tiny() -> OftConfig {
-    let mut cfg = OftConfig::tiny();
-    cfg.queries = cfg.mixture_of_action_queries(4);
-    cfg
-}
 
 /// Serves a bf16 base cast to another dtype (f32, f16): the same weights as the bf16 model, so that a
 /// comparison measures the precision of the computation alone.

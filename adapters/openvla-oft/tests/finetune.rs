@@ -6,14 +6,13 @@ use std::collections::{BTreeMap, HashMap};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use maq::trainer::{Trainer, TrainerConfig};
-use maq::{Batch, BatchSource, Mode, Normalizer, Policy};
+use maq::{Batch, BatchSource, Mode, Policy};
 use maq_lora::{LoraConfig, TargetModules};
 use maq_openvla_oft::finetune::{is_lora, is_trained_in_full};
 use maq_openvla_oft::{fuse_camera_images, BaseWeights, ByteLevelTokenizer, OftConfig, OftInputs, OftPolicy, OpenVlaOft};
 
-fn identity(cfg: &OftConfig) -> Normalizer {
-    Normalizer::new(1e-8, BTreeMap::new(), &OftPolicy::features(cfg), &HashMap::new()).unwrap()
-}
+mod support;
+use support::identity;
 
 fn finetunable(cfg: &OftConfig, seed: u64) -> OftPolicy {
     let base = BaseWeights::Seeded { seed };

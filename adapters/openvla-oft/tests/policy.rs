@@ -1,24 +1,15 @@
 //! The tiny preset as a `maq::Policy`: every trainable tensor gets a gradient (LoRA adapters included),
 //! bad input is rejected with a clear message, and a saved policy reloads to the same actions.
 
-use std::collections::{BTreeMap, HashMap};
-
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
-use maq::{Batch, Mode, Normalizer, Policy};
+use maq::{Batch, Mode, Policy};
 use maq_lora::LoraBuilder;
 use maq_openvla_oft::audit::oft_lora_config;
 use maq_openvla_oft::{fuse_camera_images, OftConfig, OftInputs, OftPolicy, OpenVlaOft};
 
-fn identity(cfg: &OftConfig) -> Normalizer {
-    Normalizer::new(1e-8, BTreeMap::new(), &OftPolicy::features(cfg), &HashMap::new()).unwrap()
-}
-
-fn maq_tiny() -> OftConfig {
-    let mut cfg = OftConfig::tiny();
-    cfg.queries = cfg.mixture_of_action_queries(4);
-    cfg
-}
+mod support;
+use support::{identity, maq_tiny};
 
 /// Two observations with instructions of different lengths (so the sequences are padded), with targets.
 fn batch(cfg: &OftConfig, with_targets: bool) -> Batch {
