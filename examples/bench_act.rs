@@ -7,16 +7,13 @@
 
 use std::time::Instant;
 
-// The same process settings (allocator, thread pools) as the `maq` binary.
-#[path = "../src/process.rs"]
-mod process;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use maq::params::seeded_var_builder;
 use maq::train::{masked_l1_loss, AdamW, AdamWConfig, L1Reduction, ParamGroup};
 use maq::FeatureKind;
-use maq_act::{kl_divergence, Act, ActConfig, ActInputs, FeatureDef};
+use maq_act::{kl_divergence, ActModel, ActConfig, ActInputs, FeatureDef};
 
 fn config(name: &str, queries: &str) -> ActConfig {
     let mut cfg = ActConfig::aloha();
@@ -45,7 +42,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 struct Subject {
     queries: String,
     cfg: ActConfig,
-    act: Act,
+    act: ActModel,
     opt: AdamW,
     times: Vec<f64>,
 }
@@ -54,7 +51,7 @@ impl Subject {
     fn new(name: &str, queries: &str, dev: &Device) -> Result<Self, Box<dyn std::error::Error>> {
         let cfg = config(name, queries);
         let varmap = VarMap::new();
-        let act = Act::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, dev))?;
+        let act = ActModel::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, dev))?;
         let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
         let vars = varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
         let opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-5, weight_decay: 1e-4, vars }], AdamWConfig::default())?;
@@ -83,7 +80,8 @@ impl Subject {
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    process::configure();
+    // The same process settings (allocator, thread pools) as the `maq` binary.
+    maq_cli::configure_process();
     let args: Vec<String> = std::env::args().skip(1).collect();
     let arg = |i: usize, default: &str| args.get(i).cloned().unwrap_or_else(|| default.to_string());
     let (name, mode, queries) = (arg(0, "small"), arg(1, "infer"), arg(2, "fixed"));

@@ -8,9 +8,6 @@
 
 use std::time::Instant;
 
-// The same process settings (allocator, thread pools) as the `maq` binary.
-#[path = "../src/process.rs"]
-mod process;
 
 use candle_core::{Device, Var};
 use maq_act::im2col::{Conv2dNhwc, ConvAlgorithm, Im2Col};
@@ -29,7 +26,8 @@ fn median_ms(iters: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> ca
 }
 
 fn main() -> candle_core::Result<()> {
-    process::configure();
+    // The same process settings (allocator, thread pools) as the `maq` binary.
+    maq_cli::configure_process();
     let iters: usize = std::env::args().nth(1).map_or(Ok(7), |s| s.parse()).expect("iterations: a number");
     let dev = Device::Cpu;
     let geometry = Im2Col { k: 3, stride: 1, padding: 1 };

@@ -3,57 +3,33 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, ValueEnum};
-use maq::Audit;
+use anyhow::bail;
+use clap::Args;
+use maq::{Audit, FinetuneMemory, ModelRequest};
 
-use crate::backbones::{self, Backbone, QueryChoice};
-
-#[derive(Clone, Copy, ValueEnum)]
-pub enum QueriesArg {
-    /// The backbone's own learned query embedding (ACT)
-    Fixed,
-    /// Placeholder tokens (decoder-only VLAs)
-    Placeholder,
-    /// A Mixture of Action Queries
-    Maq,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-pub enum RouterArg {
-    /// Perceiver-style latent pooling (MAQ-ACT)
-    Latent,
-    /// Flatten the context tokens, then linear (CLIP-RT+)
-    Token,
-    /// Mean per modality, then linear (OpenVLA-OFT)
-    Mean,
-}
+use crate::args::QueryArgs;
+use crate::Context as Cli;
 
 #[derive(Args)]
 pub struct AuditArgs {
     /// Backbone to audit
-    #[arg(long, value_enum)]
-    backbone: Backbone,
-    /// Query provider; defaults to the backbone's own
-    #[arg(long, value_enum)]
-    queries: Option<QueriesArg>,
-    /// Number of mixed queries N (with --queries maq; default: the paper's value for the backbone)
     #[arg(long)]
-    num_queries: Option<usize>,
-    /// Router of the mixture (default: the paper's choice for the backbone)
-    #[arg(long, value_enum)]
-    router: Option<RouterArg>,
+    backbone: String,
     /// Backbone config file (JSON) or checkpoint directory (openvla-oft: also the Hugging Face layout, with
-    /// --preset for what its files do not store) instead of the default geometry
+    /// --preset for what its files do not store) instead of a preset's geometry
     #[arg(long, visible_alias = "checkpoint")]
     config: Option<PathBuf>,
-    /// Named geometry of the backbone (openvla-oft: libero, aloha or tiny; default libero)
+    /// Named geometry of the backbone (act: aloha, sim; openvla-oft: libero, aloha, tiny; ...) [default: the
+    /// backbone's first]
     #[arg(long)]
     preset: Option<String>,
+    #[command(flatten)]
+    queries: QueryArgs,
     /// Print one JSON object instead of a table
     #[arg(long)]
     json: bool,
-    /// openvla-oft: also project the memory of LoRA fine-tuning (bf16 base weights; f32 LoRA and heads with
-    /// their gradients and AdamW state; activations not included)
+    /// Also project the memory of LoRA fine-tuning (bf16 base weights; f32 LoRA and the modules trained in
+    /// full with their gradients and AdamW state; activations not included), for backbones with LoRA targets
     #[arg(long)]
     memory: bool,
     /// LoRA rank for --memory
@@ -61,22 +37,23 @@ pub struct AuditArgs {
     lora_rank: usize,
 }
 
-pub fn run(args: AuditArgs) -> anyhow::Result<()> {
-    let queries = match args.queries {
-        None => QueryChoice::Default,
-        Some(QueriesArg::Fixed) => QueryChoice::Fixed,
-        Some(QueriesArg::Placeholder) => QueryChoice::Placeholder,
-        Some(QueriesArg::Maq) => QueryChoice::Mixture { num_queries: args.num_queries, router: args.router.map(router_name) },
+pub fn run(args: AuditArgs, cli: &Cli) -> anyhow::Result<()> {
+    let backbone = cli.registry.get(&args.backbone)?;
+    cli.registry.check_options(backbone, &cli.options)?;
+    let request = ModelRequest {
+        config: args.config.as_deref(),
+        preset: args.preset.as_deref(),
+        queries: args.queries.choice(),
+        chunk_size: None,
+        options: &cli.options,
     };
-    if args.num_queries.is_some() && !matches!(queries, QueryChoice::Mixture { .. }) {
-        anyhow::bail!("--num-queries only applies with --queries maq");
-    }
-    if args.router.is_some() && !matches!(queries, QueryChoice::Mixture { .. }) {
-        anyhow::bail!("--router only applies with --queries maq");
-    }
-    let audit = backbones::audit(args.backbone, &queries, args.config.as_deref(), args.preset.as_deref())?;
+    let audit = backbone.audit(&request)?;
     let memory = match args.memory {
-        true => Some(backbones::finetune_memory(args.backbone, &queries, args.config.as_deref(), args.preset.as_deref(), args.lora_rank)?),
+        true if backbone.lora_targets().is_none() => {
+            let with_lora: Vec<&str> = cli.registry.names().into_iter().filter(|n| cli.registry.get(n).is_ok_and(|b| b.lora_targets().is_some())).collect();
+            bail!("--memory projects LoRA fine-tuning, which {} does not offer (backbones with LoRA targets: {})", backbone.name(), with_lora.join(", "))
+        }
+        true => Some(backbone.finetune_memory(&request, args.lora_rank, maq::ComputeDtype::Bf16)?),
         false => None,
     };
     if args.json {
@@ -94,12 +71,12 @@ pub fn run(args: AuditArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn memory_table(m: &maq_openvla_oft::finetune::FinetuneMemory, rank: usize) -> String {
+fn memory_table(m: &FinetuneMemory, rank: usize) -> String {
     let gib = |b: usize| format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64);
     let trainable = m.lora_params + m.trained_in_full_params;
     let rows = [
         (format!("base weights ({}, frozen)", m.base_dtype), thousands(m.base_params), gib(m.base_bytes)),
-        (format!("LoRA r={rank} + heads/FiLM/queries (f32)"), thousands(trainable), gib(m.trainable_weight_bytes)),
+        (format!("LoRA r={rank} + modules trained in full (f32)"), thousands(trainable), gib(m.trainable_weight_bytes)),
         ("their gradients (f32)".into(), thousands(trainable), gib(m.gradient_bytes)),
         ("AdamW moments (2 × f32)".into(), thousands(2 * trainable), gib(m.optimizer_bytes)),
     ];
@@ -113,14 +90,6 @@ projected LoRA fine-tuning memory (activations not included)
     out += &format!("  {:<44} {:>15}  {:>10}
 ", "total", "", gib(m.total_bytes));
     out
-}
-
-fn router_name(r: RouterArg) -> &'static str {
-    match r {
-        RouterArg::Latent => "latent",
-        RouterArg::Token => "token",
-        RouterArg::Mean => "mean",
-    }
 }
 
 /// `12345678` → `12,345,678`.

@@ -68,9 +68,12 @@ enum DataCommand {
         out: PathBuf,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Top camera size HxW (e.g. 64x80), or `none` for state-only episodes
+        /// Top camera size HxW (e.g. 64x80; 8 to 2048 per side), or `none` for state-only episodes
         #[arg(long, default_value = "64x80", value_parser = parse_image_size)]
         image: ImageSize,
+        /// Replace --out if it exists (otherwise an existing file is an error)
+        #[arg(long)]
+        overwrite: bool,
     },
 }
 
@@ -98,6 +101,9 @@ pub fn open_dataset(path: &Path, fps: Option<f64>, features: &[String]) -> anyho
     }
 }
 
+/// The largest rendered camera side: a 2048×2048 episode of 400 frames is already 5 GB of pixels.
+const MAX_IMAGE_SIDE: usize = 2048;
+
 /// A camera size, or none.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageSize(pub Option<(usize, usize)>);
@@ -108,24 +114,27 @@ pub fn parse_image_size(text: &str) -> Result<ImageSize, String> {
     }
     let parsed = text.split_once('x').and_then(|(h, w)| Some((h.parse::<usize>().ok()?, w.parse::<usize>().ok()?)));
     match parsed {
-        Some((h, w)) if h >= 8 && w >= 8 => Ok(ImageSize(Some((h, w)))),
-        _ => Err(format!("'{text}' is not HxW (at least 8x8, e.g. 64x80) or none")),
+        Some((h, w)) if (8..=MAX_IMAGE_SIDE).contains(&h) && (8..=MAX_IMAGE_SIDE).contains(&w) => Ok(ImageSize(Some((h, w)))),
+        _ => Err(format!("'{text}' is not HxW (8 to {MAX_IMAGE_SIDE} per side, e.g. 64x80) or none")),
     }
 }
 
-/// Generates expert demonstrations and writes them to `out` (MCAP); returns the dataset.
-pub fn generate(cfg: &DemoConfig, out: &Path) -> anyhow::Result<Arc<InMemoryDataset>> {
+/// Generates expert demonstrations and writes them to `out` (MCAP), replacing an existing file only when
+/// `overwrite`; returns the dataset.
+pub fn generate(cfg: &DemoConfig, out: &Path, overwrite: bool) -> anyhow::Result<Arc<InMemoryDataset>> {
     if out.extension().and_then(|e| e.to_str()) != Some("mcap") {
         bail!("{}: the output must be an .mcap file", out.display());
+    }
+    if out.exists() && !overwrite {
+        bail!("{} exists: pass --overwrite to replace it, or choose another --out", out.display());
     }
     if cfg.episodes_per_task == 0 {
         bail!("--episodes must be at least 1");
     }
-    let bar = indicatif::ProgressBar::new((cfg.tasks.len() * cfg.episodes_per_task) as u64).with_prefix("demos");
-    bar.set_style(indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes  eta {eta}").expect("valid template"));
+    let bar = crate::progress::Progress::new("demos", (cfg.tasks.len() * cfg.episodes_per_task) as u64, 0, "episodes");
     let (dataset, summary) = generate_demos(cfg, &mut || bar.inc(1))?;
     maq_data::write_mcap(out, &dataset)?;
-    bar.finish_and_clear();
+    bar.finish();
     for (task, kept, attempts) in &summary.per_task {
         eprintln!("{}: {kept} expert episodes ({} of {attempts} attempts failed and were dropped)", task.name(), attempts - kept);
     }
@@ -181,10 +190,10 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
             println!("{} → {}: {} episodes, {frames} frames at {} fps", input.display(), output.display(), ds.num_episodes(), ds.fps());
             Ok(())
         }
-        DataCommand::Generate { env, episodes, out, seed, image } => {
+        DataCommand::Generate { env, episodes, out, seed, image, overwrite } => {
             let tasks = maq_eval::sim::Task::parse_env(&env).map_err(anyhow::Error::msg)?;
             let cfg = DemoConfig { tasks, episodes_per_task: episodes, seed, image_size: image.0 };
-            generate(&cfg, &out)?;
+            generate(&cfg, &out, overwrite)?;
             Ok(())
         }
     }

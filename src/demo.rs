@@ -8,9 +8,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use candle_core::Device;
 use clap::Args;
-use maq_act::ActConfig;
+use maq::{Backbone, ModelRequest, QueryChoice, QueryKind, Runtime};
 use maq_data::EpisodeDataset;
 use maq_eval::demos::DemoConfig;
 use maq_eval::sim::Task;
@@ -18,15 +17,22 @@ use maq_eval::Execution;
 
 use crate::data::{parse_image_size, ImageSize};
 use crate::eval::{evaluate, table, write_outputs, EvalReport, EvalSettings};
-use crate::train::{train_act, ActTraining, TrainQueries};
+use crate::train::{train, RecipeOverrides, TrainJob};
+use crate::Context as Cli;
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Output directory: demos.mcap, act/ and maq-act/ (checkpoints, metrics, eval), plots/, report.md
+    /// Backbone to compare its own queries with MAQ on [default: the first registered, act]
+    #[arg(long)]
+    backbone: Option<String>,
+    /// The backbone's geometry [default: its preset for the built-in simulator, e.g. act's `sim`]
+    #[arg(long)]
+    preset: Option<String>,
+    /// Output directory: demos.mcap, one directory per policy (checkpoints, metrics, eval), plots/, report.md
     #[arg(long, default_value = "runs/demo")]
     out: PathBuf,
-    /// A short version (fewer demos, steps and evaluation episodes; about 1.5 minutes) to try the pipeline out;
-    /// its success rates mean little
+    /// A short version (fewer demos, steps and evaluation episodes) to try the pipeline out; its success
+    /// rates mean little
     #[arg(long)]
     quick: bool,
     /// Tasks: builtin:transfer-cube, builtin:insertion or builtin:all (one policy learns all of them)
@@ -40,32 +46,27 @@ pub struct DemoArgs {
     steps: Option<usize>,
     #[arg(long, default_value_t = 32)]
     batch_size: usize,
-    /// Number of mixed queries N of MAQ-ACT
-    #[arg(long, default_value_t = 8)]
-    num_queries: usize,
+    /// Number of mixed queries N of the MAQ policy [default: the paper's value for the backbone]
+    #[arg(long)]
+    num_queries: Option<usize>,
     /// Evaluation episodes per task and policy [default: 50, --quick 10]
     #[arg(long)]
     eval_episodes: Option<usize>,
     /// Seed of the demos, the training runs and the evaluation
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Also feed the policies the top camera at HxW (e.g. 64x80); much slower on a CPU
+    /// Also feed the policies the top camera at HxW (e.g. 64x80); much slower on a CPU (backbones that read
+    /// only images, e.g. openvla-oft, need it)
     #[arg(long, value_parser = parse_image_size)]
     camera: Option<ImageSize>,
 }
 
-/// The demo's ACT (configs/act_builtin_sim.json): LeRobot's architecture at a CPU-sized width (64, 4
-/// heads, feed-forward 256, 2 encoder layers, 1 decoder layer, 1 VAE encoder layer), chunks of 20 steps
-/// (0.4 s), every input standardized (the object state too), and a learning rate suited to a few thousand
-/// steps.
-pub fn demo_act_config() -> ActConfig {
-    serde_json::from_str(include_str!("../configs/act_builtin_sim.json")).expect("configs/act_builtin_sim.json is an ACT config")
-}
-
 struct PolicyRun {
-    name: &'static str,
+    name: String,
+    describe: String,
     train_seconds: f64,
     final_loss: Option<f64>,
+    trainer: maq::trainer::TrainerConfig,
     report: EvalReport,
 }
 
@@ -74,9 +75,19 @@ fn load_average() -> Option<f64> {
     std::fs::read_to_string("/proc/loadavg").ok()?.split_whitespace().next()?.parse().ok()
 }
 
-pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+/// The two policies the demo compares: the backbone's own queries, and MAQ.
+fn variants(backbone: &dyn Backbone, num_queries: Option<usize>) -> [(String, QueryChoice); 2] {
+    let own = QueryChoice { kind: Some(backbone.queries().default), ..Default::default() };
+    let maq = QueryChoice { kind: Some(QueryKind::Maq), num_queries, router: None };
+    [(backbone.name().to_string(), own), (format!("maq-{}", backbone.name()), maq)]
+}
+
+pub fn run(args: DemoArgs, cli: &Cli) -> anyhow::Result<()> {
     let started = Instant::now();
     let load_at_start = load_average();
+    let backbone = cli.registry.get(args.backbone.as_deref().unwrap_or(cli.registry.names()[0]))?;
+    cli.registry.check_options(backbone, &cli.options)?;
+    let preset = args.preset.clone().unwrap_or_else(|| backbone.sim_preset().to_string());
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
     let episodes = args.episodes.unwrap_or(if args.quick { 20 } else { 200 });
     let steps = args.steps.unwrap_or(if args.quick { 400 } else { 6000 });
@@ -87,7 +98,7 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
     eprintln!("1/4 expert demonstrations ({episodes} per task: {})", tasks.iter().map(|t| t.name()).collect::<Vec<_>>().join(", "));
     let t0 = Instant::now();
     let demo_cfg = DemoConfig { tasks: tasks.clone(), episodes_per_task: episodes, seed: args.seed, image_size };
-    let dataset = crate::data::generate(&demo_cfg, &args.out.join("demos.mcap"))?;
+    let dataset = crate::data::generate(&demo_cfg, &args.out.join("demos.mcap"), true)?;
     let demo_seconds = t0.elapsed().as_secs_f64();
     let frames = crate::data::total_frames(dataset.as_ref())?;
 
@@ -100,39 +111,46 @@ pub fn run(args: DemoArgs) -> anyhow::Result<()> {
         parallel: 50,
     };
     let mut runs = Vec::new();
-    for (i, (name, queries)) in [("act", TrainQueries::Fixed), ("maq-act", TrainQueries::Maq)].into_iter().enumerate() {
+    for (i, (name, queries)) in variants(backbone, args.num_queries).into_iter().enumerate() {
         eprintln!("{}/4 train {name} ({steps} steps, batch {})", i + 2, args.batch_size);
-        let job = ActTraining {
-            cfg: demo_act_config(),
-            queries,
-            num_queries: args.num_queries,
-            steps,
+        let job = TrainJob {
+            backbone,
+            model: ModelRequest { config: None, preset: Some(&preset), queries, chunk_size: None, options: &cli.options },
+            dataset: dataset.clone() as Arc<dyn EpisodeDataset>,
+            dataset_name: args.out.join("demos.mcap").display().to_string(),
+            init: None,
+            lora: None,
+            runtime: Runtime::cpu(),
+            steps: Some(steps),
             batch_size: args.batch_size,
-            lr: None,
-            lr_backbone: None,
-            weight_decay: None,
-            chunk_size: None,
+            grad_accum: 1,
             seed: args.seed,
             checkpoint_every: steps,
             resume: false,
-            out: args.out.join(name),
+            overrides: RecipeOverrides::default(),
+            out: args.out.join(&name),
         };
-        let trained = train_act(dataset.clone() as Arc<dyn EpisodeDataset>, &job, name)?;
-        eprintln!("    evaluate {name} ({eval_episodes} episodes per task, temporal ensembling 0.01)");
-        let policy = crate::backbones::load_policy(&trained.checkpoint, &Device::Cpu)?;
-        let report = evaluate(&mut crate::backbones::AnyPolicy::Act(Box::new(policy)), &trained.checkpoint, &settings, name)?;
-        write_outputs(&report, &args.out.join(name).join("eval"))?;
-        runs.push(PolicyRun { name, train_seconds: trained.seconds, final_loss: trained.last.map(|(_, l)| l), report });
+        if maq::trainer::holds_run(&job.out) {
+            // The demo owns its output directory: a rerun replaces its own earlier runs.
+            std::fs::remove_dir_all(&job.out).with_context(|| format!("cannot replace the earlier demo run {}", job.out.display()))?;
+        }
+        let trained = train(&job, &name)?;
+        eprintln!("    evaluate {name} ({eval_episodes} episodes per task, {})", settings.execution);
+        let report = evaluate(trained.policy.as_ref(), &trained.checkpoint, &settings, &name)?;
+        write_outputs(&report, &args.out.join(&name).join("eval"))?;
+        let describe = trained.policy.describe();
+        runs.push(PolicyRun { name, describe, train_seconds: trained.seconds, final_loss: trained.last.map(|(_, l)| l), trainer: trained.trainer, report });
     }
 
     eprintln!("4/4 report");
-    let maq = runs.iter().find(|r| r.name == "maq-act").expect("maq-act ran");
+    let maq = &runs[1];
     // The labelled expert episodes show the gates against the expert's stages; the rollouts show the
     // policy routing on its own.
     let mut plots = maq_eval::plot_routing(&maq.report.stage_trace, None, &args.out.join("plots").join("expert-episodes"), 1)?;
     plots.extend(maq_eval::plot_routing(&maq.report.rollout_trace, None, &args.out.join("plots").join("rollouts"), 1)?);
     let machine = Machine { cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1), load: [load_at_start, load_average()] };
-    let report = render_report(&args, &tasks, episodes, frames, steps, demo_seconds, &runs, &plots, &machine, started.elapsed().as_secs_f64());
+    let setup = Setup { backbone: backbone.name(), preset: &preset, tasks: &tasks, episodes, frames, demo_seconds };
+    let report = render_report(&args, &setup, &runs, &plots, &machine, started.elapsed().as_secs_f64());
     let path = args.out.join("report.md");
     maq::io::write_atomic(&path, report.as_bytes())?;
     print!("{}", summary_table(&runs));
@@ -167,25 +185,22 @@ struct Machine {
     load: [Option<f64>; 2],
 }
 
-#[allow(clippy::too_many_arguments)]
-fn render_report(
-    args: &DemoArgs,
-    tasks: &[Task],
+/// What the demo trained on.
+struct Setup<'a> {
+    backbone: &'a str,
+    preset: &'a str,
+    tasks: &'a [Task],
     episodes: usize,
     frames: usize,
-    steps: usize,
     demo_seconds: f64,
-    runs: &[PolicyRun],
-    plots: &[PathBuf],
-    machine: &Machine,
-    total_seconds: f64,
-) -> String {
-    let cfg = demo_act_config();
+}
+
+fn render_report(args: &DemoArgs, setup: &Setup, runs: &[PolicyRun], plots: &[PathBuf], machine: &Machine, total_seconds: f64) -> String {
     let mut r = String::new();
-    let _ = writeln!(r, "# maq demo: ACT vs MAQ-ACT in the built-in simulator\n");
+    let _ = writeln!(r, "# maq demo: {} vs maq-{} in the built-in simulator\n", setup.backbone, setup.backbone);
     let _ = writeln!(r, "`maq demo{}` (maq {}), {:.0} s in all.\n", if args.quick { " --quick" } else { "" }, env!("CARGO_PKG_VERSION"), total_seconds);
     let _ = writeln!(r, "## Success\n\n{}", summary_table(runs));
-    let _ = writeln!(r, "Success = reward 4 reached during the episode; 95% Wilson intervals over the evaluation episodes. Stage NMI / purity: how well MAQ-ACT's dominant query tracks the expert's stage on held-out expert episodes (0 = unrelated, 1 = one query per stage).\n");
+    let _ = writeln!(r, "Success = reward 4 reached during the episode; 95% Wilson intervals over the evaluation episodes. Stage NMI / purity: how well the MAQ policy's dominant query tracks the expert's stage on held-out expert episodes (0 = unrelated, 1 = one query per stage).\n");
     for run in runs {
         let _ = writeln!(r, "### {}\n\n{}", run.name, table(&run.report));
         if let Some(a) = run.report.stage_agreement_all_tasks {
@@ -193,34 +208,41 @@ fn render_report(
         }
     }
     let _ = writeln!(r, "## Settings\n");
-    let _ = writeln!(r, "- Demonstrations: {episodes} successful scripted-expert episodes per task ({}), {frames} frames at 50 fps, seed {}.", tasks.iter().map(|t| t.name()).collect::<Vec<_>>().join(", "), args.seed);
+    let tasks: Vec<&str> = setup.tasks.iter().map(|t| t.name()).collect();
+    let _ = writeln!(r, "- Demonstrations: {} successful scripted-expert episodes per task ({}), {} frames at 50 fps, seed {}.", setup.episodes, tasks.join(", "), setup.frames, args.seed);
     let inputs = if args.camera.and_then(|c| c.0).is_some() { "arm state (8), object state (8) and the top camera" } else { "arm state (8) and object state (8: object positions and the task one-hot)" };
     let _ = writeln!(r, "- Inputs: {inputs}; actions: the arms' 8 position/gripper targets.");
-    let _ = writeln!(
-        r,
-        "- ACT: width {}, {} heads, feed-forward {}, {} encoder / {} decoder / {} VAE encoder layers, latent {}, chunk {}, dropout {}, KL weight {}.",
-        cfg.dim_model, cfg.n_heads, cfg.dim_feedforward, cfg.n_encoder_layers, cfg.n_decoder_layers, cfg.n_vae_encoder_layers, cfg.latent_dim, cfg.chunk_size, cfg.dropout, cfg.kl_weight
-    );
-    let _ = writeln!(r, "- MAQ-ACT: the same, with N = {} queries and the latent pooling router over the encoder memory; router temperature annealed 2.0 → 0.5 over training, load-balancing weight 0.01.", args.num_queries);
-    let _ = writeln!(r, "- Training (each policy): {steps} steps, batch {}, AdamW lr {} (backbone {}), weight decay {}, gradient clip 10, seed {}.", args.batch_size, cfg.optimizer_lr, cfg.optimizer_lr_backbone, cfg.optimizer_weight_decay, args.seed);
+    for run in runs {
+        let t = &run.trainer;
+        let groups: Vec<String> = t.group_lr.iter().map(|(g, lr)| format!("{g} {lr}")).collect();
+        let groups = if groups.is_empty() { String::new() } else { format!(" ({})", groups.join(", ")) };
+        let clip = t.grad_clip_norm.map(|c| format!(", gradient clip {c}")).unwrap_or_default();
+        let _ = writeln!(r, "- {} (preset `{}`): {}.", run.name, setup.preset, run.describe);
+        let _ = writeln!(
+            r,
+            "  Training: {} steps, batch {}, AdamW lr {}{groups}, weight decay {}{clip}, {:?} schedule, seed {}.",
+            t.steps, args.batch_size, t.lr, t.weight_decay, t.lr_schedule, t.seed
+        );
+    }
     if let Some(run) = runs.first() {
         let s = &run.report.settings;
-        let _ = writeln!(r, "- Evaluation: {} episodes per task from seeded initial states disjoint from the demos', temporal ensembling m = 0.01, {} held-out expert episodes per task for the stage agreement.", s.episodes, s.stage_episodes);
+        let _ = writeln!(r, "- Evaluation: {} episodes per task from seeded initial states disjoint from the demos', {}, {} held-out expert episodes per task for the stage agreement.", s.episodes, s.execution, s.stage_episodes);
     }
     let load = |l: Option<f64>| l.map(|v| format!("{v:.1}")).unwrap_or_else(|| "unknown".into());
     let _ = writeln!(
         r,
-        "\n## Timings\n\n{} cores; load average {} at the start, {} at the end (other work on the machine slows every step).\n\n| step | seconds |\n|---|---|\n| demonstrations | {demo_seconds:.1} |",
+        "\n## Timings\n\n{} cores; load average {} at the start, {} at the end (other work on the machine slows every step).\n\n| step | seconds |\n|---|---|\n| demonstrations | {:.1} |",
         machine.cores,
         load(machine.load[0]),
-        load(machine.load[1])
+        load(machine.load[1]),
+        setup.demo_seconds
     );
     for run in runs {
         let loss = run.final_loss.map(|l| format!(" (final loss {l:.4})")).unwrap_or_default();
         let _ = writeln!(r, "| train {}{loss} | {:.1} |\n| evaluate {} | {:.1} |", run.name, run.train_seconds, run.name, run.report.seconds);
     }
     if !plots.is_empty() {
-        let _ = writeln!(r, "\n## Routing (MAQ-ACT)\n\nOn held-out expert episodes (background bands: the expert's stage), then in the policy's own rollouts.\n");
+        let _ = writeln!(r, "\n## Routing (maq-{})\n\nOn held-out expert episodes (background bands: the expert's stage), then in the policy's own rollouts.\n", setup.backbone);
         for p in plots {
             let relative = p.strip_prefix(&args.out).unwrap_or(p);
             let _ = writeln!(r, "![{}]({})\n", relative.display(), relative.display());

@@ -8,15 +8,18 @@ use anyhow::Context;
 use clap::Args;
 use maq_eval::rollout::{rollout, routing_on_expert_episodes};
 use maq_eval::sim::Task;
-use maq_eval::{ChunkPolicy, Execution, RolloutConfig, RoutingTrace, StageAgreement, TaskReport};
+use maq::Policy;
+use maq_eval::{Execution, RolloutConfig, RoutingTrace, StageAgreement, TaskReport};
 use serde::Serialize;
 
-use crate::backbones;
+use crate::args::RuntimeArgs;
+use crate::progress::Progress;
+use crate::Context as Cli;
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Policy directory, ACT or OpenVLA-OFT (or a `maq train` / `maq finetune` output directory: its newest
-    /// checkpoint is used)
+    /// Policy directory of any registered backbone (or a `maq train` / `maq finetune` output directory: its
+    /// newest checkpoint is used)
     #[arg(long)]
     checkpoint: PathBuf,
     /// Environment: builtin:transfer-cube, builtin:insertion, builtin:all, or a comma-separated list; or
@@ -59,6 +62,8 @@ pub struct EvalArgs {
     /// Print the report as JSON instead of a table
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
 }
 
 /// How an evaluation runs.
@@ -88,17 +93,16 @@ pub struct EvalReport {
 }
 
 /// Evaluates `policy` on every task of `settings`, with a progress bar labelled `label`.
-pub fn evaluate(policy: &mut dyn ChunkPolicy, checkpoint: &Path, settings: &EvalSettings, label: &str) -> anyhow::Result<EvalReport> {
+pub fn evaluate(policy: &dyn Policy, checkpoint: &Path, settings: &EvalSettings, label: &str) -> anyhow::Result<EvalReport> {
     let started = Instant::now();
     let tasks: Vec<Task> = settings.tasks.iter().map(|t| Task::from_name(t).with_context(|| format!("unknown task {t}"))).collect::<anyhow::Result<_>>()?;
     let per_task = settings.episodes * settings.seeds.len();
-    let bar = indicatif::ProgressBar::new((tasks.len() * per_task) as u64).with_prefix(label.to_string());
-    bar.set_style(indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} episodes  eta {eta}  {msg}").expect("valid template"));
+    let bar = Progress::new(label, (tasks.len() * per_task) as u64, 0, "episodes");
     let mut rollout_trace = RoutingTrace::default();
     let mut stage_trace = RoutingTrace::default();
     let mut reports = Vec::new();
     for (i, &task) in tasks.iter().enumerate() {
-        bar.set_message(task.name());
+        bar.set_message(task.name().to_string());
         let mut outcomes = Vec::new();
         for (j, &seed) in settings.seeds.iter().enumerate() {
             let cfg = RolloutConfig { task, episodes: settings.episodes, seed, execution: settings.execution, parallel: settings.parallel, first_episode: j * settings.episodes };
@@ -112,7 +116,7 @@ pub fn evaluate(policy: &mut dyn ChunkPolicy, checkpoint: &Path, settings: &Eval
         let agreement = stage_trace.stage_agreement(|r| r.task == task.name());
         reports.push(TaskReport::new(task, outcomes, agreement));
     }
-    bar.finish_and_clear();
+    bar.finish();
     // Across tasks the stage names are pooled: "grasp" of the cube and of the peg count as one primitive,
     // as the claim that queries specialize into shared primitives has it.
     let stage_agreement_all_tasks = stage_trace.stage_agreement(|_| true);
@@ -172,7 +176,7 @@ pub fn execution(temporal_ensemble: Option<f64>, n_action_steps: Option<usize>) 
     }
 }
 
-pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+pub fn run(args: EvalArgs, cli: &Cli) -> anyhow::Result<()> {
     if let Some(task) = args.env.strip_prefix("aloha:") {
         return run_aloha(&args, task);
     }
@@ -180,10 +184,9 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if args.episodes == 0 || args.seeds == 0 {
         anyhow::bail!("--episodes and --seeds must be at least 1");
     }
-    // Any trained policy: ACT, or OpenVLA-OFT on the CPU in the dtype it was fine-tuned in (it reads the
-    // task's instruction, which every observation batch carries).
-    let cpu = backbones::DeviceArgs { device: "cpu".into(), dtype: None };
-    let mut policy = backbones::load_any_policy(&args.checkpoint, &backbones::OftCheckpointArgs::default(), &cpu)?;
+    // Any trained policy; language-conditioned ones read the task's instruction, which every observation
+    // batch carries.
+    let (policy, _) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
     let settings = EvalSettings {
         tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
         episodes: args.episodes,
@@ -192,7 +195,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         stage_episodes: args.stage_episodes,
         parallel: args.parallel,
     };
-    let report = evaluate(&mut policy, &args.checkpoint, &settings, "eval")?;
+    let report = evaluate(policy.as_ref(), &args.checkpoint, &settings, "eval")?;
     if let Some(dir) = &args.out {
         write_outputs(&report, dir)?;
     }
@@ -209,7 +212,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         if let Some(a) = report.stage_agreement_all_tasks {
             println!("dominant query vs expert stage, all tasks: NMI {:.3}, purity {:.3} over {} steps", a.nmi, a.purity, a.steps);
         }
-        println!("{:.1} s; {:?}", report.seconds, settings.execution);
+        println!("{:.1} s; {}", report.seconds, settings.execution);
         if let Some(dir) = &args.out {
             println!("wrote {}", dir.join("eval.json").display());
         }

@@ -8,24 +8,23 @@ use candle_core::{Device, Tensor};
 use clap::Args;
 use maq::Batch;
 
-use crate::backbones;
+use crate::args::RuntimeArgs;
+use crate::Context as Cli;
 
 #[derive(Args)]
 pub struct InferArgs {
-    /// Policy directory: a LeRobot ACT policy (config.json + model.safetensors + processors), an OpenVLA-OFT
-    /// checkpoint in its Hugging Face layout, or a maq checkpoint
+    /// Policy directory of any registered backbone (a LeRobot ACT policy, an OpenVLA-OFT checkpoint in its
+    /// Hugging Face layout, a maq checkpoint, or a `maq train` output directory: its newest checkpoint)
     #[arg(long)]
     checkpoint: PathBuf,
-    /// Task instruction for language-conditioned policies (OpenVLA-OFT): once for the whole batch, or once
-    /// per sample in batch order
+    /// Task instruction for language-conditioned policies (OpenVLA-OFT, CLIP-RT+): once for the whole batch,
+    /// or once per sample in batch order
     #[arg(long, value_name = "TEXT")]
     instruction: Vec<String>,
     #[command(flatten)]
-    oft: backbones::OftCheckpointArgs,
-    #[command(flatten)]
-    runtime: backbones::DeviceArgs,
+    runtime: RuntimeArgs,
     /// Observation batch keyed by feature name: observation.state (B, S), observation.images.<cam>
-    /// (B, 3, H, W) in [0, 1], observation.environment_state (B, E)
+    /// (B, 3, H, W) as f32 in [0, 1] or uint8 in [0, 255] (scaled by 1/255), observation.environment_state (B, E)
     #[arg(long)]
     observation: PathBuf,
     /// Output file: `action` (B, chunk, A) un-normalized, and `gates` (B, N) for MAQ policies
@@ -33,17 +32,13 @@ pub struct InferArgs {
     out: PathBuf,
 }
 
-pub fn run(args: InferArgs) -> anyhow::Result<()> {
-    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &args.runtime)?;
+pub fn run(args: InferArgs, cli: &Cli) -> anyhow::Result<()> {
+    let (policy, _) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
     // Read on the host; the policy moves its inputs to its device.
     let observation = maq::io::load_safetensors(&args.observation, &Device::Cpu)?;
-    let mut batch = Batch::new();
-    for (k, v) in observation {
-        batch = batch.with(k, v);
-    }
+    let mut batch = Batch { tensors: observation.into_iter().collect(), instructions: Vec::new() };
     let context = || format!("observation {}", args.observation.display());
-    let language_conditioned = matches!(policy, backbones::AnyPolicy::Oft(_));
-    if language_conditioned {
+    if policy.spec().reads_language() {
         let b = batch.batch_size().with_context(context)?;
         batch.instructions = match args.instruction.len() {
             0 => bail!("this is a language-conditioned policy: pass its task with --instruction TEXT"),
@@ -54,12 +49,12 @@ pub fn run(args: InferArgs) -> anyhow::Result<()> {
     } else if !args.instruction.is_empty() {
         bail!("--instruction is for language-conditioned policies; {} is not one", args.checkpoint.display());
     }
-    let (action, routing) = policy.predict_chunk(&batch).with_context(context)?;
+    let prediction = policy.predict(&batch).with_context(context)?;
     let mut out: HashMap<String, Tensor> = HashMap::new();
-    let dims = action.dims().to_vec();
-    out.insert("action".into(), action.contiguous()?);
-    if let Some(gates) = routing {
-        out.insert("gates".into(), gates.contiguous()?);
+    let dims = prediction.actions.dims().to_vec();
+    out.insert("action".into(), prediction.actions.contiguous()?);
+    if let Some(routing) = prediction.routing {
+        out.insert("gates".into(), routing.gates.contiguous()?);
     }
     maq::io::save_safetensors(&out, &args.out)?;
     eprintln!("wrote {} ({} × {} × {} actions{})", args.out.display(), dims[0], dims[1], dims[2], if out.contains_key("gates") { ", gates" } else { "" });

@@ -13,6 +13,16 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = libmimalloc_sys::mi_option_use_numa_nodes - 1;
 const _: () = assert!(libmimalloc_sys::mi_option_use_numa_nodes == 16);
 
+/// Lets a closed stdout (`maq eval | head`) end the process quietly, as Unix tools do, instead of a panic
+/// in `println!`. Not for `maq serve`: there a client hanging up must cost an error on its socket only.
+pub fn exit_quietly_on_closed_stdout() {
+    #[cfg(unix)]
+    // SAFETY: restoring the default disposition of one signal; the command has started no thread yet.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 /// Both settings below. Call first thing in `main`, before any thread starts.
 pub fn configure() {
     keep_freed_memory();

@@ -4,11 +4,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::Args;
-use maq::QueryConfig;
+use maq::QueryKind;
 use maq_eval::server::{CameraMap, PolicyServer, ServerConfig};
 use maq_eval::Execution;
 
-use crate::backbones;
+use crate::args::RuntimeArgs;
+use crate::Context as Cli;
 
 #[derive(Args)]
 #[command(after_help = "Reply to each request (msgpack map):
@@ -61,20 +62,16 @@ pub struct ServeArgs {
     #[arg(long)]
     quiet: bool,
     #[command(flatten)]
-    oft: backbones::OftCheckpointArgs,
-    #[command(flatten)]
-    runtime: backbones::DeviceArgs,
+    runtime: RuntimeArgs,
 }
 
-pub fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let policy = backbones::load_any_policy(&args.checkpoint, &args.oft, &args.runtime)?;
-    // A Hub repository id (with --features hf-hub) is no local path: report it as given.
-    let dir = if args.checkpoint.exists() { backbones::policy_dir(&args.checkpoint)? } else { args.checkpoint.clone() };
+pub fn run(args: ServeArgs, cli: &Cli) -> anyhow::Result<()> {
+    let (policy, dir) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
     let spec = policy.spec().clone();
-    let queries = policy.queries();
+    let queries = policy.query_provider();
     let mut metadata = vec![
         ("policy".into(), rmpv::Value::from(spec.backbone.as_str())),
-        ("queries".into(), queries.kind().into()),
+        ("queries".into(), queries.kind().name().into()),
         ("checkpoint".into(), dir.display().to_string().into()),
         ("action_dim".into(), (spec.action_dim as u64).into()),
         ("chunk_size".into(), (spec.chunk_size as u64).into()),
@@ -83,8 +80,8 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             rmpv::Value::Map(spec.inputs.iter().map(|f| (f.name.as_str().into(), rmpv::Value::Array(f.shape.iter().map(|d| (*d as u64).into()).collect()))).collect()),
         ),
     ];
-    if let QueryConfig::Mixture(m) = queries {
-        metadata.push(("num_queries".into(), (m.num_queries as u64).into()));
+    if queries.kind() == QueryKind::Maq {
+        metadata.push(("num_queries".into(), (queries.num_queries() as u64).into()));
     }
     let execution = match (args.temporal_ensemble, args.n_action_steps) {
         (Some(m), _) => Some(Execution::TemporalEnsemble(m)),

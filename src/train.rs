@@ -1,231 +1,351 @@
-//! `maq train`: train ACT or MAQ-ACT on a dataset of demonstrations with the generic trainer.
+//! `maq train` and `maq finetune`: train any registered backbone on a dataset of demonstrations with the
+//! generic trainer (the backbone's reference recipe, overridden by the flags), from scratch or from a
+//! checkpoint, in full or with LoRA; `maq finetune` is `maq train` with `--lora` required.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use candle_core::Device;
-use clap::{Args, ValueEnum};
-use maq::trainer::{Trainer, TrainerConfig};
-use maq::{BatchSource, NormMode, Normalizer, Policy, QueryConfig};
-use maq_act::{ActConfig, ActPolicy};
+use clap::Args;
+use maq::trainer::{latest_checkpoint, Start, Trainer, TrainerConfig};
+use maq::{Backbone, DatasetSummary, LoraRequest, LrSchedule, Policy, Runtime, TrainRequest, TrainingRecipe};
 use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
 
-use crate::backbones::Backbone;
-
-#[derive(Clone, Copy, Debug, PartialEq, ValueEnum)]
-pub enum TrainQueries {
-    /// ACT's own learned query embedding
-    Fixed,
-    /// A Mixture of Action Queries with the latent pooling router (MAQ-ACT)
-    Maq,
-}
+use crate::args::{ModelArgs, RuntimeArgs};
+use crate::progress::Progress;
+use crate::Context as Cli;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Backbone to train
-    #[arg(long, value_enum, default_value = "act")]
-    backbone: Backbone,
-    /// Action queries
-    #[arg(long, value_enum, default_value = "fixed")]
-    queries: TrainQueries,
-    /// Number of mixed queries N (with --queries maq)
-    #[arg(long, default_value_t = 8)]
-    num_queries: usize,
-    /// Dataset: an MCAP episode file (ROS 2 schemas, as `maq data generate` writes them or recorded on a robot)
-    /// or a LeRobot v3.0 dataset directory
+    /// Backbone to train (see `maq --help`) [default for `maq train`: the first registered, act]
+    #[arg(long)]
+    backbone: Option<String>,
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Checkpoint to start from (fine-tuning): a policy directory of the backbone (LeRobot ACT, OpenVLA-OFT's
+    /// Hugging Face layout with --preset naming what its files do not store, ...). Without it the weights
+    /// are freshly initialized
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Dataset: an MCAP episode file (ROS 2 schemas, as `maq data generate` writes them or recorded on a
+    /// robot) or a LeRobot v3.0 dataset directory
     #[arg(long)]
     dataset: PathBuf,
     /// Frame rate to align a foreign MCAP recording on (files written by maq and LeRobot datasets carry theirs)
     #[arg(long)]
     fps: Option<f64>,
-    /// Output directory: metrics.csv and checkpoints/step_N (LeRobot policy layout)
+    /// Output directory: metrics.csv and checkpoints/step_N (the backbone's checkpoint layout; LeRobot's for ACT)
     #[arg(long)]
     out: PathBuf,
-    /// ACT config (JSON, LeRobot's field names) for the architecture; features come from the dataset.
-    /// Without it: LeRobot's defaults
+    /// Training steps [default: the backbone's recipe: ACT 100k, OpenVLA-OFT 150k]
     #[arg(long)]
-    config: Option<PathBuf>,
-    /// Training steps
-    #[arg(long, default_value_t = 100_000)]
-    steps: usize,
+    steps: Option<usize>,
+    /// Samples per micro-batch
     #[arg(long, default_value_t = 8)]
     batch_size: usize,
-    /// Learning rate (default: the config's optimizer_lr, LeRobot 1e-5)
+    /// Micro-batches whose gradients add up to one optimizer step
+    #[arg(long, default_value_t = 1)]
+    grad_accum: usize,
+    /// Learning rate [default: the backbone's: ACT the config's optimizer_lr (LeRobot 1e-5), OpenVLA-OFT 5e-4]
     #[arg(long)]
     lr: Option<f64>,
-    /// Learning rate of the vision backbone (default: the config's optimizer_lr_backbone)
+    /// Learning rate of the parameter group `backbone` (ACT's vision backbone) [default: the backbone's]
     #[arg(long)]
     lr_backbone: Option<f64>,
-    /// AdamW weight decay (default: the config's optimizer_weight_decay)
+    /// AdamW weight decay [default: the backbone's]
     #[arg(long)]
     weight_decay: Option<f64>,
-    /// Actions per chunk (default: the config's chunk_size)
+    /// Clip the global gradient norm to this value [default: the backbone's: ACT 10, OpenVLA-OFT 1]
+    #[arg(long)]
+    grad_clip: Option<f64>,
+    /// Multiply the learning rate by 0.1 every this many steps (OpenVLA-OFT: once, at 100k); 0 = constant
+    /// [default: the backbone's schedule]
+    #[arg(long)]
+    lr_decay_every: Option<usize>,
+    /// Actions per chunk [default: the config's]
     #[arg(long)]
     chunk_size: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Save a checkpoint every this many steps (and after the last)
-    #[arg(long, default_value_t = 10_000)]
+    #[arg(long, visible_alias = "save-every", default_value_t = 10_000)]
     checkpoint_every: usize,
-    /// Continue from the newest checkpoint in --out, to the same result as an uninterrupted run
-    #[arg(long)]
+    /// Continue the run in --out from its newest checkpoint, to the same result as an uninterrupted run
+    #[arg(long, conflicts_with = "overwrite")]
     resume: bool,
+    /// Start a new run in --out even if it holds one: the old run is moved aside to OUT.replaced-<time>
+    #[arg(long)]
+    overwrite: bool,
+    /// Train LoRA adapters on the frozen base instead of every weight (backbones that declare LoRA targets)
+    #[arg(long)]
+    lora: bool,
+    /// LoRA rank r
+    #[arg(long, default_value_t = 32)]
+    lora_rank: usize,
+    /// LoRA alpha (the update is scaled by alpha / r)
+    #[arg(long, default_value_t = 16.0)]
+    lora_alpha: f64,
+    #[arg(long, default_value_t = 0.0)]
+    lora_dropout: f32,
+    /// After training, also write the base weights with LoRA folded in (safetensors shards + index) in OUT/merged
+    #[arg(long, requires = "lora")]
+    merge: bool,
+    #[command(flatten)]
+    runtime: RuntimeArgs,
 }
 
-/// LeRobot's ACT default: images, state and actions standardized; environment state as is.
-fn default_norm_map() -> BTreeMap<String, NormMode> {
-    [("VISUAL", NormMode::MeanStd), ("STATE", NormMode::MeanStd), ("ACTION", NormMode::MeanStd)].into_iter().map(|(k, v)| (k.to_string(), v)).collect()
-}
-
-/// One ACT / MAQ-ACT training run, as the command line and the demo describe it.
-pub struct ActTraining {
-    /// Architecture (features are taken from the dataset).
-    pub cfg: ActConfig,
-    pub queries: TrainQueries,
-    pub num_queries: usize,
-    pub steps: usize,
-    pub batch_size: usize,
+/// Flags that override the backbone's recipe.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RecipeOverrides {
     pub lr: Option<f64>,
     pub lr_backbone: Option<f64>,
     pub weight_decay: Option<f64>,
-    pub chunk_size: Option<usize>,
+    pub grad_clip: Option<f64>,
+    pub lr_decay_every: Option<usize>,
+}
+
+impl RecipeOverrides {
+    fn apply(&self, mut recipe: TrainingRecipe) -> TrainingRecipe {
+        recipe.lr = self.lr.unwrap_or(recipe.lr);
+        if let Some(lr) = self.lr_backbone {
+            recipe.group_lr.insert("backbone".into(), lr);
+        }
+        recipe.weight_decay = self.weight_decay.unwrap_or(recipe.weight_decay);
+        recipe.grad_clip_norm = self.grad_clip.or(recipe.grad_clip_norm);
+        match self.lr_decay_every {
+            Some(0) => recipe.lr_schedule = LrSchedule::Constant,
+            Some(step_size) => recipe.lr_schedule = LrSchedule::StepDecay { step_size, gamma: 0.1 },
+            None => {}
+        }
+        recipe
+    }
+}
+
+/// One training run, as `maq train`, `maq finetune` and `maq demo` describe it.
+pub struct TrainJob<'a> {
+    pub backbone: &'a dyn Backbone,
+    pub model: maq::ModelRequest<'a>,
+    pub dataset: Arc<dyn EpisodeDataset>,
+    /// Where the dataset came from, for messages and the run's settings.
+    pub dataset_name: String,
+    pub init: Option<&'a Path>,
+    pub lora: Option<LoraRequest>,
+    pub runtime: Runtime,
+    pub steps: Option<usize>,
+    pub batch_size: usize,
+    pub grad_accum: usize,
     pub seed: u64,
     pub checkpoint_every: usize,
     pub resume: bool,
+    pub overrides: RecipeOverrides,
     pub out: PathBuf,
 }
 
 /// What a run did.
 pub struct Trained {
+    pub policy: Box<dyn Policy>,
     /// The newest checkpoint (a policy directory).
     pub checkpoint: PathBuf,
     /// Steps done and the last loss in this invocation (`None` when it had nothing left to do).
     pub last: Option<(usize, f64)>,
     pub seconds: f64,
+    pub trainer: TrainerConfig,
 }
 
-/// Trains ACT or MAQ-ACT on `dataset` into `job.out`, with a progress bar labelled `label`.
-pub fn train_act(dataset: Arc<dyn EpisodeDataset>, job: &ActTraining, label: &str) -> anyhow::Result<Trained> {
-    let mut cfg = job.cfg.clone();
-    cfg.set_features(dataset.features());
-    if let Some(k) = job.chunk_size {
-        cfg.chunk_size = k;
+/// The run's settings a resumed run must share (the policy's own config is in its checkpoint).
+fn run_settings(job: &TrainJob) -> BTreeMap<String, String> {
+    let mut settings = BTreeMap::from([
+        ("backbone".to_string(), job.backbone.name().to_string()),
+        ("batch_size".to_string(), job.batch_size.to_string()),
+        ("grad_accum".to_string(), job.grad_accum.to_string()),
+    ]);
+    settings.insert("lora".into(), job.lora.map(|l| format!("r {} alpha {} dropout {}", l.rank, l.alpha, l.dropout)).unwrap_or_else(|| "none".into()));
+    settings
+}
+
+/// The policy a run starts from: built for the dataset, or on --resume the run's newest checkpoint (whose
+/// queries must be the ones asked for, if any were).
+fn starting_policy(job: &TrainJob, summary: DatasetSummary) -> anyhow::Result<(Box<dyn Policy>, bool)> {
+    if !job.resume {
+        let request = TrainRequest {
+            model: job.model,
+            dataset: summary,
+            init: job.init,
+            lora: job.lora,
+            steps: job.steps,
+            seed: job.seed,
+            runtime: &job.runtime,
+        };
+        let policy = job.backbone.build(&request).with_context(|| format!("building a {} policy for {}", job.backbone.name(), job.dataset_name))?;
+        return Ok((policy, false));
     }
-    cfg.n_action_steps = cfg.n_action_steps.min(cfg.chunk_size);
-    cfg.queries = match job.queries {
-        TrainQueries::Fixed => QueryConfig::Fixed,
-        TrainQueries::Maq => {
-            let mut q = ActConfig::maq_queries(job.num_queries, cfg.dim_model);
-            if let QueryConfig::Mixture(m) = &mut q {
-                m.temperature.steps = job.steps; // anneal over the whole run
-            }
-            q
-        }
-    };
-    cfg.validate()?;
-    if let (Some(weights), false) = (&cfg.pretrained_backbone_weights, cfg.image_features().is_empty()) {
-        eprintln!(
-            "warning: the config names pretrained backbone weights ({weights}), which maq does not download: the \
-             ResNet18 starts from random weights (set \"pretrained_backbone_weights\": null to say so)"
+    let (_, dir) = latest_checkpoint(&job.out)?.with_context(|| format!("--resume: {} holds no checkpoint", job.out.display()))?;
+    let policy = job.backbone.load(&dir, &maq::LoadRequest { runtime: &job.runtime, options: job.model.options })?;
+    let q = job.model.queries;
+    let provider = policy.query_provider();
+    let asked = q.kind.is_some_and(|k| k != provider.kind()) || q.num_queries.is_some_and(|n| n != provider.num_queries());
+    if asked {
+        bail!(
+            "--resume: {} trains {} queries (N = {}), not the ones asked for; drop --queries/--num-queries or start a new run",
+            dir.display(),
+            provider.kind(),
+            provider.num_queries()
         );
     }
-
-    let stats = FeatureStats::flat(&compute_stats(dataset.as_ref())?)?;
-    let norm_map = match cfg.extra.get("normalization_mapping") {
-        Some(v) => serde_json::from_value(v.clone()).context("normalization_mapping in the config")?,
-        None => default_norm_map(),
-    };
-    let normalizer = Normalizer::new(1e-8, norm_map, &maq_act::checkpoint::normalized_features(&cfg), &stats)?;
-    let device = Device::Cpu;
-    let policy = ActPolicy::new(cfg.clone(), normalizer, job.seed, &device)?;
-    let mut sampler = ChunkSampler::new(dataset, cfg.chunk_size, job.batch_size, job.seed)?;
-    let trainer_cfg = TrainerConfig {
-        steps: job.steps,
-        seed: job.seed,
-        lr: job.lr.unwrap_or(cfg.optimizer_lr),
-        group_lr: [("backbone".to_string(), job.lr_backbone.unwrap_or(cfg.optimizer_lr_backbone))].into_iter().collect(),
-        weight_decay: job.weight_decay.unwrap_or(cfg.optimizer_weight_decay),
-        grad_clip_norm: Some(10.0),
-        lr_schedule: maq::LrSchedule::Constant,
-        checkpoint_every: job.checkpoint_every,
-        grad_accum: 1,
-    };
-    let trainer = Trainer::new(trainer_cfg, &job.out, &device)?;
-    let started = Instant::now();
-    let (_, last) = run_with_progress(&trainer, policy, &mut sampler, job.steps, job.resume, label)?;
-    let (_, checkpoint) = trainer.latest_checkpoint()?.context("training wrote no checkpoint")?;
-    Ok(Trained { checkpoint, last, seconds: started.elapsed().as_secs_f64() })
+    Ok((policy, true))
 }
 
-/// Runs `trainer` with a progress bar labelled `label` (loss, loss terms, steps/s, checkpoints); returns
-/// the trained policy and the steps done and last loss of this invocation (`None`: nothing left to do).
-pub fn run_with_progress<P: Policy>(
-    trainer: &Trainer,
-    policy: P,
-    data: &mut dyn BatchSource,
-    steps: usize,
-    resume: bool,
-    label: &str,
-) -> anyhow::Result<(P, Option<(usize, f64)>)> {
-    let start = if resume { trainer.latest_checkpoint()?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
-    let bar = indicatif::ProgressBar::new(steps as u64).with_position(start as u64).with_prefix(label.to_string());
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} steps  {per_sec}  eta {eta}  {msg}")
-            .expect("valid template"),
-    );
+/// Every input the policy reads (cameras at any size: adapters resize them) and its action width must be in
+/// the dataset, e.g. when a run resumes on another dataset than it started on.
+fn check_dataset_fits(policy: &dyn Policy, dataset: &DatasetSummary) -> anyhow::Result<()> {
+    let spec = policy.spec();
+    let has: Vec<&str> = dataset.features.iter().map(|f| f.name.as_str()).collect();
+    for f in spec.tensor_inputs() {
+        let Some(d) = dataset.features.iter().find(|d| d.name == f.name) else {
+            bail!("{}: the policy reads '{}', which the dataset lacks (it has {has:?})", dataset.name, f.name);
+        };
+        if f.kind != maq::FeatureKind::Visual && d.shape != f.shape {
+            bail!("{}: '{}' has shape {:?} in the dataset, but the policy reads {:?}", dataset.name, f.name, d.shape, f.shape);
+        }
+    }
+    match dataset.features.iter().find(|d| d.name == maq::ACTION_KEY) {
+        Some(a) if a.shape.iter().product::<usize>() == spec.action_dim => Ok(()),
+        Some(a) => bail!(
+            "{}: the dataset's actions have shape {:?}, but the policy has action dim {} (a run resumed on another robot's data?)",
+            dataset.name,
+            a.shape,
+            spec.action_dim
+        ),
+        None => bail!("{}: the dataset has no '{}' feature to learn from (it has {has:?})", dataset.name, maq::ACTION_KEY),
+    }
+}
+
+/// Trains `job` with a progress bar labelled `label`.
+pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
+    if job.overwrite_needed() {
+        bail!("{} already holds a training run: pass --resume to continue it, --overwrite to move it aside, or another --out", job.out.display());
+    }
+    let stats = FeatureStats::flat(&compute_stats(job.dataset.as_ref())?)?;
+    let summary = DatasetSummary { name: &job.dataset_name, features: job.dataset.features(), stats: &stats };
+    let (policy, resumed) = starting_policy(job, summary)?;
+    check_dataset_fits(policy.as_ref(), &summary)?;
+    let recipe = job.overrides.apply(policy.recipe());
+    let steps = job.steps.unwrap_or(recipe.steps);
+    let trainer_cfg = TrainerConfig {
+        steps,
+        seed: job.seed,
+        lr: recipe.lr,
+        group_lr: recipe.group_lr,
+        weight_decay: recipe.weight_decay,
+        group_weight_decay: recipe.group_weight_decay,
+        adam: recipe.adam,
+        grad_clip_norm: recipe.grad_clip_norm,
+        lr_schedule: recipe.lr_schedule,
+        checkpoint_every: job.checkpoint_every,
+        grad_accum: job.grad_accum,
+        settings: run_settings(job),
+    };
+    let chunk_size = policy.spec().chunk_size;
+    let mut sampler = ChunkSampler::new(job.dataset.clone(), chunk_size, job.batch_size, job.seed)?;
+    let trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
+    let start_step = if resumed { latest_checkpoint(&job.out)?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
+    let progress = Progress::new(label, steps as u64, start_step as u64, "steps");
+    let started = Instant::now();
     let mut last = None;
-    let policy = trainer.run(policy, data, resume, &mut |r| {
+    let start = if resumed { Start::Resume(policy) } else { Start::Fresh(policy) };
+    let policy = trainer.run(start, &mut sampler, &mut |r| {
         let terms: Vec<String> = r.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
-        bar.set_message(format!("loss {:.4} ({})", r.loss, terms.join(", ")));
-        bar.inc(1);
+        progress.set_message(format!("loss {:.4} ({})", r.loss, terms.join(", ")));
+        progress.inc(1);
         if let Some(dir) = &r.checkpoint {
-            bar.println(format!("{label} step {}: checkpoint {}", r.step + 1, dir.display()));
+            progress.println(format!("{label} step {}: checkpoint {}", r.step + 1, dir.display()));
         }
         last = Some((r.step + 1, r.loss as f64));
     })?;
-    bar.finish_and_clear();
-    Ok((policy, last))
+    progress.finish();
+    let (_, checkpoint) = trainer.latest_checkpoint()?.context("training wrote no checkpoint")?;
+    Ok(Trained { policy, checkpoint, last, seconds: started.elapsed().as_secs_f64(), trainer: trainer_cfg })
 }
 
-pub fn run(args: TrainArgs) -> anyhow::Result<()> {
-    if !matches!(args.backbone, Backbone::Act) {
-        bail!("`maq train` trains ACT; use `maq finetune` for VLA backbones");
+impl TrainJob<'_> {
+    /// Whether a fresh run would write into another run's directory.
+    fn overwrite_needed(&self) -> bool {
+        !self.resume && maq::trainer::holds_run(&self.out)
+    }
+}
+
+/// Moves the run in `out` aside to `OUT.replaced-<unix seconds>` (nothing is deleted).
+fn move_run_aside(out: &Path) -> anyhow::Result<()> {
+    let seconds = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let mut aside = out.as_os_str().to_owned();
+    aside.push(format!(".replaced-{seconds}"));
+    std::fs::rename(out, &aside).with_context(|| format!("--overwrite: cannot move {} aside", out.display()))?;
+    eprintln!("--overwrite: moved the earlier run to {}", Path::new(&aside).display());
+    Ok(())
+}
+
+/// `maq train` (`lora_required`: `maq finetune`).
+pub fn run(args: TrainArgs, cli: &Cli, lora_required: bool) -> anyhow::Result<()> {
+    let name = match (&args.backbone, lora_required) {
+        (Some(name), _) => name.as_str(),
+        (None, false) => cli.registry.names()[0],
+        (None, true) => bail!("pass --backbone NAME: `maq finetune` fine-tunes a backbone that declares LoRA targets"),
+    };
+    let backbone = cli.registry.get(name)?;
+    cli.registry.check_options(backbone, &cli.options)?;
+    if lora_required && !args.lora {
+        bail!("pass --lora: `maq finetune` trains LoRA adapters on a frozen base (use `maq train` to train every weight)");
+    }
+    if args.lora && backbone.lora_targets().is_none() {
+        bail!("{} declares no LoRA targets: train it in full with `maq train` (without --lora)", backbone.name());
+    }
+    // Before any work: a device this build or backbone cannot use is the first error.
+    let runtime = args.runtime.runtime()?;
+    backbone.check_runtime(&runtime)?;
+    if args.overwrite && maq::trainer::holds_run(&args.out) {
+        move_run_aside(&args.out)?;
     }
     let dataset = crate::data::open_dataset(&args.dataset, args.fps, &[])?;
-    let cfg = match &args.config {
-        Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-            serde_json::from_str::<ActConfig>(&text).with_context(|| format!("{} is not an ACT config", p.display()))?
-        }
-        None => ActConfig::default(),
-    };
-    let job = ActTraining {
-        cfg,
-        queries: args.queries,
-        num_queries: args.num_queries,
+    let job = TrainJob {
+        backbone,
+        model: args.model.request(&cli.options, args.chunk_size),
+        dataset,
+        dataset_name: args.dataset.display().to_string(),
+        init: args.checkpoint.as_deref(),
+        lora: args.lora.then_some(LoraRequest { rank: args.lora_rank, alpha: args.lora_alpha, dropout: args.lora_dropout }),
+        runtime,
         steps: args.steps,
         batch_size: args.batch_size,
-        lr: args.lr,
-        lr_backbone: args.lr_backbone,
-        weight_decay: args.weight_decay,
-        chunk_size: args.chunk_size,
+        grad_accum: args.grad_accum,
         seed: args.seed,
         checkpoint_every: args.checkpoint_every,
         resume: args.resume,
-        out: args.out,
+        overrides: RecipeOverrides {
+            lr: args.lr,
+            lr_backbone: args.lr_backbone,
+            weight_decay: args.weight_decay,
+            grad_clip: args.grad_clip,
+            lr_decay_every: args.lr_decay_every,
+        },
+        out: args.out.clone(),
     };
-    let trained = train_act(dataset, &job, "train")?;
+    let label = if lora_required { "finetune" } else { "train" };
+    let trained = train(&job, label)?;
     match trained.last {
         Some((steps, loss)) => eprintln!(
             "trained to step {steps} (loss {loss:.4}) in {:.0} s; policy in {}; metrics in {}",
             trained.seconds,
             trained.checkpoint.display(),
-            job.out.join("metrics.csv").display()
+            args.out.join("metrics.csv").display()
         ),
-        None => eprintln!("nothing to do: {} already holds step {}", job.out.display(), job.steps),
+        None => eprintln!("nothing to do: {} already holds step {}", args.out.display(), trained.trainer.steps),
+    }
+    if args.merge {
+        let merged = args.out.join("merged");
+        let files = trained.policy.write_merged(&merged)?;
+        eprintln!("merged base weights (LoRA folded in): {} files in {}", files.len(), merged.display());
     }
     Ok(())
 }

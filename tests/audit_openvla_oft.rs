@@ -84,7 +84,7 @@ fn bad_openvla_oft_audit_requests_fail_clearly() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("placeholder"));
     let out = maq(&["audit", "--backbone", "act", "--preset", "libero"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--preset only applies"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown preset 'libero' for act (presets: aloha, sim)"));
 }
 
 #[test]

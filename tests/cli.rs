@@ -60,7 +60,7 @@ fn audit_maq_act_reports_queries_router_and_overhead() {
 fn audit_rejects_bad_requests_clearly() {
     let out = maq(&["audit", "--backbone", "act", "--queries", "placeholder"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("position embedding"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("act takes --queries fixed or maq"));
     let out = maq(&["audit", "--backbone", "act", "--num-queries", "4"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--queries maq"));

@@ -6,7 +6,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;
 
 use candle_core::Device;
-use maq::trainer::{Trainer, TrainerConfig};
+use maq::trainer::{Start, Trainer, TrainerConfig};
 use maq::{Feature, FeatureKind, NormMode, Normalizer, Policy};
 use maq_act::{ActConfig, ActPolicy};
 use maq_data::{compute_stats, ChunkSampler, Episode, FeatureStats, FrameValues, InMemoryDataset};
@@ -74,14 +74,17 @@ fn trainer_config(steps: usize) -> TrainerConfig {
         lr: 1e-3,
         group_lr: BTreeMap::new(),
         weight_decay: 1e-4,
+        group_weight_decay: BTreeMap::new(),
+        adam: Default::default(),
         grad_clip_norm: Some(10.0),
         lr_schedule: maq::LrSchedule::Constant,
         checkpoint_every: 3,
         grad_accum: 1,
+        settings: [("batch_size".to_string(), "4".to_string())].into(),
     }
 }
 
-fn weights(p: &ActPolicy) -> HashMap<String, Vec<f32>> {
+fn weights(p: &dyn Policy) -> HashMap<String, Vec<f32>> {
     p.trainable_groups()
         .into_iter()
         .flat_map(|g| g.vars)
@@ -96,7 +99,7 @@ fn loss_falls_and_checkpoints_are_written() -> Result<()> {
     let trainer = Trainer::new(trainer_config(60), out.path(), &Device::Cpu)?;
     let mut sampler = ChunkSampler::new(ds.clone(), 4, 8, 1)?;
     let mut losses = Vec::new();
-    let trained = trainer.run(policy(&ds, true)?, &mut sampler, false, &mut |r| losses.push(r.terms[0].1))?;
+    let trained = trainer.run(fresh(policy(&ds, true)?), &mut sampler, &mut |r| losses.push(r.terms[0].1))?;
     let first: f32 = losses[..5].iter().sum::<f32>() / 5.0;
     let last: f32 = losses[losses.len() - 5..].iter().sum::<f32>() / 5.0;
     assert!(last < first * 0.6, "L1 fell only from {first} to {last}");
@@ -106,7 +109,7 @@ fn loss_falls_and_checkpoints_are_written() -> Result<()> {
     let (step, dir) = trainer.latest_checkpoint()?.expect("a checkpoint");
     assert_eq!(step, 60);
     let reloaded = ActPolicy::load_dir(&dir, &Device::Cpu)?;
-    assert_eq!(weights(&reloaded), weights(&trained));
+    assert_eq!(weights(&reloaded), weights(trained.as_ref()));
     assert!(!std::fs::read_dir(out.path().join("checkpoints"))?.any(|e| e.unwrap().file_name().to_string_lossy().starts_with(".tmp")));
     Ok(())
 }
@@ -115,23 +118,17 @@ fn loss_falls_and_checkpoints_are_written() -> Result<()> {
 fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     let ds = dataset()?;
     let straight_dir = tempfile::tempdir()?;
-    let straight = Trainer::new(trainer_config(6), straight_dir.path(), &Device::Cpu)?
-        .run(policy(&ds, false)?, &mut ChunkSampler::new(ds.clone(), 4, 4, 1)?, false, &mut |_| {})?;
+    let straight = Trainer::new(trainer_config(6), straight_dir.path(), &Device::Cpu)?.run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {})?;
 
     let dir = tempfile::tempdir()?;
     // Interrupted after the step-3 checkpoint...
-    Trainer::new(trainer_config(4), dir.path(), &Device::Cpu)?.run(policy(&ds, false)?, &mut ChunkSampler::new(ds.clone(), 4, 4, 1)?, false, &mut |_| {})?;
+    Trainer::new(trainer_config(4), dir.path(), &Device::Cpu)?.run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {})?;
     std::fs::write(dir.path().join("checkpoints/LATEST"), "step_00000003")?;
     // ...and resumed from it to the end.
     let mut steps = Vec::new();
-    let resumed = Trainer::new(trainer_config(6), dir.path(), &Device::Cpu)?.run(
-        policy(&ds, false)?,
-        &mut ChunkSampler::new(ds.clone(), 4, 4, 1)?,
-        true,
-        &mut |r| steps.push(r.step),
-    )?;
+    let resumed = Trainer::new(trainer_config(6), dir.path(), &Device::Cpu)?.run(latest(dir.path())?, &mut sampler(&ds)?, &mut |r| steps.push(r.step))?;
     assert_eq!(steps, vec![3, 4, 5]);
-    let (a, b) = (weights(&straight), weights(&resumed));
+    let (a, b) = (weights(straight.as_ref()), weights(resumed.as_ref()));
     for (name, v) in &a {
         let d = v.iter().zip(&b[name]).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
         assert_eq!(d, 0.0, "{name} differs by {d} after resume");
@@ -142,10 +139,44 @@ fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     assert_eq!(losses(&metrics), losses(&straight_metrics), "the metrics of the resumed run continue the same curve");
 
     let err = Trainer::new(TrainerConfig { seed: 6, ..trainer_config(6) }, dir.path(), &Device::Cpu)?
-        .run(policy(&ds, false)?, &mut ChunkSampler::new(ds.clone(), 4, 4, 1)?, true, &mut |_| {})
+        .run(latest(dir.path())?, &mut sampler(&ds)?, &mut |_| {})
         .err()
         .expect("a different seed cannot resume")
         .to_string();
     assert!(err.contains("seed"), "{err}");
+    let mut other = trainer_config(6);
+    other.settings.insert("batch_size".into(), "8".into());
+    let err = Trainer::new(other, dir.path(), &Device::Cpu)?.run(latest(dir.path())?, &mut sampler(&ds)?, &mut |_| {}).err().expect("another batch size cannot resume").to_string();
+    assert!(err.contains("batch_size was 4, now 8"), "{err}");
     Ok(())
+}
+
+#[test]
+fn a_fresh_run_never_writes_into_another_run() -> Result<()> {
+    let ds = dataset()?;
+    let dir = tempfile::tempdir()?;
+    Trainer::new(trainer_config(3), dir.path(), &Device::Cpu)?.run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {})?;
+    let metrics = std::fs::read_to_string(dir.path().join("metrics.csv"))?;
+    let err = Trainer::new(trainer_config(2), dir.path(), &Device::Cpu)?.run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {}).err().expect("refused").to_string();
+    assert!(err.contains("already holds a training run"), "{err}");
+    assert_eq!(std::fs::read_to_string(dir.path().join("metrics.csv"))?, metrics, "the earlier run's metrics are untouched");
+    // A LATEST that names nothing says so, instead of naming a missing trainer_state.json.
+    std::fs::write(dir.path().join("checkpoints/LATEST"), "")?;
+    let err = maq::trainer::latest_checkpoint(dir.path()).unwrap_err().to_string();
+    assert!(err.contains("LATEST") && err.contains("names no checkpoint"), "{err}");
+    Ok(())
+}
+
+fn fresh(p: ActPolicy) -> Start {
+    Start::Fresh(Box::new(p))
+}
+
+/// The run's newest checkpoint, loaded as `--resume` does.
+fn latest(out: &std::path::Path) -> Result<Start> {
+    let (_, dir) = maq::trainer::latest_checkpoint(out)?.expect("a checkpoint");
+    Ok(Start::Resume(Box::new(ActPolicy::load_dir(&dir, &Device::Cpu)?)))
+}
+
+fn sampler(ds: &Arc<InMemoryDataset>) -> Result<ChunkSampler> {
+    Ok(ChunkSampler::new(ds.clone(), 4, 4, 1)?)
 }

@@ -13,10 +13,9 @@
 use std::net::TcpStream;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
-use maq::{Batch, Feature, FeatureKind};
+use candle_core::{DType, Device, Tensor};
+use maq::{Batch, Feature, FeatureKind, Mode, PlaceholderQueries, Policy, PolicyOutput, PolicySpec, QueryProvider, Routing, TrainableGroup};
 use maq_eval::server::{encode_reply, msgpack, parse_request, CameraMap, PolicyServer, ServerConfig};
-use maq_eval::ChunkPolicy;
 use rmpv::Value;
 use tungstenite::Message;
 
@@ -28,21 +27,39 @@ const GATES: usize = 8;
 
 /// Reads every input (so the tensors are really built) and answers a zero chunk and uniform gates.
 struct ZeroPolicy {
-    inputs: Vec<Feature>,
+    spec: PolicySpec,
+    queries: PlaceholderQueries,
 }
 
-impl ChunkPolicy for ZeroPolicy {
-    fn inputs(&self) -> &[Feature] {
-        &self.inputs
+impl ZeroPolicy {
+    fn new(inputs: Vec<Feature>) -> Self {
+        Self { spec: PolicySpec { backbone: "zero".into(), inputs, action_dim: STATE, chunk_size: CHUNK }, queries: PlaceholderQueries::zeros(CHUNK, 1, DType::F32, &Device::Cpu) }
     }
-    fn chunk_size(&self) -> usize {
-        CHUNK
+}
+
+impl Policy for ZeroPolicy {
+    fn spec(&self) -> &PolicySpec {
+        &self.spec
     }
-    fn predict(&mut self, batch: &Batch) -> maq_eval::Result<(Tensor, Option<Tensor>)> {
-        for f in &self.inputs {
+    fn query_provider(&self) -> &dyn QueryProvider {
+        &self.queries
+    }
+    fn forward(&self, batch: &Batch, _mode: Mode) -> maq::Result<PolicyOutput> {
+        for f in &self.spec.inputs {
             batch.get(&f.name)?;
         }
-        Ok((Tensor::zeros((1, CHUNK, STATE), candle_core::DType::F32, &Device::Cpu)?, Some(Tensor::full(1.0 / GATES as f32, (1, GATES), &Device::Cpu)?)))
+        let gates = Tensor::full(1.0 / GATES as f32, (1, GATES), &Device::Cpu)?;
+        let routing = Routing { logits: gates.clone(), gates, temperature: 1.0 };
+        Ok(PolicyOutput { actions: Tensor::zeros((1, CHUNK, STATE), DType::F32, &Device::Cpu)?, routing: Some(routing), losses: Vec::new() })
+    }
+    fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
+        Ok(actions.clone())
+    }
+    fn trainable_groups(&self) -> Vec<TrainableGroup> {
+        Vec::new()
+    }
+    fn save(&self, _dir: &std::path::Path) -> maq::Result<()> {
+        Err(maq::Error::Config("a benchmark policy".into()))
     }
 }
 
@@ -90,7 +107,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         None => {
             let (inputs, _) = policy_inputs();
             let cfg = ServerConfig { port: 0, log: false, ..ServerConfig::default() };
-            let server = PolicyServer::bind(ZeroPolicy { inputs }, cfg, Value::Nil)?;
+            let server = PolicyServer::bind(Box::new(ZeroPolicy::new(inputs)), cfg, Value::Nil)?;
             let url = format!("ws://{}", server.local_addr()?);
             let shutdown = server.shutdown_handle();
             in_process = Some((shutdown, std::thread::spawn(move || server.serve())));

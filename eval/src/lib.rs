@@ -19,7 +19,7 @@ pub use plot::{
     heat_colour, plot_gates_over_time, plot_query_usage, plot_routing, plot_task_gates_over_time, query_colour, query_usage, stage_colour, PlotError, QueryUsage, UsageRow,
 };
 pub use server::{CameraMap, PolicyServer, ServeStats, ServerConfig, ServerError, ShutdownHandle};
-pub use rollout::{ChunkPolicy, EpisodeOutcome, Execution, RolloutConfig, TaskReport};
+pub use rollout::{EpisodeOutcome, Execution, RolloutConfig, TaskReport};
 pub use trace::{RoutingTrace, StageAgreement, TraceRow};
 
 #[derive(Debug, thiserror::Error)]

@@ -3,7 +3,7 @@
 //! whose stage labels say how well the dominant query tracks the primitive being executed.
 
 use candle_core::{Device, Tensor};
-use maq::{Batch, Feature};
+use maq::{Batch, Feature, Policy};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -23,6 +23,15 @@ pub enum Execution {
     OpenLoop(usize),
 }
 
+impl std::fmt::Display for Execution {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Execution::TemporalEnsemble(m) => write!(f, "temporal ensembling (m = {m})"),
+            Execution::OpenLoop(k) => write!(f, "open-loop chunks ({k} actions each)"),
+        }
+    }
+}
+
 impl Execution {
     fn executor(self, chunk_size: usize) -> Result<Box<dyn ChunkExecutor>> {
         Ok(match self {
@@ -30,15 +39,6 @@ impl Execution {
             Execution::OpenLoop(k) => Box::new(OpenLoopExecutor::new(chunk_size, k)?),
         })
     }
-}
-
-/// A policy as rollouts see it: a batch of raw observations in, un-normalized chunks `(B, K, A)` and,
-/// when it routes, gates `(B, N)` out.
-pub trait ChunkPolicy {
-    /// The features the policy reads (the rollout renders the camera only when one is read).
-    fn inputs(&self) -> &[Feature];
-    fn chunk_size(&self) -> usize;
-    fn predict(&mut self, batch: &Batch) -> Result<(Tensor, Option<Tensor>)>;
 }
 
 /// The rendered image size the policy's top camera needs, checking that the simulator provides every
@@ -117,25 +117,25 @@ pub struct RolloutConfig {
 
 /// Rolls `policy` out for `cfg.episodes` seeded episodes; every chunk's gates go into `trace`;
 /// `progress` gets the number of episodes finished.
-pub fn rollout(cfg: &RolloutConfig, policy: &mut dyn ChunkPolicy, trace: &mut RoutingTrace, progress: &mut dyn FnMut(usize)) -> Result<Vec<EpisodeOutcome>> {
-    let image_size = sim_inputs(policy.inputs())?;
-    let inputs = policy.inputs().to_vec();
+pub fn rollout(cfg: &RolloutConfig, policy: &dyn Policy, trace: &mut RoutingTrace, progress: &mut dyn FnMut(usize)) -> Result<Vec<EpisodeOutcome>> {
+    let inputs = policy.spec().inputs.clone();
+    let image_size = sim_inputs(&inputs)?;
     let mut outcomes = Vec::with_capacity(cfg.episodes);
     let mut first = 0;
     while first < cfg.episodes {
         let group: Vec<usize> = (first..(first + cfg.parallel.max(1)).min(cfg.episodes)).collect();
         let seeds: Vec<u64> = group.iter().map(|&i| episode_seed(SeedStream::Eval, cfg.seed, cfg.task, i)).collect();
         let mut envs: Vec<Env> = seeds.iter().map(|&s| Env::new(cfg.task, s, image_size)).collect();
-        let mut executors = group.iter().map(|_| cfg.execution.executor(policy.chunk_size())).collect::<Result<Vec<_>>>()?;
+        let mut executors = group.iter().map(|_| cfg.execution.executor(policy.spec().chunk_size)).collect::<Result<Vec<_>>>()?;
         let mut success_step = vec![None; group.len()];
         for t in 0..cfg.task.episode_len() {
             let needing: Vec<usize> = (0..envs.len()).filter(|&e| executors[e].needs_chunk()).collect();
             if !needing.is_empty() {
                 let observations: Vec<Observation> = needing.iter().map(|&e| envs[e].observation()).collect();
                 let batch = observation_batch(&inputs, &observations.iter().collect::<Vec<_>>(), cfg.task)?;
-                let (chunks, gates) = policy.predict(&batch)?;
-                let chunks = chunks.to_vec3::<f32>()?;
-                let gates = gates.map(|g| g.to_vec2::<f32>()).transpose()?;
+                let prediction = policy.predict(&batch)?;
+                let chunks = prediction.actions.to_vec3::<f32>()?;
+                let gates = prediction.routing.map(|r| r.gates.to_vec2::<f32>()).transpose()?;
                 for (j, &e) in needing.iter().enumerate() {
                     executors[e].push_chunk(&chunks[j])?;
                     if let Some(gates) = &gates {
@@ -165,14 +165,14 @@ pub fn rollout(cfg: &RolloutConfig, policy: &mut dyn ChunkPolicy, trace: &mut Ro
 
 /// Runs the policy on every frame of `episodes` held-out expert episodes and records its gates with the
 /// expert's stage labels (the demonstrations' seeds are never these).
-pub fn routing_on_expert_episodes(task: Task, episodes: usize, seed: u64, policy: &mut dyn ChunkPolicy, trace: &mut RoutingTrace) -> Result<()> {
-    let image_size = sim_inputs(policy.inputs())?;
-    let inputs = policy.inputs().to_vec();
+pub fn routing_on_expert_episodes(task: Task, episodes: usize, seed: u64, policy: &dyn Policy, trace: &mut RoutingTrace) -> Result<()> {
+    let inputs = policy.spec().inputs.clone();
+    let image_size = sim_inputs(&inputs)?;
     for i in 0..episodes {
         let run = run_expert(task, episode_seed(SeedStream::Eval, seed, task, i), image_size);
         let batch = observation_batch(&inputs, &run.observations.iter().collect::<Vec<_>>(), task)?;
-        let (_, gates) = policy.predict(&batch)?;
-        let Some(gates) = gates else { return Ok(()) };
+        let Some(routing) = policy.predict(&batch)?.routing else { return Ok(()) };
+        let gates = routing.gates;
         for (t, g) in gates.to_vec2::<f32>()?.into_iter().enumerate() {
             trace.push(TraceRow { episode: i, step: t, task: task.name().into(), stage: Some(run.stages[t].into()), gates: g });
         }
@@ -283,33 +283,45 @@ mod tests {
 
     /// A policy that commands the arms to stay where they are.
     struct HoldStill {
-        inputs: Vec<Feature>,
+        spec: maq::PolicySpec,
+        queries: maq::PlaceholderQueries,
     }
 
-    impl ChunkPolicy for HoldStill {
-        fn inputs(&self) -> &[Feature] {
-            &self.inputs
+    impl Policy for HoldStill {
+        fn spec(&self) -> &maq::PolicySpec {
+            &self.spec
         }
-        fn chunk_size(&self) -> usize {
-            1
+        fn query_provider(&self) -> &dyn maq::QueryProvider {
+            &self.queries
         }
-        fn predict(&mut self, batch: &Batch) -> Result<(Tensor, Option<Tensor>)> {
+        fn forward(&self, batch: &Batch, _mode: maq::Mode) -> maq::Result<maq::PolicyOutput> {
             // Chunk = the current state; gates favour query 1.
             let state = batch.get(STATE)?.clone();
             let b = state.dim(0)?;
             let gates = Tensor::from_vec([0.2f32, 0.8].repeat(b), (b, 2), &Device::Cpu)?;
-            Ok((state.unsqueeze(1)?, Some(gates)))
+            let routing = maq::Routing { logits: gates.clone(), gates, temperature: 1.0 };
+            Ok(maq::PolicyOutput { actions: state.unsqueeze(1)?, routing: Some(routing), losses: Vec::new() })
+        }
+        fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
+            Ok(actions.clone())
+        }
+        fn trainable_groups(&self) -> Vec<maq::TrainableGroup> {
+            Vec::new()
+        }
+        fn save(&self, _dir: &std::path::Path) -> maq::Result<()> {
+            Err(maq::Error::Config("a test policy".into()))
         }
     }
 
     #[test]
     fn a_policy_that_holds_still_fails_and_its_gates_are_traced() {
         let inputs = crate::demos::sim_features(None).into_iter().filter(|f| f.kind != maq::FeatureKind::Action).collect();
-        let mut policy = HoldStill { inputs };
+        let spec = maq::PolicySpec { backbone: "hold-still".into(), inputs, action_dim: ACTION_DIM, chunk_size: 1 };
+        let policy = HoldStill { spec, queries: maq::PlaceholderQueries::zeros(1, 2, candle_core::DType::F32, &Device::Cpu) };
         let cfg = RolloutConfig { task: Task::TransferCube, episodes: 5, seed: 0, execution: Execution::OpenLoop(1), parallel: 2, first_episode: 0 };
         let mut trace = RoutingTrace::default();
         let mut done = Vec::new();
-        let outcomes = rollout(&cfg, &mut policy, &mut trace, &mut |n| done.push(n)).unwrap();
+        let outcomes = rollout(&cfg, &policy, &mut trace, &mut |n| done.push(n)).unwrap();
         assert_eq!(done, [2, 4, 5]);
         assert_eq!(outcomes.len(), 5);
         assert!(outcomes.iter().all(|o| !o.success && o.max_reward == 0));
@@ -319,7 +331,7 @@ mod tests {
         assert_eq!((report.successes, report.max_reward_counts), (0, [5, 0, 0, 0, 0]));
 
         let mut labelled = RoutingTrace::default();
-        routing_on_expert_episodes(Task::TransferCube, 2, 0, &mut policy, &mut labelled).unwrap();
+        routing_on_expert_episodes(Task::TransferCube, 2, 0, &policy, &mut labelled).unwrap();
         assert_eq!(labelled.rows.len(), 2 * Task::TransferCube.episode_len());
         assert_eq!(labelled.rows[0].stage.as_deref(), Some("approach"));
         // One query for every stage: no information about the stage.

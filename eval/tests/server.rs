@@ -1,38 +1,53 @@
-//! The policy server in-process, around a small deterministic `ChunkPolicy`: settings are validated, a
+//! The policy server in-process, around a small deterministic policy: settings are validated, a
 //! connection over the limit is refused with 503, and the shutdown handle stops `serve` with its counts.
 
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::Duration;
 
-use candle_core::{Device, Tensor};
-use maq::{Batch, Feature, FeatureKind};
+use candle_core::{DType, Device, Tensor};
+use maq::{Batch, Feature, FeatureKind, Mode, PlaceholderQueries, Policy, PolicyOutput, PolicySpec, QueryProvider, Routing, TrainableGroup};
 use maq_eval::server::{PolicyServer, ServerConfig};
-use maq_eval::{ChunkPolicy, Execution, ServerError};
+use maq_eval::{Execution, ServerError};
 use tungstenite::Message;
 
 /// Chunk row t = state + t, gates (0.25, 0.75): easy to check through the wire.
 struct Offsets {
-    inputs: Vec<Feature>,
+    spec: PolicySpec,
+    queries: PlaceholderQueries,
 }
 
 impl Offsets {
-    fn new() -> Self {
-        Self { inputs: vec![Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![2] }] }
+    #[allow(clippy::new_ret_no_self)]
+    fn new() -> Box<dyn Policy> {
+        let inputs = vec![Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![2] }];
+        let spec = PolicySpec { backbone: "offsets".into(), inputs, action_dim: 2, chunk_size: 4 };
+        Box::new(Self { spec, queries: PlaceholderQueries::zeros(4, 2, DType::F32, &Device::Cpu) })
     }
 }
 
-impl ChunkPolicy for Offsets {
-    fn inputs(&self) -> &[Feature] {
-        &self.inputs
+impl Policy for Offsets {
+    fn spec(&self) -> &PolicySpec {
+        &self.spec
     }
-    fn chunk_size(&self) -> usize {
-        4
+    fn query_provider(&self) -> &dyn QueryProvider {
+        &self.queries
     }
-    fn predict(&mut self, batch: &Batch) -> maq_eval::Result<(Tensor, Option<Tensor>)> {
+    fn forward(&self, batch: &Batch, _mode: Mode) -> maq::Result<PolicyOutput> {
         let state = batch.get("observation.state")?.to_vec2::<f32>()?;
         let rows: Vec<f32> = (0..4).flat_map(|t| state[0].iter().map(move |s| s + t as f32)).collect();
-        Ok((Tensor::from_vec(rows, (1, 4, 2), &Device::Cpu)?, Some(Tensor::new(&[[0.25f32, 0.75]], &Device::Cpu)?)))
+        let gates = Tensor::new(&[[0.25f32, 0.75]], &Device::Cpu)?;
+        let routing = Routing { logits: gates.clone(), gates, temperature: 1.0 };
+        Ok(PolicyOutput { actions: Tensor::from_vec(rows, (1, 4, 2), &Device::Cpu)?, routing: Some(routing), losses: Vec::new() })
+    }
+    fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
+        Ok(actions.clone())
+    }
+    fn trainable_groups(&self) -> Vec<TrainableGroup> {
+        Vec::new()
+    }
+    fn save(&self, _dir: &std::path::Path) -> maq::Result<()> {
+        Err(maq::Error::Config("a test policy".into()))
     }
 }
 

@@ -24,6 +24,14 @@ pub enum Error {
     #[error("{}: {source}", path.display())]
     Io { path: PathBuf, source: std::io::Error },
 
+    /// A policy was handed a batch it cannot read (a missing key, a wrong shape, non-finite values).
+    #[error("policy input: {0}")]
+    Input(String),
+
+    /// A backbone adapter's own error, kept whole: its message names the file, key or shape at fault.
+    #[error(transparent)]
+    Backbone(Box<dyn std::error::Error + Send + Sync>),
+
     /// A file was read but its content is not what was expected.
     #[error("{}: {message}", path.display())]
     File { path: PathBuf, message: String },

@@ -9,10 +9,11 @@
 //! - [`QueryProvider`] with [`FixedQueries`], [`PlaceholderQueries`] and [`MixtureOfActionQueries`];
 //! - routers ([`router`]): latent pooling (Perceiver), token preserving and mean pooling;
 //! - the temperature schedule and load-balancing loss;
-//! - the [`Policy`] trait;
+//! - the [`Policy`] trait and the [`Backbone`] trait an adapter crate exports once (the command's registry);
 //! - shared, differentiable model blocks in [`nn`], training utilities in [`train`], parameter audits and
 //!   seeded initialization in [`params`], atomic file writes in [`io`].
 
+pub mod backbone;
 pub mod balance;
 pub mod device;
 pub mod error;
@@ -27,11 +28,18 @@ pub mod schedule;
 pub mod train;
 pub mod trainer;
 
+pub use backbone::{
+    preset_name, Backbone, BackboneOption, BackboneOptions, DatasetSummary, LoadRequest, LoraRequest, ModelRequest, OptionKind, Preset,
+    QueryChoice, QueryDefaults, QueryKind, RouterKind, Runtime, TrainRequest, NO_OPTIONS,
+};
 pub use device::{device_from_name, ComputeDtype};
 pub use error::{Error, Result};
 pub use normalize::{NormMode, Normalizer};
-pub use params::{Audit, AuditComponent, ParamCount};
-pub use policy::{Batch, BatchSource, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, TrainableGroup};
+pub use params::{Audit, AuditComponent, FinetuneMemory, ParamCount};
+pub use policy::{
+    check_finite, Batch, BatchSource, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, Prediction, TrainableGroup, TrainingRecipe,
+    ACTION_IS_PAD_KEY, ACTION_KEY,
+};
 pub use query::{
     build_query_provider, FixedQueries, MixtureConfig, MixtureOfActionQueries, PlaceholderQueries, QueryConfig,
     QueryContext, QueryOutput, QueryProvider, Routing,

@@ -14,8 +14,10 @@ use crate::Result;
 
 /// A count of in-place parameter updates in this process, so that values derived from a `Var`'s contents
 /// (e.g. a convolution kernel in Winograd form) can be cached and known to be stale: a `Var` keeps its
-/// identity when updated in place. Every in-place update of parameter values in `maq` goes through
-/// [`crate::train::AdamW::step`], which bumps it.
+/// identity when updated in place, and candle keeps no version of it. So every in-place update of
+/// parameter values goes through one API that bumps it: [`set_var`] (and [`crate::train::AdamW::step`],
+/// which updates in place and calls [`parameters_changing`]). Code that writes a `Var` by any other path
+/// (`Var::set`, an in-place op) must call [`parameters_changing`] first.
 static PARAMETER_EPOCH: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// The current parameter epoch (see [`PARAMETER_EPOCH`]): a value cached from a `Var` at epoch `e` is valid
@@ -24,9 +26,17 @@ pub fn parameter_epoch() -> u64 {
     PARAMETER_EPOCH.load(std::sync::atomic::Ordering::Acquire)
 }
 
-/// Marks every parameter-derived cache stale; called before parameters are updated in place.
-pub(crate) fn parameters_changing() {
+/// Marks every parameter-derived cache stale; call before parameters are updated in place.
+pub fn parameters_changing() {
     PARAMETER_EPOCH.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+}
+
+/// Writes `value` into `var` in place, marking parameter-derived caches stale: the way to change a
+/// parameter outside the optimizer.
+pub fn set_var(var: &Var, value: &Tensor) -> Result<()> {
+    parameters_changing();
+    var.set(value)?;
+    Ok(())
 }
 
 /// Every tensor a model asked for while being built, by name, with its shape.
@@ -172,6 +182,46 @@ impl Audit {
             router_params: count.under(router_prefix),
             default_query_params,
             overhead_percent: (query_params as f64 - default_query_params as f64) / total.max(1) as f64 * 100.0,
+        }
+    }
+}
+
+/// The projected memory of LoRA fine-tuning, from the parameter counts of the real constructor (nothing
+/// allocated): frozen base weights in `base_dtype`; LoRA and the modules trained in full in f32 with an
+/// f32 gradient and AdamW's two f32 moments each. Activations (which grow with batch and sequence length)
+/// are not included.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FinetuneMemory {
+    pub base_params: usize,
+    pub lora_params: usize,
+    /// The modules trained in full (heads, queries, ...).
+    pub trained_in_full_params: usize,
+    pub base_dtype: String,
+    pub base_bytes: usize,
+    pub trainable_weight_bytes: usize,
+    pub gradient_bytes: usize,
+    pub optimizer_bytes: usize,
+    pub total_bytes: usize,
+}
+
+impl FinetuneMemory {
+    /// The projection for a model of `total_params` of which `lora_params` are LoRA matrices and
+    /// `trained_in_full_params` train in full; the rest is frozen base in `base_dtype`.
+    pub fn new(total_params: usize, lora_params: usize, trained_in_full_params: usize, base_dtype: DType) -> Self {
+        let base_params = total_params - lora_params - trained_in_full_params;
+        let trainable = lora_params + trained_in_full_params;
+        let base_bytes = base_params * base_dtype.size_in_bytes();
+        let (trainable_weight_bytes, gradient_bytes, optimizer_bytes) = (4 * trainable, 4 * trainable, 8 * trainable);
+        Self {
+            base_params,
+            lora_params,
+            trained_in_full_params,
+            base_dtype: format!("{base_dtype:?}").to_lowercase(),
+            base_bytes,
+            trainable_weight_bytes,
+            gradient_bytes,
+            optimizer_bytes,
+            total_bytes: base_bytes + trainable_weight_bytes + gradient_bytes + optimizer_bytes,
         }
     }
 }

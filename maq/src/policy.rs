@@ -1,13 +1,16 @@
 //! The `Policy` contract every backbone adapter implements, so that training, evaluation, serving and
-//! auditing are written once.
+//! auditing are written once over `Box<dyn Policy>`, and the batch plumbing every adapter shares (key,
+//! shape and finiteness checks, the uint8 image rule).
 
-use std::collections::HashMap;
-use std::path::Path;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::query::{QueryProvider, Routing};
+use crate::schedule::LrSchedule;
+use crate::train::AdamWConfig;
 use crate::{Error, Result};
 
 /// What a feature is, in LeRobot's vocabulary.
@@ -30,6 +33,11 @@ pub struct Feature {
     pub shape: Vec<usize>,
 }
 
+/// The key of the action chunk in training batches (LeRobot's).
+pub const ACTION_KEY: &str = "action";
+/// The key of the chunk's padding mask `(B, K)`, non-zero past an episode's end.
+pub const ACTION_IS_PAD_KEY: &str = "action_is_pad";
+
 /// What a policy consumes and produces.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PolicySpec {
@@ -41,8 +49,64 @@ pub struct PolicySpec {
     pub chunk_size: usize,
 }
 
+impl PolicySpec {
+    /// Whether the policy is conditioned on a task instruction (a LANGUAGE input).
+    pub fn reads_language(&self) -> bool {
+        self.inputs.iter().any(|f| f.kind == FeatureKind::Language)
+    }
+
+    /// The tensor inputs (everything but language), in order.
+    pub fn tensor_inputs(&self) -> impl Iterator<Item = &Feature> {
+        self.inputs.iter().filter(|f| f.kind != FeatureKind::Language)
+    }
+
+    pub fn input(&self, name: &str) -> Option<&Feature> {
+        self.tensor_inputs().find(|f| f.name == name)
+    }
+
+    /// Rejects keys the policy does not read (a misspelled camera would otherwise be ignored silently)
+    /// and, for a language-conditioned policy, a batch without one instruction per sample.
+    pub fn check_batch(&self, batch: &Batch) -> Result<()> {
+        let known = |k: &str| k == ACTION_KEY || k == ACTION_IS_PAD_KEY || self.input(k).is_some();
+        let mut extra: Vec<&String> = batch.tensors.keys().filter(|k| !known(k)).collect();
+        if !extra.is_empty() {
+            extra.sort();
+            let reads: Vec<&str> = self.tensor_inputs().map(|f| f.name.as_str()).collect();
+            return Err(Error::Input(format!("unexpected keys {extra:?}; this policy reads {reads:?}")));
+        }
+        let b = batch.batch_size()?;
+        if self.reads_language() {
+            if batch.instructions.len() != b {
+                return Err(Error::Input(format!(
+                    "{} instructions for {b} samples: this policy is prompted with one task instruction per sample",
+                    batch.instructions.len()
+                )));
+            }
+            if let Some(i) = batch.instructions.iter().position(|t| t.trim().is_empty()) {
+                return Err(Error::Input(format!(
+                    "sample {i} has no task instruction: this policy is prompted with its episode's task (`/task` in MCAP files, tasks.parquet in LeRobot datasets)"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// A dataset's training batch reduced to what this policy reads (its inputs, the action chunk and its
+    /// padding): a dataset may record more than one policy uses.
+    pub fn select(&self, mut batch: Batch) -> Batch {
+        batch.tensors.retain(|k, _| k == ACTION_KEY || k == ACTION_IS_PAD_KEY || self.input(k).is_some());
+        if !self.reads_language() {
+            batch.instructions.clear();
+        }
+        batch
+    }
+}
+
 /// A batch keyed by feature name (`observation.state (B, S)`, `observation.images.<cam> (B, 3, H, W)`,
 /// and for training `action (B, K, A)` + `action_is_pad (B, K)`), plus instructions for language policies.
+///
+/// Camera images may be f32 in `[0, 1]` or uint8 in `[0, 255]`: [`Batch::input`] scales uint8 images by
+/// 1/255, the one rule for every way a batch is made (datasets, `maq infer`, `maq serve`).
 #[derive(Debug, Clone, Default)]
 pub struct Batch {
     pub tensors: HashMap<String, Tensor>,
@@ -64,13 +128,56 @@ impl Batch {
         self.tensors.get(name).ok_or_else(|| {
             let mut have: Vec<&str> = self.tensors.keys().map(|k| k.as_str()).collect();
             have.sort();
-            Error::Context(format!("batch has no '{name}' (has {have:?})"))
+            Error::Input(format!("batch has no '{name}' (has {have:?})"))
         })
     }
 
+    /// The number of samples, which every tensor must agree on.
     pub fn batch_size(&self) -> Result<usize> {
-        let first = self.tensors.values().next().ok_or_else(|| Error::Context("empty batch".into()))?;
-        Ok(first.dim(0)?)
+        let mut keys: Vec<&String> = self.tensors.keys().collect();
+        keys.sort();
+        let first = keys.first().ok_or_else(|| Error::Input("empty batch: no tensors".into()))?;
+        let size = |k: &str| self.tensors[k].dims().first().copied().ok_or_else(|| Error::Input(format!("'{k}' is a scalar, not a batch")));
+        let b = size(first)?;
+        for k in &keys[1..] {
+            let n = size(k)?;
+            if n != b {
+                return Err(Error::Input(format!("'{first}' has {b} samples but '{k}' has {n}: every key needs the same batch size")));
+            }
+        }
+        if b == 0 {
+            return Err(Error::Input(format!("'{first}' holds 0 samples: a batch needs at least one")));
+        }
+        Ok(b)
+    }
+
+    /// Input `feature` as f32 `(B, ..shape)` on `device`: its shape checked, uint8 camera images scaled by
+    /// 1/255, and every value finite.
+    pub fn input(&self, feature: &Feature, device: &Device) -> Result<Tensor> {
+        let t = self.get(&feature.name)?;
+        let dims = t.dims();
+        if dims.len() != feature.shape.len() + 1 || dims[1..] != *feature.shape {
+            let want: Vec<String> = feature.shape.iter().map(|d| d.to_string()).collect();
+            return Err(Error::Input(format!("'{}' has shape {dims:?}, expected (B, {})", feature.name, want.join(", "))));
+        }
+        let t = match (t.dtype(), feature.kind) {
+            (DType::U8, FeatureKind::Visual) => (t.to_device(device)?.to_dtype(DType::F32)? / 255.0)?,
+            _ => t.to_device(device)?.to_dtype(DType::F32)?,
+        };
+        check_finite(&t, &format!("'{}'", feature.name))?;
+        Ok(t)
+    }
+}
+
+/// Fails when `t` holds a NaN or an infinity, naming it as `what`.
+pub fn check_finite(t: &Tensor, what: &str) -> Result<()> {
+    // x − x is 0 for every finite x and NaN otherwise, so the sum is exact and cannot overflow: one
+    // reduction instead of a host copy.
+    let t = t.to_dtype(DType::F32)?;
+    if (&t - &t)?.sum_all()?.to_scalar::<f32>()? == 0.0 {
+        Ok(())
+    } else {
+        Err(Error::Input(format!("{what} contains NaN or infinite values")))
     }
 }
 
@@ -130,7 +237,50 @@ pub struct TrainableGroup {
     pub vars: Vec<(String, Var)>,
 }
 
-/// A backbone adapter: a policy whose action query comes from an injected [`QueryProvider`].
+/// What a policy predicts for raw observations.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// The un-normalized chunk `(B, chunk, A)`, in the robot's action space.
+    pub actions: Tensor,
+    /// How the mixture routed this chunk, for MAQ policies.
+    pub routing: Option<Routing>,
+}
+
+/// A backbone's reference training recipe (optimizer, schedule, clipping, run length), which the command's
+/// flags override.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrainingRecipe {
+    pub steps: usize,
+    /// Learning rate of every group not named in `group_lr`.
+    pub lr: f64,
+    pub group_lr: BTreeMap<String, f64>,
+    pub weight_decay: f64,
+    /// Groups with a weight decay of their own (e.g. `no_decay` → 0 for norms, biases and gains).
+    pub group_weight_decay: BTreeMap<String, f64>,
+    pub adam: AdamWConfig,
+    pub grad_clip_norm: Option<f64>,
+    pub lr_schedule: LrSchedule,
+}
+
+impl Default for TrainingRecipe {
+    /// AdamW at 1e-4 with PyTorch's betas, no weight decay, the gradient norm clipped to 1, a constant rate,
+    /// 10k steps: a start for a backbone without a published recipe.
+    fn default() -> Self {
+        Self {
+            steps: 10_000,
+            lr: 1e-4,
+            group_lr: BTreeMap::new(),
+            weight_decay: 0.0,
+            group_weight_decay: BTreeMap::new(),
+            adam: AdamWConfig::default(),
+            grad_clip_norm: Some(1.0),
+            lr_schedule: LrSchedule::Constant,
+        }
+    }
+}
+
+/// A backbone adapter: a policy whose action query comes from an injected [`QueryProvider`]. Every command
+/// holds policies as `Box<dyn Policy>`: loading is the [`crate::Backbone`]'s.
 pub trait Policy: Send + Sync {
     fn spec(&self) -> &PolicySpec;
 
@@ -140,16 +290,43 @@ pub trait Policy: Send + Sync {
     /// Predicts the normalized chunk; when the batch carries targets, also the loss terms.
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<PolicyOutput>;
 
+    /// Maps a normalized chunk `(B, chunk, A)` to the robot's action space.
+    fn unnormalize_actions(&self, actions: &Tensor) -> Result<Tensor>;
+
+    /// The un-normalized chunk and its routing for raw observations (what eval, serve and infer call); a
+    /// non-finite action is an error, never an output.
+    fn predict(&self, batch: &Batch) -> Result<Prediction> {
+        let out = self.forward(batch, Mode::Eval)?;
+        let actions = self.unnormalize_actions(&out.actions)?;
+        check_finite(&actions, "the predicted action chunk").map_err(|_| {
+            Error::Input("the policy predicted NaN or infinite actions: the observations are finite but beyond the range it can handle".into())
+        })?;
+        Ok(Prediction { actions, routing: out.routing })
+    }
+
     /// The trainable variables, grouped (frozen ones are not listed).
     fn trainable_groups(&self) -> Vec<TrainableGroup>;
 
-    /// Writes the policy (weights, config, normalization stats) into `dir`, atomically per file.
+    /// How this backbone is trained by default (its reference recipe).
+    fn recipe(&self) -> TrainingRecipe {
+        TrainingRecipe::default()
+    }
+
+    /// Writes the policy (weights, config, normalization stats) into `dir`, atomically per file; its
+    /// backbone's [`crate::Backbone::load`] reads it back.
     fn save(&self, dir: &Path) -> Result<()>;
 
-    /// Reads a policy written by [`Policy::save`].
-    fn load(dir: &Path, device: &Device) -> Result<Self>
-    where
-        Self: Sized;
+    /// For LoRA fine-tuned policies: writes the base weights with the adapters folded in (`--merge`) into
+    /// `dir` and returns the files written.
+    fn write_merged(&self, dir: &Path) -> Result<Vec<PathBuf>> {
+        let _ = dir;
+        Err(Error::Config(format!("this {} policy has no LoRA adapters to merge", self.spec().backbone)))
+    }
+
+    /// One line on the architecture, for reports (`ACT: width 64, 4 heads, ...`).
+    fn describe(&self) -> String {
+        format!("{} with {} queries", self.spec().backbone, self.query_provider().kind())
+    }
 }
 
 /// Yields the training batch of a step. Implementations derive the batch from (seed, step) alone, so a

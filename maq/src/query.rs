@@ -7,6 +7,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
+use crate::backbone::QueryKind;
 use crate::balance::load_balance_kl;
 use crate::router::{build_router, Router, RouterConfig};
 use crate::schedule::TemperatureSchedule;
@@ -125,8 +126,8 @@ pub struct QueryOutput {
 /// "Give me the K×D query for this context." Adapters take a `Box<dyn QueryProvider>` and use its output
 /// where their backbone used a fixed embedding or placeholder tokens.
 pub trait QueryProvider: Send + Sync {
-    /// Short name for reports: `fixed`, `placeholder` or `maq`.
-    fn kind(&self) -> &'static str;
+    /// Which kind of provider this is (`fixed`, `placeholder` or `maq` in reports).
+    fn kind(&self) -> QueryKind;
     /// Number of query tokens K.
     fn query_tokens(&self) -> usize;
     /// Token width D.
@@ -155,8 +156,8 @@ impl FixedQueries {
 }
 
 impl QueryProvider for FixedQueries {
-    fn kind(&self) -> &'static str {
-        "fixed"
+    fn kind(&self) -> QueryKind {
+        QueryKind::Fixed
     }
     fn query_tokens(&self) -> usize {
         self.weight.dims()[0]
@@ -200,8 +201,8 @@ impl PlaceholderQueries {
 }
 
 impl QueryProvider for PlaceholderQueries {
-    fn kind(&self) -> &'static str {
-        "placeholder"
+    fn kind(&self) -> QueryKind {
+        QueryKind::Placeholder
     }
     fn query_tokens(&self) -> usize {
         self.k
@@ -309,8 +310,8 @@ impl MixtureOfActionQueries {
 }
 
 impl QueryProvider for MixtureOfActionQueries {
-    fn kind(&self) -> &'static str {
-        "maq"
+    fn kind(&self) -> QueryKind {
+        QueryKind::Maq
     }
     fn query_tokens(&self) -> usize {
         self.queries.dims()[1]
@@ -358,12 +359,21 @@ pub enum QueryConfig {
 }
 
 impl QueryConfig {
-    pub fn kind(&self) -> &'static str {
+    pub fn kind(&self) -> QueryKind {
         match self {
-            QueryConfig::Fixed => "fixed",
-            QueryConfig::Placeholder { .. } => "placeholder",
-            QueryConfig::Mixture(_) => "maq",
+            QueryConfig::Fixed => QueryKind::Fixed,
+            QueryConfig::Placeholder { .. } => QueryKind::Placeholder,
+            QueryConfig::Mixture(_) => QueryKind::Maq,
         }
+    }
+
+    /// Anneals a mixture's router temperature over `steps` training steps (the whole run); other providers
+    /// have no temperature.
+    pub fn anneal_over(mut self, steps: usize) -> Self {
+        if let QueryConfig::Mixture(m) = &mut self {
+            m.temperature.steps = steps;
+        }
+        self
     }
 
     pub fn validate(&self) -> Result<()> {

@@ -55,12 +55,12 @@ impl RouterConfig {
         RouterConfig::LatentPooling { num_latents: 4, num_heads, proj_dim: (d / 8).clamp(1, 64), hidden_dim: 256 }
     }
 
-    /// Short name as used on the command line: `latent`, `token` or `mean`.
-    pub fn kind(&self) -> &'static str {
+    /// Which kind of router this is (`latent`, `token` or `mean` on the command line).
+    pub fn kind(&self) -> crate::RouterKind {
         match self {
-            RouterConfig::LatentPooling { .. } => "latent",
-            RouterConfig::TokenPreserving { .. } => "token",
-            RouterConfig::MeanPooling { .. } => "mean",
+            RouterConfig::LatentPooling { .. } => crate::RouterKind::Latent,
+            RouterConfig::TokenPreserving { .. } => crate::RouterKind::Token,
+            RouterConfig::MeanPooling { .. } => crate::RouterKind::Mean,
         }
     }
 

@@ -22,7 +22,7 @@ pub struct ParamGroup {
 }
 
 /// AdamW hyper-parameters shared by all groups (PyTorch's defaults).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AdamWConfig {
     pub beta1: f64,
     pub beta2: f64,
@@ -58,6 +58,9 @@ pub struct AdamW {
 
 impl AdamW {
     pub fn new(groups: Vec<ParamGroup>, cfg: AdamWConfig) -> Result<Self> {
+        if groups.iter().all(|g| g.vars.is_empty()) {
+            return Err(Error::Config("nothing to train: the policy has no trainable variables (a checkpoint loaded as constants?)".into()));
+        }
         let mut seen = HashSet::new();
         let mut states = Vec::with_capacity(groups.len());
         for g in groups {

@@ -7,7 +7,8 @@
 //!   `trainer_state.json`; `checkpoints/LATEST` names the newest one.
 //!
 //! A resumed run reproduces an uninterrupted one exactly: batches and every random draw are functions of
-//! (seed, step), and the optimizer state is saved with the weights.
+//! (seed, step), and the optimizer state is saved with the weights. A fresh run never writes into a
+//! directory that holds another run, and a resumed one refuses settings that differ from the run's.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -19,8 +20,9 @@ use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::policy::{BatchSource, Mode, Policy};
+use crate::train::AdamWConfig;
 use crate::schedule::LrSchedule;
-use crate::train::{clip_grad_norm, AdamW, AdamWConfig, ParamGroup};
+use crate::train::{clip_grad_norm, AdamW, ParamGroup};
 use crate::{Error, Result};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -33,6 +35,11 @@ pub struct TrainerConfig {
     #[serde(default)]
     pub group_lr: BTreeMap<String, f64>,
     pub weight_decay: f64,
+    /// Per-group weight decay by group name, for groups that differ from `weight_decay`.
+    #[serde(default)]
+    pub group_weight_decay: BTreeMap<String, f64>,
+    #[serde(default)]
+    pub adam: AdamWConfig,
     /// Global gradient-norm clip (ACT: 10).
     pub grad_clip_norm: Option<f64>,
     #[serde(default)]
@@ -44,6 +51,10 @@ pub struct TrainerConfig {
     /// source's batch `s · grad_accum + m`.
     #[serde(default = "one")]
     pub grad_accum: usize,
+    /// What defines the run besides the policy's own config (batch size, dataset, query choice, ...):
+    /// recorded with every checkpoint, and a resumed run must have the same.
+    #[serde(default)]
+    pub settings: BTreeMap<String, String>,
 }
 
 fn one() -> usize {
@@ -67,6 +78,17 @@ pub struct StepReport {
 struct TrainerState {
     step: usize,
     seed: u64,
+    #[serde(default)]
+    settings: BTreeMap<String, String>,
+}
+
+/// How a run starts.
+pub enum Start {
+    /// A new run of this policy; the output directory must not hold another run.
+    Fresh(Box<dyn Policy>),
+    /// The run in the output directory continues from its newest checkpoint ([`latest_checkpoint`]), with
+    /// the policy its backbone loaded from there; the optimizer state and step come from the checkpoint.
+    Resume(Box<dyn Policy>),
 }
 
 pub struct Trainer {
@@ -87,9 +109,21 @@ pub fn latest_checkpoint(out: &Path) -> Result<Option<(usize, PathBuf)>> {
         return Ok(None);
     }
     let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
-    let dir = checkpoints.join(name.trim());
+    let name = name.trim();
+    if name.is_empty() || name.contains(['/', '\\']) || name.starts_with('.') {
+        return Err(Error::file(&latest, format!("names no checkpoint ({name:?}); it should hold a directory name like step_00001000")));
+    }
+    let dir = checkpoints.join(name);
+    if !dir.is_dir() {
+        return Err(Error::file(&latest, format!("names {name}, but {} does not exist", dir.display())));
+    }
     let state: TrainerState = crate::io::read_json(&dir.join(STATE_FILE))?;
     Ok(Some((state.step, dir)))
+}
+
+/// Whether `out` holds (part of) a training run: checkpoints or metrics.
+pub fn holds_run(out: &Path) -> bool {
+    out.join("checkpoints").exists() || out.join(METRICS_FILE).exists()
 }
 
 impl Trainer {
@@ -106,6 +140,9 @@ impl Trainer {
         if cfg.grad_clip_norm.is_some_and(|c| !(c > 0.0)) {
             return Err(Error::Config("grad_clip_norm must be positive".into()));
         }
+        if cfg.group_weight_decay.values().any(|wd| !(*wd >= 0.0)) || !(cfg.adam.eps > 0.0) || !(0.0..1.0).contains(&cfg.adam.beta1) || !(0.0..1.0).contains(&cfg.adam.beta2) {
+            return Err(Error::Config(format!("weight decays must be non-negative, AdamW's betas in [0, 1) and eps positive ({cfg:?})")));
+        }
         cfg.lr_schedule.validate()?;
         Ok(Self { cfg, out: out.to_path_buf(), device: device.clone() })
     }
@@ -119,7 +156,7 @@ impl Trainer {
         latest_checkpoint(&self.out)
     }
 
-    fn save_checkpoint<P: Policy>(&self, policy: &P, opt: &AdamW, step: usize) -> Result<PathBuf> {
+    fn save_checkpoint(&self, policy: &dyn Policy, opt: &AdamW, step: usize) -> Result<PathBuf> {
         let name = format!("step_{step:08}");
         let root = self.checkpoints();
         let tmp = root.join(format!(".tmp-{name}"));
@@ -128,7 +165,7 @@ impl Trainer {
         std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
         policy.save(&tmp)?;
         crate::io::save_safetensors(&opt.state_tensors()?, &tmp.join(OPTIMIZER_FILE))?;
-        crate::io::write_json(&TrainerState { step, seed: self.cfg.seed }, &tmp.join(STATE_FILE))?;
+        crate::io::write_json(&TrainerState { step, seed: self.cfg.seed, settings: self.cfg.settings.clone() }, &tmp.join(STATE_FILE))?;
         if dir.exists() {
             std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         }
@@ -154,98 +191,136 @@ impl Trainer {
         std::fs::OpenOptions::new().append(true).open(&path).map_err(|e| Error::io(&path, e))
     }
 
-    /// Trains `policy` on `data` to `cfg.steps`; with `resume`, continues from the newest checkpoint in the
-    /// output directory instead (the given policy is then replaced by the checkpoint's).
-    pub fn run<P: Policy>(
-        &self,
-        mut policy: P,
-        data: &mut dyn BatchSource,
-        resume: bool,
-        on_step: &mut dyn FnMut(&StepReport),
-    ) -> Result<P> {
-        std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
-        let mut start = 0;
-        let mut resumed_from = None;
-        if resume {
-            let (step, dir) = self.latest_checkpoint()?.ok_or_else(|| {
-                Error::Config(format!("--resume: no checkpoint in {}", self.checkpoints().display()))
-            })?;
-            let state: TrainerState = crate::io::read_json(&dir.join(STATE_FILE))?;
-            if state.seed != self.cfg.seed {
-                return Err(Error::Config(format!("{} was trained with seed {}, not {}", dir.display(), state.seed, self.cfg.seed)));
+    /// One optimizer step at `step`: the micro-batches' gradients summed, clipped and applied. Returns the
+    /// loss, its terms and the gradient norm before clipping.
+    fn step(&self, policy: &dyn Policy, opt: &mut AdamW, vars: &[candle_core::Var], data: &mut dyn BatchSource, step: usize) -> Result<(f32, Vec<(String, f32)>, f64)> {
+        let accum = self.cfg.grad_accum;
+        let mut grads: Option<GradStore> = None;
+        let mut loss = 0f32;
+        let mut terms: Vec<(String, f32)> = Vec::new();
+        for micro in 0..accum {
+            let batch = policy.spec().select(data.batch(step * accum + micro)?);
+            // Micro-batches after the first draw their dropout from a seed of their own.
+            let seed = self.cfg.seed.wrapping_add(micro as u64 * 0x9E37_79B9_7F4A_7C15);
+            let out = policy.forward(&batch, Mode::Train { step, seed })?;
+            let total = out.total_loss()?;
+            let scaled = if accum == 1 { total.clone() } else { (&total / accum as f64)? };
+            let g = scaled.backward()?;
+            grads = Some(match grads {
+                None => g,
+                Some(mut acc) => {
+                    for var in vars {
+                        if let Some(new) = g.get(var.as_tensor()) {
+                            let sum = match acc.get(var.as_tensor()) {
+                                Some(old) => (old + new)?,
+                                None => new.clone(),
+                            };
+                            acc.insert(var.as_tensor(), sum);
+                        }
+                    }
+                    acc
+                }
+            });
+            loss += total.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / accum as f32;
+            for (i, (n, t)) in out.losses.iter().enumerate() {
+                let v = t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / accum as f32;
+                match terms.get_mut(i) {
+                    Some((_, acc)) => *acc += v,
+                    None => terms.push((n.clone(), v)),
+                }
             }
-            policy = P::load(&dir, &self.device)?;
-            start = step;
-            resumed_from = Some(dir);
         }
-        let groups = policy
-            .trainable_groups()
+        let mut grads = grads.expect("grad_accum ≥ 1");
+        let grad_norm = clip_grad_norm(&mut grads, vars, self.cfg.grad_clip_norm.unwrap_or(f64::INFINITY))?;
+        opt.step(&grads, self.cfg.lr_schedule.factor(step))?;
+        if !loss.is_finite() {
+            return Err(Error::Config(format!("step {step}: the loss is {loss}; lower the learning rate or check the data")));
+        }
+        Ok((loss, terms, grad_norm))
+    }
+
+    /// The policy and step a run starts from: a fresh one at 0 (refused where another run is), or the
+    /// newest checkpoint's, checked against this run's seed and settings.
+    fn start(&self, start: Start) -> Result<(Box<dyn Policy>, usize, Option<PathBuf>)> {
+        match start {
+            Start::Fresh(policy) => {
+                if holds_run(&self.out) {
+                    return Err(Error::Config(format!(
+                        "{} already holds a training run (checkpoints/, metrics.csv): resume it, move it aside, or train into another directory",
+                        self.out.display()
+                    )));
+                }
+                Ok((policy, 0, None))
+            }
+            Start::Resume(policy) => {
+                let (step, dir) = self
+                    .latest_checkpoint()?
+                    .ok_or_else(|| Error::Config(format!("--resume: no checkpoint in {}", self.checkpoints().display())))?;
+                let state: TrainerState = crate::io::read_json(&dir.join(STATE_FILE))?;
+                if state.seed != self.cfg.seed {
+                    return Err(Error::Config(format!("{} was trained with seed {}, not {}", dir.display(), state.seed, self.cfg.seed)));
+                }
+                let differences: Vec<String> = self
+                    .cfg
+                    .settings
+                    .iter()
+                    .filter_map(|(k, now)| match state.settings.get(k) {
+                        Some(was) if was != now => Some(format!("{k} was {was}, now {now}")),
+                        _ => None,
+                    })
+                    .collect();
+                if !differences.is_empty() {
+                    return Err(Error::Config(format!(
+                        "--resume: {} was trained with other settings ({}); resume with the run's settings or start a new run",
+                        dir.display(),
+                        differences.join("; ")
+                    )));
+                }
+                Ok((policy, step, Some(dir)))
+            }
+        }
+    }
+
+    /// Trains from `start` on `data` to `cfg.steps`, reporting every step; returns the trained policy.
+    /// Each batch is first reduced to what the policy reads ([`crate::PolicySpec::select`]).
+    pub fn run(&self, start: Start, data: &mut dyn BatchSource, on_step: &mut dyn FnMut(&StepReport)) -> Result<Box<dyn Policy>> {
+        let (policy, start, resumed_from) = self.start(start)?;
+        std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
+        let groups = policy.trainable_groups();
+        for name in self.cfg.group_lr.keys().chain(self.cfg.group_weight_decay.keys()) {
+            if !groups.iter().any(|g| &g.name == name) {
+                let have: Vec<&str> = groups.iter().map(|g| g.name.as_str()).collect();
+                return Err(Error::Config(format!("a learning rate or weight decay is set for parameter group '{name}', which this policy does not have (its groups: {have:?})")));
+            }
+        }
+        let groups = groups
             .into_iter()
             .map(|g| ParamGroup {
                 lr: self.cfg.group_lr.get(&g.name).copied().unwrap_or(self.cfg.lr),
-                weight_decay: self.cfg.weight_decay,
+                weight_decay: self.cfg.group_weight_decay.get(&g.name).copied().unwrap_or(self.cfg.weight_decay),
                 name: g.name,
                 vars: g.vars,
             })
             .collect();
-        let mut opt = AdamW::new(groups, AdamWConfig::default())?;
+        let mut opt = AdamW::new(groups, self.cfg.adam)?;
         if let Some(dir) = &resumed_from {
             opt.load_state_tensors(&crate::io::load_safetensors(&dir.join(OPTIMIZER_FILE), &self.device)?)?;
         }
         let vars = opt.vars();
-        let mut metrics = self.metrics_file(start)?;
+        // Opened once the first step has succeeded, so that a run that fails at once leaves no run behind.
+        let mut metrics: Option<std::fs::File> = None;
         let metrics_path = self.out.join(METRICS_FILE);
         for step in start..self.cfg.steps {
             let t0 = Instant::now();
-            let accum = self.cfg.grad_accum;
-            let mut grads: Option<GradStore> = None;
-            let mut loss = 0f32;
-            let mut terms: Vec<(String, f32)> = Vec::new();
-            for micro in 0..accum {
-                let batch = data.batch(step * accum + micro)?;
-                // Micro-batches after the first draw their dropout from a seed of their own.
-                let seed = self.cfg.seed.wrapping_add(micro as u64 * 0x9E37_79B9_7F4A_7C15);
-                let out = policy.forward(&batch, Mode::Train { step, seed })?;
-                let total = out.total_loss()?;
-                let scaled = if accum == 1 { total.clone() } else { (&total / accum as f64)? };
-                let g = scaled.backward()?;
-                grads = Some(match grads {
-                    None => g,
-                    Some(mut acc) => {
-                        for var in &vars {
-                            if let Some(new) = g.get(var.as_tensor()) {
-                                let sum = match acc.get(var.as_tensor()) {
-                                    Some(old) => (old + new)?,
-                                    None => new.clone(),
-                                };
-                                acc.insert(var.as_tensor(), sum);
-                            }
-                        }
-                        acc
-                    }
-                });
-                loss += total.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / accum as f32;
-                for (i, (n, t)) in out.losses.iter().enumerate() {
-                    let v = t.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()? / accum as f32;
-                    match terms.get_mut(i) {
-                        Some((_, acc)) => *acc += v,
-                        None => terms.push((n.clone(), v)),
-                    }
-                }
-            }
-            let mut grads = grads.expect("grad_accum ≥ 1");
-            let grad_norm = match self.cfg.grad_clip_norm {
-                Some(max) => clip_grad_norm(&mut grads, &vars, max)?,
-                None => clip_grad_norm(&mut grads, &vars, f64::INFINITY)?,
-            };
+            let (loss, terms, grad_norm) = self.step(policy.as_ref(), &mut opt, &vars, data, step)?;
             let lr_factor = self.cfg.lr_schedule.factor(step);
-            opt.step(&grads, lr_factor)?;
-            if !loss.is_finite() {
-                return Err(Error::Config(format!("step {step}: the loss is {loss}; lower the learning rate or check the data")));
-            }
-            if metrics.metadata().map(|m| m.len() == 0).unwrap_or(false) {
+            let file = match &mut metrics {
+                Some(file) => file,
+                None => metrics.insert(self.metrics_file(start)?),
+            };
+            if file.metadata().map(|m| m.len() == 0).unwrap_or(false) {
                 let header: Vec<String> = ["step", "loss"].iter().map(|s| s.to_string()).chain(terms.iter().map(|(n, _)| n.clone())).chain(["lr_factor", "grad_norm", "seconds"].iter().map(|s| s.to_string())).collect();
-                writeln!(metrics, "{}", header.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
+                writeln!(file, "{}", header.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
             }
             let seconds = t0.elapsed().as_secs_f64();
             let row: Vec<String> = [step.to_string(), loss.to_string()]
@@ -253,11 +328,11 @@ impl Trainer {
                 .chain(terms.iter().map(|(_, v)| v.to_string()))
                 .chain([lr_factor.to_string(), grad_norm.to_string(), format!("{seconds:.4}")])
                 .collect();
-            writeln!(metrics, "{}", row.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
+            writeln!(file, "{}", row.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
             let done = step + 1;
             let checkpoint = if done == self.cfg.steps || (self.cfg.checkpoint_every > 0 && done % self.cfg.checkpoint_every == 0) {
-                metrics.flush().map_err(|e| Error::io(&metrics_path, e))?;
-                Some(self.save_checkpoint(&policy, &opt, done)?)
+                file.flush().map_err(|e| Error::io(&metrics_path, e))?;
+                Some(self.save_checkpoint(policy.as_ref(), &opt, done)?)
             } else {
                 None
             };

@@ -226,7 +226,7 @@ fn fixed_and_placeholder_providers() -> Result<()> {
     let varmap = VarMap::new();
     let vb = seeded_var_builder(&varmap, 0, DType::F32, &dev);
     let fixed = build_query_provider(&QueryConfig::Fixed, K, D, vb.pp("decoder_pos_embed"))?;
-    assert_eq!((fixed.kind(), fixed.query_tokens(), fixed.width(), fixed.num_queries()), ("fixed", K, D, 1));
+    assert_eq!((fixed.kind(), fixed.query_tokens(), fixed.width(), fixed.num_queries()), (maq::QueryKind::Fixed, K, D, 1));
     let ctx = QueryContext::inference().with_group("encoder", Tensor::zeros((3, 7, D), DType::F32, &dev)?)?;
     let q = fixed.forward(&ctx)?;
     let w = varmap.data().lock().unwrap()["decoder_pos_embed.weight"].as_tensor().clone();

@@ -4,12 +4,12 @@ use candle_core::DType;
 use maq::{Audit, ParamCount};
 
 use crate::config::ActConfig;
-use crate::model::{query_prefix, Act};
+use crate::model::{query_prefix, ActModel};
 
 /// Counts `cfg`'s parameters (frozen batch-norm buffers excluded, as `policy.parameters()` in PyTorch).
 pub fn audit(cfg: &ActConfig) -> crate::Result<Audit> {
     let count = |cfg: &ActConfig| -> crate::Result<ParamCount> {
-        let (act, count) = ParamCount::record(DType::F32, |vb| Act::new(cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
+        let (act, count) = ParamCount::record(DType::F32, |vb| ActModel::new(cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
         let frozen: std::collections::HashSet<&String> = act.frozen_tensors().iter().collect();
         Ok(count.filter(|n| !frozen.contains(&n.to_string())))
     };
@@ -35,7 +35,7 @@ pub fn audit(cfg: &ActConfig) -> crate::Result<Audit> {
         ),
         ("action queries", &[qp], true),
     ];
-    let mut a = Audit::from_count("act", cfg.queries.kind(), &params, &components, qp, &router, default_query);
+    let mut a = Audit::from_count("act", cfg.queries.kind().name(), &params, &components, qp, &router, default_query);
     // The router is part of the provider; show it as its own row.
     if a.router_params > 0 {
         if let Some(row) = a.components.iter_mut().find(|c| c.name == "action queries") {

@@ -4,9 +4,10 @@
 //! (`lerobot/policies/act`), with the decoder's query position embedding injected as a
 //! [`maq::QueryProvider`]: [`maq::FixedQueries`] under `decoder_pos_embed` is ACT itself, a
 //! [`maq::MixtureOfActionQueries`] with a latent pooling router over the encoder memory is MAQ-ACT.
-//! Tensor names follow LeRobot's `model.safetensors` (without the `model.` prefix inside [`Act`]).
+//! Tensor names follow LeRobot's `model.safetensors` (without the `model.` prefix inside [`ActModel`]).
 
 pub mod audit;
+pub mod backbone;
 mod channel_ops;
 pub mod checkpoint;
 pub mod config;
@@ -17,8 +18,9 @@ pub mod policy;
 mod pool;
 pub mod resnet;
 
+pub use backbone::Act;
 pub use config::{ActConfig, FeatureDef};
-pub use model::{kl_divergence, Act, ActInputs, ActOutput};
+pub use model::{kl_divergence, ActInputs, ActModel, ActOutput};
 pub use policy::{ActPolicy, CheckpointFormat};
 
 #[derive(Debug, thiserror::Error)]
@@ -36,3 +38,14 @@ pub enum Error {
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// Into the `maq` error the traits return: maq's and candle's own errors as they are, ACT's whole.
+impl From<Error> for maq::Error {
+    fn from(e: Error) -> Self {
+        match e {
+            Error::Maq(m) => m,
+            Error::Candle(c) => maq::Error::Candle(c),
+            other => maq::Error::Backbone(Box::new(other)),
+        }
+    }
+}

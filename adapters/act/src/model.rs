@@ -234,7 +234,7 @@ pub struct ActOutput {
     pub query: QueryOutput,
 }
 
-pub struct Act {
+pub struct ActModel {
     cfg: ActConfig,
     vae: Option<VaeEncoder>,
     backbone: Option<ResNet18>,
@@ -262,7 +262,7 @@ pub fn query_prefix(cfg: &ActConfig) -> &'static str {
     }
 }
 
-impl Act {
+impl ActModel {
     /// Builds the network under `vb` (LeRobot's keys, without the `model.` prefix).
     pub fn new(cfg: &ActConfig, vb: VarBuilder) -> crate::Result<Self> {
         cfg.validate()?;

@@ -6,12 +6,18 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use maq::train::{masked_l1_loss, L1Reduction};
-use maq::{Batch, Feature, FeatureKind, Mode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryConfig, QueryProvider, Routing, TrainableGroup};
+use maq::{
+    Batch, Feature, FeatureKind, Mode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryConfig, QueryProvider, TrainableGroup, TrainingRecipe,
+    ACTION_IS_PAD_KEY, ACTION_KEY,
+};
 
 use crate::checkpoint::{self, checkpoint_path, is_auxiliary_key};
 use crate::config::ActConfig;
-use crate::model::{kl_divergence, Act, ActInputs};
+use crate::model::{kl_divergence, ActModel, ActInputs};
 use crate::Error;
+
+/// LeRobot's ACT training length (steps).
+pub const RECIPE_STEPS: usize = 100_000;
 
 /// Which layout [`ActPolicy::save_as`] writes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -23,18 +29,21 @@ pub enum CheckpointFormat {
 }
 
 pub struct ActPolicy {
-    act: Act,
+    act: ActModel,
     cfg: ActConfig,
     normalizer: Normalizer,
     spec: PolicySpec,
     /// Every tensor of the network (trainable ones and frozen buffers), named as under `model.`.
     varmap: VarMap,
     frozen: HashSet<String>,
+    /// Where the network's tensors are: batches (built on the host) move here.
+    device: Device,
 }
 
 impl ActPolicy {
     fn from_varmap(cfg: ActConfig, normalizer: Normalizer, varmap: VarMap, vb: VarBuilder) -> crate::Result<Self> {
-        let act = Act::new(&cfg, vb)?;
+        let device = vb.device().clone();
+        let act = ActModel::new(&cfg, vb)?;
         let frozen = act.frozen_tensors().iter().cloned().collect();
         let spec = PolicySpec {
             backbone: "act".into(),
@@ -42,7 +51,7 @@ impl ActPolicy {
             action_dim: cfg.action_dim(),
             chunk_size: cfg.chunk_size,
         };
-        Ok(Self { act, cfg, normalizer, spec, varmap, frozen })
+        Ok(Self { act, cfg, normalizer, spec, varmap, frozen, device })
     }
 
     /// A freshly initialized policy (weights from `seed`) with the given normalization.
@@ -61,7 +70,7 @@ impl ActPolicy {
         let normalizer = checkpoint::read_normalizer(&dir, &cfg, &weights, device)?;
         let model_path = dir.join(checkpoint::MODEL_FILE);
         // The names the network asks for, from its real constructor on the shape recorder.
-        let (_, expected) = maq::ParamCount::record(DType::F32, |vb| Act::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
+        let (_, expected) = maq::ParamCount::record(DType::F32, |vb| ActModel::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
         let expected = expected.shapes();
         let mut missing: Vec<&String> = expected.keys().filter(|n| !weights.contains_key(&format!("model.{n}"))).collect();
         missing.sort();
@@ -89,40 +98,17 @@ impl ActPolicy {
         &self.cfg
     }
 
+    /// Every tensor of the network (trainable ones and frozen buffers), named as under `model.`.
+    pub fn varmap(&self) -> &VarMap {
+        &self.varmap
+    }
+
     pub fn normalizer(&self) -> &Normalizer {
         &self.normalizer
     }
 
-    pub fn network(&self) -> &Act {
+    pub fn network(&self) -> &ActModel {
         &self.act
-    }
-
-    /// Checks that `name` is `(B, ..feature shape)` and finite, and returns it as f32.
-    fn input(&self, batch: &Batch, name: &str, shape: &[usize]) -> crate::Result<Tensor> {
-        let t = batch.get(name)?;
-        let dims = t.dims();
-        if dims.len() != shape.len() + 1 || dims[1..] != *shape {
-            return Err(Error::Input(format!("'{name}' has shape {dims:?}, expected (B, {})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", "))));
-        }
-        let t = t.to_dtype(DType::F32)?;
-        // One reduction instead of a host copy: the sum is finite only when every value is.
-        if !t.sum_all()?.to_scalar::<f32>()?.is_finite() {
-            return Err(Error::Input(format!("'{name}' contains NaN or infinite values")));
-        }
-        Ok(t)
-    }
-
-    /// Rejects keys the policy does not read (a misspelled camera would otherwise be ignored silently).
-    pub fn check_keys(&self, batch: &Batch) -> crate::Result<()> {
-        let known: HashSet<&str> = self.cfg.input_features.keys().map(|k| k.as_str()).chain(["action", "action_is_pad"]).collect();
-        let mut extra: Vec<&String> = batch.tensors.keys().filter(|k| !known.contains(k.as_str())).collect();
-        extra.sort();
-        if !extra.is_empty() {
-            let mut expected: Vec<&String> = self.cfg.input_features.keys().collect();
-            expected.sort();
-            return Err(Error::Input(format!("unexpected keys {extra:?}; this policy reads {expected:?}")));
-        }
-        Ok(())
     }
 
     /// The action feature's name (`action` in LeRobot's datasets).
@@ -130,28 +116,23 @@ impl ActPolicy {
         self.cfg.output_features.keys().next().map(|k| k.as_str()).unwrap_or("action")
     }
 
-    /// The un-normalized chunk `(B, chunk, A)` and the routing for raw observations.
-    pub fn predict_chunk(&self, batch: &Batch) -> crate::Result<(Tensor, Option<Routing>)> {
-        let out = self.forward_inner(batch, Mode::Eval)?;
-        Ok((self.normalizer.unnormalize(self.action_name(), &out.actions)?, out.routing))
-    }
-
     fn forward_inner(&self, batch: &Batch, mode: Mode) -> crate::Result<PolicyOutput> {
-        self.check_keys(batch)?;
+        self.spec.check_batch(batch)?;
+        let device = &self.device;
         let mut normalized: HashMap<String, Tensor> = HashMap::new();
-        for (name, f) in &self.cfg.input_features {
-            let x = self.input(batch, name, &f.shape)?;
-            normalized.insert(name.clone(), self.normalizer.normalize(name, &x)?);
+        for f in self.spec.tensor_inputs() {
+            normalized.insert(f.name.clone(), self.normalizer.normalize(&f.name, &batch.input(f, device)?)?);
         }
         let train = mode.is_training();
         // Targets, when the batch has them: the normalized chunk and its padding (none given: no padding).
-        let target = match batch.tensors.get("action") {
+        let target = match batch.tensors.get(ACTION_KEY) {
             None => None,
             Some(_) => {
                 let k = self.cfg.chunk_size;
-                let action = self.normalizer.normalize(self.action_name(), &self.input(batch, "action", &[k, self.cfg.action_dim()])?)?;
+                let feature = Feature { name: ACTION_KEY.into(), kind: FeatureKind::Action, shape: vec![k, self.cfg.action_dim()] };
+                let action = self.normalizer.normalize(self.action_name(), &batch.input(&feature, device)?)?;
                 let b = action.dim(0)?;
-                let is_pad = match batch.tensors.get("action_is_pad") {
+                let is_pad = match batch.tensors.get(ACTION_IS_PAD_KEY) {
                     Some(p) if p.dims() == [b, k] => p.to_dtype(DType::U8)?,
                     Some(p) => return Err(Error::Input(format!("'action_is_pad' has shape {:?}, expected ({b}, {k})", p.dims()))),
                     None => Tensor::zeros((b, k), DType::U8, action.device())?,
@@ -208,14 +189,6 @@ impl ActPolicy {
     }
 }
 
-fn to_maq(e: Error) -> maq::Error {
-    match e {
-        Error::Maq(m) => m,
-        Error::Candle(c) => maq::Error::Candle(c),
-        other => maq::Error::Context(other.to_string()),
-    }
-}
-
 impl Policy for ActPolicy {
     fn spec(&self) -> &PolicySpec {
         &self.spec
@@ -226,7 +199,11 @@ impl Policy for ActPolicy {
     }
 
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
-        self.forward_inner(batch, mode).map_err(to_maq)
+        Ok(self.forward_inner(batch, mode)?)
+    }
+
+    fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
+        self.normalizer.unnormalize(self.action_name(), actions)
     }
 
     /// LeRobot's optimizer groups: the vision backbone (`lr_backbone`) and everything else.
@@ -247,11 +224,57 @@ impl Policy for ActPolicy {
         vec![TrainableGroup { name: "backbone".into(), vars: backbone }, TrainableGroup { name: "other".into(), vars: rest }]
     }
 
-    fn save(&self, dir: &Path) -> maq::Result<()> {
-        self.save_as(dir, CheckpointFormat::Maq).map_err(to_maq)
+    /// LeRobot's ACT recipe: AdamW with the config's rates and weight decay (backbone group apart), the
+    /// global gradient norm clipped to 10, a constant rate, 100k steps.
+    fn recipe(&self) -> TrainingRecipe {
+        TrainingRecipe {
+            steps: RECIPE_STEPS,
+            lr: self.cfg.optimizer_lr,
+            group_lr: [("backbone".to_string(), self.cfg.optimizer_lr_backbone)].into_iter().collect(),
+            weight_decay: self.cfg.optimizer_weight_decay,
+            group_weight_decay: Default::default(),
+            adam: maq::train::AdamWConfig::default(),
+            grad_clip_norm: Some(10.0),
+            lr_schedule: maq::LrSchedule::Constant,
+        }
     }
 
-    fn load(dir: &Path, device: &Device) -> maq::Result<Self> {
-        Self::load_dir(dir, device).map_err(to_maq)
+    fn save(&self, dir: &Path) -> maq::Result<()> {
+        Ok(self.save_as(dir, CheckpointFormat::Maq)?)
+    }
+
+    fn describe(&self) -> String {
+        let c = &self.cfg;
+        format!(
+            "ACT: width {}, {} heads, feed-forward {}, {} encoder / {} decoder / {} VAE encoder layers, latent {}, chunk {}, dropout {}, KL weight {}; {} queries",
+            c.dim_model,
+            c.n_heads,
+            c.dim_feedforward,
+            c.n_encoder_layers,
+            c.n_decoder_layers,
+            if c.use_vae { c.n_vae_encoder_layers } else { 0 },
+            c.latent_dim,
+            c.chunk_size,
+            c.dropout,
+            c.kl_weight,
+            describe_queries(&c.queries),
+        )
+    }
+}
+
+/// `fixed`, or `maq (N = 8, latent router, temperature 2 → 0.5 over 6000 steps, load balance 0.01)`: read
+/// from the config, never restated.
+pub fn describe_queries(q: &QueryConfig) -> String {
+    match q {
+        QueryConfig::Mixture(m) => format!(
+            "maq (N = {}, {} router, temperature {} → {} over {} steps, load balance {})",
+            m.num_queries,
+            m.router.kind(),
+            m.temperature.start,
+            m.temperature.end,
+            m.temperature.steps,
+            m.load_balance_weight
+        ),
+        other => other.kind().to_string(),
     }
 }

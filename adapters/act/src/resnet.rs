@@ -418,6 +418,9 @@ mod tests {
             let after = conv.forward(&x, false)?;
             assert!(differs(&before, &after)? > 1e-2, "{h}×{w}: the step changed nothing");
             assert!(differs(&after, &reference(&weight)?)? < 1e-4, "{h}×{w}: an inference pass used the weight from before the step");
+            // Any other change of the weight goes through maq's one API for in-place updates.
+            maq::params::set_var(&weight, &Tensor::randn(0f32, 0.3, (6, 5, 3, 3), &dev)?).map_err(candle_core::Error::wrap)?;
+            assert!(differs(&conv.forward(&x, false)?, &reference(&weight)?)? < 1e-4, "{h}×{w}: an inference pass used a weight from before set_var");
         }
         Ok(())
     }

@@ -6,7 +6,7 @@ use candle_nn::VarMap;
 use maq::params::seeded_var_builder;
 use maq::train::{masked_l1_loss, AdamW, AdamWConfig, L1Reduction, ParamGroup};
 use maq::FeatureKind;
-use maq_act::{kl_divergence, Act, ActConfig, ActInputs, FeatureDef};
+use maq_act::{kl_divergence, ActModel, ActConfig, ActInputs, FeatureDef};
 
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
@@ -68,7 +68,7 @@ fn inputs(d: &Data) -> ActInputs<'_> {
     }
 }
 
-fn loss(act: &Act, d: &Data, step: usize) -> Result<Tensor> {
+fn loss(act: &ActModel, d: &Data, step: usize) -> Result<Tensor> {
     let out = act.forward(&inputs(d), Some(&maq::nn::TrainRng::for_step(0, step)), step)?;
     let valid = (1.0 - d.is_pad.to_dtype(DType::F32)?)?;
     let l1 = masked_l1_loss(&out.actions, &d.actions, Some(&valid), L1Reduction::MeanOverAll)?;
@@ -84,7 +84,7 @@ fn loss(act: &Act, d: &Data, step: usize) -> Result<Tensor> {
 fn every_trainable_variable_gets_a_gradient() -> Result<()> {
     for maq in [false, true] {
         let varmap = VarMap::new();
-        let act = Act::new(&tiny_config(maq), seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu))?;
+        let act = ActModel::new(&tiny_config(maq), seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu))?;
         let frozen: std::collections::HashSet<&String> = act.frozen_tensors().iter().collect();
         assert_eq!(frozen.len(), 4 * 20, "ResNet18 has 20 frozen batch norms");
         let vars = varmap.data().lock().unwrap().clone();
@@ -118,7 +118,7 @@ fn a_tiny_batch_overfits() -> Result<()> {
     let mut cfg = tiny_config(true);
     cfg.dropout = 0.0;
     let varmap = VarMap::new();
-    let act = Act::new(&cfg, seeded_var_builder(&varmap, 1, DType::F32, &Device::Cpu))?;
+    let act = ActModel::new(&cfg, seeded_var_builder(&varmap, 1, DType::F32, &Device::Cpu))?;
     let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
     let vars: Vec<_> = varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
     let mut opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 3e-3, weight_decay: 0.0, vars }], AdamWConfig::default())?;

@@ -42,7 +42,7 @@ fn lerobot_directories_reproduce_lerobot_chunks() -> Result<()> {
             let dir = tempfile::tempdir()?;
             support::policy_dir(&fixture, dir.path(), layout)?;
             let policy = ActPolicy::load_dir(dir.path(), &Device::Cpu)?;
-            let (chunk, routing) = policy.predict_chunk(&batch(&inputs))?;
+            let maq::Prediction { actions: chunk, routing } = policy.predict(&batch(&inputs))?;
             assert!(routing.is_none());
             let d = max_diff(&chunk, &expected)?;
             let name = fixture.file_name().unwrap().to_string_lossy().to_string();
@@ -70,7 +70,7 @@ fn saved_policies_reload_identically() -> Result<()> {
         let config = std::fs::read_to_string(out.path().join("config.json"))?;
         assert!(!config.contains("\"queries\""), "fixed queries are LeRobot's own: no maq field");
         let again = ActPolicy::load_dir(out.path(), &Device::Cpu)?;
-        let (chunk, _) = again.predict_chunk(&batch(&inputs))?;
+        let maq::Prediction { actions: chunk, routing: _ } = again.predict(&batch(&inputs))?;
         assert!(max_diff(&chunk, &expected)? <= TOLERANCE);
     }
 
@@ -81,14 +81,14 @@ fn saved_policies_reload_identically() -> Result<()> {
         maq::RouterConfig::LatentPooling { num_latents: 2, num_heads: 4, proj_dim: 8, hidden_dim: 16 },
     ));
     let maq_policy = ActPolicy::new(cfg, policy.normalizer().clone(), 3, &Device::Cpu)?;
-    let (chunk, routing) = maq_policy.predict_chunk(&batch(&inputs))?;
+    let maq::Prediction { actions: chunk, routing } = maq_policy.predict(&batch(&inputs))?;
     let gates = routing.expect("MAQ routes").gates;
     assert_eq!(gates.dims(), [2, 4]);
     assert!(maq_policy.save_as(tempfile::tempdir()?.path(), CheckpointFormat::LeRobot).is_err(), "LeRobot has no MAQ");
     let out = tempfile::tempdir()?;
     maq_policy.save(out.path())?;
-    let again = ActPolicy::load(out.path(), &Device::Cpu)?;
-    let (chunk2, routing2) = again.predict_chunk(&batch(&inputs))?;
+    let again = ActPolicy::load_dir(out.path(), &Device::Cpu)?;
+    let maq::Prediction { actions: chunk2, routing: routing2 } = again.predict(&batch(&inputs))?;
     assert!(max_diff(&chunk, &chunk2)? < 1e-6);
     assert!(max_diff(&gates, &routing2.unwrap().gates)? < 1e-6);
 
@@ -137,17 +137,17 @@ fn bad_checkpoints_and_inputs_are_rejected_clearly() -> Result<()> {
 
     let mut missing = inputs.clone();
     missing.remove("observation.state");
-    assert!(err_of(policy.predict_chunk(&batch(&missing))).contains("observation.state"));
+    assert!(err_of(policy.predict(&batch(&missing))).contains("observation.state"));
     let mut extra = inputs.clone();
     extra.insert("observation.images.wrist".into(), inputs["observation.images.top"].clone());
-    assert!(err_of(policy.predict_chunk(&batch(&extra))).contains("observation.images.wrist"));
+    assert!(err_of(policy.predict(&batch(&extra))).contains("observation.images.wrist"));
     let mut wrong = inputs.clone();
     wrong.insert("observation.state".into(), Tensor::zeros((2, 7), DType::F32, &Device::Cpu)?);
-    let e = err_of(policy.predict_chunk(&batch(&wrong)));
+    let e = err_of(policy.predict(&batch(&wrong)));
     assert!(e.contains("observation.state") && e.contains("[2, 7]"), "{e}");
     let mut nan = inputs.clone();
     nan.insert("observation.state".into(), Tensor::full(f32::NAN, (2, 4), &Device::Cpu)?);
-    assert!(err_of(policy.predict_chunk(&batch(&nan))).contains("NaN"));
+    assert!(err_of(policy.predict(&batch(&nan))).contains("NaN"));
 
     let check = |edit: &dyn Fn(&Path), expect: &str| -> Result<()> {
         let d = tempfile::tempdir()?;

@@ -10,7 +10,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::nn::TrainRng;
-use maq_act::{kl_divergence, Act, ActConfig, ActInputs};
+use maq_act::{kl_divergence, ActModel, ActConfig, ActInputs};
 
 use support::Result;
 
@@ -25,11 +25,11 @@ fn fixture_dirs() -> Vec<PathBuf> {
     dirs
 }
 
-fn load(dir: &Path) -> Result<(ActConfig, Act, HashMap<String, Tensor>)> {
+fn load(dir: &Path) -> Result<(ActConfig, ActModel, HashMap<String, Tensor>)> {
     let (cfg, weights) = support::full_weights(dir)?;
     let weights: HashMap<String, Tensor> =
         weights.into_iter().map(|(k, v)| (k.strip_prefix("model.").expect("model.* keys").to_string(), v)).collect();
-    let act = Act::new(&cfg, VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu))?;
+    let act = ActModel::new(&cfg, VarBuilder::from_tensors(weights, DType::F32, &Device::Cpu))?;
     let io = candle_core::safetensors::load(dir.join("io.safetensors"), &Device::Cpu)?;
     Ok((cfg, act, io))
 }

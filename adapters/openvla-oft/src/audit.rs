@@ -15,7 +15,7 @@ use maq::{Audit, AuditComponent, ParamCount};
 use maq_lora::{LoraBuilder, LoraConfig, TargetModules};
 
 use crate::config::OftConfig;
-use crate::model::{OpenVlaOft, QUERY_PREFIX};
+use crate::model::{OftModel, QUERY_PREFIX};
 
 /// Where an audited model's LoRA tensors are recorded.
 pub(crate) const LORA_PREFIX: &str = "lora";
@@ -37,7 +37,7 @@ pub fn count(cfg: &OftConfig, lora_rank: Option<usize>) -> crate::Result<ParamCo
             Some(r) => Some(LoraBuilder::fresh(oft_lora_config(r), vb.pp(LORA_PREFIX)).map_err(|e| maq::Error::Config(e.to_string()))?),
             None => None,
         };
-        OpenVlaOft::new(cfg, vb, lora.as_ref()).map_err(|e| maq::Error::Config(e.to_string()))
+        OftModel::new(cfg, vb, lora.as_ref()).map_err(|e| maq::Error::Config(e.to_string()))
     })?;
     Ok(count)
 }
@@ -73,7 +73,7 @@ pub fn audit(cfg: &OftConfig, lora_rank: Option<usize>) -> crate::Result<Audit> 
     let query_params = count.under(QUERY_PREFIX);
     Ok(Audit {
         backbone: "openvla-oft".into(),
-        queries: cfg.queries.kind().into(),
+        queries: cfg.queries.kind().name().into(),
         trainable_params: components.iter().filter(|c| c.trainable).map(|c| c.params).sum(),
         components,
         total_params: total,

@@ -125,11 +125,11 @@ pub struct DatasetStatistics {
     pub proprio: Option<BoundsStats>,
 }
 
-/// Everything a checkpoint directory holds, ready to build [`crate::OpenVlaOft`] from.
+/// Everything a checkpoint directory holds, ready to build [`crate::OftModel`] from.
 pub struct OftCheckpoint {
     pub dir: PathBuf,
     pub config: OftConfig,
-    /// The frozen weights under the names `OpenVlaOft::new` reads (shards + the two `.pt` modules).
+    /// The frozen weights under the names `OftModel::new` reads (shards + the two `.pt` modules).
     pub weights: VarBuilder<'static>,
     /// `lora_adapter/`, read when [`HfLoadOptions::apply_lora_adapter`] asks for it.
     pub lora_adapter: Option<PeftAdapter>,
@@ -532,25 +532,6 @@ pub const CHECKPOINT_FILES: [&str; 10] = [
     "vision_backbone--*checkpoint.pt",
     "lora_adapter/*",
 ];
-
-/// Downloads the checkpoint files of Hub repository `repo_id` (`org/name`) into the standard Hugging Face
-/// cache (`HF_HOME`, `HF_HUB_CACHE`, `HF_TOKEN` as `huggingface_hub` reads them) and returns the snapshot
-/// directory. Files already cached are not fetched again.
-#[cfg(feature = "hf-hub")]
-pub fn download_checkpoint(repo_id: &str) -> Result<PathBuf> {
-    let (owner, name) = repo_id
-        .split_once('/')
-        .filter(|(o, n)| !o.is_empty() && !n.is_empty() && !n.contains('/'))
-        .ok_or_else(|| Error::Checkpoint(format!("'{repo_id}' is neither a local directory nor a Hub repository id (org/name)")))?;
-    let hub = |e: hf_hub::HFError| Error::Checkpoint(format!("downloading {repo_id}: {e}"));
-    let client = hf_hub::HFClientSync::new().map_err(hub)?;
-    client
-        .model(owner, name)
-        .snapshot_download()
-        .allow_patterns(CHECKPOINT_FILES.iter().map(|p| p.to_string()).collect())
-        .send()
-        .map_err(hub)
-}
 
 /// Whether `dir` holds an OpenVLA checkpoint in the Hugging Face layout (`config.json` with
 /// `model_type: "openvla"`), as opposed to a policy `maq` saved.

@@ -305,12 +305,17 @@ impl OftConfig {
     /// The paper's MAQ for OpenVLA-OFT: N mixed queries routed by mean pooling, vision with proprio as one
     /// token and language as another, then one linear layer (`2D → N`).
     pub fn mixture_of_action_queries(&self, num_queries: usize) -> QueryConfig {
+        QueryConfig::Mixture(MixtureConfig::new(num_queries, self.mean_pooling_router()))
+    }
+
+    /// The paper's router for OpenVLA-OFT: the mean of the vision and proprio tokens and the mean of the
+    /// language tokens, then one linear layer.
+    pub fn mean_pooling_router(&self) -> RouterConfig {
         let mut vision = vec!["vision".to_string()];
         if self.proprio_dim.is_some() {
             vision.push("proprio".to_string());
         }
-        let pools = vec![vision, vec!["language".to_string()]];
-        QueryConfig::Mixture(MixtureConfig::new(num_queries, RouterConfig::MeanPooling { pools, hidden_dim: None }))
+        RouterConfig::MeanPooling { pools: vec![vision, vec!["language".to_string()]], hidden_dim: None }
     }
 
     pub fn num_images(&self) -> usize {

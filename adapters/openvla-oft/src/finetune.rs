@@ -50,21 +50,13 @@ impl BaseWeights {
         Ok(crate::HfLoadOptions { preset: preset.as_deref().map(OftConfig::preset).transpose()?, ..Default::default() })
     }
 
-    /// The builder over the frozen base weights in `dtype` on `device`, in the names [`crate::OpenVlaOft::new`]
+    /// The builder over the frozen base weights in `dtype` on `device`, in the names [`crate::OftModel::new`]
     /// reads. Seeded weights are drawn in f32 on the host (reproducibly) and cast; a checkpoint's are read
     /// in `dtype` from its memory-mapped shards.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
         match self {
             BaseWeights::Seeded { seed } => Ok(maq::params::seeded_frozen_builder(*seed, dtype, device)),
             BaseWeights::Checkpoint { dir, preset } => crate::checkpoint::load_base_weights(dir, &Self::load_options(preset)?, dtype, device),
-        }
-    }
-
-    /// The base's geometry (a checkpoint's, with the preset filling in what its files do not say).
-    pub fn config(&self, preset: &str) -> Result<OftConfig> {
-        match self {
-            BaseWeights::Seeded { .. } => OftConfig::preset(preset),
-            BaseWeights::Checkpoint { dir, preset } => crate::checkpoint::read_config(dir, &Self::load_options(preset)?),
         }
     }
 
@@ -180,37 +172,6 @@ pub fn prepare_cameras(cfg: &OftConfig, mut batch: Batch) -> Result<Batch> {
     Ok(batch)
 }
 
-/// The training batches of a fine-tuning run: the dataset's batches with the cameras resized, only the
-/// features the policy reads, and a clear error for samples without a task instruction.
-pub struct FinetuneBatches {
-    inner: Box<dyn maq::BatchSource>,
-    cfg: OftConfig,
-}
-
-impl FinetuneBatches {
-    pub fn new(inner: Box<dyn maq::BatchSource>, cfg: &OftConfig) -> Self {
-        Self { inner, cfg: cfg.clone() }
-    }
-}
-
-impl maq::BatchSource for FinetuneBatches {
-    fn batch(&mut self, step: usize) -> maq::Result<Batch> {
-        let mut batch = self.inner.batch(step)?;
-        if let Some(i) = batch.instructions.iter().position(|t| t.trim().is_empty()) {
-            return Err(maq::Error::Context(format!(
-                "sample {i} of batch {step} has no task instruction: OpenVLA-OFT is prompted with the episode's task (`/task` in MCAP files, tasks.parquet in LeRobot datasets)"
-            )));
-        }
-        let keep: Vec<&str> =
-            self.cfg.cameras.iter().map(|c| c.as_str()).chain([crate::policy::STATE_KEY, crate::policy::ACTION_KEY, "action_is_pad"]).collect();
-        batch.tensors.retain(|k, _| keep.contains(&k.as_str()));
-        if self.cfg.proprio_dim.is_none() {
-            batch.tensors.remove(crate::policy::STATE_KEY);
-        }
-        prepare_cameras(&self.cfg, batch).map_err(|e| maq::Error::Context(e.to_string()))
-    }
-}
-
 /// Writes `tensors` as Hugging Face safetensors shards of at most `shard_bytes` each
 /// (`model-0000i-of-0000n.safetensors`) and `model.safetensors.index.json`; returns the files written.
 pub fn write_shards(dir: &Path, tensors: &BTreeMap<String, Tensor>, shard_bytes: usize) -> Result<Vec<PathBuf>> {
@@ -246,42 +207,11 @@ pub fn write_shards(dir: &Path, tensors: &BTreeMap<String, Tensor>, shard_bytes:
     Ok(files)
 }
 
-/// The projected memory of LoRA fine-tuning, from the parameter counts of the real constructor (nothing
-/// allocated): frozen base weights in `base_dtype`; LoRA and the modules trained in full in f32 with an
-/// f32 gradient and AdamW's two f32 moments each. Activations (which grow with batch and sequence length)
-/// are not included.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct FinetuneMemory {
-    pub base_params: usize,
-    pub lora_params: usize,
-    /// FiLM, proprio projector, action head, query provider.
-    pub trained_in_full_params: usize,
-    pub base_dtype: String,
-    pub base_bytes: usize,
-    pub trainable_weight_bytes: usize,
-    pub gradient_bytes: usize,
-    pub optimizer_bytes: usize,
-    pub total_bytes: usize,
-}
-
-/// [`FinetuneMemory`] for `cfg` with LoRA of rank `lora_rank` on all linear layers.
-pub fn finetune_memory(cfg: &OftConfig, lora_rank: usize, base_dtype: DType) -> Result<FinetuneMemory> {
+/// The projected memory of LoRA fine-tuning of `cfg` at `lora_rank` on all linear layers, the base in
+/// `base_dtype` (see [`maq::FinetuneMemory`]).
+pub fn finetune_memory(cfg: &OftConfig, lora_rank: usize, base_dtype: DType) -> Result<maq::FinetuneMemory> {
     let count = crate::audit::count(cfg, Some(lora_rank))?;
     let lora_params = count.under(crate::audit::LORA_PREFIX);
     let trained_in_full_params = count.filter(|n| !is_under(n, crate::audit::LORA_PREFIX) && is_trained_in_full(n)).total();
-    let base_params = count.total() - lora_params - trained_in_full_params;
-    let trainable = lora_params + trained_in_full_params;
-    let base_bytes = base_params * base_dtype.size_in_bytes();
-    let (trainable_weight_bytes, gradient_bytes, optimizer_bytes) = (4 * trainable, 4 * trainable, 8 * trainable);
-    Ok(FinetuneMemory {
-        base_params,
-        lora_params,
-        trained_in_full_params,
-        base_dtype: format!("{base_dtype:?}").to_lowercase(),
-        base_bytes,
-        trainable_weight_bytes,
-        gradient_bytes,
-        optimizer_bytes,
-        total_bytes: base_bytes + trainable_weight_bytes + gradient_bytes + optimizer_bytes,
-    })
+    Ok(maq::FinetuneMemory::new(count.total(), lora_params, trained_in_full_params, base_dtype))
 }

@@ -12,6 +12,7 @@
 //! towers, projector and LLM can carry a LoRA adapter (`maq-lora`), as OpenVLA-OFT fine-tunes with r = 32.
 
 pub mod audit;
+pub mod backbone;
 pub mod bench;
 pub mod checkpoint;
 pub mod config;
@@ -23,9 +24,10 @@ pub mod preprocess;
 pub mod tokenizer;
 pub mod vit;
 
+pub use backbone::OpenVlaOft;
 pub use config::{LlamaConfig, OftConfig, PromptTokens, VitConfig};
-pub use finetune::{prepare_cameras, BaseWeights, FinetuneBatches};
-pub use model::{fuse_camera_images, OftInputs, OftOutput, OpenVlaOft};
+pub use finetune::{prepare_cameras, BaseWeights};
+pub use model::{fuse_camera_images, OftInputs, OftOutput, OftModel};
 pub use policy::OftPolicy;
 pub use checkpoint::{is_hf_checkpoint, load_checkpoint, read_config, BoundsNormalization, HfLoadOptions, OftCheckpoint};
 pub use tokenizer::{prompt_text, ByteLevelTokenizer, HfTokenizer, PromptTokenizer};
@@ -47,3 +49,14 @@ pub enum Error {
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// Into the `maq` error the traits return: maq's and candle's own errors as they are, OpenVLA-OFT's whole.
+impl From<Error> for maq::Error {
+    fn from(e: Error) -> Self {
+        match e {
+            Error::Maq(m) => m,
+            Error::Candle(c) => maq::Error::Candle(c),
+            other => maq::Error::Backbone(Box::new(other)),
+        }
+    }
+}

@@ -2,7 +2,7 @@
 //! bidirectional Llama-2, the action placeholders from a [`QueryProvider`] and the MLPResNet L1 head.
 //!
 //! Precision: the frozen base (towers, projector, LLM) computes in the dtype its weights were loaded in
-//! (f32, or bf16/f16 as the checkpoint stores them — see [`OpenVlaOft::dtype`]); the modules that train in
+//! (f32, or bf16/f16 as the checkpoint stores them — see [`OftModel::dtype`]); the modules that train in
 //! full (proprio projector, FiLM, query provider, action head) always hold f32 weights, and activations
 //! are cast at the boundaries between the two. What half precision cannot carry (norm statistics,
 //! attention scores and their softmax, the language mean) runs in f32 inside `maq::nn`, the Llama RMSNorm
@@ -102,7 +102,7 @@ pub struct OftOutput {
     pub action_hidden_states: Tensor,
 }
 
-pub struct OpenVlaOft {
+pub struct OftModel {
     cfg: OftConfig,
     dino: VisionTransformer,
     siglip: VisionTransformer,
@@ -113,7 +113,7 @@ pub struct OpenVlaOft {
     queries: Box<dyn QueryProvider>,
 }
 
-impl OpenVlaOft {
+impl OftModel {
     /// Builds the network under `vb`; `lora` adds adapters to the linear layers it targets.
     pub fn new(cfg: &OftConfig, vb: VarBuilder, lora: Option<&LoraBuilder>) -> Result<Self> {
         cfg.validate()?;

@@ -4,30 +4,37 @@
 //! center-cropped to the towers' size), `observation.state (B, P)`, the task instructions, and for
 //! training `action (B, chunk, A)` (+ optional `action_is_pad (B, chunk)`).
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
-use maq::{Batch, ComputeDtype, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, Routing, TrainableGroup};
+use maq::{
+    Batch, ComputeDtype, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, TrainableGroup, TrainingRecipe,
+    ACTION_IS_PAD_KEY,
+};
 use maq_lora::{LoraBuilder, LoraConfig, PeftAdapter};
 use serde::{Deserialize, Serialize};
 
 use crate::audit::is_film;
 use crate::checkpoint::{load_checkpoint, HfLoadOptions};
 use crate::config::OftConfig;
-use crate::finetune::{finetune_var_builder, is_lora, is_trained_in_full, BaseWeights, FrozenTensors};
-use crate::model::{fuse_camera_images, OftInputs, OpenVlaOft, QUERY_PREFIX};
+use crate::finetune::{finetune_var_builder, is_lora, is_trained_in_full, prepare_cameras, BaseWeights, FrozenTensors};
+use crate::model::{fuse_camera_images, OftInputs, OftModel, QUERY_PREFIX};
 use crate::tokenizer::{ByteLevelTokenizer, PromptTokenizer};
 use crate::{Error, Result};
 
 pub const STATE_KEY: &str = "observation.state";
-pub const ACTION_KEY: &str = "action";
+pub use maq::ACTION_KEY;
 const CONFIG_FILE: &str = "config.json";
 const WEIGHTS_FILE: &str = "model.safetensors";
 const STATS_FILE: &str = "normalizer.safetensors";
+/// OpenVLA-OFT's training length (steps).
+pub const RECIPE_STEPS: usize = 150_000;
+/// Largest merged shard (Hugging Face's default `max_shard_size` is 5 GB; OpenVLA ships four ~4 GB shards).
+const MERGED_SHARD_BYTES: usize = 4_000_000_000;
 /// The PEFT adapter directory of a fine-tuned policy.
 pub const LORA_DIR: &str = "lora_adapter";
 
@@ -65,7 +72,7 @@ struct Finetune {
 }
 
 pub struct OftPolicy {
-    model: OpenVlaOft,
+    model: OftModel,
     /// Where the network's tensors are: batches (built on the host by datasets and clients) move here.
     device: Device,
     cfg: OftConfig,
@@ -89,23 +96,15 @@ fn spec_of(cfg: &OftConfig) -> PolicySpec {
     PolicySpec { backbone: "openvla-oft".into(), inputs, action_dim: cfg.action_dim, chunk_size: cfg.chunk_size }
 }
 
-fn to_maq(e: Error) -> maq::Error {
-    match e {
-        Error::Maq(m) => m,
-        Error::Candle(c) => maq::Error::Candle(c),
-        other => maq::Error::Context(other.to_string()),
-    }
-}
-
 impl OftPolicy {
     fn from_varmap(cfg: OftConfig, normalizer: Normalizer, tokenizer: Box<dyn PromptTokenizer>, varmap: VarMap, vb: VarBuilder) -> Result<Self> {
         let device = vb.device().clone();
-        let model = OpenVlaOft::new(&cfg, vb, None)?;
+        let model = OftModel::new(&cfg, vb, None)?;
         Ok(Self { spec: spec_of(&cfg), model, device, cfg, normalizer, tokenizer, varmap, finetune: None })
     }
 
     /// A policy for LoRA fine-tuning on top of frozen base weights: `base_vb` serves the base tensors in
-    /// the names [`OpenVlaOft::new`] reads (a checkpoint's, or [`BaseWeights::var_builder`]'s) and in the
+    /// the names [`OftModel::new`] reads (a checkpoint's, or [`BaseWeights::var_builder`]'s) and in the
     /// dtype the base computes in (its builder's: f32, bf16 or f16), and `base` says where they came from.
     /// LoRA (`lora`, on all linear layers), FiLM, the proprio projector, the action head and the query
     /// provider train, as f32 variables; they start from `adapter` / the base weights where those hold
@@ -164,7 +163,7 @@ impl OftPolicy {
         let trainable = maq::params::seeded_var_builder(&varmap, seed, DType::F32, device);
         let (vb, frozen) = finetune_var_builder(base_vb, trainable.clone(), &varmap, device);
         let builder = LoraBuilder::fresh(lora.clone(), trainable)?;
-        let model = OpenVlaOft::new(&cfg, vb, Some(&builder))?;
+        let model = OftModel::new(&cfg, vb, Some(&builder))?;
         let finetune = Some(Finetune { lora, base, base_dtype, frozen });
         Ok(Self { spec: spec_of(&cfg), model, device: device.clone(), cfg, normalizer, tokenizer, varmap, finetune })
     }
@@ -217,7 +216,7 @@ impl OftPolicy {
             (Some(adapter), true) => Some(maq_lora::LoraBuilder::from_adapter(adapter, DType::F32, device)?),
             _ => None,
         };
-        let model = OpenVlaOft::new(&ckpt.config, ckpt.weights.clone(), lora.as_ref())?;
+        let model = OftModel::new(&ckpt.config, ckpt.weights.clone(), lora.as_ref())?;
         if let Some(lora) = &lora {
             lora.finish()?;
         }
@@ -234,7 +233,7 @@ impl OftPolicy {
         f
     }
 
-    pub fn network(&self) -> &OpenVlaOft {
+    pub fn network(&self) -> &OftModel {
         &self.model
     }
 
@@ -257,52 +256,24 @@ impl OftPolicy {
         &self.varmap
     }
 
-    /// `name` as f32 `(B, ..shape)` on the policy's device, finite.
-    fn input(&self, batch: &Batch, name: &str, shape: &[usize]) -> Result<Tensor> {
-        let t = batch.get(name)?;
-        if t.rank() != shape.len() + 1 || t.dims()[1..] != *shape {
-            let want: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-            let hint = if t.rank() == 4 { " (resize and center-crop camera images to the towers' size first)" } else { "" };
-            return Err(Error::Input(format!("'{name}' has shape {:?}, expected (B, {}){hint}", t.dims(), want.join(", "))));
-        }
-        let t = t.to_device(&self.device)?.to_dtype(DType::F32)?;
-        // One reduction instead of a host copy: the sum is finite only when every value is.
-        if !t.sum_all()?.to_scalar::<f32>()?.is_finite() {
-            return Err(Error::Input(format!("'{name}' contains NaN or infinite values")));
-        }
-        Ok(t)
-    }
-
-    fn check_keys(&self, batch: &Batch) -> Result<()> {
-        let known: HashSet<&str> =
-            self.cfg.cameras.iter().map(|c| c.as_str()).chain([STATE_KEY, ACTION_KEY, "action_is_pad"]).collect();
-        let mut extra: Vec<&String> = batch.tensors.keys().filter(|k| !known.contains(k.as_str())).collect();
-        extra.sort();
-        if !extra.is_empty() {
-            return Err(Error::Input(format!("unexpected keys {extra:?}; this policy reads the cameras {:?} and '{STATE_KEY}'", self.cfg.cameras)));
-        }
-        Ok(())
+    /// A feature of the spec by name (cameras, state), for [`Batch::input`].
+    fn feature(&self, name: &str) -> Result<&Feature> {
+        self.spec.input(name).ok_or_else(|| Error::Config(format!("the policy spec has no input '{name}'")))
     }
 
     fn forward_inner(&self, batch: &Batch, mode: Mode) -> Result<PolicyOutput> {
-        self.check_keys(batch)?;
+        // Camera images of another size are brought to the towers' size first (OpenVLA-OFT's resize).
+        let batch = &prepare_cameras(&self.cfg, batch.clone())?;
+        self.spec.check_batch(batch)?;
         let b = batch.instructions.len();
-        if b == 0 {
-            return Err(Error::Input("the batch has no task instructions (one per sample)".into()));
-        }
-        let s = self.cfg.dino.image_size;
         let mut images = Vec::with_capacity(self.cfg.num_images());
         for camera in &self.cfg.cameras {
-            let image = self.input(batch, camera, &[3, s, s])?;
-            if image.dim(0)? != b {
-                return Err(Error::Input(format!("'{camera}' has {} images for {b} instructions", image.dim(0)?)));
-            }
-            images.push(image);
+            images.push(batch.input(self.feature(camera)?, &self.device)?);
         }
         let pixel_values = fuse_camera_images(&self.cfg, &images)?; // (B, 6·n, S, S)
         let proprio = match self.cfg.proprio_dim {
-            Some(p) => {
-                let state = self.normalizer.normalize(STATE_KEY, &self.input(batch, STATE_KEY, &[p])?)?;
+            Some(_) => {
+                let state = self.normalizer.normalize(STATE_KEY, &batch.input(self.feature(STATE_KEY)?, &self.device)?)?;
                 // OpenVLA-OFT clips bounds-normalized proprio to [-1, 1] (training data and `normalize_proprio`).
                 match self.normalizer.norm_map().get("STATE") {
                     Some(NormMode::MinMax | NormMode::Quantiles) => Some(state.clamp(-1f32, 1f32)?),
@@ -319,8 +290,9 @@ impl OftPolicy {
         let mut losses = Vec::new();
         if batch.tensors.contains_key(ACTION_KEY) {
             let (k, a) = (self.cfg.chunk_size, self.cfg.action_dim);
-            let target = self.normalizer.normalize(ACTION_KEY, &self.input(batch, ACTION_KEY, &[k, a])?)?;
-            let l1 = match batch.tensors.get("action_is_pad") {
+            let target = Feature { name: ACTION_KEY.into(), kind: FeatureKind::Action, shape: vec![k, a] };
+            let target = self.normalizer.normalize(ACTION_KEY, &batch.input(&target, &self.device)?)?;
+            let l1 = match batch.tensors.get(ACTION_IS_PAD_KEY) {
                 Some(p) if p.dims() == [b, k] => {
                     let valid = (1.0 - p.to_device(&self.device)?.to_dtype(DType::F32)?)?;
                     masked_l1_loss(&out.actions, &target, Some(&valid), L1Reduction::MeanOverValid)?
@@ -339,13 +311,7 @@ impl OftPolicy {
 
     /// The un-normalized chunk `(B, chunk, A)` for raw observations.
     pub fn predict_chunk(&self, batch: &Batch) -> Result<Tensor> {
-        Ok(self.predict(batch)?.0)
-    }
-
-    /// The un-normalized chunk `(B, chunk, A)` and, for MAQ, its routing.
-    pub fn predict(&self, batch: &Batch) -> Result<(Tensor, Option<Routing>)> {
-        let out = self.forward_inner(batch, Mode::Eval)?;
-        Ok((self.normalizer.unnormalize(ACTION_KEY, &out.actions)?, out.routing))
+        Ok(Policy::predict(self, batch)?.actions)
     }
 
     fn save_dir(&self, dir: &Path) -> Result<()> {
@@ -475,12 +441,16 @@ impl Policy for OftPolicy {
     }
 
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
-        self.forward_inner(batch, mode).map_err(to_maq)
+        Ok(self.forward_inner(batch, mode)?)
+    }
+
+    fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
+        self.normalizer.unnormalize(ACTION_KEY, actions)
     }
 
     /// `heads` (FiLM, proprio projector, action head), `queries` (the provider) and `backbone` (vision,
-    /// projector, LLM). Tensors the action path never reads (see [`OpenVlaOft::unused_prefixes`]) are left out:
-    /// they would get no gradient.
+    /// projector, LLM) or, fine-tuned, `lora`. Tensors the action path never reads (see
+    /// [`OftModel::unused_prefixes`]) are left out: they would get no gradient.
     fn trainable_groups(&self) -> Vec<TrainableGroup> {
         let unused = self.model.unused_prefixes();
         let data = self.varmap.data().lock().expect("varmap lock");
@@ -504,11 +474,42 @@ impl Policy for OftPolicy {
         groups
     }
 
-    fn save(&self, dir: &Path) -> maq::Result<()> {
-        self.save_dir(dir).map_err(to_maq)
+    /// OpenVLA-OFT's recipe: AdamW lr 5e-4 (PyTorch's weight decay 0.01), ×0.1 once at 100k of 150k steps,
+    /// the global gradient norm clipped to 1.
+    fn recipe(&self) -> TrainingRecipe {
+        TrainingRecipe {
+            steps: RECIPE_STEPS,
+            lr: 5e-4,
+            group_lr: Default::default(),
+            weight_decay: 0.01,
+            group_weight_decay: Default::default(),
+            adam: maq::train::AdamWConfig::default(),
+            grad_clip_norm: Some(1.0),
+            lr_schedule: maq::LrSchedule::StepDecay { step_size: 100_000, gamma: 0.1 },
+        }
     }
 
-    fn load(dir: &Path, device: &Device) -> maq::Result<Self> {
-        Self::load_dir(dir, device).map_err(to_maq)
+    fn save(&self, dir: &Path) -> maq::Result<()> {
+        Ok(self.save_dir(dir)?)
+    }
+
+    /// The base with LoRA folded in, as safetensors shards of at most 4 GB (+ index).
+    fn write_merged(&self, dir: &Path) -> maq::Result<Vec<std::path::PathBuf>> {
+        Ok(crate::finetune::write_shards(dir, &self.merged_base_weights()?, MERGED_SHARD_BYTES)?)
+    }
+
+    fn describe(&self) -> String {
+        let c = &self.cfg;
+        let lora = self.finetune.as_ref().map(|f| format!(", LoRA r = {} α = {} over a frozen {} base", f.lora.r, f.lora.alpha, f.base_dtype)).unwrap_or_default();
+        format!(
+            "OpenVLA-OFT: {} camera(s) at {} px, LLM width {} × {} layers, chunk {} × {} actions, {} queries{lora}",
+            c.cameras.len(),
+            c.dino.image_size,
+            c.llm.hidden_size,
+            c.llm.num_hidden_layers,
+            c.chunk_size,
+            c.action_dim,
+            c.queries.kind()
+        )
     }
 }

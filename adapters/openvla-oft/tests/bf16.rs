@@ -94,8 +94,8 @@ fn a_bf16_forward_of_the_tiny_preset_matches_f32() {
     let (full, half, f16) = (finetunable(&cfg, DType::F32), finetunable(&cfg, DType::BF16), finetunable(&cfg, DType::F16));
     assert_eq!((full.network().dtype(), half.network().dtype(), f16.network().dtype()), (DType::F32, DType::BF16, DType::F16));
     let b = batch(&cfg, 2);
-    let (a32, r32) = full.predict(&b).unwrap();
-    let (a16, r16) = half.predict(&b).unwrap();
+    let maq::Prediction { actions: a32, routing: r32 } = full.predict(&b).unwrap();
+    let maq::Prediction { actions: a16, routing: r16 } = half.predict(&b).unwrap();
     assert_eq!(a16.dtype(), DType::F32, "the head regresses in f32");
     assert!(max_abs(&a32) > 1e-3, "degenerate actions");
     let bf16_error = relative_diff(&a16, &a32);

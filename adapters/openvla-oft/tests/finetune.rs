@@ -9,7 +9,7 @@ use maq::trainer::{Trainer, TrainerConfig};
 use maq::{Batch, BatchSource, Mode, Policy};
 use maq_lora::{LoraConfig, TargetModules};
 use maq_openvla_oft::finetune::{is_lora, is_trained_in_full};
-use maq_openvla_oft::{fuse_camera_images, BaseWeights, ByteLevelTokenizer, OftConfig, OftInputs, OftPolicy, OpenVlaOft};
+use maq_openvla_oft::{fuse_camera_images, BaseWeights, ByteLevelTokenizer, OftConfig, OftInputs, OftPolicy, OftModel};
 
 mod support;
 use support::identity;
@@ -139,15 +139,18 @@ fn gradient_accumulation_equals_one_big_batch() {
             lr: 1e-2,
             group_lr: BTreeMap::new(),
             weight_decay: 0.01,
+            group_weight_decay: BTreeMap::new(),
+            adam: Default::default(),
             grad_clip_norm: Some(1.0),
             lr_schedule: maq::LrSchedule::Constant,
             checkpoint_every: 0,
             grad_accum: accum,
+            settings: BTreeMap::new(),
         };
         let trainer = Trainer::new(tc, dir.path(), &Device::Cpu).unwrap();
-        let policy = trainer.run(finetunable(&cfg, 3), &mut Batches { micro: 2, join, cfg: cfg.clone() }, false, &mut |_| {}).unwrap();
-        let data = policy.varmap().data().lock().unwrap();
-        data.iter().map(|(k, v)| (k.clone(), v.as_tensor().copy().unwrap())).collect()
+        let start = maq::trainer::Start::Fresh(Box::new(finetunable(&cfg, 3)));
+        let policy = trainer.run(start, &mut Batches { micro: 2, join, cfg: cfg.clone() }, &mut |_| {}).unwrap();
+        policy.trainable_groups().into_iter().flat_map(|g| g.vars).map(|(k, v)| (k, v.as_tensor().copy().unwrap())).collect()
     };
     let accumulated = run(2, false);
     let big = run(1, true);
@@ -172,7 +175,7 @@ fn merged_weights_reproduce_the_adapted_model_and_a_saved_policy_reloads() {
     // Give every B a value, as training would.
     for (name, var) in policy.varmap().data().lock().unwrap().iter() {
         if name.ends_with("lora_B.weight") {
-            var.set(&Tensor::randn(0f32, 0.05, var.shape(), &Device::Cpu).unwrap()).unwrap();
+            maq::params::set_var(var, &Tensor::randn(0f32, 0.05, var.shape(), &Device::Cpu).unwrap()).unwrap();
         }
     }
     let b = batch(&cfg, 2, 4);
@@ -194,7 +197,7 @@ fn merged_weights_reproduce_the_adapted_model_and_a_saved_policy_reloads() {
     for f in files.iter().filter(|f| f.extension().is_some_and(|e| e == "safetensors")) {
         reread.extend(candle_core::safetensors::load(f, &Device::Cpu).unwrap());
     }
-    let merged = OpenVlaOft::new(&cfg, VarBuilder::from_tensors(reread, DType::F32, &Device::Cpu), None).unwrap();
+    let merged = OftModel::new(&cfg, VarBuilder::from_tensors(reread, DType::F32, &Device::Cpu), None).unwrap();
     let s = cfg.dino.image_size;
     let images: Vec<Tensor> = cfg.cameras.iter().map(|c| b.get(c).unwrap().clone()).collect();
     assert_eq!(images[0].dims()[2], s);
@@ -214,7 +217,7 @@ fn merged_weights_reproduce_the_adapted_model_and_a_saved_policy_reloads() {
     assert!(adapter.contains_key("base_model.model.language_model.model.layers.0.self_attn.q_proj.lora_A.weight"));
     let heads = candle_core::safetensors::load(saved.join("model.safetensors"), &Device::Cpu).unwrap();
     assert!(heads.keys().all(|k| is_trained_in_full(k)), "the weights file holds only what trains in full");
-    let loaded = OftPolicy::load(&saved, &Device::Cpu).unwrap();
+    let loaded = OftPolicy::load_dir(&saved, &Device::Cpu).unwrap();
     assert!(loaded.is_finetuned());
     let d = max_diff(&adapted, &loaded.predict_chunk(&b).unwrap());
     assert_eq!(d, 0.0, "reloaded fine-tuned policy differs by {d}");
@@ -223,6 +226,6 @@ fn merged_weights_reproduce_the_adapted_model_and_a_saved_policy_reloads() {
     let mut partial = adapter.clone();
     partial.retain(|k, _| !k.contains("layers.1."));
     candle_core::safetensors::save(&partial, saved.join("lora_adapter/adapter_model.safetensors")).unwrap();
-    let e = OftPolicy::load(&saved, &Device::Cpu).err().expect("missing adapters").to_string();
+    let e = OftPolicy::load_dir(&saved, &Device::Cpu).err().expect("missing adapters").to_string();
     assert!(e.contains("lora_adapter"), "{e}");
 }

@@ -10,7 +10,7 @@ use candle_nn::VarBuilder;
 use maq::{MixtureConfig, QueryConfig};
 use maq_openvla_oft::llama::Llama;
 use maq_openvla_oft::vit::VisionTransformer;
-use maq_openvla_oft::{fuse_camera_images, OftConfig, OftInputs, OpenVlaOft};
+use maq_openvla_oft::{fuse_camera_images, OftConfig, OftInputs, OftModel};
 
 fn fixture(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../fixtures/openvla_oft").join(name)
@@ -106,7 +106,7 @@ fn tiny_openvla_oft_matches_the_reference_assembly() {
     let io = section(&all, "io");
     let cfg = OftConfig::tiny();
     let vb = VarBuilder::from_tensors(weights(), DType::F32, &Device::Cpu);
-    let model = OpenVlaOft::new(&cfg, vb, None).unwrap();
+    let model = OftModel::new(&cfg, vb, None).unwrap();
     let (pixels, prompts) = reference_inputs(&io, &cfg);
     let out = model.forward(&OftInputs { pixel_values: &pixels, proprio: Some(&io["proprio"]), prompt_ids: &prompts }, None, None).unwrap();
     assert_close("hidden states read by the head", &out.action_hidden_states, &io["action_hidden_states"]);
@@ -126,7 +126,7 @@ fn tiny_maq_oft_matches_the_reference_mixture() {
     }
     let mut tensors = weights();
     tensors.extend(section(&all, "maq"));
-    let model = OpenVlaOft::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu), None).unwrap();
+    let model = OftModel::new(&cfg, VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu), None).unwrap();
     let (pixels, prompts) = reference_inputs(&io, &cfg);
     let out = model.forward(&OftInputs { pixel_values: &pixels, proprio: Some(&io["proprio"]), prompt_ids: &prompts }, None, None).unwrap();
     assert_close("MAQ action chunk", &out.actions, &io["maq_actions"]);

@@ -6,7 +6,7 @@ use candle_nn::VarMap;
 use maq::{Batch, Mode, Policy};
 use maq_lora::LoraBuilder;
 use maq_openvla_oft::audit::oft_lora_config;
-use maq_openvla_oft::{fuse_camera_images, OftConfig, OftInputs, OftPolicy, OpenVlaOft};
+use maq_openvla_oft::{fuse_camera_images, OftConfig, OftInputs, OftPolicy, OftModel};
 
 mod support;
 use support::{identity, maq_tiny};
@@ -71,8 +71,8 @@ fn lora_adapters_train_and_leave_a_fresh_model_unchanged() {
     let adapters = VarMap::new();
     let vb = maq::params::seeded_var_builder(&base, 0, DType::F32, &dev);
     let lora = LoraBuilder::fresh(oft_lora_config(4), maq::params::seeded_var_builder(&adapters, 1, DType::F32, &dev)).unwrap();
-    let with_lora = OpenVlaOft::new(&cfg, vb.clone(), Some(&lora)).unwrap();
-    let plain = OpenVlaOft::new(&cfg, vb, None).unwrap();
+    let with_lora = OftModel::new(&cfg, vb.clone(), Some(&lora)).unwrap();
+    let plain = OftModel::new(&cfg, vb, None).unwrap();
     // Every linear layer of the towers (SigLIP's pooling head too), projector and LLM (lm_head too).
     let per_tower = |depth: usize| depth * 4;
     let expected = per_tower(3) + per_tower(3) + 5 + 3 + cfg.llm.num_hidden_layers * 7 + 1;
@@ -102,10 +102,16 @@ fn bad_input_is_rejected_clearly() {
     let policy = OftPolicy::new(cfg.clone(), identity(&cfg), 0, &Device::Cpu).unwrap();
     let err = |b: &Batch| policy.forward(b, Mode::Eval).expect_err("must fail").to_string();
 
+    // Camera images of another size are brought to the towers' size (OpenVLA-OFT's resize), as
+    // prepare_cameras does; an image that is not (B, 3, H, W) is an error naming the camera.
     let mut b = batch(&cfg, false);
-    b.tensors.insert("observation.images.top".into(), Tensor::zeros((2, 3, 56, 56), DType::F32, &Device::Cpu).unwrap());
+    b.tensors.insert("observation.images.top".into(), Tensor::rand(0f32, 1.0, (2, 3, 56, 56), &Device::Cpu).unwrap());
+    let resized = maq_openvla_oft::prepare_cameras(&cfg, b.clone()).unwrap();
+    let (a, r) = (policy.forward(&b, Mode::Eval).unwrap().actions, policy.forward(&resized, Mode::Eval).unwrap().actions);
+    assert_eq!((a - r).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    b.tensors.insert("observation.images.top".into(), Tensor::zeros((2, 56, 56), DType::F32, &Device::Cpu).unwrap());
     let e = err(&b);
-    assert!(e.contains("observation.images.top") && e.contains("(B, 3, 28, 28)") && e.contains("resize"), "{e}");
+    assert!(e.contains("observation.images.top") && e.contains("(B, 3, H, W)"), "{e}");
 
     let mut b = batch(&cfg, false);
     b.tensors.remove("observation.images.wrist");
@@ -147,7 +153,7 @@ fn a_saved_policy_reloads_to_the_same_actions() {
     let before = policy.predict_chunk(&b).unwrap();
     let dir = tempfile::tempdir().unwrap();
     policy.save(dir.path()).unwrap();
-    let loaded = OftPolicy::load(dir.path(), &Device::Cpu).unwrap();
+    let loaded = OftPolicy::load_dir(dir.path(), &Device::Cpu).unwrap();
     let after = loaded.predict_chunk(&b).unwrap();
     let d = (&before - &after).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert_eq!(d, 0.0, "reloaded policy differs by {d}");

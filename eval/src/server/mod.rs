@@ -1,5 +1,5 @@
 //! A policy server speaking openpi's websocket protocol (openpi-client 0.1.2, `WebsocketClientPolicy`), for
-//! any [`ChunkPolicy`].
+//! any [`maq::Policy`].
 //!
 //! The protocol, as openpi's `WebsocketPolicyServer` speaks it:
 //! - on connect the server sends one **binary** frame, `msgpack(metadata)`;
@@ -41,13 +41,13 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use candle_core::IndexOp;
-use maq::Feature;
+use maq::{Feature, Policy};
 use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::{CloseFrame, Role, WebSocketConfig};
 use tungstenite::{Message, WebSocket};
 
 use crate::executor::{ChunkExecutor, OpenLoopExecutor, TemporalEnsembler};
-use crate::rollout::{ChunkPolicy, Execution};
+use crate::rollout::Execution;
 pub use observation::{describe_inputs, parse_request, CameraMap, Request};
 
 /// How often an idle connection and the accept loop look at the shutdown flag.
@@ -112,8 +112,8 @@ pub struct ServeStats {
 }
 
 /// State every connection thread shares.
-struct Shared<P> {
-    policy: Mutex<P>,
+struct Shared {
+    policy: Mutex<Box<dyn Policy>>,
     inputs: Vec<Feature>,
     chunk_size: usize,
     config: ServerConfig,
@@ -124,19 +124,19 @@ struct Shared<P> {
     errors: AtomicUsize,
 }
 
-pub struct PolicyServer<P> {
-    shared: Arc<Shared<P>>,
+pub struct PolicyServer {
+    shared: Arc<Shared>,
     listener: TcpListener,
     metadata: rmpv::Value,
 }
 
-impl<P: ChunkPolicy + Send + 'static> PolicyServer<P> {
+impl PolicyServer {
     /// Binds the listening socket. `metadata` (a msgpack map) is sent to every client on connect, with the
     /// server's own entries added: `execution`, `action_rows`, `observation` (the accepted keys) and
     /// `max_message_size`.
-    pub fn bind(policy: P, mut config: ServerConfig, metadata: rmpv::Value) -> Result<Self, ServerError> {
-        let inputs = policy.inputs().to_vec();
-        let chunk_size = policy.chunk_size();
+    pub fn bind(policy: Box<dyn Policy>, mut config: ServerConfig, metadata: rmpv::Value) -> Result<Self, ServerError> {
+        let inputs = policy.spec().inputs.clone();
+        let chunk_size = policy.spec().chunk_size;
         config.cameras = std::mem::take(&mut config.cameras).with_defaults(&inputs).map_err(ServerError::Config)?;
         if config.max_message_size == 0 || config.max_connections == 0 {
             return Err(ServerError::Config("max_message_size and max_connections must be at least 1".into()));
@@ -289,7 +289,7 @@ enum End {
     Shutdown,
 }
 
-impl<P: ChunkPolicy> Shared<P> {
+impl Shared {
     fn log(&self, line: &str) {
         if self.config.log {
             eprintln!("maq serve: {line}");
@@ -428,11 +428,12 @@ impl<P: ChunkPolicy> Shared<P> {
         let request = parse_request(&value, &self.inputs, &self.config.cameras)?;
         let decode_ms = started.elapsed().as_secs_f64() * 1e3;
         let infer_started = Instant::now();
-        let (chunk, gates) = {
+        let prediction = {
             // A panic in another client's forward poisons the lock but leaves the policy usable.
-            let mut policy = self.policy.lock().unwrap_or_else(|e| e.into_inner());
+            let policy = self.policy.lock().unwrap_or_else(|e| e.into_inner());
             policy.predict(&request.batch).map_err(|e| format!("policy: {e}"))?
         };
+        let (chunk, gates) = (prediction.actions, prediction.routing.map(|r| r.gates));
         let infer_ms = infer_started.elapsed().as_secs_f64() * 1e3;
         let chunk = chunk.i(0).and_then(|c| c.to_vec2::<f32>()).map_err(|e| format!("policy output: {e}"))?;
         let gates = gates.map(|g| g.i(0).and_then(|g| g.to_vec1::<f32>())).transpose().map_err(|e| format!("policy gates: {e}"))?;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use maq::ParamCount;
-use maq_act::{Act, ActConfig};
+use maq_act::{ActModel, ActConfig};
 
 pub type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
@@ -44,7 +44,7 @@ pub fn synth(name: &str, shape: &[usize]) -> Result<Tensor> {
 pub fn full_weights(fixture: &Path) -> Result<(ActConfig, HashMap<String, Tensor>)> {
     let cfg: ActConfig = serde_json::from_str(&std::fs::read_to_string(fixture.join("config.json"))?)?;
     let mut weights = candle_core::safetensors::load(fixture.join("weights.safetensors"), &Device::Cpu)?;
-    let (_, shapes) = ParamCount::record(DType::F32, |vb| Act::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
+    let (_, shapes) = ParamCount::record(DType::F32, |vb| ActModel::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
     for (name, shape) in shapes.shapes() {
         if name.starts_with("backbone.") {
             let key = format!("model.{name}");

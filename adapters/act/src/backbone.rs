@@ -1,0 +1,223 @@
+//! ACT as a [`maq::Backbone`]: LeRobot's configs and presets, its fixed query or a Mixture of Action Queries
+//! (MAQ-ACT: N = 8, latent pooling router), LeRobot policy directories (and `maq`'s own, which keep that
+//! layout), on the CPU in f32.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::DType;
+use maq::{
+    Backbone, FeatureKind, LoadRequest, ModelRequest, NormMode, Normalizer, Policy, Preset, QueryChoice, QueryConfig, QueryDefaults, QueryKind, RouterConfig,
+    RouterKind, TrainRequest,
+};
+
+use crate::config::ActConfig;
+use crate::policy::ActPolicy;
+use crate::{checkpoint, Error, Result};
+
+/// The ACT backbone (the registry's `&maq_act::Act`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Act;
+
+const PRESETS: &[Preset] = &[
+    Preset {
+        name: "aloha",
+        description: "LeRobot's ACT defaults (ResNet18, width 512, chunk 100) with ALOHA's 14-d state and action and one 480×640 top camera; training takes the features from the dataset",
+    },
+    Preset {
+        name: "sim",
+        description: "a CPU-sized ACT for the built-in simulator (configs/act_builtin_sim.json: width 64, 2 encoder layers, chunk 20)",
+    },
+];
+
+/// The built-in simulator's ACT (configs/act_builtin_sim.json): LeRobot's architecture at a CPU-sized
+/// width, every input standardized, and a learning rate suited to a few thousand steps.
+const SIM_CONFIG: &str = include_str!("../../../configs/act_builtin_sim.json");
+
+impl Act {
+    /// The config `request` describes: a config file (LeRobot's field names) or a policy directory
+    /// holding one, else the preset; its queries as asked for.
+    pub fn config(request: &ModelRequest) -> Result<ActConfig> {
+        with_queries(base_config(request)?, request)
+    }
+}
+
+/// The architecture `request` names (a file, a policy directory or a preset) with its chunk size, not yet
+/// validated: training first takes the features from the dataset.
+fn base_config(request: &ModelRequest) -> Result<ActConfig> {
+    let mut cfg = match (request.config, request.preset) {
+        (Some(_), Some(_)) => return Err(Error::Config("give either --config or --preset, not both".into())),
+        (Some(path), None) => read_config(path)?,
+        (None, preset) => match maq::preset_name(&Act, preset)? {
+            "sim" => sim_config()?,
+            _ => ActConfig::aloha(),
+        },
+    };
+    if let Some(k) = request.chunk_size {
+        cfg.chunk_size = k;
+        cfg.n_action_steps = cfg.n_action_steps.min(k);
+    }
+    Ok(cfg)
+}
+
+/// The `sim` preset with the built-in simulator's features: the arms' 8-d state, the 8-d object state
+/// and 8-d actions.
+fn sim_config() -> Result<ActConfig> {
+    let mut cfg: ActConfig = serde_json::from_str(SIM_CONFIG).map_err(|e| Error::Config(format!("configs/act_builtin_sim.json: {e}")))?;
+    let features = [("observation.state", FeatureKind::State), ("observation.environment_state", FeatureKind::Env), ("action", FeatureKind::Action)]
+        .map(|(name, kind)| maq::Feature { name: name.into(), kind, shape: vec![8] });
+    cfg.set_features(&features);
+    Ok(cfg)
+}
+
+/// `cfg` with the queries `request` asks for; none asked for: the config's own (ACT's fixed query, or
+/// what a saved MAQ-ACT policy has).
+fn with_queries(mut cfg: ActConfig, request: &ModelRequest) -> Result<ActConfig> {
+    if request.queries != QueryChoice::default() {
+        cfg.validate()?; // the routers' sizes read the features
+        cfg.queries = queries(&cfg, request)?;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Reads an ACT config from a LeRobot/maq `config.json` or a checkpoint directory holding one.
+fn read_config(path: &Path) -> Result<ActConfig> {
+    let file = if path.is_dir() { checkpoint::resolve_dir(path).join(checkpoint::CONFIG_FILE) } else { path.to_path_buf() };
+    let text = std::fs::read_to_string(&file).map_err(|e| maq::Error::io(&file, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Checkpoint { path: file, message: format!("not an ACT config: {e}") })
+}
+
+/// The query provider `request` asks for, sized for `cfg` (a validated config).
+fn queries(cfg: &ActConfig, request: &ModelRequest) -> Result<QueryConfig> {
+    let router = |kind| {
+        Ok(match kind {
+            RouterKind::Latent => RouterConfig::latent_pooling_for_width(cfg.dim_model),
+            // ACT's context is its whole encoder memory: the latent, state/env tokens and every camera token.
+            RouterKind::Token => RouterConfig::TokenPreserving { num_tokens: cfg.n_1d_tokens() + camera_tokens(cfg), hidden_dim: None },
+            RouterKind::Mean => RouterConfig::MeanPooling { pools: vec![vec!["encoder".into()]], hidden_dim: None },
+        })
+    };
+    Ok(request.queries.resolve("act", &Act.queries(), |_| QueryConfig::Fixed, router)?)
+}
+
+/// Encoder tokens of the cameras: ResNet18's layer4 map (stride 32) of each.
+fn camera_tokens(cfg: &ActConfig) -> usize {
+    cfg.image_features().iter().map(|(_, f)| f.shape[1].div_ceil(32) * f.shape[2].div_ceil(32)).sum()
+}
+
+impl Backbone for Act {
+    fn name(&self) -> &'static str {
+        "act"
+    }
+
+    fn description(&self) -> &'static str {
+        "Action Chunking Transformer (LeRobot's layout; MAQ-ACT with --queries maq)"
+    }
+
+    fn presets(&self) -> &'static [Preset] {
+        PRESETS
+    }
+
+    fn sim_preset(&self) -> &'static str {
+        "sim"
+    }
+
+    fn queries(&self) -> QueryDefaults {
+        QueryDefaults { default: QueryKind::Fixed, accepted: &[QueryKind::Fixed, QueryKind::Maq], num_queries: 8, router: RouterKind::Latent }
+    }
+
+    /// LeRobot's ACT default: images, state and actions standardized; environment state as is.
+    fn normalization(&self) -> BTreeMap<String, NormMode> {
+        [("VISUAL", NormMode::MeanStd), ("STATE", NormMode::MeanStd), ("ACTION", NormMode::MeanStd)].into_iter().map(|(k, v)| (k.to_string(), v)).collect()
+    }
+
+    /// LeRobot policy directories from before processor files carried a `type` (a `config.json` with
+    /// ACT's fields), also as `pretrained_model/` inside a LeRobot training checkpoint.
+    fn recognizes(&self, dir: &Path) -> bool {
+        let file = checkpoint::resolve_dir(dir).join(checkpoint::CONFIG_FILE);
+        let Ok(text) = std::fs::read_to_string(file) else { return false };
+        serde_json::from_str::<serde_json::Value>(&text).ok().is_some_and(|v| v.get("dim_model").is_some() && v.get("chunk_size").is_some())
+    }
+
+    fn load(&self, dir: &Path, request: &LoadRequest) -> maq::Result<Box<dyn Policy>> {
+        self.check_runtime(request.runtime)?;
+        Ok(Box::new(ActPolicy::load_dir(dir, &request.runtime.device)?))
+    }
+
+    fn audit(&self, request: &ModelRequest) -> maq::Result<maq::Audit> {
+        Ok(crate::audit::audit(&Act::config(request)?)?)
+    }
+
+    fn build(&self, request: &TrainRequest) -> maq::Result<Box<dyn Policy>> {
+        self.check_runtime(request.runtime)?;
+        if request.lora.is_some() {
+            return Err(maq::Error::Config("ACT has no LoRA targets: train it in full (drop --lora)".into()));
+        }
+        let model = ModelRequest { config: request.model.config.or(request.init), ..request.model };
+        let mut cfg = base_config(&model)?;
+        cfg.set_features(request.dataset.features);
+        let mut cfg = with_queries(cfg, &model)?;
+        cfg.queries = cfg.queries.anneal_over(request.steps.unwrap_or(crate::policy::RECIPE_STEPS));
+        if let (Some(weights), false) = (&cfg.pretrained_backbone_weights, cfg.image_features().is_empty()) {
+            eprintln!(
+                "warning: the config names pretrained backbone weights ({weights}), which maq does not download: the \
+                 ResNet18 starts from random weights (set \"pretrained_backbone_weights\": null to say so)"
+            );
+        }
+        let norm_map = match cfg.extra.get("normalization_mapping") {
+            Some(v) => serde_json::from_value(v.clone()).map_err(|e| Error::Config(format!("normalization_mapping in the config: {e}")))?,
+            None => self.normalization(),
+        };
+        let normalizer = Normalizer::new(1e-8, norm_map, &checkpoint::normalized_features(&cfg), request.dataset.stats)?;
+        let policy = ActPolicy::new(cfg, normalizer, request.seed, &request.runtime.device)?;
+        if let Some(init) = request.init {
+            start_from(&policy, init)?;
+        }
+        Ok(Box::new(policy))
+    }
+}
+
+/// Fine-tuning: every tensor of `policy` takes the value the checkpoint at `dir` holds under its name,
+/// except the action queries when the checkpoint has none of this kind (e.g. MAQ-ACT from an ACT
+/// checkpoint: the mixture starts fresh). Any other missing or mis-shaped tensor is an error.
+fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
+    let dir = checkpoint::resolve_dir(dir);
+    let weights = checkpoint::read_weights(&dir, &candle_core::Device::Cpu)?;
+    let file = dir.join(checkpoint::MODEL_FILE);
+    let query_prefix = crate::model::query_prefix(policy.config());
+    let data = policy.varmap().data().lock().expect("varmap lock");
+    for (name, var) in data.iter() {
+        match weights.get(&format!("model.{name}")) {
+            Some(t) if t.dims() == var.dims() => maq::params::set_var(var, &t.to_dtype(DType::F32)?.to_device(var.device())?)?,
+            Some(t) => {
+                return Err(Error::Checkpoint { path: file, message: format!("'{name}' has shape {:?}, this model's is {:?}", t.dims(), var.dims()) })
+            }
+            None if maq::params::is_under(name, query_prefix) => {}
+            None => return Err(Error::Checkpoint { path: file, message: format!("has no '{name}' to start from (another architecture?)") }),
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use maq::RouterKind;
+
+    #[test]
+    fn presets_and_query_choices() {
+        let sim = Act::config(&ModelRequest { preset: Some("sim"), ..Default::default() }).unwrap();
+        assert_eq!((sim.dim_model, sim.chunk_size), (64, 20));
+        let err = Act::config(&ModelRequest { preset: Some("tiny"), ..Default::default() }).unwrap_err().to_string();
+        assert!(err.contains("aloha, sim"), "{err}");
+        let maq = Act::config(&ModelRequest { queries: QueryChoice::maq(4, Some(RouterKind::Token)), ..Default::default() }).unwrap();
+        let QueryConfig::Mixture(m) = &maq.queries else { panic!("a mixture") };
+        // ALOHA: latent + state + 15 × 20 camera tokens.
+        assert_eq!(m.router, RouterConfig::TokenPreserving { num_tokens: 2 + 300, hidden_dim: None });
+        let err = Act::config(&ModelRequest { queries: QueryChoice { kind: Some(QueryKind::Placeholder), ..Default::default() }, ..Default::default() })
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("fixed or maq"), "{err}");
+    }
+}

@@ -1,0 +1,107 @@
+//! Argument groups several subcommands share, each written once: the query choice, the model a backbone
+//! builds, and where a policy runs.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+use maq::{BackboneOptions, ComputeDtype, ModelRequest, QueryChoice, QueryKind, RouterKind, Runtime};
+
+/// `--queries`: which action queries the policy decodes its chunk from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum QueriesArg {
+    /// The backbone's own learned query embedding (ACT)
+    Fixed,
+    /// Placeholder tokens (decoder-only VLAs: OpenVLA-OFT's zeros, CLIP-RT+'s learned pad)
+    Placeholder,
+    /// A Mixture of Action Queries
+    Maq,
+}
+
+/// `--router`: which router mixes the queries.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum RouterArg {
+    /// Perceiver-style latent pooling (MAQ-ACT)
+    Latent,
+    /// Flatten the context tokens, then linear (CLIP-RT+)
+    Token,
+    /// Mean per modality, then linear (OpenVLA-OFT)
+    Mean,
+}
+
+/// The action queries asked for; what is left out takes the backbone's default.
+#[derive(Args, Clone, Debug, Default)]
+pub struct QueryArgs {
+    /// Action queries [default: the backbone's own: fixed for ACT, placeholder for the VLAs]
+    #[arg(long, value_enum)]
+    pub queries: Option<QueriesArg>,
+    /// Number of mixed queries N, with --queries maq [default: the paper's value for the backbone: ACT 8,
+    /// CLIP-RT+ 16, OpenVLA-OFT 10]
+    #[arg(long)]
+    pub num_queries: Option<usize>,
+    /// Router of the mixture, with --queries maq [default: the paper's choice for the backbone]
+    #[arg(long, value_enum)]
+    pub router: Option<RouterArg>,
+}
+
+impl QueryArgs {
+    pub fn choice(&self) -> QueryChoice {
+        QueryChoice {
+            kind: self.queries.map(|q| match q {
+                QueriesArg::Fixed => QueryKind::Fixed,
+                QueriesArg::Placeholder => QueryKind::Placeholder,
+                QueriesArg::Maq => QueryKind::Maq,
+            }),
+            num_queries: self.num_queries,
+            router: self.router.map(|r| match r {
+                RouterArg::Latent => RouterKind::Latent,
+                RouterArg::Token => RouterKind::Token,
+                RouterArg::Mean => RouterKind::Mean,
+            }),
+        }
+    }
+}
+
+/// The model a backbone builds: its geometry (a config, a checkpoint's, or a preset) and queries.
+#[derive(Args, Clone, Debug, Default)]
+pub struct ModelArgs {
+    /// Backbone config file (JSON; ACT: LeRobot's field names) or checkpoint directory whose geometry to use
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Named geometry of the backbone (act: aloha, sim; openvla-oft: libero, aloha, tiny; ...) [default: the
+    /// backbone's first]
+    #[arg(long)]
+    pub preset: Option<String>,
+    #[command(flatten)]
+    pub queries: QueryArgs,
+}
+
+impl ModelArgs {
+    pub fn request<'a>(&'a self, options: &'a BackboneOptions, chunk_size: Option<usize>) -> ModelRequest<'a> {
+        ModelRequest { config: self.config.as_deref(), preset: self.preset.as_deref(), queries: self.queries.choice(), chunk_size, options }
+    }
+}
+
+/// Where and in which precision a policy runs.
+#[derive(Args, Clone, Debug)]
+pub struct RuntimeArgs {
+    /// Device: cpu, cuda (GPU 0) or cuda:N. CUDA needs a build with `--features cuda` and a backbone that
+    /// runs there (openvla-oft)
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Dtype of frozen base weights and the activations through them: f32, bf16 (keeps a bf16 checkpoint as
+    /// stored, half the memory) or f16. Trainable modules stay f32. Default: f32, or the dtype a fine-tuned
+    /// policy was trained in
+    #[arg(long, value_parser = parse_compute_dtype)]
+    pub dtype: Option<ComputeDtype>,
+}
+
+fn parse_compute_dtype(s: &str) -> Result<ComputeDtype, String> {
+    s.parse().map_err(|e: maq::Error| e.to_string())
+}
+
+impl RuntimeArgs {
+    pub fn runtime(&self) -> anyhow::Result<Runtime> {
+        Ok(Runtime { device: maq::device_from_name(&self.device).context("--device")?, dtype: self.dtype })
+    }
+}
