@@ -12,7 +12,8 @@ pub struct MultiheadAttention {
     q_proj: Linear,
     k_proj: Linear,
     v_proj: Linear,
-    out_proj: Linear,
+    /// `None` for [`MultiheadAttention::input_projection_only`], whose caller projects the output itself.
+    out_proj: Option<Linear>,
     num_heads: usize,
     head_dim: usize,
     dropout: f32,
@@ -21,28 +22,32 @@ pub struct MultiheadAttention {
 impl MultiheadAttention {
     /// Reads (or initializes, as PyTorch does) the packed projection under `vb`.
     pub fn new(embed_dim: usize, num_heads: usize, dropout: f32, vb: VarBuilder) -> Result<Self> {
+        let mut attn = Self::input_projection_only(embed_dim, num_heads, dropout, vb.clone())?;
+        let d = embed_dim;
+        // PyTorch: out_proj weight U(±1/sqrt(D)), zero bias.
+        let bound = 1.0 / (d as f64).sqrt();
+        let out_w = vb.pp("out_proj").get_with_hints((d, d), "weight", Init::Uniform { lo: -bound, up: bound })?;
+        let out_b = vb.pp("out_proj").get_with_hints(d, "bias", Init::Const(0.0))?;
+        attn.out_proj = Some(Linear::new(out_w, Some(out_b)));
+        Ok(attn)
+    }
+
+    /// Only the packed input projection (`in_proj_weight`, `in_proj_bias`), for a caller that applies its
+    /// own output projection to [`MultiheadAttention::attend`] — e.g. one carrying a LoRA adapter, which
+    /// PEFT puts on `out_proj` (an `nn.Linear`) but never on `in_proj` (a bare parameter). Such an
+    /// attention has no [`MultiheadAttention::forward`].
+    pub fn input_projection_only(embed_dim: usize, num_heads: usize, dropout: f32, vb: VarBuilder) -> Result<Self> {
         if num_heads == 0 || embed_dim % num_heads != 0 {
             candle_core::bail!("attention {}: embed dim {embed_dim} is not divisible by {num_heads} heads", vb.prefix())
         }
         let d = embed_dim;
-        // PyTorch: xavier_uniform on the packed (3D, D) matrix, zero biases, out_proj weight U(±1/sqrt(D)).
+        // PyTorch: xavier_uniform on the packed (3D, D) matrix, zero biases.
         let xavier = (6.0 / (d + 3 * d) as f64).sqrt();
         let in_w = vb.get_with_hints((3 * d, d), "in_proj_weight", Init::Uniform { lo: -xavier, up: xavier })?;
         let in_b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
-        let bound = 1.0 / (d as f64).sqrt();
-        let out_w = vb.pp("out_proj").get_with_hints((d, d), "weight", Init::Uniform { lo: -bound, up: bound })?;
-        let out_b = vb.pp("out_proj").get_with_hints(d, "bias", Init::Const(0.0))?;
         // Narrowing is a view: gradients of the three projections flow back into the packed tensors.
         let part = |i: usize| -> Result<Linear> { Ok(Linear::new(in_w.narrow(0, i * d, d)?, Some(in_b.narrow(0, i * d, d)?))) };
-        Ok(Self {
-            q_proj: part(0)?,
-            k_proj: part(1)?,
-            v_proj: part(2)?,
-            out_proj: Linear::new(out_w, Some(out_b)),
-            num_heads,
-            head_dim: d / num_heads,
-            dropout,
-        })
+        Ok(Self { q_proj: part(0)?, k_proj: part(1)?, v_proj: part(2)?, out_proj: None, num_heads, head_dim: d / num_heads, dropout })
     }
 
     pub fn embed_dim(&self) -> usize {
@@ -56,6 +61,38 @@ impl MultiheadAttention {
         query: &Tensor,
         key: &Tensor,
         value: &Tensor,
+        key_padding_mask: Option<&Tensor>,
+        rng: Option<&TrainRng>,
+    ) -> Result<Tensor> {
+        self.forward_masked(query, key, value, None, key_padding_mask, rng)
+    }
+
+    /// [`MultiheadAttention::forward`] with an additive `attn_mask` on the scores, PyTorch's float mask:
+    /// `(T, S)` for every sample or `(B, T, S)`, the same for every head; −∞ where a query must not see a
+    /// key (e.g. [`causal_mask`]).
+    pub fn forward_masked(
+        &self,
+        query: &Tensor,
+        key: &Tensor,
+        value: &Tensor,
+        attn_mask: Option<&Tensor>,
+        key_padding_mask: Option<&Tensor>,
+        rng: Option<&TrainRng>,
+    ) -> Result<Tensor> {
+        let Some(out_proj) = &self.out_proj else {
+            candle_core::bail!("attention built with input_projection_only has no output projection: use attend")
+        };
+        out_proj.forward(&self.attend(query, key, value, attn_mask, key_padding_mask, rng)?)
+    }
+
+    /// The attention before the output projection, `(B, T, D)`: the heads' `softmax(q kᵀ / √hd + mask) v`,
+    /// concatenated. Arguments as in [`MultiheadAttention::forward_masked`].
+    pub fn attend(
+        &self,
+        query: &Tensor,
+        key: &Tensor,
+        value: &Tensor,
+        attn_mask: Option<&Tensor>,
         key_padding_mask: Option<&Tensor>,
         rng: Option<&TrainRng>,
     ) -> Result<Tensor> {
@@ -74,16 +111,21 @@ impl MultiheadAttention {
                 candle_core::bail!("attention: key padding mask {:?} should be (B, S) = ({b}, {s})", mask.dims())
             }
         }
-        let out = if key.id() == value.id() && t * (d + self.num_heads * s) < s * (d + t) {
-            self.attend_few_queries(query, key, key_padding_mask, rng)?
+        if let Some(m) = attn_mask {
+            if m.dims() != [t, s] && m.dims() != [b, t, s] {
+                candle_core::bail!("attention: attn_mask {:?} should be (T, S) = ({t}, {s}) or (B, T, S) = ({b}, {t}, {s})", m.dims())
+            }
+        }
+        let masks = Masks { attn: attn_mask, padding: key_padding_mask };
+        if key.id() == value.id() && t * (d + self.num_heads * s) < s * (d + t) {
+            self.attend_few_queries(query, key, &masks, rng)
         } else {
-            self.attend(query, key, value, key_padding_mask, rng)?
-        };
-        self.out_proj.forward(&out)
+            self.attend_plain(query, key, value, &masks, rng)
+        }
     }
 
     /// `softmax(q kᵀ / √hd) v` per head, before the output projection: `(B, T, D)`.
-    fn attend(&self, query: &Tensor, key: &Tensor, value: &Tensor, key_padding_mask: Option<&Tensor>, rng: Option<&TrainRng>) -> Result<Tensor> {
+    fn attend_plain(&self, query: &Tensor, key: &Tensor, value: &Tensor, masks: &Masks, rng: Option<&TrainRng>) -> Result<Tensor> {
         let ((b, t, d), s) = (query.dims3()?, key.dim(1)?);
         let heads = |x: Tensor, len: usize| -> Result<Tensor> {
             x.reshape((b, len, self.num_heads, self.head_dim))?.transpose(1, 2)?.contiguous()
@@ -93,7 +135,7 @@ impl MultiheadAttention {
         let v = heads(self.v_proj.forward(value)?, s)?; // (B, H, S, hd)
         let scale = 1.0 / (self.head_dim as f64).sqrt();
         let scores = (q.matmul(&k.t()?)? * scale)?; // (B, H, T, S)
-        let weights = self.weights(scores, key_padding_mask, rng)?;
+        let weights = self.weights(scores, masks, rng)?;
         weights.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d)) // (B, T, D)
     }
 
@@ -103,7 +145,7 @@ impl MultiheadAttention {
     /// `k_j = W_k,h x_j + b_k,h` and `v_j = W_v,h x_j + b_v,h`:
     /// `q_h · k_j = (q_h W_k,h) · x_j + q_h · b_k,h` and `Σ_j w_j v_j = W_v,h (Σ_j w_j x_j) + (Σ_j w_j) b_v,h`,
     /// the same function (and gradient) for `T · H ≪ D`-sized work instead of `S · D`.
-    fn attend_few_queries(&self, query: &Tensor, x: &Tensor, key_padding_mask: Option<&Tensor>, rng: Option<&TrainRng>) -> Result<Tensor> {
+    fn attend_few_queries(&self, query: &Tensor, x: &Tensor, masks: &Masks, rng: Option<&TrainRng>) -> Result<Tensor> {
         let ((b, t, d), s) = (query.dims3()?, x.dim(1)?);
         let (h, hd) = (self.num_heads, self.head_dim);
         // (H, B·T, hd): the heads as the batch of the products with the per-head weight blocks.
@@ -119,7 +161,7 @@ impl MultiheadAttention {
             scores = scores.broadcast_add(&qb.reshape((h, b, t, 1))?.transpose(0, 1)?.reshape((b, h * t, 1))?)?;
         }
         let scores = (scores * (1.0 / (hd as f64).sqrt()))?.reshape((b, h, t, s))?;
-        let weights = self.weights(scores, key_padding_mask, rng)?; // (B, H, T, S)
+        let weights = self.weights(scores, masks, rng)?; // (B, H, T, S)
         // Σ_j w_j x_j, then W_v,h and (Σ_j w_j) b_v,h.
         let pooled = weights.reshape((b, h * t, s))?.matmul(x)?; // (B, H·T, D)
         let pooled = pooled.reshape((b, h, t, d))?.transpose(0, 1)?.reshape((h, b * t, d))?;
@@ -131,10 +173,16 @@ impl MultiheadAttention {
         out.reshape((h, b, t, hd))?.permute((1, 2, 0, 3))?.reshape((b, t, d)) // (B, T, D)
     }
 
-    /// Attention weights from scores `(B, H, T, S)`: padded keys masked out, softmax, dropout in training.
-    fn weights(&self, scores: Tensor, key_padding_mask: Option<&Tensor>, rng: Option<&TrainRng>) -> Result<Tensor> {
+    /// Attention weights from scores `(B, H, T, S)`: the additive mask added, padded keys masked out, softmax,
+    /// dropout in training.
+    fn weights(&self, scores: Tensor, masks: &Masks, rng: Option<&TrainRng>) -> Result<Tensor> {
         let mut scores = scores;
-        if let Some(mask) = key_padding_mask {
+        if let Some(mask) = masks.attn {
+            // (T, S) or (B, T, S) → (B|1, 1, T, S), broadcast over the heads.
+            let mask = if mask.rank() == 2 { mask.unsqueeze(0)? } else { mask.clone() }.unsqueeze(1)?;
+            scores = scores.broadcast_add(&mask.to_dtype(scores.dtype())?)?;
+        }
+        if let Some(mask) = masks.padding {
             let (b, _, _, s) = scores.dims4()?;
             // Any dtype: non-zero means "ignore this key".
             let ignore = mask.to_dtype(DType::U8)?.reshape((b, 1, 1, s))?.broadcast_as(scores.shape())?;
@@ -143,6 +191,21 @@ impl MultiheadAttention {
         }
         dropout(&softmax(&scores, D::Minus1)?, self.dropout, rng)
     }
+}
+
+/// The optional masks of one attention call.
+struct Masks<'a> {
+    /// Additive, `(T, S)` or `(B, T, S)`.
+    attn: Option<&'a Tensor>,
+    /// `(B, S)`, non-zero where a key is ignored.
+    padding: Option<&'a Tensor>,
+}
+
+/// The additive causal mask `(T, T)` of a decoder's self-attention: 0 where query `i` may see key `j ≤ i`,
+/// −∞ above the diagonal (open_clip's text tower, GPT).
+pub fn causal_mask(t: usize, dtype: DType, device: &candle_core::Device) -> Result<Tensor> {
+    let values: Vec<f32> = (0..t).flat_map(|i| (0..t).map(move |j| if j > i { f32::NEG_INFINITY } else { 0.0 })).collect();
+    Tensor::from_vec(values, (t, t), device)?.to_dtype(dtype)
 }
 
 #[cfg(test)]
@@ -172,8 +235,9 @@ mod tests {
         let mask = Tensor::from_vec((0..b * s).map(|i| u8::from(i % s >= s - 7 && i >= s)).collect::<Vec<_>>(), (b, s), &dev)?;
         let target = Tensor::randn(0f32, 1.0, (b, t, 32), &dev)?;
         for mask in [None, Some(&mask)] {
-            let fast = attn.attend_few_queries(q.as_tensor(), x.as_tensor(), mask, None)?;
-            let plain = attn.attend(q.as_tensor(), x.as_tensor(), x.as_tensor(), mask, None)?;
+            let masks = Masks { attn: None, padding: mask };
+            let fast = attn.attend_few_queries(q.as_tensor(), x.as_tensor(), &masks, None)?;
+            let plain = attn.attend_plain(q.as_tensor(), x.as_tensor(), x.as_tensor(), &masks, None)?;
             let d = (&fast - &plain)?.abs()?.max_all()?.to_scalar::<f32>()?;
             assert!(d < 1e-5, "outputs differ by {d}");
             let (gf, gp) = ((&fast * &target)?.sum_all()?.backward()?, (&plain * &target)?.sum_all()?.backward()?);
@@ -190,6 +254,51 @@ mod tests {
                 assert!(d <= 1e-4 * scale, "{name}: gradients differ by {d}");
             }
         }
+        Ok(())
+    }
+
+    /// A causal mask makes position i attend to keys 0..=i only: row i equals the attention of the prefix
+    /// of length i + 1; gradients reach the inputs; a per-sample (B, T, S) mask and the few-queries path
+    /// agree with the plain one; an input-projection-only attention plus the same out_proj is `forward`.
+    #[test]
+    fn additive_and_causal_masks() -> Result<()> {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = crate::params::seeded_var_builder(&varmap, 5, DType::F32, &dev);
+        let attn = MultiheadAttention::new(16, 2, 0.0, vb.clone())?;
+        let (b, t) = (2, 6);
+        let x = Var::randn(0f32, 1.0, (b, t, 16), &dev)?;
+        let mask = causal_mask(t, DType::F32, &dev)?;
+        let masked = attn.forward_masked(x.as_tensor(), x.as_tensor(), x.as_tensor(), Some(&mask), None, None)?;
+        for i in 0..t {
+            let prefix = x.as_tensor().narrow(1, 0, i + 1)?;
+            let alone = attn.forward(&prefix, &prefix, &prefix, None, None)?.narrow(1, i, 1)?;
+            let d = (masked.narrow(1, i, 1)? - alone)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(d < 1e-5, "position {i} differs from its prefix's attention by {d}");
+        }
+        let unmasked = attn.forward(x.as_tensor(), x.as_tensor(), x.as_tensor(), None, None)?;
+        assert!((&masked - &unmasked)?.abs()?.max_all()?.to_scalar::<f32>()? > 1e-3, "the mask changes the result");
+        let g = masked.sqr()?.sum_all()?.backward()?;
+        assert!(g.get(x.as_tensor()).expect("input gradient").abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        // The same mask per sample, and on the few-queries path (one query over many keys).
+        let per_sample = Tensor::stack(&[&mask, &mask], 0)?;
+        let batched = attn.forward_masked(x.as_tensor(), x.as_tensor(), x.as_tensor(), Some(&per_sample), None, None)?;
+        assert!((&batched - &masked)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-6);
+        let q = Tensor::randn(0f32, 1.0, (b, 1, 16), &dev)?;
+        let keys = Tensor::randn(0f32, 1.0, (b, 40, 16), &dev)?;
+        let hide = Tensor::from_vec((0..40).map(|j| if j % 3 == 0 { f32::NEG_INFINITY } else { 0.0 }).collect::<Vec<_>>(), (1, 40), &dev)?;
+        let masks = Masks { attn: Some(&hide), padding: None };
+        let fast = attn.attend_few_queries(&q, &keys, &masks, None)?;
+        let plain = attn.attend_plain(&q, &keys, &keys, &masks, None)?;
+        assert!((fast - plain)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-5);
+        let inner = MultiheadAttention::input_projection_only(16, 2, 0.0, vb.clone())?;
+        assert!(inner.forward(&q, &keys, &keys, None, None).is_err(), "no output projection, no forward");
+        let out_w = varmap.data().lock().unwrap()["out_proj.weight"].as_tensor().clone();
+        let out_b = varmap.data().lock().unwrap()["out_proj.bias"].as_tensor().clone();
+        let outside = Linear::new(out_w, Some(out_b)).forward(&inner.attend(x.as_tensor(), x.as_tensor(), x.as_tensor(), Some(&mask), None, None)?)?;
+        assert!((outside - &masked)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-6);
+        let bad = Tensor::zeros((t, t + 1), DType::F32, &dev)?;
+        assert!(attn.forward_masked(x.as_tensor(), x.as_tensor(), x.as_tensor(), Some(&bad), None, None).is_err());
         Ok(())
     }
 }
