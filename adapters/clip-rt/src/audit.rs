@@ -56,6 +56,28 @@ pub fn count_with_lora(cfg: &ClipRtConfig, rank: usize) -> crate::Result<ParamCo
     })
 }
 
+/// What LoRA fine-tuning of `cfg` with rank `rank` holds (for a memory projection): the frozen base (the
+/// towers), the LoRA matrices, and what trains in full (decoder, head, queries).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct FinetuneCounts {
+    pub base_params: usize,
+    pub lora_params: usize,
+    pub trained_in_full_params: usize,
+}
+
+pub fn finetune_counts(cfg: &ClipRtConfig, rank: usize) -> crate::Result<FinetuneCounts> {
+    let count = count_with_lora(cfg, rank)?;
+    let lora_params = count.under(LORA_PREFIX);
+    let trained_in_full_params = count
+        .filter(|n| !is_under(n, LORA_PREFIX) && is_clip_rt_addition(n))
+        .total();
+    Ok(FinetuneCounts {
+        base_params: count.total() - lora_params - trained_in_full_params,
+        lora_params,
+        trained_in_full_params,
+    })
+}
+
 /// The audit of `cfg`, with a LoRA row (and frozen towers) when `lora_rank` is given.
 pub fn audit(cfg: &ClipRtConfig, lora_rank: Option<usize>) -> crate::Result<Audit> {
     let count = match lora_rank {
@@ -238,6 +260,12 @@ mod tests {
             .iter()
             .filter(|c| c.name.starts_with("vision tower") || c.name.starts_with("text tower"))
             .all(|c| !c.trainable));
+        let f = finetune_counts(&cfg, 8)?;
+        assert_eq!(
+            (f.lora_params, f.base_params),
+            (vision + text, 632_682_240 + 354_032_640 + 1)
+        );
+        assert_eq!(f.trained_in_full_params, 354_013_184 + 9_467_911);
         Ok(())
     }
 }

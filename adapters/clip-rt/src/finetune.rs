@@ -22,6 +22,23 @@ use crate::Result;
 pub const TOWER_LORA_TARGETS: &str =
     r"(visual\.)?transformer\.resblocks\.\d+\.(attn\.out_proj|mlp\.c_fc|mlp\.c_proj)";
 
+/// CLIP-RT+'s LIBERO fine-tuning recipe (everything trains): AdamW with these betas and epsilon, this
+/// learning rate and weight decay, cosine decay after a linear warm-up.
+pub const REFERENCE_LR: f64 = 5e-6;
+pub const REFERENCE_BETAS: (f64, f64) = (0.9, 0.98);
+pub const REFERENCE_EPS: f64 = 1e-6;
+pub const REFERENCE_WEIGHT_DECAY: f64 = 0.1;
+pub const REFERENCE_WARMUP_STEPS: usize = 1000;
+
+/// Whether CLIP-RT+'s recipe decays tensor `name` of rank `rank`: open_clip's trainer exempts tensors of
+/// rank < 2 (norms, biases, the class embedding), names with `ln` / `bn` / `bias` and `logit_scale`.
+pub fn weight_decay_applies(name: &str, rank: usize) -> bool {
+    rank >= 2
+        && !["ln", "bn", "bias", "logit_scale"]
+            .iter()
+            .any(|s| name.contains(s))
+}
+
 /// LoRA of rank `r` on the towers' linear layers.
 pub fn clip_rt_lora_config(r: usize, alpha: f64) -> LoraConfig {
     LoraConfig::new(r, alpha, TargetModules::Regex(TOWER_LORA_TARGETS.into()))
@@ -45,17 +62,22 @@ pub enum BaseWeights {
 impl BaseWeights {
     /// The checkpoint a checkpoint base is (`None` for seeded weights).
     pub fn open(&self) -> Result<Option<ClipRtCheckpoint>> {
-        let BaseWeights::Checkpoint { dir, preset } = self else {
-            return Ok(None);
-        };
+        match self {
+            BaseWeights::Seeded { .. } => Ok(None),
+            BaseWeights::Checkpoint { dir, preset } => Ok(Some(Self::open_dir(dir, preset)?)),
+        }
+    }
+
+    /// A checkpoint base's directory opened with its preset (by name) for what its files do not say.
+    pub fn open_dir(dir: &std::path::Path, preset: &Option<String>) -> Result<ClipRtCheckpoint> {
         let preset = preset.as_deref().map(ClipRtConfig::preset).transpose()?;
-        Ok(Some(ClipRtCheckpoint::open(
+        ClipRtCheckpoint::open(
             dir,
             &ClipRtLoadOptions {
                 preset,
                 ..Default::default()
             },
-        )?))
+        )
     }
 
     /// The base's config: a checkpoint's (geometry, chunk, head), or the named preset for seeded weights.
@@ -172,6 +194,27 @@ pub(crate) fn frozen_f32_builder(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn weight_decay_skips_norms_biases_and_vectors() {
+        assert!(weight_decay_applies(
+            "transformer.resblocks.0.mlp.c_fc.weight",
+            2
+        ));
+        assert!(weight_decay_applies("token_embedding2.weight", 2));
+        assert!(weight_decay_applies(
+            "action_head.mlp_resnet_blocks.0.ffn.1.weight",
+            2
+        ));
+        for (name, rank) in [
+            ("visual.ln_pre.weight", 1),
+            ("visual.class_embedding", 1),
+            ("transformer.resblocks.0.attn.in_proj_bias", 1),
+            ("logit_scale", 0),
+        ] {
+            assert!(!weight_decay_applies(name, rank), "{name}");
+        }
+    }
 
     #[test]
     fn lora_targets_the_towers_linear_layers_only() -> maq_lora::Result<()> {

@@ -246,19 +246,19 @@ impl ClipRtPolicy {
         seed: u64,
         device: &Device,
     ) -> Result<Self> {
-        let (towers, base_f32, tokenizer) = match (base.open()?, &base) {
-            (Some(c), _) => (
-                c.var_builder(base_dtype.dtype(), device),
-                Some(c.var_builder(DType::F32, device)),
-                c.tokenizer,
-            ),
-            (None, BaseWeights::Seeded { seed }) => (
+        let (towers, base_f32, tokenizer) = match &base {
+            BaseWeights::Seeded { seed } => (
                 seeded_base(*seed, base_dtype.dtype(), device),
                 None,
                 ClipTokenizer::bundled()?,
             ),
-            (None, BaseWeights::Checkpoint { dir, .. }) => {
-                return Err(Error::Checkpoint(format!("{}: not opened", dir.display())))
+            BaseWeights::Checkpoint { dir, preset } => {
+                let c = BaseWeights::open_dir(dir, preset)?;
+                (
+                    c.var_builder(base_dtype.dtype(), device),
+                    Some(c.var_builder(DType::F32, device)),
+                    c.tokenizer,
+                )
             }
         };
         let trainable = trainable_builder(base_f32, &varmap, seed, device);
