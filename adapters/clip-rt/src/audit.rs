@@ -84,79 +84,9 @@ pub fn audit(cfg: &ClipRtConfig, lora_rank: Option<usize>) -> crate::Result<Audi
         Some(r) => count_with_lora(cfg, r)?,
         None => count(cfg)?,
     };
-    let sum = |keep: &dyn Fn(&str) -> bool| -> usize { count.filter(keep).total() };
-    let router_prefix = format!("{QUERY_PREFIX}.router");
-    let (vocab, d) = (cfg.text.vocab_size, cfg.text.width);
-    let pad_read = matches!(cfg.queries, QueryConfig::Placeholder { learned_pad: true });
-    let decoder_body = sum(&|n| {
-        is_clip_rt_addition(n)
-            && !is_under(n, HEAD_PREFIX)
-            && !is_under(n, QUERY_PREFIX)
-            && !is_under(n, "token_embedding2")
-    });
-    let towers_train = lora_rank.is_none();
-    let table_label = if pad_read {
-        format!(
-            "decoder token table, rows never read ({} × {d}; row {} is the pad)",
-            vocab - 1,
-            cfg.pad_id
-        )
-    } else {
-        format!("decoder token table, never read ({vocab} × {d})")
-    };
-    let mut rows: Vec<(String, usize, bool)> = vec![
-        (
-            format!("vision tower ({})", cfg.model_name),
-            sum(&|n| is_under(n, "visual")),
-            towers_train,
-        ),
-        (
-            "text tower".into(),
-            sum(&|n| TEXT_PREFIXES.iter().any(|p| is_under(n, p))),
-            towers_train,
-        ),
-        (
-            "logit scale (not on the action path)".into(),
-            sum(&|n| n == "logit_scale" || n == "logit_bias"),
-            false,
-        ),
-        (
-            "action decoder (text2, non-causal)".into(),
-            decoder_body,
-            true,
-        ),
-    ];
-    if pad_read {
-        rows.push((
-            format!(
-                "decoder pad embedding (token_embedding2 row {}: the K action queries)",
-                cfg.pad_id
-            ),
-            d,
-            true,
-        ));
-    }
-    rows.extend([
-        (table_label, vocab * d - if pad_read { d } else { 0 }, false),
-        (
-            "action head (MLPResNet L1)".into(),
-            sum(&|n| is_under(n, HEAD_PREFIX)),
-            true,
-        ),
-        (
-            "action queries".into(),
-            sum(&|n| is_under(n, QUERY_PREFIX) && !is_under(n, &router_prefix)),
-            true,
-        ),
-        ("router".into(), sum(&|n| is_under(n, &router_prefix)), true),
-        (
-            lora_rank
-                .map(|r| format!("LoRA r={r}, towers' out_proj / c_fc / c_proj (not in total)"))
-                .unwrap_or_default(),
-            sum(&|n| is_under(n, LORA_PREFIX)),
-            true,
-        ),
-    ]);
+    let mut rows = tower_rows(cfg, &count, lora_rank.is_none());
+    rows.extend(decoder_rows(cfg, &count));
+    rows.extend(query_and_lora_rows(&count, lora_rank));
     let lora_params = count.under(LORA_PREFIX);
     let total = count.total() - lora_params;
     let components: Vec<AuditComponent> = rows
@@ -185,11 +115,105 @@ pub fn audit(cfg: &ClipRtConfig, lora_rank: Option<usize>) -> crate::Result<Audi
         components,
         total_params: total,
         query_params,
-        router_params: count.under(&router_prefix),
+        router_params: count.under(&format!("{QUERY_PREFIX}.router")),
         // CLIP-RT+'s pad is a row of the decoder's token table, which it builds whatever the provider.
         default_query_params: 0,
         overhead_percent: query_params as f64 / total.max(1) as f64 * 100.0,
     })
+}
+
+/// One audit row: label, parameters, trained.
+type Row = (String, usize, bool);
+
+/// open_clip's CLIP: the towers (trained unless LoRA freezes them) and `logit_scale` (never on the action path).
+fn tower_rows(cfg: &ClipRtConfig, count: &ParamCount, towers_train: bool) -> Vec<Row> {
+    let sum = |keep: &dyn Fn(&str) -> bool| -> usize { count.filter(keep).total() };
+    vec![
+        (
+            format!("vision tower ({})", cfg.model_name),
+            sum(&|n| is_under(n, "visual")),
+            towers_train,
+        ),
+        (
+            "text tower".into(),
+            sum(&|n| TEXT_PREFIXES.iter().any(|p| is_under(n, p))),
+            towers_train,
+        ),
+        (
+            "logit scale (not on the action path)".into(),
+            sum(&|n| n == "logit_scale" || n == "logit_bias"),
+            false,
+        ),
+    ]
+}
+
+/// The decoder, its token table split into the pad row the placeholders read and the rows nothing reads,
+/// and the action head.
+fn decoder_rows(cfg: &ClipRtConfig, count: &ParamCount) -> Vec<Row> {
+    let (vocab, d) = (cfg.text.vocab_size, cfg.text.width);
+    let decoder_body = count
+        .filter(|n| {
+            is_clip_rt_addition(n)
+                && !is_under(n, HEAD_PREFIX)
+                && !is_under(n, QUERY_PREFIX)
+                && !is_under(n, "token_embedding2")
+        })
+        .total();
+    let mut rows = vec![(
+        "action decoder (text2, non-causal)".to_string(),
+        decoder_body,
+        true,
+    )];
+    if matches!(cfg.queries, QueryConfig::Placeholder { learned_pad: true }) {
+        rows.push((
+            format!(
+                "decoder pad embedding (token_embedding2 row {}: the K action queries)",
+                cfg.pad_id
+            ),
+            d,
+            true,
+        ));
+        rows.push((
+            format!(
+                "decoder token table, rows never read ({} × {d}; row {} is the pad)",
+                vocab - 1,
+                cfg.pad_id
+            ),
+            (vocab - 1) * d,
+            false,
+        ));
+    } else {
+        rows.push((
+            format!("decoder token table, never read ({vocab} × {d})"),
+            vocab * d,
+            false,
+        ));
+    }
+    rows.push((
+        "action head (MLPResNet L1)".into(),
+        count.under(HEAD_PREFIX),
+        true,
+    ));
+    rows
+}
+
+/// A mixture's queries and router, and LoRA (kept out of the total).
+fn query_and_lora_rows(count: &ParamCount, lora_rank: Option<usize>) -> Vec<Row> {
+    let router_prefix = format!("{QUERY_PREFIX}.router");
+    let lora_label = lora_rank
+        .map(|r| format!("LoRA r={r}, towers' out_proj / c_fc / c_proj (not in total)"))
+        .unwrap_or_default();
+    vec![
+        (
+            "action queries".into(),
+            count
+                .filter(|n| is_under(n, QUERY_PREFIX) && !is_under(n, &router_prefix))
+                .total(),
+            true,
+        ),
+        ("router".into(), count.under(&router_prefix), true),
+        (lora_label, count.under(LORA_PREFIX), true),
+    ]
 }
 
 #[cfg(test)]

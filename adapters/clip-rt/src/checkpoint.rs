@@ -374,6 +374,27 @@ fn check_tensors(
     ))
 }
 
+/// The directory's `tokenizer.json`, else the bundled CLIP BPE; it may not have more tokens than the model
+/// embeds.
+fn tokenizer_for(dir: &Path, vocab_size: usize) -> Result<ClipTokenizer> {
+    let path = dir.join(TOKENIZER_FILE);
+    let tokenizer = if path.is_file() {
+        ClipTokenizer::from_file(&path)?
+    } else {
+        ClipTokenizer::bundled()?
+    };
+    if tokenizer.vocab_size() > vocab_size {
+        return Err(file_error(
+            &path,
+            format!(
+                "{} tokens, more than the model's vocabulary of {vocab_size}",
+                tokenizer.vocab_size()
+            ),
+        ));
+    }
+    Ok(tokenizer)
+}
+
 /// A checkpoint directory whose config has been derived and whose tensors have been checked against it.
 pub struct ClipRtCheckpoint {
     pub dir: PathBuf,
@@ -417,24 +438,14 @@ impl ClipRtCheckpoint {
             .queries
             .clone()
             .unwrap_or_else(ClipRtConfig::placeholder_queries);
-        config.validate().map_err(|e| file_error(&config_path, e))?;
-        check_tensors(&config, &tensors, has_decoder, &hint)?;
-        let tokenizer_path = dir.join(TOKENIZER_FILE);
-        let tokenizer = if tokenizer_path.is_file() {
-            ClipTokenizer::from_file(&tokenizer_path)?
+        let config_file = if config_path.is_file() {
+            config_path.as_path()
         } else {
-            ClipTokenizer::bundled()?
+            dir
         };
-        if tokenizer.vocab_size() > config.text.vocab_size {
-            return Err(file_error(
-                &tokenizer_path,
-                format!(
-                    "{} tokens, more than the model's vocabulary of {}",
-                    tokenizer.vocab_size(),
-                    config.text.vocab_size
-                ),
-            ));
-        }
+        config.validate().map_err(|e| file_error(config_file, e))?;
+        check_tensors(&config, &tensors, has_decoder, &hint)?;
+        let tokenizer = tokenizer_for(dir, config.text.vocab_size)?;
         Ok(Self {
             dir: dir.to_path_buf(),
             config,

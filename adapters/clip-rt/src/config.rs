@@ -286,8 +286,56 @@ impl ClipRtConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
+        self.validate_towers()?;
         let bad = |m: String| Err(Error::Config(m));
-        let v = &self.vision;
+        if self.chunk_size == 0 || self.action_dim == 0 || self.decoder_context() > MAX_CONTEXT {
+            return bad(format!(
+                "chunk_size {} × action_dim {} must be positive with 2 + K ≤ {MAX_CONTEXT}",
+                self.chunk_size, self.action_dim
+            ));
+        }
+        if self.head_hidden_dim == 0
+            || self.head_hidden_dim > MAX_WIDTH
+            || self.head_blocks > MAX_LAYERS
+        {
+            return bad(format!(
+                "head_hidden_dim {} must be in 1..={MAX_WIDTH}, head_blocks ≤ {MAX_LAYERS}",
+                self.head_hidden_dim
+            ));
+        }
+        if self.pad_id as usize >= self.text.vocab_size {
+            return bad(format!(
+                "pad_id {} is outside the decoder's vocabulary of {}",
+                self.pad_id, self.text.vocab_size
+            ));
+        }
+        if !self.prompt_template.contains("{}") {
+            return bad(format!(
+                "prompt_template {:?} has no '{{}}' for the instruction",
+                self.prompt_template
+            ));
+        }
+        if let Some(c) = self
+            .camera
+            .as_ref()
+            .filter(|c| !c.starts_with("observation.images."))
+        {
+            return bad(format!(
+                "camera '{c}' is not an 'observation.images.<name>' feature"
+            ));
+        }
+        match &self.queries {
+            QueryConfig::Fixed => return bad("CLIP-RT+'s action queries are its decoder's pad tokens: use placeholder or maq queries".into()),
+            QueryConfig::Mixture(m) => check_router(&m.router)?,
+            QueryConfig::Placeholder { .. } => {}
+        }
+        Ok(self.queries.validate()?)
+    }
+
+    /// The towers' geometry, the pixel statistics and the norm epsilon.
+    fn validate_towers(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        let (v, t) = (&self.vision, &self.text);
         if v.patch_size == 0
             || v.image_size == 0
             || v.image_size % v.patch_size != 0
@@ -296,7 +344,6 @@ impl ClipRtConfig {
             return bad(format!("vision: image size {} must be a positive multiple of the patch size {} (at most {MAX_IMAGE_SIZE})", v.image_size, v.patch_size));
         }
         check_tower("vision", v.width, v.heads, v.layers, v.mlp_width)?;
-        let t = &self.text;
         check_tower("text", t.width, t.heads, t.layers, t.mlp_width)?;
         if t.vocab_size == 0
             || t.vocab_size > MAX_VOCAB
@@ -314,27 +361,6 @@ impl ClipRtConfig {
                 self.embed_dim, t.width
             ));
         }
-        if self.chunk_size == 0 || self.action_dim == 0 || self.decoder_context() > MAX_CONTEXT {
-            return bad(format!(
-                "chunk_size {} × action_dim {} must be positive with 2 + K ≤ {MAX_CONTEXT}",
-                self.chunk_size, self.action_dim
-            ));
-        }
-        if self.head_hidden_dim == 0
-            || self.head_hidden_dim > MAX_WIDTH
-            || self.head_blocks > MAX_LAYERS
-        {
-            return bad(format!(
-                "head_hidden_dim {} must be in 1..={MAX_WIDTH}, head_blocks ≤ {MAX_LAYERS}",
-                self.head_hidden_dim
-            ));
-        }
-        if self.pad_id as usize >= t.vocab_size {
-            return bad(format!(
-                "pad_id {} is outside the decoder's vocabulary of {}",
-                self.pad_id, t.vocab_size
-            ));
-        }
         let eps_ok = self.norm_eps > 0.0 && self.norm_eps < 1.0;
         if !eps_ok || self.pixel_std.iter().any(|s| !s.is_finite() || *s <= 0.0) {
             return bad(format!(
@@ -342,25 +368,7 @@ impl ClipRtConfig {
                 self.norm_eps, self.pixel_std
             ));
         }
-        if !self.prompt_template.contains("{}") {
-            return bad(format!(
-                "prompt_template {:?} has no '{{}}' for the instruction",
-                self.prompt_template
-            ));
-        }
-        if let Some(c) = &self.camera {
-            if !c.starts_with("observation.images.") {
-                return bad(format!(
-                    "camera '{c}' is not an 'observation.images.<name>' feature"
-                ));
-            }
-        }
-        match &self.queries {
-            QueryConfig::Fixed => return bad("CLIP-RT+'s action queries are its decoder's pad tokens: use placeholder or maq queries".into()),
-            QueryConfig::Mixture(m) => check_router(&m.router)?,
-            QueryConfig::Placeholder { .. } => {}
-        }
-        Ok(self.queries.validate()?)
+        Ok(())
     }
 }
 
