@@ -89,78 +89,88 @@ fn canonical_name(stored: &str) -> String {
     stored.to_string()
 }
 
+/// Tensor names and shapes as a file stores them.
+type StoredNames = Vec<(String, Vec<usize>)>;
+
+/// The tensors of a torch pickle (`.bin`, `.pt`, `.pth`) or a safetensors file, with their stored names
+/// and shapes.
+fn read_weight_file(path: &Path) -> Result<(WeightFile, StoredNames)> {
+    let is_pickle = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e == "bin" || e == "pt" || e == "pth");
+    if is_pickle {
+        // A training checkpoint holds the weights under "state_dict"; a saved state dict is the top level.
+        let pth = PthTensors::new(path, Some("state_dict"))
+            .or_else(|_| PthTensors::new(path, None))
+            .map_err(|e| file_error(path, format!("cannot read the PyTorch pickle: {e}")))?;
+        let stored = pth
+            .tensor_infos()
+            .iter()
+            .map(|(n, i)| (n.clone(), i.layout.dims().to_vec()))
+            .collect();
+        return Ok((WeightFile::Pickle(pth), stored));
+    }
+    // SAFETY: the file is only read; a checkpoint changed while it is mapped is the caller's to avoid.
+    let st = unsafe { MmapedSafetensors::new(path) }
+        .map_err(|e| file_error(path, format!("not a readable safetensors file: {e}")))?;
+    let stored = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.shape().to_vec()))
+        .collect();
+    Ok((WeightFile::Safetensors(st), stored))
+}
+
+/// Canonical name → (stored name, shape): DDP's `module.` dropped when every name has it, aliases mapped to
+/// the top-level / `*2` names (those read when both are stored; the two must agree in shape).
+fn canonical_names(
+    path: &Path,
+    stored: StoredNames,
+) -> Result<BTreeMap<String, (String, Vec<usize>)>> {
+    let strip_module = stored.iter().all(|(n, _)| n.starts_with("module."));
+    let bare = |name: &str| {
+        if strip_module {
+            name["module.".len()..].to_string()
+        } else {
+            name.to_string()
+        }
+    };
+    let mut sorted: Vec<(String, String, Vec<usize>)> = stored
+        .into_iter()
+        .map(|(name, shape)| (bare(&name), name, shape))
+        .collect();
+    let is_alias = |n: &str| n.starts_with("text.") || n.starts_with("text2.");
+    sorted.sort_by(|a, b| (is_alias(&a.0), &a.0).cmp(&(is_alias(&b.0), &b.0)));
+    let mut names = BTreeMap::new();
+    for (bare, name, shape) in sorted {
+        let canonical = canonical_name(&bare);
+        match names.get(&canonical) {
+            Some((first, s)) if *s != shape => {
+                return Err(file_error(
+                    path,
+                    format!("'{name}' {shape:?} and its alias '{first}' {s:?} disagree"),
+                ));
+            }
+            Some(_) => {}
+            None => {
+                names.insert(canonical, (name, shape));
+            }
+        }
+    }
+    Ok(names)
+}
+
 impl CheckpointTensors {
     fn open(path: &Path) -> Result<Self> {
-        let is_pickle = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .is_some_and(|e| e == "bin" || e == "pt" || e == "pth");
-        let (file, stored): (WeightFile, Vec<(String, Vec<usize>)>) = if is_pickle {
-            // A training checkpoint holds the weights under "state_dict"; a saved state dict is the top level.
-            let pth = PthTensors::new(path, Some("state_dict"))
-                .or_else(|_| PthTensors::new(path, None))
-                .map_err(|e| file_error(path, format!("cannot read the PyTorch pickle: {e}")))?;
-            let stored = pth
-                .tensor_infos()
-                .iter()
-                .map(|(n, i)| (n.clone(), i.layout.dims().to_vec()))
-                .collect();
-            (WeightFile::Pickle(pth), stored)
-        } else {
-            // SAFETY: the file is only read; a checkpoint changed while it is mapped is the caller's to avoid.
-            let st = unsafe { MmapedSafetensors::new(path) }
-                .map_err(|e| file_error(path, format!("not a readable safetensors file: {e}")))?;
-            let stored = st
-                .tensors()
-                .into_iter()
-                .map(|(n, v)| (n, v.shape().to_vec()))
-                .collect();
-            (WeightFile::Safetensors(st), stored)
-        };
+        let (file, stored) = read_weight_file(path)?;
         if stored.is_empty() {
             return Err(file_error(path, "holds no tensors"));
-        }
-        // DDP's prefix, when every name has it.
-        let strip_module = stored.iter().all(|(n, _)| n.starts_with("module."));
-        let mut sorted: Vec<(String, String, Vec<usize>)> = stored
-            .into_iter()
-            .map(|(name, shape)| {
-                (
-                    if strip_module {
-                        name["module.".len()..].to_string()
-                    } else {
-                        name.clone()
-                    },
-                    name,
-                    shape,
-                )
-            })
-            .collect();
-        // Top-level names sort before their `text.` / `text2.` aliases, so that they are the ones read.
-        sorted.sort_by(|a, b| {
-            (a.0.starts_with("text.") || a.0.starts_with("text2."), &a.0)
-                .cmp(&(b.0.starts_with("text.") || b.0.starts_with("text2."), &b.0))
-        });
-        let mut names = BTreeMap::new();
-        for (bare, name, shape) in sorted {
-            let canonical = canonical_name(&bare);
-            match names.get(&canonical) {
-                Some((first, s)) if *s != shape => {
-                    return Err(file_error(
-                        path,
-                        format!("'{name}' {shape:?} and its alias '{first}' {s:?} disagree"),
-                    ));
-                }
-                Some(_) => {}
-                None => {
-                    names.insert(canonical, (name, shape));
-                }
-            }
         }
         Ok(Self {
             path: path.to_path_buf(),
             file,
-            names,
+            names: canonical_names(path, stored)?,
         })
     }
 
