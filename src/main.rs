@@ -5,5 +5,6 @@ fn main() -> std::process::ExitCode {
     maq_cli::main(&[
         &maq_act::Act,
         &maq_openvla_oft::OpenVlaOft,
+        &maq_clip_rt::ClipRt,
     ])
 }

@@ -233,6 +233,7 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     check_dataset_fits(policy.as_ref(), &summary)?;
     let recipe = job.overrides.apply(policy.recipe());
     let steps = job.steps.unwrap_or(recipe.steps);
+    let recipe = recipe.for_steps(steps);
     let trainer_cfg = TrainerConfig {
         steps,
         seed: job.seed,

@@ -262,6 +262,18 @@ pub struct TrainingRecipe {
     pub lr_schedule: LrSchedule,
 }
 
+impl TrainingRecipe {
+    /// The recipe for a run of `steps` steps: a cosine schedule spans the run (its warm-up at most the run).
+    pub fn for_steps(mut self, steps: usize) -> Self {
+        self.steps = steps;
+        if let LrSchedule::Cosine { warmup_steps, total_steps, .. } = &mut self.lr_schedule {
+            *total_steps = steps;
+            *warmup_steps = (*warmup_steps).min(steps);
+        }
+        self
+    }
+}
+
 impl Default for TrainingRecipe {
     /// AdamW at 1e-4 with PyTorch's betas, no weight decay, the gradient norm clipped to 1, a constant rate,
     /// 10k steps: a start for a backbone without a published recipe.

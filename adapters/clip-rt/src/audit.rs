@@ -18,7 +18,7 @@ use maq_lora::LoraBuilder;
 
 use crate::config::ClipRtConfig;
 use crate::finetune::clip_rt_lora_config;
-use crate::model::{is_clip_rt_addition, ClipRt, ClipRtBuilders, HEAD_PREFIX, QUERY_PREFIX};
+use crate::model::{is_clip_rt_addition, ClipRtModel, ClipRtBuilders, HEAD_PREFIX, QUERY_PREFIX};
 
 /// Where an audited model's LoRA tensors are recorded.
 pub(crate) const LORA_PREFIX: &str = "lora";
@@ -32,7 +32,7 @@ const TEXT_PREFIXES: [&str; 5] = [
 ];
 
 fn recorded(
-    build: impl FnOnce(candle_nn::VarBuilder) -> crate::Result<ClipRt>,
+    build: impl FnOnce(candle_nn::VarBuilder) -> crate::Result<ClipRtModel>,
 ) -> crate::Result<ParamCount> {
     let (_, count) = ParamCount::record(DType::F32, |vb| {
         build(vb).map_err(|e| maq::Error::Config(e.to_string()))
@@ -42,7 +42,7 @@ fn recorded(
 
 /// Every tensor `cfg` builds, by name and shape.
 pub fn count(cfg: &ClipRtConfig) -> crate::Result<ParamCount> {
-    recorded(|vb| ClipRt::new(cfg, ClipRtBuilders::single(vb), None))
+    recorded(|vb| ClipRtModel::new(cfg, ClipRtBuilders::single(vb), None))
 }
 
 /// [`count`] with LoRA of rank `rank` on the towers' linear layers, recorded under `lora.`.
@@ -52,7 +52,7 @@ pub fn count_with_lora(cfg: &ClipRtConfig, rank: usize) -> crate::Result<ParamCo
             clip_rt_lora_config(rank, 2.0 * rank as f64),
             vb.pp(LORA_PREFIX),
         )?;
-        ClipRt::new(cfg, ClipRtBuilders::single(vb), Some(&lora))
+        ClipRtModel::new(cfg, ClipRtBuilders::single(vb), Some(&lora))
     })
 }
 
@@ -106,7 +106,7 @@ pub fn audit(cfg: &ClipRtConfig, lora_rank: Option<usize>) -> crate::Result<Audi
     let query_params = count.under(QUERY_PREFIX);
     Ok(Audit {
         backbone: "clip-rt".into(),
-        queries: cfg.queries.kind().into(),
+        queries: cfg.queries.kind().name().into(),
         trainable_params: components
             .iter()
             .filter(|c| c.trainable)

@@ -466,7 +466,7 @@ impl ClipRtCheckpoint {
         })
     }
 
-    /// The weights as constants in `dtype` on `device`, under the names [`crate::ClipRt::new`] reads.
+    /// The weights as constants in `dtype` on `device`, under the names [`crate::ClipRtModel::new`] reads.
     pub fn var_builder(&self, dtype: DType, device: &Device) -> VarBuilder<'static> {
         VarBuilder::from_backend(
             Box::new(SharedTensors(self.tensors.clone())),

@@ -6,7 +6,7 @@
 //! The action decoder has no geometry of its own: CLIP-RT+ builds it from a copy of the text config (same
 //! width, heads, layers, MLP and vocabulary) with a context of 2 + K tokens, K = chunk × action_dim.
 
-use maq::{MixtureConfig, QueryConfig, RouterConfig};
+use maq::{MixtureConfig, QueryChoice, QueryConfig, QueryDefaults, QueryKind, RouterConfig, RouterKind};
 use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
@@ -22,6 +22,14 @@ pub const LIBERO_PROMPT: &str =
     "what motion should the robot arm perform to complete the instruction '{}'?";
 /// N of MAQ on CLIP-RT+ (paper §4.6).
 pub const DEFAULT_NUM_QUERIES: usize = 16;
+/// CLIP-RT+'s action queries: its decoder's pad tokens by default, or the paper's MAQ (N = 16, the token
+/// preserving router over the two feature tokens).
+pub const QUERY_DEFAULTS: QueryDefaults = QueryDefaults {
+    default: QueryKind::Placeholder,
+    accepted: &[QueryKind::Placeholder, QueryKind::Maq],
+    num_queries: DEFAULT_NUM_QUERIES,
+    router: RouterKind::Token,
+};
 /// The query-context groups the towers expose, `(B, 1, D)` each: the L2-normalized image and instruction
 /// features that also open the decoder's input.
 pub const IMAGE_GROUP: &str = "image";
@@ -249,35 +257,22 @@ impl ClipRtConfig {
         ))
     }
 
-    /// The query provider for a command-line choice: `kind` is `placeholder` (CLIP-RT+'s pad tokens, the
-    /// default) or `maq`; for `maq`, N (default [`DEFAULT_NUM_QUERIES`]) and the router: `token`
-    /// (default: token preserving over the two feature tokens), `mean` (mean pooling, one pool per
-    /// feature) or `latent` (Perceiver-style latent pooling).
-    pub fn query_config(
-        &self,
-        kind: &str,
-        num_queries: Option<usize>,
-        router: Option<&str>,
-    ) -> Result<QueryConfig> {
-        if kind != "maq" && (num_queries.is_some() || router.is_some()) {
-            return Err(Error::Config(format!(
-                "the number of queries and the router only apply to maq queries, not '{kind}'"
-            )));
-        }
-        let n = num_queries.unwrap_or(DEFAULT_NUM_QUERIES);
-        let mixture = |router| QueryConfig::Mixture(MixtureConfig::new(n, router));
-        match (kind, router.unwrap_or("token")) {
-            ("placeholder" | "default", _) => Ok(Self::placeholder_queries()),
-            ("maq", "token") => Ok(self.mixture_of_action_queries(n)),
-            ("maq", "mean") => {
-                let pools = vec![vec![IMAGE_GROUP.to_string()], vec![INSTRUCTION_GROUP.to_string()]];
-                Ok(mixture(RouterConfig::MeanPooling { pools, hidden_dim: None }))
-            }
-            ("maq", "latent") => Ok(mixture(RouterConfig::latent_pooling_for_width(self.text.width))),
-            ("maq", other) => Err(Error::Config(format!("unknown router '{other}' (token, mean, latent)"))),
-            ("fixed", _) => Err(Error::Config("CLIP-RT+'s action queries are its decoder's pad tokens: use placeholder or maq queries".into())),
-            (other, _) => Err(Error::Config(format!("unknown query kind '{other}' (placeholder, maq)"))),
-        }
+    /// The query provider for a command-line choice (see [`QUERY_DEFAULTS`]): CLIP-RT+'s pad tokens by
+    /// default; MAQ with N (default [`DEFAULT_NUM_QUERIES`]) and the router: `token` (default: token
+    /// preserving over the two feature tokens), `mean` (mean pooling, one pool per feature) or `latent`
+    /// (Perceiver-style latent pooling).
+    pub fn query_config(&self, choice: &QueryChoice) -> Result<QueryConfig> {
+        let router = |kind| -> maq::Result<RouterConfig> {
+            Ok(match kind {
+                RouterKind::Token => RouterConfig::TokenPreserving { num_tokens: 2, hidden_dim: None },
+                RouterKind::Mean => RouterConfig::MeanPooling {
+                    pools: vec![vec![IMAGE_GROUP.to_string()], vec![INSTRUCTION_GROUP.to_string()]],
+                    hidden_dim: None,
+                },
+                RouterKind::Latent => RouterConfig::latent_pooling_for_width(self.text.width),
+            })
+        };
+        Ok(choice.resolve("clip-rt", &QUERY_DEFAULTS, |_| Self::placeholder_queries(), router)?)
     }
 
     /// The prompt for a task instruction.
@@ -433,36 +428,21 @@ mod tests {
     #[test]
     fn query_choices_map_to_providers() -> Result<()> {
         let c = ClipRtConfig::libero();
-        assert_eq!(
-            c.query_config("placeholder", None, None)?,
-            QueryConfig::Placeholder { learned_pad: true }
-        );
-        let QueryConfig::Mixture(m) = c.query_config("maq", None, None)? else {
+        let choice = |kind, n, router| QueryChoice { kind, num_queries: n, router };
+        assert_eq!(c.query_config(&QueryChoice::default())?, QueryConfig::Placeholder { learned_pad: true });
+        let QueryConfig::Mixture(m) = c.query_config(&choice(Some(QueryKind::Maq), None, None))? else {
             panic!("maq is a mixture")
         };
-        assert_eq!(
-            (m.num_queries, &m.router),
-            (
-                16,
-                &RouterConfig::TokenPreserving {
-                    num_tokens: 2,
-                    hidden_dim: None
-                }
-            )
-        );
-        for router in ["mean", "latent"] {
+        assert_eq!((m.num_queries, &m.router), (16, &RouterConfig::TokenPreserving { num_tokens: 2, hidden_dim: None }));
+        for router in [RouterKind::Mean, RouterKind::Latent] {
             let mut with = c.clone();
-            with.queries = c.query_config("maq", Some(4), Some(router))?;
+            with.queries = c.query_config(&choice(Some(QueryKind::Maq), Some(4), Some(router)))?;
             with.validate()?;
-            assert_eq!(with.queries.kind(), "maq");
+            assert_eq!(with.queries.kind(), QueryKind::Maq);
         }
-        assert!(c
-            .query_config("fixed", None, None)
-            .unwrap_err()
-            .to_string()
-            .contains("pad tokens"));
-        assert!(c.query_config("placeholder", Some(4), None).is_err());
-        assert!(c.query_config("maq", None, Some("nearest")).is_err());
+        let err = c.query_config(&choice(Some(QueryKind::Fixed), None, None)).unwrap_err().to_string();
+        assert!(err.contains("placeholder or maq"), "{err}");
+        assert!(c.query_config(&choice(Some(QueryKind::Placeholder), Some(4), None)).is_err());
         Ok(())
     }
 

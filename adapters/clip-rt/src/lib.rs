@@ -12,7 +12,7 @@
 //! [`maq::MixtureOfActionQueries`] routed by a [`maq::TokenPreservingRouter`] over the two feature tokens is
 //! the paper's MAQ (N = 16). CLIP-RT+ fine-tunes everything; LoRA on the towers (`maq-lora`) is an option.
 //!
-//! Entry points: [`ClipRtConfig`] (presets, validation, the query mapping), [`read_open_clip_config`],
+//! Entry points: [`ClipRt`] (the `maq::Backbone`), [`ClipRtConfig`] (presets, validation, the query mapping), [`read_open_clip_config`],
 //! [`is_clip_rt_checkpoint`] / [`ClipRtCheckpoint`] (foreign directories), [`ClipRtPolicy`] (construction,
 //! prediction, saving and loading maq's layout), [`audit::audit`], [`clip_rt_lora_config`].
 //!
@@ -21,6 +21,7 @@
 //! is a text tower only.
 
 pub mod audit;
+pub mod backbone;
 pub mod checkpoint;
 pub mod config;
 pub mod finetune;
@@ -32,12 +33,13 @@ pub mod tokenizer;
 pub mod towers;
 pub mod transformer;
 
+pub use backbone::ClipRt;
 pub use checkpoint::{is_clip_rt_checkpoint, ClipRtCheckpoint, ClipRtLoadOptions};
 pub use config::{
     ClipRtConfig, ResizeMode, TextConfig, VisionConfig, DEFAULT_NUM_QUERIES, LIBERO_PROMPT,
 };
 pub use finetune::{clip_rt_lora_config, weight_decay_applies, BaseWeights};
-pub use model::{ClipRt, ClipRtBuilders, ClipRtInputs, ClipRtOutput, QUERY_PREFIX};
+pub use model::{ClipRtBuilders, ClipRtInputs, ClipRtModel, ClipRtOutput, QUERY_PREFIX};
 pub use open_clip_config::{config_from_open_clip, read_open_clip_config};
 pub use policy::{config_for_dataset, ClipRtPolicy};
 pub use tokenizer::ClipTokenizer;
@@ -59,3 +61,14 @@ pub enum Error {
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
+
+/// Into the `maq` error the traits return: maq's and candle's own errors as they are, CLIP-RT+'s whole.
+impl From<Error> for maq::Error {
+    fn from(e: Error) -> Self {
+        match e {
+            Error::Maq(m) => m,
+            Error::Candle(c) => maq::Error::Candle(c),
+            other => maq::Error::Backbone(Box::new(other)),
+        }
+    }
+}

@@ -81,7 +81,7 @@ pub struct ClipRtOutput {
     pub text_features: Tensor,
 }
 
-pub struct ClipRt {
+pub struct ClipRtModel {
     cfg: ClipRtConfig,
     visual: VisionTower,
     text: TextTransformer,
@@ -90,7 +90,7 @@ pub struct ClipRt {
     queries: Box<dyn QueryProvider>,
 }
 
-impl ClipRt {
+impl ClipRtModel {
     /// Builds the network; the query provider follows `cfg.queries`. `lora` adapts the towers' linear layers.
     pub fn new(
         cfg: &ClipRtConfig,
@@ -100,7 +100,7 @@ impl ClipRt {
         Self::with_query_provider(cfg, vbs, lora, None)
     }
 
-    /// [`ClipRt::new`] with a query provider of the caller's (`None`: from `cfg.queries`), which must give
+    /// [`ClipRtModel::new`] with a query provider of the caller's (`None`: from `cfg.queries`), which must give
     /// `(B, K, D)` queries.
     pub fn with_query_provider(
         cfg: &ClipRtConfig,

@@ -20,22 +20,23 @@ use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{
-    Batch, ComputeDtype, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec,
-    QueryProvider, Routing, TrainableGroup,
+    Batch, ComputeDtype, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, QueryProvider,
+    TrainableGroup, TrainingRecipe, ACTION_IS_PAD_KEY, ACTION_KEY,
 };
 use maq_lora::{LoraBuilder, LoraConfig, PeftAdapter};
 use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{ClipRtCheckpoint, ClipRtLoadOptions, TOKENIZER_FILE};
 use crate::config::ClipRtConfig;
-use crate::finetune::{frozen_f32_builder, seeded_base, trainable_builder, BaseWeights};
-use crate::model::{is_clip_rt_addition, ClipRt, ClipRtBuilders, ClipRtInputs, QUERY_PREFIX};
+use crate::finetune::{
+    frozen_f32_builder, seeded_base, trainable_builder, weight_decay_applies, BaseWeights, REFERENCE_BETAS,
+    REFERENCE_EPS, REFERENCE_LR, REFERENCE_WARMUP_STEPS, REFERENCE_WEIGHT_DECAY,
+};
+use crate::model::{is_clip_rt_addition, ClipRtModel, ClipRtBuilders, ClipRtInputs, QUERY_PREFIX};
 use crate::preprocess::{normalize_pixels, resize_images};
 use crate::tokenizer::ClipTokenizer;
 use crate::{Error, Result};
 
-pub const ACTION_KEY: &str = "action";
-pub const ACTION_IS_PAD_KEY: &str = "action_is_pad";
 pub const CAMERA_PREFIX: &str = "observation.images.";
 /// The camera name a policy reports when its config names none (LIBERO's in LeRobot datasets).
 pub const DEFAULT_CAMERA: &str = "observation.images.image";
@@ -45,6 +46,10 @@ pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const LORA_DIR: &str = "lora_adapter";
 const POLICY_TYPE: &str = "clip-rt";
+/// The parameter group CLIP-RT+'s recipe does not decay.
+const NO_DECAY: &str = "no_decay";
+/// Steps of maq's default CLIP-RT+ run (the reference trains by epochs over LIBERO).
+pub const RECIPE_STEPS: usize = 100_000;
 
 /// What `config.json` of a saved policy holds.
 #[derive(Debug, Serialize, Deserialize)]
@@ -68,7 +73,7 @@ struct SavedFinetune {
 }
 
 pub struct ClipRtPolicy {
-    model: ClipRt,
+    model: ClipRtModel,
     /// Where the network's tensors are: batches built on the host move here.
     device: Device,
     cfg: ClipRtConfig,
@@ -103,14 +108,6 @@ fn spec_of(cfg: &ClipRtConfig) -> PolicySpec {
         inputs,
         action_dim: cfg.action_dim,
         chunk_size: cfg.chunk_size,
-    }
-}
-
-fn to_maq(e: Error) -> maq::Error {
-    match e {
-        Error::Maq(m) => m,
-        Error::Candle(c) => maq::Error::Candle(c),
-        other => maq::Error::Context(other.to_string()),
     }
 }
 
@@ -152,7 +149,7 @@ pub fn config_for_dataset(mut cfg: ClipRtConfig, features: &[Feature]) -> Result
 
 impl ClipRtPolicy {
     fn assemble(
-        model: ClipRt,
+        model: ClipRtModel,
         tokenizer: ClipTokenizer,
         varmap: VarMap,
         finetune: Option<SavedFinetune>,
@@ -199,7 +196,7 @@ impl ClipRtPolicy {
         let base_vb = ckpt.as_ref().map(|c| c.var_builder(DType::F32, device));
         let varmap = VarMap::new();
         let vb = trainable_builder(base_vb, &varmap, seed, device);
-        let model = ClipRt::new(&cfg, ClipRtBuilders::single(vb), None)?;
+        let model = ClipRtModel::new(&cfg, ClipRtBuilders::single(vb), None)?;
         Self::assemble(model, tokenizer, varmap, None, device)
     }
 
@@ -263,7 +260,7 @@ impl ClipRtPolicy {
         };
         let trainable = trainable_builder(base_f32, &varmap, seed, device);
         let builder = LoraBuilder::fresh(lora.clone(), trainable.clone())?;
-        let model = ClipRt::new(&cfg, ClipRtBuilders { towers, trainable }, Some(&builder))?;
+        let model = ClipRtModel::new(&cfg, ClipRtBuilders { towers, trainable }, Some(&builder))?;
         Self::assemble(
             model,
             tokenizer,
@@ -305,7 +302,7 @@ impl ClipRtPolicy {
         let ckpt = ClipRtCheckpoint::open(dir, options)?;
         let towers = ckpt.var_builder(dtype.dtype(), device);
         let trainable = frozen_f32_builder(ckpt.var_builder(DType::F32, device), 0, device);
-        let model = ClipRt::new(&ckpt.config, ClipRtBuilders { towers, trainable }, None)?;
+        let model = ClipRtModel::new(&ckpt.config, ClipRtBuilders { towers, trainable }, None)?;
         Self::assemble(model, ckpt.tokenizer, VarMap::new(), None, device)
     }
 
@@ -313,7 +310,7 @@ impl ClipRtPolicy {
         &self.cfg
     }
 
-    pub fn network(&self) -> &ClipRt {
+    pub fn network(&self) -> &ClipRtModel {
         &self.model
     }
 
@@ -407,15 +404,13 @@ impl ClipRtPolicy {
         Ok((name, &batch.tensors[name]))
     }
 
-    /// `t` as f32 on the policy's device, finite.
+    /// `t` as f32 on the policy's device (uint8 images scaled by 1/255, as [`Batch::input`] does), finite.
     fn finite(&self, name: &str, t: &Tensor) -> Result<Tensor> {
-        let t = t.to_device(&self.device)?.to_dtype(DType::F32)?;
-        // One reduction instead of a host copy: the sum is finite only when every value is.
-        if !t.sum_all()?.to_scalar::<f32>()?.is_finite() {
-            return Err(Error::Input(format!(
-                "'{name}' contains NaN or infinite values"
-            )));
-        }
+        let t = match t.dtype() {
+            DType::U8 if name.starts_with(CAMERA_PREFIX) => (t.to_device(&self.device)?.to_dtype(DType::F32)? / 255.0)?,
+            _ => t.to_device(&self.device)?.to_dtype(DType::F32)?,
+        };
+        maq::check_finite(&t, &format!("'{name}'"))?;
         Ok(t)
     }
 
@@ -518,16 +513,11 @@ impl ClipRtPolicy {
         })
     }
 
-    /// The action chunk `(B, chunk, A)` (raw: CLIP-RT+ does not normalize actions) and, for MAQ, its routing.
-    pub fn predict(&self, batch: &Batch) -> Result<(Tensor, Option<Routing>)> {
-        let out = self.forward_inner(batch, Mode::Eval)?;
-        Ok((out.actions, out.routing))
-    }
-
-    /// `heads` (decoder and action head), `queries` (a mixture's queries and router) and `backbone` (the
-    /// towers; `lora` for a fine-tuned policy, whose towers are frozen). Tensors the action path never reads
-    /// ([`ClipRt::unused_prefixes`]) are left out: they would get no gradient.
-    pub fn trainable_groups(&self) -> Vec<TrainableGroup> {
+    /// `heads` (decoder and action head), `queries` (a mixture's queries and router), `backbone` (the
+    /// towers; `lora` for a fine-tuned policy, whose towers are frozen) and `no_decay` (what CLIP-RT+'s
+    /// recipe does not decay: tensors of rank < 2, norms, biases). Tensors the action path never reads
+    /// ([`ClipRtModel::unused_prefixes`]) are left out: they would get no gradient.
+    fn groups(&self) -> Vec<TrainableGroup> {
         let unused = self.model.unused_prefixes();
         let data = self.varmap.data().lock().expect("varmap lock");
         let mut names: Vec<&String> = data
@@ -540,7 +530,7 @@ impl ClipRtPolicy {
         } else {
             "backbone"
         };
-        let mut groups: Vec<TrainableGroup> = [backbone, "heads", "queries"]
+        let mut groups: Vec<TrainableGroup> = [backbone, "heads", "queries", NO_DECAY]
             .iter()
             .map(|g| TrainableGroup {
                 name: g.to_string(),
@@ -548,7 +538,9 @@ impl ClipRtPolicy {
             })
             .collect();
         for name in names {
-            let group = if is_under(name, QUERY_PREFIX) {
+            let group = if !weight_decay_applies(name, data[name].rank()) {
+                3
+            } else if is_under(name, QUERY_PREFIX) {
                 2
             } else if is_clip_rt_addition(name) {
                 1
@@ -590,7 +582,7 @@ impl ClipRtPolicy {
         maq::io::write_atomic(&dir.join(TOKENIZER_FILE), self.tokenizer.json().as_bytes())?;
         let saved = SavedPolicy {
             kind: POLICY_TYPE.into(),
-            query_provider: self.cfg.queries.kind().into(),
+            query_provider: self.cfg.queries.kind().name().into(),
             config: self.cfg.clone(),
             finetune: self.finetune.clone(),
         };
@@ -636,7 +628,7 @@ impl ClipRtPolicy {
         insert_f32_vars(&varmap, &weights)?;
         let Some(ft) = saved.finetune else {
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-            let model = ClipRt::new(&cfg, ClipRtBuilders::single(vb), None)?;
+            let model = ClipRtModel::new(&cfg, ClipRtBuilders::single(vb), None)?;
             return Self::assemble(model, tokenizer, varmap, None, device);
         };
         let adapter = maq_lora::load_adapter(&dir.join(LORA_DIR), device)?;
@@ -745,18 +737,51 @@ impl Policy for ClipRtPolicy {
     }
 
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
-        self.forward_inner(batch, mode).map_err(to_maq)
+        Ok(self.forward_inner(batch, mode)?)
+    }
+
+    /// CLIP-RT+ regresses raw actions: the head's output is the chunk.
+    fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
+        Ok(actions.clone())
     }
 
     fn trainable_groups(&self) -> Vec<TrainableGroup> {
-        ClipRtPolicy::trainable_groups(self)
+        self.groups()
+    }
+
+    /// CLIP-RT+'s LIBERO recipe: AdamW lr 5e-6, betas (0.9, 0.98), eps 1e-6, weight decay 0.1 except on
+    /// `no_decay`, a linear warm-up of 1000 steps then cosine decay to 0 over the run, no gradient clipping.
+    fn recipe(&self) -> TrainingRecipe {
+        TrainingRecipe {
+            steps: RECIPE_STEPS,
+            lr: REFERENCE_LR,
+            group_lr: Default::default(),
+            weight_decay: REFERENCE_WEIGHT_DECAY,
+            group_weight_decay: [(NO_DECAY.to_string(), 0.0)].into_iter().collect(),
+            adam: maq::train::AdamWConfig { beta1: REFERENCE_BETAS.0, beta2: REFERENCE_BETAS.1, eps: REFERENCE_EPS },
+            grad_clip_norm: None,
+            lr_schedule: maq::LrSchedule::Cosine { warmup_steps: REFERENCE_WARMUP_STEPS, total_steps: RECIPE_STEPS, min_factor: 0.0 },
+        }
     }
 
     fn save(&self, dir: &Path) -> maq::Result<()> {
-        self.save_dir(dir).map_err(to_maq)
+        Ok(self.save_dir(dir)?)
     }
 
-    fn load(dir: &Path, device: &Device) -> maq::Result<Self> {
-        Self::load_dir(dir, device).map_err(to_maq)
+    fn describe(&self) -> String {
+        let c = &self.cfg;
+        let lora = self.finetune.as_ref().map(|f| format!(", LoRA r = {} α = {} on {} towers", f.lora.r, f.lora.alpha, f.base_dtype)).unwrap_or_default();
+        format!(
+            "CLIP-RT+ ({}): {} px images, vision {} × {} layers, text and decoder {} × {} layers, chunk {} × {} actions, {} queries{lora}",
+            c.model_name,
+            c.vision.image_size,
+            c.vision.width,
+            c.vision.layers,
+            c.text.width,
+            c.text.layers,
+            c.chunk_size,
+            c.action_dim,
+            c.queries.kind()
+        )
     }
 }

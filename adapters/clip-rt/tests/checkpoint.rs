@@ -7,7 +7,7 @@ mod support;
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
-use maq::{Batch, ComputeDtype};
+use maq::{Batch, ComputeDtype, Policy};
 use maq_clip_rt::{
     is_clip_rt_checkpoint, BaseWeights, ClipRtCheckpoint, ClipRtConfig, ClipRtLoadOptions,
     ClipRtPolicy,
@@ -86,7 +86,7 @@ fn safetensors_with_only_the_aliases_in_f16_load_to_the_same_actions() {
     let policy = load(dir.path()).unwrap();
     assert_close(
         "actions (f16 safetensors, aliases)",
-        &policy.predict(&reference_batch()).unwrap().0,
+        &policy.predict(&reference_batch()).unwrap().actions,
         &e["actions"],
         TOL,
     );
@@ -141,7 +141,7 @@ fn a_plain_open_clip_checkpoint_loads_the_towers_and_a_fresh_decoder() {
         &e["image_features"],
         TOL,
     );
-    let actions = policy.predict(&reference_batch()).unwrap().0;
+    let actions = policy.predict(&reference_batch()).unwrap().actions;
     assert_eq!(actions.dims(), [3, 8, 7]);
     assert!(
         max_diff(&actions, &e["actions"]) > 1e-2,
@@ -277,7 +277,7 @@ fn bf16_towers_stay_close_to_the_reference() {
     )
     .unwrap();
     assert_eq!(policy.network().tower_dtype(), DType::BF16);
-    let actions = policy.predict(&reference_batch()).unwrap().0;
+    let actions = policy.predict(&reference_batch()).unwrap().actions;
     assert_eq!(actions.dtype(), DType::F32);
     assert_close("actions (bf16 towers)", &actions, &e["actions"], 2e-2);
     assert!(
@@ -307,7 +307,7 @@ fn fine_tuning_starts_from_the_checkpoint() {
     let full = ClipRtPolicy::for_training(cfg.clone(), &base, 0, &Device::Cpu).unwrap();
     assert_close(
         "actions (full fine-tuning start)",
-        &full.predict(&reference_batch()).unwrap().0,
+        &full.predict(&reference_batch()).unwrap().actions,
         &e["actions"],
         TOL,
     );
@@ -316,7 +316,7 @@ fn fine_tuning_starts_from_the_checkpoint() {
         .into_iter()
         .map(|g| g.name)
         .collect();
-    assert_eq!(groups, ["backbone", "heads"]);
+    assert_eq!(groups, ["backbone", "heads", "no_decay"]);
     let lora = ClipRtPolicy::for_finetuning(
         cfg.clone(),
         base.clone(),
@@ -329,7 +329,7 @@ fn fine_tuning_starts_from_the_checkpoint() {
     .unwrap();
     assert_close(
         "actions (LoRA start, bf16 towers)",
-        &lora.predict(&reference_batch()).unwrap().0,
+        &lora.predict(&reference_batch()).unwrap().actions,
         &e["actions"],
         2e-2,
     );
@@ -338,8 +338,8 @@ fn fine_tuning_starts_from_the_checkpoint() {
     let back = ClipRtPolicy::load_dir(saved.path(), &Device::Cpu).unwrap();
     assert_eq!(
         max_diff(
-            &back.predict(&reference_batch()).unwrap().0,
-            &lora.predict(&reference_batch()).unwrap().0
+            &back.predict(&reference_batch()).unwrap().actions,
+            &lora.predict(&reference_batch()).unwrap().actions
         ),
         0.0,
         "the towers are rebuilt from the checkpoint"

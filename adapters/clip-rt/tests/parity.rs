@@ -9,10 +9,10 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use maq::{Batch, ComputeDtype, MixtureConfig, QueryConfig, RouterConfig};
+use maq::{Batch, ComputeDtype, MixtureConfig, Policy, QueryConfig, RouterConfig};
 use maq_clip_rt::preprocess::{normalize_pixels, resize_images};
 use maq_clip_rt::{
-    ClipRt, ClipRtBuilders, ClipRtCheckpoint, ClipRtConfig, ClipRtInputs, ClipRtLoadOptions,
+    ClipRtModel, ClipRtBuilders, ClipRtCheckpoint, ClipRtConfig, ClipRtInputs, ClipRtLoadOptions,
     ClipRtPolicy, ClipTokenizer, ResizeMode,
 };
 use support::*;
@@ -159,7 +159,7 @@ fn actions_match_clip_rt_from_the_pickle_and_the_training_checkpoint() {
         &Device::Cpu,
     )
     .unwrap();
-    let (actions, routing) = policy.predict(&batch).unwrap();
+    let maq::Prediction { actions, routing } = policy.predict(&batch).unwrap();
     assert!(routing.is_none());
     assert_close(
         "actions (open_clip_pytorch_model.bin)",
@@ -180,7 +180,7 @@ fn actions_match_clip_rt_from_the_pickle_and_the_training_checkpoint() {
             .unwrap();
     assert_close(
         "actions (epoch_1.pt)",
-        &from_run.predict(&batch).unwrap().0,
+        &from_run.predict(&batch).unwrap().actions,
         &e["actions"],
         TOL,
     );
@@ -224,7 +224,7 @@ fn maq_actions_and_gates_match_the_reference_mixture() {
         },
     ));
     let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
-    let net = ClipRt::new(&cfg, ClipRtBuilders::single(vb), None).unwrap();
+    let net = ClipRtModel::new(&cfg, ClipRtBuilders::single(vb), None).unwrap();
     let pixels = normalized_images(&e);
     let ids = batch_ids(&e);
     let out = net

@@ -20,7 +20,7 @@ fn tiny(maq: bool) -> ClipRtConfig {
     let mut cfg = ClipRtConfig::tiny();
     (cfg.chunk_size, cfg.action_dim) = (4, 3);
     if maq {
-        cfg.queries = cfg.query_config("maq", Some(4), None).unwrap();
+        cfg.queries = cfg.query_config(&maq::QueryChoice::maq(4, None)).unwrap();
     }
     cfg
 }
@@ -85,7 +85,7 @@ fn assert_every_trainable_tensor_gets_a_gradient(
     let names: Vec<&str> = out.losses.iter().map(|(n, _)| n.as_str()).collect();
     assert_eq!(
         names,
-        if cfg.queries.kind() == "maq" {
+        if cfg.queries.kind() == maq::QueryKind::Maq {
             vec!["l1", "load_balance"]
         } else {
             vec!["l1"]
@@ -130,9 +130,9 @@ fn every_trainable_tensor_gets_a_gradient_full_and_maq() {
         let cfg = tiny(maq);
         let policy = ClipRtPolicy::new(cfg.clone(), 0, &Device::Cpu).unwrap();
         let groups: &[&str] = if maq {
-            &["backbone", "heads", "queries"]
+            &["backbone", "heads", "queries", "no_decay"]
         } else {
-            &["backbone", "heads"]
+            &["backbone", "heads", "no_decay"]
         };
         assert_every_trainable_tensor_gets_a_gradient(&policy, &cfg, groups);
     }
@@ -176,7 +176,7 @@ fn lora_fine_tuning_trains_adapters_decoder_and_queries() {
                 .unwrap_or_else(|e| panic!("{name}: {e}"));
         }
     }
-    assert_every_trainable_tensor_gets_a_gradient(&policy, &cfg, &["lora", "heads", "queries"]);
+    assert_every_trainable_tensor_gets_a_gradient(&policy, &cfg, &["lora", "heads", "queries", "no_decay"]);
 }
 
 #[test]
@@ -217,7 +217,7 @@ fn a_tiny_batch_is_overfit() {
         "L1 went from {first} to {last}: {losses:?}"
     );
     eprintln!("L1 {first} -> {last}");
-    let (_, routing) = policy.predict(&b).unwrap();
+    let maq::Prediction { routing, .. } = policy.predict(&b).unwrap();
     let gates = routing
         .expect("MAQ routes")
         .gates
@@ -233,7 +233,8 @@ fn a_tiny_batch_is_overfit() {
 
 fn assert_same_actions(a: &ClipRtPolicy, b: &ClipRtPolicy, cfg: &ClipRtConfig) {
     let x = batch(cfg, 7);
-    let ((pa, ra), (pb, rb)) = (a.predict(&x).unwrap(), b.predict(&x).unwrap());
+    let (a, b) = (a.predict(&x).unwrap(), b.predict(&x).unwrap());
+    let ((pa, ra), (pb, rb)) = ((a.actions, a.routing), (b.actions, b.routing));
     assert_eq!(support::max_diff(&pa, &pb), 0.0, "reloaded actions differ");
     if let (Some(ra), Some(rb)) = (ra, rb) {
         assert_eq!(support::max_diff(&ra.gates, &rb.gates), 0.0);
@@ -250,9 +251,9 @@ fn saved_policies_reload_to_the_same_actions() {
         let saved: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(dir.path().join("config.json")).unwrap())
                 .unwrap();
-        assert_eq!(saved["query_provider"], cfg.queries.kind());
+        assert_eq!(saved["query_provider"], cfg.queries.kind().name());
         assert!(dir.path().join("tokenizer.json").is_file());
-        let back = ClipRtPolicy::load(dir.path(), &Device::Cpu).unwrap();
+        let back = ClipRtPolicy::load_dir(dir.path(), &Device::Cpu).unwrap();
         assert_eq!(back.config(), &cfg);
         assert_same_actions(&policy, &back, &cfg);
     }
@@ -293,7 +294,7 @@ fn saved_policies_reload_to_the_same_actions() {
             .all(|n| maq_clip_rt::model::is_clip_rt_addition(n)),
         "only the decoder and head are in the weights file"
     );
-    let back = ClipRtPolicy::load(dir.path(), &Device::Cpu).unwrap();
+    let back = ClipRtPolicy::load_dir(dir.path(), &Device::Cpu).unwrap();
     assert!(back.is_finetuned());
     assert_same_actions(&policy, &back, &cfg);
 }
@@ -419,11 +420,11 @@ fn a_dataset_sets_the_camera_and_the_action_width() {
 /// Every router can drive the mixture, and a provider of the caller's is used as given.
 #[test]
 fn every_router_and_an_injected_provider_run() {
-    for router in ["token", "mean", "latent"] {
+    for router in maq::RouterKind::ALL {
         let mut cfg = tiny(false);
-        cfg.queries = cfg.query_config("maq", Some(3), Some(router)).unwrap();
+        cfg.queries = cfg.query_config(&maq::QueryChoice::maq(3, Some(router))).unwrap();
         let policy = ClipRtPolicy::new(cfg.clone(), 0, &Device::Cpu).unwrap();
-        let (actions, routing) = policy.predict(&batch(&cfg, 1)).unwrap();
+        let maq::Prediction { actions, routing } = policy.predict(&batch(&cfg, 1)).unwrap();
         assert_eq!(actions.dims(), [2, 4, 3], "{router}");
         assert_eq!(routing.expect("routes").gates.dims(), [2, 3], "{router}");
     }
@@ -436,14 +437,14 @@ fn every_router_and_an_injected_provider_run() {
     ));
     let varmap = candle_nn::VarMap::new();
     let vb = maq::params::seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu);
-    let net = maq_clip_rt::ClipRt::with_query_provider(
+    let net = maq_clip_rt::ClipRtModel::with_query_provider(
         &cfg,
         maq_clip_rt::ClipRtBuilders::single(vb),
         None,
         Some(zeros),
     )
     .unwrap();
-    assert_eq!(net.query_provider().kind(), "placeholder");
+    assert_eq!(net.query_provider().kind(), maq::QueryKind::Placeholder);
     let wrong = Box::new(maq::PlaceholderQueries::zeros(
         5,
         cfg.text.width,
@@ -452,7 +453,7 @@ fn every_router_and_an_injected_provider_run() {
     ));
     let vb =
         maq::params::seeded_var_builder(&candle_nn::VarMap::new(), 0, DType::F32, &Device::Cpu);
-    let err = maq_clip_rt::ClipRt::with_query_provider(
+    let err = maq_clip_rt::ClipRtModel::with_query_provider(
         &cfg,
         maq_clip_rt::ClipRtBuilders::single(vb),
         None,
