@@ -128,4 +128,35 @@ fn infer_reproduces_lerobot_chunks_and_rejects_bad_input() {
     assert!(err.contains("observation.state") && err.contains("[2, 9]"), "{err}");
     let res = run(&dir.path().join("missing.safetensors"));
     assert!(!res.status.success() && String::from_utf8_lossy(&res.stderr).contains("missing.safetensors"));
+
+    // Finite but extreme observations: the policy's NaN actions are an error, never an output.
+    let mut extreme = inputs.clone();
+    let state = &inputs["observation.state"];
+    extreme.insert("observation.state".into(), candle_core::Tensor::full(3e38f32, state.dims(), &candle_core::Device::Cpu).unwrap());
+    let extreme_obs = dir.path().join("extreme.safetensors");
+    candle_core::safetensors::save(&extreme, &extreme_obs).unwrap();
+    let res = run(&extreme_obs);
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success() && err.contains("NaN or infinite actions"), "{err}");
+    // Samples that disagree between keys are named.
+    let mut short = inputs.clone();
+    short.insert("observation.state".into(), state.narrow(0, 0, 1).unwrap());
+    let short_obs = dir.path().join("short.safetensors");
+    candle_core::safetensors::save(&short, &short_obs).unwrap();
+    let err = String::from_utf8_lossy(&run(&short_obs).stderr).into_owned();
+    assert!(err.contains("observation.state") && err.contains("same batch size"), "{err}");
+}
+
+#[test]
+fn audit_validates_a_config_before_sizing_a_router() {
+    // A camera without a size: an error, not an index out of bounds (the token router counts camera tokens).
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = r#"{"input_features": {"observation.images.top": {"type": "VISUAL", "shape": []}},
+                  "output_features": {"action": {"type": "ACTION", "shape": [2]}}}"#;
+    let file = dir.path().join("bad.json");
+    std::fs::write(&file, cfg).unwrap();
+    let out = maq(&["audit", "--backbone", "act", "--config", file.to_str().unwrap(), "--queries", "maq", "--router", "token"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("observation.images.top") && err.contains("cannot read"), "{err}");
 }
