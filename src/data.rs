@@ -104,6 +104,17 @@ pub fn open_dataset(path: &Path, fps: Option<f64>, features: &[String]) -> anyho
 /// The largest rendered camera side: a 2048×2048 episode of 400 frames is already 5 GB of pixels.
 const MAX_IMAGE_SIDE: usize = 2048;
 
+/// One dataset, or several trained on together (their episodes in order; same features and fps).
+pub fn open_datasets(paths: &[PathBuf], fps: Option<f64>) -> anyhow::Result<Arc<dyn EpisodeDataset>> {
+    match paths {
+        [one] => open_dataset(one, fps, &[]),
+        several => {
+            let parts = several.iter().map(|p| Ok((p.display().to_string(), open_dataset(p, fps, &[])?))).collect::<anyhow::Result<Vec<_>>>()?;
+            Ok(Arc::new(maq_data::ConcatDataset::new(parts)?))
+        }
+    }
+}
+
 /// A camera size, or none.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageSize(pub Option<(usize, usize)>);

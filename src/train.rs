@@ -30,9 +30,10 @@ pub struct TrainArgs {
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Dataset: an MCAP episode file (ROS 2 schemas, as `maq data generate` writes them or recorded on a
-    /// robot) or a LeRobot v3.0 dataset directory
-    #[arg(long)]
-    dataset: PathBuf,
+    /// robot) or a LeRobot v3.0 dataset directory; repeat it to train on several (same features and fps),
+    /// e.g. one demo file per task
+    #[arg(long, required = true)]
+    dataset: Vec<PathBuf>,
     /// Frame rate to align a foreign MCAP recording on (files written by maq and LeRobot datasets carry theirs)
     #[arg(long)]
     fps: Option<f64>,
@@ -308,12 +309,12 @@ pub fn run(args: TrainArgs, cli: &Cli, lora_required: bool) -> anyhow::Result<()
     if args.overwrite && maq::trainer::holds_run(&args.out) {
         move_run_aside(&args.out)?;
     }
-    let dataset = crate::data::open_dataset(&args.dataset, args.fps, &[])?;
+    let dataset = crate::data::open_datasets(&args.dataset, args.fps)?;
     let job = TrainJob {
         backbone,
         model: args.model.request(&cli.options, args.chunk_size),
         dataset,
-        dataset_name: args.dataset.display().to_string(),
+        dataset_name: args.dataset.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + "),
         init: args.checkpoint.as_deref(),
         lora: args.lora.then_some(LoraRequest { rank: args.lora_rank, alpha: args.lora_alpha, dropout: args.lora_dropout }),
         runtime,

@@ -7,6 +7,7 @@
 //! directories ([`LeRobotDataset`], [`read_lerobot`], [`write_lerobot`]).
 
 pub mod cdr;
+mod concat;
 mod lerobot;
 mod mcap_file;
 mod sampler;
@@ -14,6 +15,7 @@ mod stats;
 #[cfg(feature = "video")]
 mod video;
 
+pub use concat::ConcatDataset;
 pub use lerobot::{is_lerobot_dir, lerobot_kind, read_lerobot, write_lerobot, LeRobotDataset, LeRobotOptions};
 pub use mcap_file::{open_mcap, read_mcap, write_mcap, ReadOptions, TopicMap};
 pub use sampler::ChunkSampler;

@@ -171,10 +171,9 @@ impl Batch {
 
 /// Fails when `t` holds a NaN or an infinity, naming it as `what`.
 pub fn check_finite(t: &Tensor, what: &str) -> Result<()> {
-    // x − x is 0 for every finite x and NaN otherwise, so the sum is exact and cannot overflow: one
+    // 0 · x is 0 for every finite x and NaN for NaN and ±∞, so the sum is exact and cannot overflow: one
     // reduction instead of a host copy.
-    let t = t.to_dtype(DType::F32)?;
-    if (&t - &t)?.sum_all()?.to_scalar::<f32>()? == 0.0 {
+    if t.to_dtype(DType::F32)?.affine(0.0, 0.0)?.sum_all()?.to_scalar::<f32>()? == 0.0 {
         Ok(())
     } else {
         Err(Error::Input(format!("{what} contains NaN or infinite values")))

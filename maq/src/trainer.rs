@@ -82,6 +82,9 @@ struct TrainerState {
     settings: BTreeMap<String, String>,
 }
 
+/// What one optimizer step measured: the loss, its named terms, the gradient norm before clipping.
+type StepValues = (f32, Vec<(String, f32)>, f64);
+
 /// How a run starts.
 pub enum Start {
     /// A new run of this policy; the output directory must not hold another run.
@@ -193,7 +196,7 @@ impl Trainer {
 
     /// One optimizer step at `step`: the micro-batches' gradients summed, clipped and applied. Returns the
     /// loss, its terms and the gradient norm before clipping.
-    fn step(&self, policy: &dyn Policy, opt: &mut AdamW, vars: &[candle_core::Var], data: &mut dyn BatchSource, step: usize) -> Result<(f32, Vec<(String, f32)>, f64)> {
+    fn step(&self, policy: &dyn Policy, opt: &mut AdamW, vars: &[candle_core::Var], data: &mut dyn BatchSource, step: usize) -> Result<StepValues> {
         let accum = self.cfg.grad_accum;
         let mut grads: Option<GradStore> = None;
         let mut loss = 0f32;
