@@ -32,11 +32,10 @@ pub enum RouterArg {
 /// The action queries asked for; what is left out takes the backbone's default.
 #[derive(Args, Clone, Debug, Default)]
 pub struct QueryArgs {
-    /// Action queries [default: the backbone's own: fixed for ACT, placeholder for the VLAs]
+    /// Action queries [default: the backbone's own] (the command lists each backbone's in --help)
     #[arg(long, value_enum)]
     pub queries: Option<QueriesArg>,
-    /// Number of mixed queries N, with --queries maq [default: the paper's value for the backbone: ACT 8,
-    /// CLIP-RT+ 16, OpenVLA-OFT 10]
+    /// Number of mixed queries N, with --queries maq [default: the backbone's (the paper's value)]
     #[arg(long)]
     pub num_queries: Option<usize>,
     /// Router of the mixture, with --queries maq [default: the paper's choice for the backbone]
@@ -68,8 +67,7 @@ pub struct ModelArgs {
     /// Backbone config file (JSON; ACT: LeRobot's field names) or checkpoint directory whose geometry to use
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Named geometry of the backbone (act: aloha, sim; openvla-oft: libero, aloha, tiny; ...) [default: the
-    /// backbone's first]
+    /// Named geometry of the backbone [default: its first] (the command lists each backbone's in --help)
     #[arg(long)]
     pub preset: Option<String>,
     #[command(flatten)]

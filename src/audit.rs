@@ -19,8 +19,7 @@ pub struct AuditArgs {
     /// --preset for what its files do not store) instead of a preset's geometry
     #[arg(long, visible_alias = "checkpoint")]
     config: Option<PathBuf>,
-    /// Named geometry of the backbone (act: aloha, sim; openvla-oft: libero, aloha, tiny; ...) [default: the
-    /// backbone's first]
+    /// Named geometry of the backbone [default: its first] (the command lists each backbone's in --help)
     #[arg(long)]
     preset: Option<String>,
     #[command(flatten)]

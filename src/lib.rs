@@ -158,10 +158,16 @@ fn command(registry: &Registry) -> clap::Command {
         listing.join("\n"),
         names[0]
     ));
+    let helps = registry_helps(registry);
     for sub in POLICY_COMMANDS {
         cmd = cmd.mut_subcommand(sub, |mut c| {
             if c.get_arguments().any(|a| a.get_id() == "backbone") {
                 c = c.mut_arg("backbone", |a| a.value_parser(clap::builder::PossibleValuesParser::new(names.clone())));
+            }
+            for (id, help) in &helps {
+                if c.get_arguments().any(|a| a.get_id() == *id) {
+                    c = c.mut_arg(*id, |a| a.help(help.clone()));
+                }
             }
             for (option, owners) in registry.options() {
                 c = c.arg(option_arg(&option, &owners));
@@ -170,6 +176,25 @@ fn command(registry: &Registry) -> clap::Command {
         });
     }
     cmd
+}
+
+/// Help texts whose defaults are the registered backbones' own, so that `--help` says what each does.
+fn registry_helps(registry: &Registry) -> Vec<(&'static str, String)> {
+    let per_backbone = |f: &dyn Fn(&dyn Backbone) -> String| -> String {
+        registry.names().iter().filter_map(|n| registry.get(n).ok()).map(|b| format!("{}: {}", b.name(), f(b))).collect::<Vec<_>>().join("; ")
+    };
+    vec![
+        ("queries", format!("Action queries [default: the backbone's own ({})]", per_backbone(&|b| b.queries().default.to_string()))),
+        ("num_queries", format!("Number of mixed queries N, with --queries maq [default: {}]", per_backbone(&|b| b.queries().num_queries.to_string()))),
+        ("router", format!("Router of the mixture, with --queries maq [default: {}]", per_backbone(&|b| b.queries().router.to_string()))),
+        (
+            "preset",
+            format!(
+                "Named geometry of the backbone ({}) [default: the first]",
+                per_backbone(&|b| b.presets().iter().map(|p| p.name).collect::<Vec<_>>().join(", "))
+            ),
+        ),
+    ]
 }
 
 fn option_arg(option: &maq::BackboneOption, owners: &[&str]) -> Arg {

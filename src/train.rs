@@ -40,7 +40,7 @@ pub struct TrainArgs {
     /// Output directory: metrics.csv and checkpoints/step_N (the backbone's checkpoint layout; LeRobot's for ACT)
     #[arg(long)]
     out: PathBuf,
-    /// Training steps [default: the backbone's recipe: ACT 100k, OpenVLA-OFT 150k]
+    /// Training steps [default: the backbone's reference recipe]
     #[arg(long)]
     steps: Option<usize>,
     /// Samples per micro-batch
@@ -49,7 +49,7 @@ pub struct TrainArgs {
     /// Micro-batches whose gradients add up to one optimizer step
     #[arg(long, default_value_t = 1)]
     grad_accum: usize,
-    /// Learning rate [default: the backbone's: ACT the config's optimizer_lr (LeRobot 1e-5), OpenVLA-OFT 5e-4]
+    /// Learning rate [default: the backbone's reference recipe (ACT: the config's optimizer_lr)]
     #[arg(long)]
     lr: Option<f64>,
     /// Learning rate of the parameter group `backbone` (ACT's vision backbone) [default: the backbone's]
@@ -58,11 +58,11 @@ pub struct TrainArgs {
     /// AdamW weight decay [default: the backbone's]
     #[arg(long)]
     weight_decay: Option<f64>,
-    /// Clip the global gradient norm to this value [default: the backbone's: ACT 10, OpenVLA-OFT 1]
+    /// Clip the global gradient norm to this value [default: the backbone's reference recipe]
     #[arg(long)]
     grad_clip: Option<f64>,
-    /// Multiply the learning rate by 0.1 every this many steps (OpenVLA-OFT: once, at 100k); 0 = constant
-    /// [default: the backbone's schedule]
+    /// Multiply the learning rate by 0.1 every this many steps; 0 = constant [default: the backbone's
+    /// reference schedule]
     #[arg(long)]
     lr_decay_every: Option<usize>,
     /// Actions per chunk [default: the config's]
