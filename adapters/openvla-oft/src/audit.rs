@@ -15,19 +15,12 @@ use maq::{Audit, AuditComponent, ParamCount};
 use maq_lora::{LoraBuilder, LoraConfig, TargetModules};
 
 use crate::config::OftConfig;
-use crate::model::{OftModel, QUERY_PREFIX};
-
-/// Where an audited model's LoRA tensors are recorded.
-pub(crate) const LORA_PREFIX: &str = "lora";
+use crate::model::OftModel;
+use crate::names::{is_film, LORA_PREFIX, QUERY_PREFIX};
 
 /// OpenVLA-OFT's LoRA: `all-linear`, α = 16 (the count does not depend on α).
 pub fn oft_lora_config(rank: usize) -> LoraConfig {
     LoraConfig::new(rank, 16.0, TargetModules::AllLinear)
-}
-
-/// FiLM's per-block `scale` / `shift` projections inside the vision towers.
-pub(crate) fn is_film(name: &str) -> bool {
-    name.starts_with("vision_backbone.") && [".scale.weight", ".scale.bias", ".shift.weight", ".shift.bias"].iter().any(|s| name.ends_with(s))
 }
 
 /// Every tensor `cfg` builds, with LoRA of rank `lora_rank` on all linear layers when given (under `lora.`).

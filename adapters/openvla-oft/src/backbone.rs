@@ -14,7 +14,8 @@ use maq_lora::{LoraConfig, TargetModules};
 use crate::checkpoint::{is_hf_checkpoint, BoundsNormalization, HfLoadOptions, CHECKPOINT_FILES};
 use crate::config::OftConfig;
 use crate::finetune::BaseWeights;
-use crate::policy::{OftPolicy, ACTION_KEY, STATE_KEY};
+use crate::names::{ACTION_KEY, STATE_KEY};
+use crate::policy::OftPolicy;
 use crate::{Error, Result};
 
 /// The OpenVLA-OFT backbone (the registry's `&maq_openvla_oft::OpenVlaOft`).

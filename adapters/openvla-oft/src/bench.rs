@@ -56,9 +56,9 @@ fn random_batch(cfg: &OftConfig, n: usize) -> Result<Batch> {
         b = b.with(camera.clone(), Tensor::rand(0f32, 1.0, (n, 3, s, s), &dev)?);
     }
     if let Some(p) = cfg.proprio_dim {
-        b = b.with(crate::policy::STATE_KEY, Tensor::rand(-1f32, 1.0, (n, p), &dev)?);
+        b = b.with(crate::names::STATE_KEY, Tensor::rand(-1f32, 1.0, (n, p), &dev)?);
     }
-    b = b.with(crate::policy::ACTION_KEY, Tensor::rand(-1f32, 1.0, (n, cfg.chunk_size, cfg.action_dim), &dev)?);
+    b = b.with(crate::names::ACTION_KEY, Tensor::rand(-1f32, 1.0, (n, cfg.chunk_size, cfg.action_dim), &dev)?);
     b.instructions = (0..n).map(|i| if i % 2 == 0 { "put the bowl on the plate" } else { "open the top drawer of the cabinet" }.to_string()).collect();
     Ok(b)
 }
@@ -86,7 +86,7 @@ impl DeviceBench {
         let vars = opt.vars();
         let batch = random_batch(cfg, self.batch_size)?;
         let mut observation = batch.clone();
-        observation.tensors.remove(crate::policy::ACTION_KEY);
+        observation.tensors.remove(crate::names::ACTION_KEY);
 
         let mut inference = Vec::with_capacity(self.repeats);
         for i in 0..=self.repeats {
@@ -136,7 +136,7 @@ mod tests {
         assert_eq!((r.dtype.as_str(), r.batch_size), ("bf16", 2));
         // The whole base is built (on the device, in bf16), and nothing trained in full is in it.
         let count = crate::audit::count(&bench.cfg, None)?;
-        assert_eq!(r.frozen_params, count.total() - count.filter(crate::finetune::is_trained_in_full).total(), "{r:?}");
+        assert_eq!(r.frozen_params, count.total() - count.filter(crate::names::is_trained_in_full).total(), "{r:?}");
         assert!(r.trainable_params > 0 && r.inference_s > 0.0 && r.train_step_s > 0.0, "{r:?}");
         assert!(r.first_loss.is_finite() && r.last_loss.is_finite(), "{r:?}");
         Ok(())

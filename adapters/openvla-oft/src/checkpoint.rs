@@ -161,7 +161,7 @@ impl CheckpointTensors {
 
     /// `name` on `dev`, in `dtype` for base weights and in f32 for the modules that train in full.
     fn load(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        let dtype = if crate::finetune::is_trained_in_full(name) { DType::F32 } else { dtype };
+        let dtype = if crate::names::is_trained_in_full(name) { DType::F32 } else { dtype };
         let t = match self.pickled.get(name) {
             Some(t) => t.clone(),
             None => self.shards.load(name, dev).map_err(|e| e.context(format!("{}: tensor '{name}'", self.file(name))))?,
@@ -753,13 +753,13 @@ impl DatasetStatistics {
             stats.insert(format!("{feature}.{hi}"), Tensor::new(pick(&s.high, 1.0), device)?);
             Ok(())
         };
-        insert(crate::policy::ACTION_KEY, &self.action)?;
+        insert(crate::names::ACTION_KEY, &self.action)?;
         let mode = self.normalization.norm_mode();
         let mut map = BTreeMap::from([("ACTION".to_string(), mode)]);
         if let Some(p) = &self.proprio {
-            insert(crate::policy::STATE_KEY, p)?;
+            insert(crate::names::STATE_KEY, p)?;
             map.insert("STATE".to_string(), mode);
         }
-        Ok(maq::Normalizer::new(1e-8, map, &crate::OftPolicy::features(cfg), &stats)?)
+        Ok(maq::Normalizer::new(1e-8, map, &crate::spec::features(cfg), &stats)?)
     }
 }

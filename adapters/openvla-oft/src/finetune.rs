@@ -23,10 +23,12 @@ use maq::params::is_under;
 use maq::Batch;
 use serde::{Deserialize, Serialize};
 
-use crate::audit::is_film;
 use crate::config::OftConfig;
-use crate::model::QUERY_PREFIX;
+use crate::names::LORA_PREFIX;
 use crate::{Error, Result};
+
+// Defined in the leaf `names` (loading and the policy sort tensors by them too); kept at their old paths.
+pub use crate::names::{is_lora, is_trained_in_full};
 
 /// Where the frozen base weights of a fine-tuned policy come from; saved with the policy so that it can
 /// be rebuilt (resume, inference) without copying the base.
@@ -76,17 +78,6 @@ impl BaseWeights {
             BaseWeights::Checkpoint { dir, .. } => dir.display().to_string(),
         }
     }
-}
-
-/// The modules that train in full (not through LoRA): FiLM, the proprio projector, the action head and
-/// the query provider. Everything else is base weight.
-pub fn is_trained_in_full(name: &str) -> bool {
-    is_film(name) || is_under(name, "proprio_projector") || is_under(name, "action_head") || is_under(name, QUERY_PREFIX)
-}
-
-/// Whether `name` is a LoRA matrix (`<module>.lora_{A,B}.weight`).
-pub fn is_lora(name: &str) -> bool {
-    name.ends_with(".lora_A.weight") || name.ends_with(".lora_B.weight")
 }
 
 /// The base tensors a fine-tuned network was built from, by name (shared, not copied: a `Tensor` is a
@@ -211,7 +202,7 @@ pub fn write_shards(dir: &Path, tensors: &BTreeMap<String, Tensor>, shard_bytes:
 /// `base_dtype` (see [`maq::FinetuneMemory`]).
 pub fn finetune_memory(cfg: &OftConfig, lora_rank: usize, base_dtype: DType) -> Result<maq::FinetuneMemory> {
     let count = crate::audit::count(cfg, Some(lora_rank))?;
-    let lora_params = count.under(crate::audit::LORA_PREFIX);
-    let trained_in_full_params = count.filter(|n| !is_under(n, crate::audit::LORA_PREFIX) && is_trained_in_full(n)).total();
+    let lora_params = count.under(LORA_PREFIX);
+    let trained_in_full_params = count.filter(|n| !is_under(n, LORA_PREFIX) && is_trained_in_full(n)).total();
     Ok(maq::FinetuneMemory::new(count.total(), lora_params, trained_in_full_params, base_dtype))
 }

@@ -19,8 +19,10 @@ pub mod config;
 pub mod finetune;
 pub mod llama;
 pub mod model;
+pub mod names;
 pub mod policy;
 pub mod preprocess;
+mod spec;
 pub mod tokenizer;
 pub mod vit;
 

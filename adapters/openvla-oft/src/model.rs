@@ -24,8 +24,8 @@ use crate::llama::Llama;
 use crate::vit::{lora_linear, VisionTransformer};
 use crate::{Error, Result};
 
-/// Where the query provider's tensors live.
-pub const QUERY_PREFIX: &str = "action_queries";
+// Defined in the leaf `names` with the other tensor names; kept at its old path.
+pub use crate::names::QUERY_PREFIX;
 
 /// The fused projector: `fc1 (2176 → 8704) → GELU → fc2 (→ 4096) → GELU → fc3 (→ 4096)`.
 struct Projector {

@@ -18,16 +18,17 @@ use maq::{
 use maq_lora::{LoraBuilder, LoraConfig, PeftAdapter};
 use serde::{Deserialize, Serialize};
 
-use crate::audit::is_film;
 use crate::checkpoint::{load_checkpoint, HfLoadOptions};
 use crate::config::OftConfig;
-use crate::finetune::{finetune_var_builder, is_lora, is_trained_in_full, prepare_cameras, BaseWeights, FrozenTensors};
-use crate::model::{fuse_camera_images, OftInputs, OftModel, QUERY_PREFIX};
+use crate::finetune::{finetune_var_builder, prepare_cameras, BaseWeights, FrozenTensors};
+use crate::model::{fuse_camera_images, OftInputs, OftModel};
+use crate::names::{is_film, is_lora, is_trained_in_full, QUERY_PREFIX};
+use crate::spec::spec_of;
 use crate::tokenizer::{ByteLevelTokenizer, PromptTokenizer};
 use crate::{Error, Result};
 
-pub const STATE_KEY: &str = "observation.state";
-pub use maq::ACTION_KEY;
+// The batch keys live in the leaf `names` (the checkpoint's statistics use them too); kept at their old paths.
+pub use crate::names::{ACTION_KEY, STATE_KEY};
 const CONFIG_FILE: &str = "config.json";
 const WEIGHTS_FILE: &str = "model.safetensors";
 const STATS_FILE: &str = "normalizer.safetensors";
@@ -83,17 +84,6 @@ pub struct OftPolicy {
     /// matrices and the modules trained in full (the base is not in here).
     varmap: VarMap,
     finetune: Option<Finetune>,
-}
-
-/// The inputs and output a config implies, in LeRobot's vocabulary.
-fn spec_of(cfg: &OftConfig) -> PolicySpec {
-    let s = cfg.dino.image_size;
-    let mut inputs: Vec<Feature> = cfg.cameras.iter().map(|c| Feature { name: c.clone(), kind: FeatureKind::Visual, shape: vec![3, s, s] }).collect();
-    if let Some(p) = cfg.proprio_dim {
-        inputs.push(Feature { name: STATE_KEY.into(), kind: FeatureKind::State, shape: vec![p] });
-    }
-    inputs.push(Feature { name: "task".into(), kind: FeatureKind::Language, shape: vec![] });
-    PolicySpec { backbone: "openvla-oft".into(), inputs, action_dim: cfg.action_dim, chunk_size: cfg.chunk_size }
 }
 
 impl OftPolicy {
@@ -228,9 +218,7 @@ impl OftPolicy {
 
     /// The features a policy of `cfg` normalizes, for building its [`Normalizer`].
     pub fn features(cfg: &OftConfig) -> Vec<Feature> {
-        let mut f = spec_of(cfg).inputs;
-        f.push(Feature { name: ACTION_KEY.into(), kind: FeatureKind::Action, shape: vec![cfg.action_dim] });
-        f
+        crate::spec::features(cfg)
     }
 
     pub fn network(&self) -> &OftModel {
