@@ -15,6 +15,9 @@ pub const ADAPTER_WEIGHTS: &str = "adapter_model.safetensors";
 /// PEFT prefixes every key with the wrapper's path to the base model.
 pub const PEFT_PREFIX: &str = "base_model.model.";
 
+/// The directory a policy keeps its PEFT adapter in (`lora_adapter/`, as OpenVLA-OFT's checkpoints do).
+pub const ADAPTER_DIR: &str = "lora_adapter";
+
 /// A LoRA adapter read from a PEFT directory: its config and its `<module path>.lora_{A,B}.weight` tensors.
 #[derive(Debug, Clone)]
 pub struct PeftAdapter {

@@ -44,7 +44,7 @@ pub const DEFAULT_CAMERA: &str = "observation.images.image";
 const UNREAD_KEYS: [&str; 2] = ["observation.state", "observation.environment_state"];
 pub const CONFIG_FILE: &str = "config.json";
 pub const WEIGHTS_FILE: &str = "model.safetensors";
-pub const LORA_DIR: &str = "lora_adapter";
+pub use maq_lora::ADAPTER_DIR as LORA_DIR;
 const POLICY_TYPE: &str = "clip-rt";
 /// The parameter group CLIP-RT+'s recipe does not decay.
 const NO_DECAY: &str = "no_decay";

@@ -37,7 +37,7 @@ pub const RECIPE_STEPS: usize = 150_000;
 /// Largest merged shard (Hugging Face's default `max_shard_size` is 5 GB; OpenVLA ships four ~4 GB shards).
 const MERGED_SHARD_BYTES: usize = 4_000_000_000;
 /// The PEFT adapter directory of a fine-tuned policy.
-pub const LORA_DIR: &str = "lora_adapter";
+pub use maq_lora::ADAPTER_DIR as LORA_DIR;
 
 /// What `config.json` of a saved policy holds.
 #[derive(Debug, Serialize, Deserialize)]

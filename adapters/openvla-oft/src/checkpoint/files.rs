@@ -11,7 +11,7 @@ pub const INDEX_FILE: &str = "model.safetensors.index.json";
 pub const SINGLE_WEIGHTS_FILE: &str = "model.safetensors";
 pub const STATISTICS_FILE: &str = "dataset_statistics.json";
 pub const TOKENIZER_FILE: &str = "tokenizer.json";
-pub const LORA_DIR: &str = "lora_adapter";
+pub use maq_lora::ADAPTER_DIR as LORA_DIR;
 
 pub(super) fn file_error(path: &Path, message: impl std::fmt::Display) -> Error {
     Error::Checkpoint(format!("{}: {message}", path.display()))
