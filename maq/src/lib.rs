@@ -11,7 +11,8 @@
 //! - the temperature schedule and load-balancing loss;
 //! - the [`Policy`] trait;
 //! - shared, differentiable model blocks in [`nn`], training utilities in [`train`], parameter audits and
-//!   seeded initialization in [`params`], atomic file writes in [`io`].
+//!   seeded initialization in [`params`], atomic file writes in [`io`], checkpoint checks (safetensors headers,
+//!   expected shapes, finiteness) in [`weights`].
 
 pub mod balance;
 pub mod device;
@@ -26,6 +27,7 @@ pub mod router;
 pub mod schedule;
 pub mod train;
 pub mod trainer;
+pub mod weights;
 
 pub use device::{device_from_name, ComputeDtype};
 pub use error::{Error, Result};
@@ -38,3 +40,4 @@ pub use query::{
 };
 pub use router::{LatentPoolingRouter, MeanPoolingRouter, Router, RouterConfig, TokenPreservingRouter};
 pub use schedule::{LrSchedule, TemperatureSchedule};
+pub use weights::SafetensorsHeader;
