@@ -121,14 +121,15 @@ impl ActConfig {
         self.input_features.iter().find(|(_, f)| f.kind == kind)
     }
 
-    /// Dimension of `observation.state`, if the policy reads the robot state.
+    /// Dimension of `observation.state`, if the policy reads the robot state. (The accessors read
+    /// unvalidated configs too: a malformed shape gives 0 here and an error from [`ActConfig::validate`].)
     pub fn state_dim(&self) -> Option<usize> {
-        self.feature_of(FeatureKind::State).map(|(_, f)| f.shape[0])
+        self.feature_of(FeatureKind::State).map(|(_, f)| f.shape.first().copied().unwrap_or(0))
     }
 
     /// Dimension of `observation.environment_state`, if present.
     pub fn env_state_dim(&self) -> Option<usize> {
-        self.feature_of(FeatureKind::Env).map(|(_, f)| f.shape[0])
+        self.feature_of(FeatureKind::Env).map(|(_, f)| f.shape.first().copied().unwrap_or(0))
     }
 
     /// Camera feature names in checkpoint order.
@@ -137,7 +138,7 @@ impl ActConfig {
     }
 
     pub fn action_dim(&self) -> usize {
-        self.output_features.values().find(|f| f.kind == FeatureKind::Action).map(|f| f.shape[0]).unwrap_or(0)
+        self.output_features.values().find(|f| f.kind == FeatureKind::Action).and_then(|f| f.shape.first().copied()).unwrap_or(0)
     }
 
     /// Tokens before the camera tokens: latent, then state and env state when present.
@@ -145,6 +146,9 @@ impl ActConfig {
         1 + self.state_dim().is_some() as usize + self.env_state_dim().is_some() as usize
     }
 
+    /// Checks the config before anything is built from it: what LeRobot's `ACTConfig` rejects, what this
+    /// implementation cannot build, and sizes past [`limits`] (a corrupt or hostile `config.json` must not
+    /// make the loader allocate gigabytes before the weights are even looked at).
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
         if self.vision_backbone != "resnet18" {
@@ -154,6 +158,53 @@ impl ActConfig {
             // torchvision's BasicBlock raises "Dilation > 1 not supported in BasicBlock" for resnet18 too.
             return bad("replace_final_stride_with_dilation needs a bottleneck ResNet; resnet18 (BasicBlock) does not support dilation".into());
         }
+        self.validate_lerobot_fields()?;
+        self.validate_features()?;
+        self.validate_sizes()?;
+        if self.dim_model % self.n_heads != 0 {
+            return bad(format!("dim_model {} must be a positive multiple of n_heads {}", self.dim_model, self.n_heads));
+        }
+        if self.dim_model % 4 != 0 && !self.image_features().is_empty() {
+            return bad(format!("dim_model {} must be divisible by 4 for the 2D sine position embedding", self.dim_model));
+        }
+        if self.n_action_steps > self.chunk_size {
+            return bad(format!("need 0 < n_action_steps ({}) <= chunk_size ({})", self.n_action_steps, self.chunk_size));
+        }
+        if !matches!(self.feedforward_activation.as_str(), "relu" | "gelu") {
+            return bad(format!("feedforward_activation '{}' is not supported (relu or gelu)", self.feedforward_activation));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return bad(format!("dropout must be in [0, 1), got {}", self.dropout));
+        }
+        if self.temporal_ensemble_coeff.is_some() && self.n_action_steps != 1 {
+            return bad("temporal ensembling needs n_action_steps = 1 (a new chunk every step)".into());
+        }
+        self.queries.validate()?;
+        if matches!(self.queries, QueryConfig::Placeholder { .. }) {
+            return bad("ACT adds its query as a position embedding: use fixed or maq queries, not placeholder".into());
+        }
+        Ok(())
+    }
+
+    /// LeRobot fields this struct keeps in `extra` but LeRobot's `ACTConfig.__post_init__` and its config
+    /// parser check: one observation step, and normalization modes LeRobot knows.
+    fn validate_lerobot_fields(&self) -> Result<()> {
+        if let Some(v) = self.extra.get("n_obs_steps") {
+            if v.as_u64() != Some(1) {
+                return Err(Error::Config(format!("n_obs_steps is {v}: ACT (LeRobot's and this one) handles one observation step only")));
+            }
+        }
+        if let Some(v) = self.extra.get("normalization_mapping") {
+            serde_json::from_value::<std::collections::BTreeMap<String, maq::NormMode>>(v.clone()).map_err(|e| {
+                Error::Config(format!("normalization_mapping {v}: {e} (modes: IDENTITY, MEAN_STD, MIN_MAX, QUANTILES, QUANTILE10)"))
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Inputs ACT can read and exactly one 1-d ACTION output.
+    fn validate_features(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
         for (name, f) in &self.input_features {
             let ok = match f.kind {
                 FeatureKind::Visual => f.shape.len() == 3 && f.shape[0] == 3 && f.shape[1] > 0 && f.shape[2] > 0,
@@ -172,33 +223,38 @@ impl ActConfig {
         if self.image_features().is_empty() && self.env_state_dim().is_none() {
             return bad("ACT needs at least one camera or an environment state among its input features".into());
         }
-        if self.action_dim() == 0 {
-            return bad("output_features has no ACTION feature".into());
+        let mut outputs = self.output_features.iter();
+        match (outputs.next(), outputs.next()) {
+            (Some((_, f)), None) if f.kind == FeatureKind::Action && f.shape.len() == 1 && f.shape[0] > 0 => Ok(()),
+            (None, _) => bad("output_features has no ACTION feature".into()),
+            (Some((name, f)), None) => bad(format!("output feature '{name}' has type {:?} and shape {:?}; ACT predicts one ACTION of shape [A]", f.kind, f.shape)),
+            (Some(_), Some(_)) => bad(format!("output_features has {} entries; ACT predicts exactly one ACTION", self.output_features.len())),
         }
-        if self.dim_model == 0 || self.n_heads == 0 || self.dim_model % self.n_heads != 0 {
-            return bad(format!("dim_model {} must be a positive multiple of n_heads {}", self.dim_model, self.n_heads));
+    }
+
+    /// Every size is positive and within [`limits`].
+    fn validate_sizes(&self) -> Result<()> {
+        let mut sizes: Vec<(String, usize, usize)> = vec![
+            ("chunk_size".into(), self.chunk_size, limits::CHUNK_SIZE),
+            ("n_action_steps".into(), self.n_action_steps, limits::CHUNK_SIZE),
+            ("dim_model".into(), self.dim_model, limits::WIDTH),
+            ("n_heads".into(), self.n_heads, limits::WIDTH),
+            ("dim_feedforward".into(), self.dim_feedforward, limits::FEEDFORWARD),
+            ("n_encoder_layers".into(), self.n_encoder_layers, limits::LAYERS),
+            ("n_decoder_layers".into(), self.n_decoder_layers, limits::LAYERS),
+            ("latent_dim".into(), self.latent_dim, limits::WIDTH),
+        ];
+        if self.use_vae {
+            sizes.push(("n_vae_encoder_layers".into(), self.n_vae_encoder_layers, limits::LAYERS));
         }
-        if self.dim_model % 4 != 0 && !self.image_features().is_empty() {
-            return bad(format!("dim_model {} must be divisible by 4 for the 2D sine position embedding", self.dim_model));
+        for (name, f) in self.input_features.iter().chain(&self.output_features) {
+            let (dims, limit) = if f.kind == FeatureKind::Visual { (&f.shape[1..], limits::IMAGE_SIDE) } else { (&f.shape[..], limits::FEATURE_DIM) };
+            sizes.extend(dims.iter().map(|d| (format!("the shape of '{name}'"), *d, limit)));
         }
-        if self.chunk_size == 0 || self.n_action_steps == 0 || self.n_action_steps > self.chunk_size {
-            return bad(format!("need 0 < n_action_steps ({}) <= chunk_size ({})", self.n_action_steps, self.chunk_size));
-        }
-        if self.n_decoder_layers == 0 || self.n_encoder_layers == 0 || (self.use_vae && self.n_vae_encoder_layers == 0) {
-            return bad("encoder, decoder and VAE encoder need at least one layer each".into());
-        }
-        if !matches!(self.feedforward_activation.as_str(), "relu" | "gelu") {
-            return bad(format!("feedforward_activation '{}' is not supported (relu or gelu)", self.feedforward_activation));
-        }
-        if !(0.0..1.0).contains(&self.dropout) {
-            return bad(format!("dropout must be in [0, 1), got {}", self.dropout));
-        }
-        if self.temporal_ensemble_coeff.is_some() && self.n_action_steps != 1 {
-            return bad("temporal ensembling needs n_action_steps = 1 (a new chunk every step)".into());
-        }
-        self.queries.validate()?;
-        if matches!(self.queries, QueryConfig::Placeholder { .. }) {
-            return bad("ACT adds its query as a position embedding: use fixed or maq queries, not placeholder".into());
+        for (what, value, limit) in sizes {
+            if value == 0 || value > limit {
+                return Err(Error::Config(format!("{what} is {value}; it must be between 1 and {limit}")));
+            }
         }
         Ok(())
     }
@@ -209,4 +265,18 @@ impl ActConfig {
             _ => maq::nn::Activation::Relu,
         }
     }
+}
+
+/// The largest sizes [`ActConfig::validate`] accepts: far above any ACT trained (chunk 100, width 512,
+/// 4 + 1 + 4 layers, 14-d actions, 480×640 cameras) and low enough that nothing a config implies before the
+/// weights are checked runs away (the VAE's position table is `(chunk + 2) × dim_model` floats).
+pub mod limits {
+    pub const CHUNK_SIZE: usize = 4096;
+    pub const WIDTH: usize = 8192;
+    pub const FEEDFORWARD: usize = 65536;
+    pub const LAYERS: usize = 64;
+    /// A state, environment-state or action vector.
+    pub const FEATURE_DIM: usize = 65536;
+    /// A camera's height or width in pixels.
+    pub const IMAGE_SIDE: usize = 8192;
 }

@@ -207,9 +207,24 @@ struct VaeEncoder {
     robot_state_input_proj: Option<Linear>,
     action_input_proj: Linear,
     latent_output_proj: Linear,
-    /// Fixed 1D sinusoid table `(1, 1 + state? + chunk, D)` (a buffer in LeRobot).
-    pos_enc: Tensor,
+    /// Fixed 1D sinusoid table `(1, 1 + state? + chunk, D)` (a buffer in LeRobot), built on first use:
+    /// only training passes read it, and building a network (for a parameter audit, or to check a config
+    /// against a checkpoint's shapes) must not allocate anything of the config's size.
+    pos_enc: Mutex<Option<Tensor>>,
+    n_tokens: usize,
     latent_dim: usize,
+}
+
+impl VaeEncoder {
+    fn pos_enc(&self, d: usize, dtype: DType, device: &candle_core::Device) -> Result<Tensor> {
+        let mut cached = self.pos_enc.lock().expect("position table lock");
+        if let Some(t) = cached.as_ref().filter(|t| t.dtype() == dtype && t.device().same_device(device)) {
+            return Ok(t.clone());
+        }
+        let t = sinusoid_table_1d(self.n_tokens, d, device)?.to_dtype(dtype)?.unsqueeze(0)?;
+        *cached = Some(t.clone());
+        Ok(t)
+    }
 }
 
 /// Inputs of one forward pass, already normalized. Cameras are in config order.
@@ -277,7 +292,8 @@ impl Act {
                 robot_state_input_proj: state_dim.map(|s| linear(s, d, vb.pp("vae_encoder_robot_state_input_proj"))).transpose()?,
                 action_input_proj: linear(cfg.action_dim(), d, vb.pp("vae_encoder_action_input_proj"))?,
                 latent_output_proj: linear(d, 2 * cfg.latent_dim, vb.pp("vae_encoder_latent_output_proj"))?,
-                pos_enc: sinusoid_table_1d(n_tokens, d, vb.device())?.to_dtype(vb.dtype())?.unsqueeze(0)?,
+                pos_enc: Mutex::new(None),
+                n_tokens,
                 latent_dim: cfg.latent_dim,
             })
         } else {
@@ -362,7 +378,8 @@ impl Act {
         let x = Tensor::cat(&tokens, 1)?; // (B, 1 + state? + K, D)
         let prefix_pad = Tensor::zeros((b, n_prefix), DType::U8, actions.device())?;
         let mask = Tensor::cat(&[prefix_pad, is_pad.to_dtype(DType::U8)?], 1)?;
-        let out = vae.encoder.forward(&x, Some(&vae.pos_enc), Some(&mask), rng)?;
+        let pos_enc = vae.pos_enc(self.cfg.dim_model, x.dtype(), x.device())?;
+        let out = vae.encoder.forward(&x, Some(&pos_enc), Some(&mask), rng)?;
         let params = vae.latent_output_proj.forward(&out.narrow(1, 0, 1)?.squeeze(1)?)?; // (B, 2·latent)
         Ok((params.narrow(1, 0, vae.latent_dim)?, params.narrow(1, vae.latent_dim, vae.latent_dim)?))
     }

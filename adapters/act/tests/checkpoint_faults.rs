@@ -1,0 +1,89 @@
+//! Faulty ACT checkpoints (from the fault campaign of issue 14): configs that used to panic or allocate
+//! without bound, and configs LeRobot rejects.
+
+mod support;
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use candle_core::Device;
+use maq_act::{ActConfig, ActPolicy};
+use serde_json::Value;
+use support::{Layout, Result};
+
+fn fixture() -> std::path::PathBuf {
+    support::fixtures_root().join("camera_postnorm_relu")
+}
+
+/// A LeRobot ≥ 0.4 policy directory of the fixture.
+fn policy_dir(layout: Layout) -> Result<tempfile::TempDir> {
+    let dir = tempfile::tempdir()?;
+    support::policy_dir(&fixture(), dir.path(), layout)?;
+    Ok(dir)
+}
+
+fn edit_json(path: &Path, edit: impl FnOnce(&mut Value)) -> Result<()> {
+    let mut v: Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+    edit(&mut v);
+    std::fs::write(path, serde_json::to_string_pretty(&v)?)?;
+    Ok(())
+}
+
+/// Loads `dir` and returns the error, which must come quickly (nothing of the config's size is built).
+fn load_error(dir: &Path) -> String {
+    let started = Instant::now();
+    let e = match ActPolicy::load_dir(dir, &Device::Cpu) {
+        Ok(_) => panic!("{} loaded", dir.display()),
+        Err(e) => e.to_string(),
+    };
+    assert!(started.elapsed() < Duration::from_secs(5), "took {:?}: {e}", started.elapsed());
+    e
+}
+
+fn config_error(edit: impl FnOnce(&mut Value)) -> Result<String> {
+    let dir = policy_dir(Layout::Processors)?;
+    edit_json(&dir.path().join("config.json"), edit)?;
+    Ok(load_error(dir.path()))
+}
+
+#[test]
+fn malformed_feature_shapes_are_errors_not_panics() -> Result<()> {
+    let e = config_error(|c| c["output_features"]["action"]["shape"] = serde_json::json!([]))?;
+    assert!(e.contains("config.json") && e.contains("'action'") && e.contains("[]"), "{e}");
+    let e = config_error(|c| c["input_features"]["observation.state"]["shape"] = serde_json::json!([]))?;
+    assert!(e.contains("'observation.state'"), "{e}");
+    // The accessors never index an unchecked shape.
+    let mut cfg: ActConfig = serde_json::from_str(&std::fs::read_to_string(fixture().join("config.json"))?)?;
+    cfg.output_features["action"].shape.clear();
+    cfg.input_features["observation.state"].shape.clear();
+    assert_eq!((cfg.action_dim(), cfg.state_dim()), (0, Some(0)));
+    assert!(cfg.validate().is_err());
+    Ok(())
+}
+
+#[test]
+fn absurd_sizes_are_refused_before_anything_is_built() -> Result<()> {
+    for (field, value) in
+        [("chunk_size", 1_000_000_000u64), ("dim_model", 1_000_000_000), ("n_encoder_layers", 1_000_000), ("dim_feedforward", 1 << 40)]
+    {
+        let e = config_error(|c| {
+            c[field] = value.into();
+            if field == "chunk_size" {
+                c["n_action_steps"] = 1.into();
+            }
+        })?;
+        assert!(e.contains(field) && e.contains(&value.to_string()) && e.contains("between 1 and"), "{field}: {e}");
+    }
+    let e = config_error(|c| c["input_features"]["observation.images.top"]["shape"] = serde_json::json!([3, 1_000_000, 64]))?;
+    assert!(e.contains("observation.images.top") && e.contains("1000000"), "{e}");
+    Ok(())
+}
+
+#[test]
+fn configs_lerobot_rejects_are_rejected() -> Result<()> {
+    let e = config_error(|c| c["n_obs_steps"] = 2.into())?;
+    assert!(e.contains("n_obs_steps is 2"), "{e}");
+    let e = config_error(|c| c["normalization_mapping"]["ACTION"] = "BOGUS".into())?;
+    assert!(e.contains("normalization_mapping") && e.contains("BOGUS"), "{e}");
+    Ok(())
+}
