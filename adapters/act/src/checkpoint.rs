@@ -11,11 +11,12 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use maq::{Feature, NormMode, Normalizer};
 use serde_json::{json, Value};
 
 use crate::config::ActConfig;
+use crate::model::Act;
 use crate::Error;
 
 pub const CONFIG_FILE: &str = "config.json";
@@ -66,6 +67,23 @@ pub fn normalized_features(cfg: &ActConfig) -> Vec<Feature> {
         .chain(cfg.output_features.iter())
         .map(|(name, f)| Feature { name: name.clone(), kind: f.kind, shape: f.shape.clone() })
         .collect()
+}
+
+/// The network tensors of `model.safetensors`, checked against what `cfg` builds before they are used:
+/// first the file's header (names and shapes, without reading any tensor data) against the shapes the
+/// config implies, then the data, every tensor of which must be finite.
+pub fn read_checked_weights(dir: &Path, cfg: &ActConfig, device: &Device) -> crate::Result<HashMap<String, Tensor>> {
+    let path = dir.join(MODEL_FILE);
+    if !path.is_file() {
+        return Err(checkpoint_error(&path, "missing"));
+    }
+    let header = maq::SafetensorsHeader::read(&path)?;
+    // The names and shapes the network asks for, from its real constructor on the shape recorder.
+    let (_, expected) = maq::ParamCount::record(DType::F32, |vb| Act::new(cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
+    maq::weights::compare_shapes(&path, expected.shapes(), &header.shapes(), "model.", &is_auxiliary_key)?;
+    let weights = read_weights(dir, device)?;
+    maq::weights::check_finite(&path, &weights)?;
+    Ok(weights)
 }
 
 fn parse_norm_map(path: &Path, v: Option<&Value>) -> crate::Result<BTreeMap<String, NormMode>> {

@@ -3,7 +3,7 @@
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{Batch, Feature, FeatureKind, Mode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryConfig, QueryProvider, Routing, TrainableGroup};
@@ -52,35 +52,18 @@ impl ActPolicy {
         Self::from_varmap(cfg, normalizer, varmap, vb)
     }
 
-    /// Loads a LeRobot ACT policy directory or a `maq` ACT checkpoint. Every network tensor must be in the
-    /// file with its shape, and the file may hold nothing else but buffers and normalization statistics.
+    /// Loads a LeRobot ACT policy directory or a `maq` ACT checkpoint. The config is checked against the
+    /// weights file's header before any tensor is read; every network tensor must be in the file with its
+    /// shape and finite, and the file may hold nothing else but buffers and normalization statistics.
     pub fn load_dir(path: &Path, device: &Device) -> crate::Result<Self> {
         let dir = checkpoint::resolve_dir(path);
         let cfg = checkpoint::read_config(&dir)?;
-        let weights = checkpoint::read_weights(&dir, device)?;
+        let weights = checkpoint::read_checked_weights(&dir, &cfg, device)?;
         let normalizer = checkpoint::read_normalizer(&dir, &cfg, &weights, device)?;
         let model_path = dir.join(checkpoint::MODEL_FILE);
-        // The names the network asks for, from its real constructor on the shape recorder.
-        let (_, expected) = maq::ParamCount::record(DType::F32, |vb| Act::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
-        let expected = expected.shapes();
-        let mut missing: Vec<&String> = expected.keys().filter(|n| !weights.contains_key(&format!("model.{n}"))).collect();
-        missing.sort();
-        if !missing.is_empty() {
-            return Err(Error::Checkpoint { path: model_path, message: format!("missing tensors: {missing:?}") });
-        }
-        let mut unexpected: Vec<&String> =
-            weights.keys().filter(|k| !is_auxiliary_key(k) && !k.strip_prefix("model.").is_some_and(|n| expected.contains_key(n))).collect();
-        unexpected.sort();
-        if !unexpected.is_empty() {
-            return Err(Error::Checkpoint { path: model_path, message: format!("unexpected tensors (another architecture?): {unexpected:?}") });
-        }
         let varmap = VarMap::new();
-        {
-            let mut data = varmap.data().lock().expect("varmap lock");
-            for name in expected.keys() {
-                data.insert(name.clone(), Var::from_tensor(&weights[&format!("model.{name}")].to_dtype(DType::F32)?)?);
-            }
-        }
+        let network = weights.iter().filter(|(k, _)| !is_auxiliary_key(k)).filter_map(|(k, t)| Some((k.strip_prefix("model.")?.to_string(), t)));
+        maq::weights::insert_f32_vars(&varmap, network)?;
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         Self::from_varmap(cfg, normalizer, varmap, vb).map_err(|e| checkpoint_path(&model_path, e))
     }

@@ -1,12 +1,13 @@
 //! Faulty ACT checkpoints (from the fault campaign of issue 14): configs that used to panic or allocate
-//! without bound, and configs LeRobot rejects.
+//! without bound, configs LeRobot rejects, weights whose header disagrees with the config, and non-finite
+//! weights.
 
 mod support;
 
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 use maq_act::{ActConfig, ActPolicy};
 use serde_json::Value;
 use support::{Layout, Result};
@@ -85,5 +86,45 @@ fn configs_lerobot_rejects_are_rejected() -> Result<()> {
     assert!(e.contains("n_obs_steps is 2"), "{e}");
     let e = config_error(|c| c["normalization_mapping"]["ACTION"] = "BOGUS".into())?;
     assert!(e.contains("normalization_mapping") && e.contains("BOGUS"), "{e}");
+
+    Ok(())
+}
+
+#[test]
+fn the_config_is_checked_against_the_weights_header() -> Result<()> {
+    // A chunk of 6 where the weights were trained with 5: named from the header, before any data is read.
+    let e = config_error(|c| c["chunk_size"] = 6.into())?;
+    assert!(
+        e.contains("model.safetensors") && e.contains("tensor 'model.decoder_pos_embed.weight' has shape [5, 32], expected [6, 32]"),
+        "{e}"
+    );
+    let e = config_error(|c| c["n_encoder_layers"] = 3.into())?;
+    assert!(e.contains("missing tensor 'model.encoder.layers.2.linear1.weight'"), "{e}");
+    // A header whose length field points past the end of the file.
+    let dir = policy_dir(Layout::Processors)?;
+    let path = dir.path().join("model.safetensors");
+    let mut bytes = std::fs::read(&path)?;
+    bytes[..8].copy_from_slice(&(u64::MAX / 2).to_le_bytes());
+    std::fs::write(&path, &bytes)?;
+    let e = load_error(dir.path());
+    assert!(e.contains("model.safetensors") && e.contains("header claims"), "{e}");
+    Ok(())
+}
+
+#[test]
+fn non_finite_weights_are_named() -> Result<()> {
+    for (key, value) in [("model.backbone.conv1.weight", f32::NAN), ("model.action_head.bias", f32::INFINITY)] {
+        let dir = policy_dir(Layout::Processors)?;
+        let path = dir.path().join("model.safetensors");
+        let mut t = candle_core::safetensors::load(&path, &Device::Cpu)?;
+        let w = &t[key];
+        let mut values = w.flatten_all()?.to_vec1::<f32>()?;
+        let mid = values.len() / 2;
+        values[mid] = value;
+        t.insert(key.into(), Tensor::from_vec(values, w.dims(), &Device::Cpu)?);
+        candle_core::safetensors::save(&t, &path)?;
+        let e = load_error(dir.path());
+        assert!(e.contains("model.safetensors") && e.contains(key) && e.contains("NaN or infinite"), "{e}");
+    }
     Ok(())
 }

@@ -7,7 +7,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
@@ -125,7 +125,7 @@ impl OftPolicy {
         let varmap = VarMap::new();
         let lora = match adapter {
             Some(a) => {
-                insert_f32_vars(&varmap, &a.tensors)?;
+                maq::weights::insert_f32_vars(&varmap, &a.tensors)?;
                 a.config.clone()
             }
             None => lora,
@@ -406,20 +406,17 @@ impl OftPolicy {
             None => return Err(Error::Config(format!("{}: tokenizer '{}' is not supported (byte_level)", dir.display(), saved.tokenizer))),
         };
         let weights_path = dir.join(WEIGHTS_FILE);
-        let weights = maq::io::load_safetensors(&weights_path, device)?;
         let mut expected = crate::audit::count(&cfg, None)?;
         if saved.finetune.is_some() {
             expected = expected.filter(is_trained_in_full);
         }
-        let mut missing: Vec<&String> = expected.shapes().keys().filter(|n| !weights.contains_key(*n)).collect();
-        missing.sort();
-        let mut unexpected: Vec<&String> = weights.keys().filter(|n| !expected.shapes().contains_key(*n)).collect();
-        unexpected.sort();
-        if !missing.is_empty() || !unexpected.is_empty() {
-            return Err(Error::Config(format!("{}: missing tensors {missing:?}, unexpected tensors {unexpected:?}", weights_path.display())));
-        }
+        // The header against the config first: nothing of the config's size is read before they agree.
+        let header = maq::SafetensorsHeader::read(&weights_path)?;
+        maq::weights::compare_shapes(&weights_path, expected.shapes(), &header.shapes(), "", &|_| false)?;
+        let weights = maq::io::load_safetensors(&weights_path, device)?;
+        maq::weights::check_finite(&weights_path, &weights)?;
         let varmap = VarMap::new();
-        insert_f32_vars(&varmap, &weights)?;
+        maq::weights::insert_f32_vars(&varmap, &weights)?;
         let stats = maq::io::load_safetensors(&dir.join(STATS_FILE), device)?;
         let normalizer = Normalizer::new(saved.norm_eps, saved.norm_map, &Self::features(&cfg), &stats)?;
         let Some(ft) = saved.finetune else {
@@ -438,7 +435,8 @@ impl OftPolicy {
                 ft.lora.alpha
             )));
         }
-        insert_f32_vars(&varmap, &adapter.tensors)?;
+        maq::weights::check_finite(&dir.join(LORA_DIR), &adapter.tensors)?;
+        maq::weights::insert_f32_vars(&varmap, &adapter.tensors)?;
         let loaded = varmap.data().lock().expect("varmap lock").len();
         let base_vb = ft.base.var_builder(base_dtype.unwrap_or(ft.base_dtype).dtype(), device)?;
         let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, ft.base, ft.lora, varmap, 0, device)?;
@@ -454,15 +452,6 @@ impl OftPolicy {
         }
         Ok(policy)
     }
-}
-
-/// Adds `tensors` to `varmap` as f32 variables (saved trained modules, a LoRA adapter).
-fn insert_f32_vars(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<()> {
-    let mut data = varmap.data().lock().expect("varmap lock");
-    for (name, t) in tensors {
-        data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
-    }
-    Ok(())
 }
 
 impl Policy for OftPolicy {

@@ -154,6 +154,42 @@ fn a_saved_policy_reloads_to_the_same_actions() {
     assert_eq!(loaded.query_provider().num_queries(), 4);
 }
 
+/// A saved policy's weights file is checked against its config from the header (every missing, unexpected
+/// and mis-shaped tensor named) and for non-finite values before the policy is built.
+#[test]
+fn a_saved_policy_with_bad_weights_is_refused_with_the_tensor_named() {
+    let cfg = maq_tiny();
+    let policy = OftPolicy::new(cfg.clone(), identity(&cfg), 7, &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    policy.save(dir.path()).unwrap();
+    let path = dir.path().join("model.safetensors");
+    let good = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    let load_error = |tensors: &std::collections::HashMap<String, Tensor>| {
+        candle_core::safetensors::save(tensors, &path).unwrap();
+        match OftPolicy::load(dir.path(), &Device::Cpu) {
+            Ok(_) => panic!("loaded"),
+            Err(e) => e.to_string(),
+        }
+    };
+    let name = "action_head.model.fc1.weight";
+    let mut edited = good.clone();
+    let w = &good[name];
+    let mut values = w.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    values[1] = f32::NAN;
+    edited.insert(name.into(), Tensor::from_vec(values, w.dims(), &Device::Cpu).unwrap());
+    let e = load_error(&edited);
+    assert!(e.contains("model.safetensors") && e.contains(name) && e.contains("NaN"), "{e}");
+
+    let mut edited = good.clone();
+    edited.remove(name);
+    edited.insert("extra.weight".into(), Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap());
+    edited.insert("action_head.model.fc1.bias".into(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap());
+    let e = load_error(&edited);
+    for part in ["model.safetensors", "missing tensor 'action_head.model.fc1.weight'", "unexpected tensor 'extra.weight'", "tensor 'action_head.model.fc1.bias' has shape [3]"] {
+        assert!(e.contains(part), "'{part}' not in: {e}");
+    }
+}
+
 #[test]
 fn the_tiny_preset_overfits_one_batch() {
     let cfg = maq_tiny();
