@@ -91,37 +91,79 @@ fn parse_norm_map(path: &Path, v: Option<&Value>) -> crate::Result<BTreeMap<Stri
     serde_json::from_value(v.clone()).map_err(|e| checkpoint_error(path, format!("invalid normalization map: {e}")))
 }
 
-/// Finds the normalization statistics: LeRobot ≥ 0.4 processor files, else buffers in the weights.
-pub fn read_normalizer(dir: &Path, cfg: &ActConfig, weights: &HashMap<String, Tensor>, device: &Device) -> crate::Result<Normalizer> {
-    let features = normalized_features(cfg);
-    let pre = dir.join(PREPROCESSOR_FILE);
-    if pre.is_file() {
-        let text = std::fs::read_to_string(&pre).map_err(|e| checkpoint_error(&pre, format!("cannot read: {e}")))?;
-        let v: Value = serde_json::from_str(&text).map_err(|e| checkpoint_error(&pre, format!("invalid JSON: {e}")))?;
-        let steps = v.get("steps").and_then(Value::as_array).ok_or_else(|| checkpoint_error(&pre, "no 'steps' list"))?;
-        let step = steps
-            .iter()
-            .find(|s| s.get("registry_name").and_then(Value::as_str) == Some("normalizer_processor"))
-            .ok_or_else(|| checkpoint_error(&pre, "no normalizer_processor step"))?;
-        let config = step.get("config").ok_or_else(|| checkpoint_error(&pre, "normalizer step has no config"))?;
-        let eps = config.get("eps").and_then(Value::as_f64).unwrap_or(1e-8);
-        let norm_map = parse_norm_map(&pre, config.get("norm_map"))?;
-        let state_file = step.get("state_file").and_then(Value::as_str).unwrap_or(PREPROCESSOR_STATE);
-        let state_path = dir.join(state_file);
-        let stats = candle_core::safetensors::load(&state_path, device)
-            .map_err(|e| checkpoint_error(&state_path, format!("cannot read normalizer statistics: {e}")))?;
-        return Normalizer::new(eps, norm_map, &features, &stats).map_err(|e| checkpoint_error(&state_path, e.to_string()));
+/// The processor steps (LeRobot's registry names) that ACT's pipelines hold and this loader carries out:
+/// renaming and batching are the caller's (batches arrive under the policy's names, batched), the device is
+/// the policy's, and the (un)normalizer is read. Anything else would be a transform silently skipped.
+const PREPROCESSOR_STEPS: &[&str] = &["rename_observations_processor", "to_batch_processor", "device_processor", "normalizer_processor"];
+const POSTPROCESSOR_STEPS: &[&str] = &["unnormalizer_processor", "device_processor"];
+
+/// The `registry` step of the processor pipeline file at `path`, after checking that every step is one this
+/// loader knows (`allowed`) and that there is exactly one `registry` step.
+fn processor_step(path: &Path, allowed: &[&str], registry: &str) -> crate::Result<Value> {
+    let text = std::fs::read_to_string(path).map_err(|e| checkpoint_error(path, format!("cannot read: {e}")))?;
+    let v: Value = serde_json::from_str(&text).map_err(|e| checkpoint_error(path, format!("invalid JSON: {e}")))?;
+    let steps = v.get("steps").and_then(Value::as_array).ok_or_else(|| checkpoint_error(path, "no 'steps' list"))?;
+    let mut found = Vec::new();
+    for (i, step) in steps.iter().enumerate() {
+        let Some(name) = step.get("registry_name").and_then(Value::as_str) else {
+            let class = step.get("class").and_then(Value::as_str).unwrap_or("none");
+            return Err(checkpoint_error(path, format!("step {i} has no registry_name (class: {class}); only registered LeRobot steps can be loaded")));
+        };
+        if !allowed.contains(&name) {
+            return Err(checkpoint_error(path, format!("step {i} '{name}' is not a processor step an ACT policy can run (known: {allowed:?})")));
+        }
+        if name == registry {
+            found.push(step.clone());
+        }
     }
-    // Older layout: buffers named after the feature with dots replaced by underscores.
-    let model = dir.join(MODEL_FILE);
+    match found.len() {
+        1 => Ok(found.remove(0)),
+        n => Err(checkpoint_error(path, format!("{n} {registry} steps, expected one"))),
+    }
+}
+
+/// A normalizer from a processor step: its eps, norm map and the statistics in its state file.
+fn normalizer_of_step(dir: &Path, path: &Path, step: &Value, default_state: &str, features: &[Feature], device: &Device) -> crate::Result<Normalizer> {
+    let config = step.get("config").ok_or_else(|| checkpoint_error(path, "the normalizer step has no config"))?;
+    let eps = match config.get("eps") {
+        None => 1e-8,
+        Some(v) => v.as_f64().filter(|e| e.is_finite() && *e >= 0.0).ok_or_else(|| checkpoint_error(path, format!("eps {v} is not a non-negative number")))?,
+    };
+    let norm_map = parse_norm_map(path, config.get("norm_map"))?;
+    let state_file = step.get("state_file").and_then(Value::as_str).unwrap_or(default_state);
+    // A file beside this one: a state_file naming another directory is not a checkpoint's.
+    if Path::new(state_file).file_name().and_then(|n| n.to_str()) != Some(state_file) {
+        return Err(checkpoint_error(path, format!("state_file '{state_file}' is not a file name in the policy directory")));
+    }
+    let state_path = dir.join(state_file);
+    let stats = maq::io::load_safetensors(&state_path, device)
+        .map_err(|e| checkpoint_error(&state_path, format!("cannot read normalizer statistics: {e}")))?;
+    Normalizer::new(eps, norm_map, features, &stats).map_err(|e| checkpoint_error(&state_path, e.to_string()))
+}
+
+/// Statistics buffers of the older layout: `<module>.buffer_<feature with dots as underscores>.<stat>`.
+fn buffer_stats(weights: &HashMap<String, Tensor>, features: &[Feature], module: &dyn Fn(&Feature) -> &'static str) -> HashMap<String, Tensor> {
     let mut stats = HashMap::new();
-    for f in &features {
-        let module = if f.kind == maq::FeatureKind::Action { "normalize_targets" } else { "normalize_inputs" };
-        let prefix = format!("{module}.buffer_{}.", f.name.replace('.', "_"));
+    for f in features {
+        let prefix = format!("{}.buffer_{}.", module(f), f.name.replace('.', "_"));
         for (key, t) in weights.iter().filter(|(k, _)| k.starts_with(&prefix)) {
             stats.insert(format!("{}.{}", f.name, &key[prefix.len()..]), t.clone());
         }
     }
+    stats
+}
+
+/// The normalizer of the inputs and training targets: the preprocessor's normalizer step of LeRobot ≥ 0.4,
+/// else the `normalize_inputs.*` / `normalize_targets.*` buffers in the weights.
+pub fn read_normalizer(dir: &Path, cfg: &ActConfig, weights: &HashMap<String, Tensor>, device: &Device) -> crate::Result<Normalizer> {
+    let features = normalized_features(cfg);
+    let pre = dir.join(PREPROCESSOR_FILE);
+    if pre.is_file() {
+        let step = processor_step(&pre, PREPROCESSOR_STEPS, "normalizer_processor")?;
+        return normalizer_of_step(dir, &pre, &step, PREPROCESSOR_STATE, &features, device);
+    }
+    let module = |f: &Feature| if f.kind == maq::FeatureKind::Action { "normalize_targets" } else { "normalize_inputs" };
+    let stats = buffer_stats(weights, &features, &module);
     if stats.is_empty() {
         return Err(checkpoint_error(
             dir,
@@ -129,7 +171,26 @@ pub fn read_normalizer(dir: &Path, cfg: &ActConfig, weights: &HashMap<String, Te
         ));
     }
     let norm_map = parse_norm_map(&dir.join(CONFIG_FILE), cfg.extra.get("normalization_mapping"))?;
-    Normalizer::new(1e-8, norm_map, &features, &stats).map_err(|e| checkpoint_error(&model, e.to_string()))
+    Normalizer::new(1e-8, norm_map, &features, &stats).map_err(|e| checkpoint_error(&dir.join(MODEL_FILE), e.to_string()))
+}
+
+/// The normalizer that un-normalizes predicted actions, as LeRobot's postprocessor does: the
+/// postprocessor's unnormalizer step with its own state file (LeRobot ≥ 0.4; its statistics may differ from
+/// the preprocessor's), else the `unnormalize_outputs.*` buffers of the older layout.
+pub fn read_unnormalizer(dir: &Path, cfg: &ActConfig, weights: &HashMap<String, Tensor>, device: &Device) -> crate::Result<Normalizer> {
+    let actions: Vec<Feature> = normalized_features(cfg).into_iter().filter(|f| f.kind == maq::FeatureKind::Action).collect();
+    let post = dir.join(POSTPROCESSOR_FILE);
+    if dir.join(PREPROCESSOR_FILE).is_file() || post.is_file() {
+        if !post.is_file() {
+            return Err(checkpoint_error(&post, format!("missing, yet {PREPROCESSOR_FILE} is there: LeRobot ≥ 0.4 un-normalizes actions with the postprocessor")));
+        }
+        let step = processor_step(&post, POSTPROCESSOR_STEPS, "unnormalizer_processor")?;
+        return normalizer_of_step(dir, &post, &step, POSTPROCESSOR_STATE, &actions, device);
+    }
+    let stats = buffer_stats(weights, &actions, &|_| "unnormalize_outputs");
+    let norm_map = parse_norm_map(&dir.join(CONFIG_FILE), cfg.extra.get("normalization_mapping"))?;
+    Normalizer::new(1e-8, norm_map, &actions, &stats)
+        .map_err(|e| checkpoint_error(&dir.join(MODEL_FILE), format!("un-normalizing the actions (unnormalize_outputs.* buffers): {e}")))
 }
 
 /// Whether a key of `model.safetensors` is something other than a network tensor that loading may skip.
@@ -163,15 +224,15 @@ fn processor_json(name: &str, registry: &str, state_file: &str, normalizer: &Nor
     json!({"name": name, "steps": steps})
 }
 
-/// Writes the pre/post-processor files of LeRobot ≥ 0.4 for `normalizer`.
-pub fn write_processors(dir: &Path, cfg: &ActConfig, normalizer: &Normalizer) -> crate::Result<()> {
-    let stats = normalizer.flat_stats();
+/// Writes the pre/post-processor files of LeRobot ≥ 0.4: `normalizer` for the inputs and targets,
+/// `unnormalizer` for the predicted actions.
+pub fn write_processors(dir: &Path, cfg: &ActConfig, normalizer: &Normalizer, unnormalizer: &Normalizer) -> crate::Result<()> {
     let inputs: Vec<Feature> = normalized_features(cfg);
     let actions: Vec<Feature> = inputs.iter().filter(|f| f.kind == maq::FeatureKind::Action).cloned().collect();
-    maq::io::save_safetensors(&stats, &dir.join(PREPROCESSOR_STATE))?;
-    maq::io::save_safetensors(&stats, &dir.join(POSTPROCESSOR_STATE))?;
+    maq::io::save_safetensors(&normalizer.flat_stats(), &dir.join(PREPROCESSOR_STATE))?;
+    maq::io::save_safetensors(&unnormalizer.flat_stats(), &dir.join(POSTPROCESSOR_STATE))?;
     maq::io::write_json(&processor_json("policy_preprocessor", "normalizer_processor", PREPROCESSOR_STATE, normalizer, &inputs), &dir.join(PREPROCESSOR_FILE))?;
-    maq::io::write_json(&processor_json("policy_postprocessor", "unnormalizer_processor", POSTPROCESSOR_STATE, normalizer, &actions), &dir.join(POSTPROCESSOR_FILE))?;
+    maq::io::write_json(&processor_json("policy_postprocessor", "unnormalizer_processor", POSTPROCESSOR_STATE, unnormalizer, &actions), &dir.join(POSTPROCESSOR_FILE))?;
     Ok(())
 }
 

@@ -26,6 +26,9 @@ pub struct ActPolicy {
     act: Act,
     cfg: ActConfig,
     normalizer: Normalizer,
+    /// Un-normalizes predicted actions: LeRobot's postprocessor statistics, which may differ from the
+    /// preprocessor's; the same as `normalizer` for policies built here.
+    unnormalizer: Normalizer,
     spec: PolicySpec,
     /// Every tensor of the network (trainable ones and frozen buffers), named as under `model.`.
     varmap: VarMap,
@@ -42,7 +45,7 @@ impl ActPolicy {
             action_dim: cfg.action_dim(),
             chunk_size: cfg.chunk_size,
         };
-        Ok(Self { act, cfg, normalizer, spec, varmap, frozen })
+        Ok(Self { act, cfg, unnormalizer: normalizer.clone(), normalizer, spec, varmap, frozen })
     }
 
     /// A freshly initialized policy (weights from `seed`) with the given normalization.
@@ -55,17 +58,20 @@ impl ActPolicy {
     /// Loads a LeRobot ACT policy directory or a `maq` ACT checkpoint. The config is checked against the
     /// weights file's header before any tensor is read; every network tensor must be in the file with its
     /// shape and finite, and the file may hold nothing else but buffers and normalization statistics.
+    /// Actions are un-normalized with the postprocessor's statistics (or `unnormalize_outputs.*`), as LeRobot does.
     pub fn load_dir(path: &Path, device: &Device) -> crate::Result<Self> {
         let dir = checkpoint::resolve_dir(path);
         let cfg = checkpoint::read_config(&dir)?;
         let weights = checkpoint::read_checked_weights(&dir, &cfg, device)?;
         let normalizer = checkpoint::read_normalizer(&dir, &cfg, &weights, device)?;
+        let unnormalizer = checkpoint::read_unnormalizer(&dir, &cfg, &weights, device)?;
         let model_path = dir.join(checkpoint::MODEL_FILE);
         let varmap = VarMap::new();
         let network = weights.iter().filter(|(k, _)| !is_auxiliary_key(k)).filter_map(|(k, t)| Some((k.strip_prefix("model.")?.to_string(), t)));
         maq::weights::insert_f32_vars(&varmap, network)?;
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        Self::from_varmap(cfg, normalizer, varmap, vb).map_err(|e| checkpoint_path(&model_path, e))
+        let policy = Self::from_varmap(cfg, normalizer, varmap, vb).map_err(|e| checkpoint_path(&model_path, e))?;
+        Ok(Self { unnormalizer, ..policy })
     }
 
     pub fn config(&self) -> &ActConfig {
@@ -74,6 +80,11 @@ impl ActPolicy {
 
     pub fn normalizer(&self) -> &Normalizer {
         &self.normalizer
+    }
+
+    /// The normalizer predicted actions are un-normalized with.
+    pub fn unnormalizer(&self) -> &Normalizer {
+        &self.unnormalizer
     }
 
     pub fn network(&self) -> &Act {
@@ -116,7 +127,7 @@ impl ActPolicy {
     /// The un-normalized chunk `(B, chunk, A)` and the routing for raw observations.
     pub fn predict_chunk(&self, batch: &Batch) -> crate::Result<(Tensor, Option<Routing>)> {
         let out = self.forward_inner(batch, Mode::Eval)?;
-        Ok((self.normalizer.unnormalize(self.action_name(), &out.actions)?, out.routing))
+        Ok((self.unnormalizer.unnormalize(self.action_name(), &out.actions)?, out.routing))
     }
 
     fn forward_inner(&self, batch: &Batch, mode: Mode) -> crate::Result<PolicyOutput> {
@@ -185,7 +196,7 @@ impl ActPolicy {
         }
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
         maq::io::save_safetensors(&tensors, &dir.join(checkpoint::MODEL_FILE))?;
-        checkpoint::write_processors(dir, &cfg, &self.normalizer)?;
+        checkpoint::write_processors(dir, &cfg, &self.normalizer, &self.unnormalizer)?;
         maq::io::write_json(&cfg, &dir.join(checkpoint::CONFIG_FILE))?;
         Ok(())
     }

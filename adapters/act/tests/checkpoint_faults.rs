@@ -1,13 +1,15 @@
 //! Faulty ACT checkpoints (from the fault campaign of issue 14): configs that used to panic or allocate
-//! without bound, configs LeRobot rejects, weights whose header disagrees with the config, and non-finite
-//! weights.
+//! without bound, configs LeRobot rejects, weights whose header disagrees with the config, non-finite
+//! weights, and LeRobot's un-normalization with the postprocessor's own statistics.
 
 mod support;
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
+use maq::Batch;
 use maq_act::{ActConfig, ActPolicy};
 use serde_json::Value;
 use support::{Layout, Result};
@@ -87,6 +89,21 @@ fn configs_lerobot_rejects_are_rejected() -> Result<()> {
     let e = config_error(|c| c["normalization_mapping"]["ACTION"] = "BOGUS".into())?;
     assert!(e.contains("normalization_mapping") && e.contains("BOGUS"), "{e}");
 
+    // Processor steps outside LeRobot's registry (or ones this loader cannot run) in either pipeline.
+    for (file, index) in [("policy_preprocessor.json", 1), ("policy_postprocessor.json", 1)] {
+        let dir = policy_dir(Layout::Processors)?;
+        edit_json(&dir.path().join(file), |p| p["steps"][index]["registry_name"] = "bogus_step_processor".into())?;
+        let e = load_error(dir.path());
+        assert!(e.contains(file) && e.contains("'bogus_step_processor'"), "{file}: {e}");
+    }
+    let dir = policy_dir(Layout::Processors)?;
+    edit_json(&dir.path().join("policy_postprocessor.json"), |p| {
+        let step = p["steps"][1].as_object_mut().unwrap();
+        step.remove("registry_name");
+        step.insert("class".into(), "my_package.MyStep".into());
+    })?;
+    let e = load_error(dir.path());
+    assert!(e.contains("no registry_name") && e.contains("my_package.MyStep"), "{e}");
     Ok(())
 }
 
@@ -126,5 +143,76 @@ fn non_finite_weights_are_named() -> Result<()> {
         let e = load_error(dir.path());
         assert!(e.contains("model.safetensors") && e.contains(key) && e.contains("NaN or infinite"), "{e}");
     }
+    Ok(())
+}
+
+fn batch(inputs: &HashMap<String, Tensor>) -> Batch {
+    inputs.iter().fold(Batch::new(), |b, (k, v)| b.with(k.clone(), v.clone()))
+}
+
+/// LeRobot's chunk had the postprocessor used statistics (mean', std') instead of (mean, std):
+/// `((chunk − mean) / std) · std' + mean'`.
+fn restated(chunk: &Tensor, stats: &HashMap<String, Tensor>, post: &HashMap<String, Tensor>) -> Result<Tensor> {
+    let normalized = chunk.broadcast_sub(&stats["action.mean"])?.broadcast_div(&stats["action.std"])?;
+    Ok(normalized.broadcast_mul(&post["action.std"])?.broadcast_add(&post["action.mean"])?)
+}
+
+fn shifted(stats: &HashMap<String, Tensor>) -> Result<HashMap<String, Tensor>> {
+    let mut post = stats.clone();
+    post.insert("action.mean".into(), (&stats["action.mean"] + 0.75)?);
+    post.insert("action.std".into(), (&stats["action.std"] * 2.5)?);
+    Ok(post)
+}
+
+#[test]
+fn actions_are_unnormalized_with_the_postprocessor_statistics() -> Result<()> {
+    let (inputs, expected) = support::e2e(&fixture())?;
+    let dir = policy_dir(Layout::Processors)?;
+    let pre = candle_core::safetensors::load(dir.path().join("policy_preprocessor_step_3_normalizer_processor.safetensors"), &Device::Cpu)?;
+    let post = shifted(&pre)?;
+    // The postprocessor json names its state file; LeRobot reads that one.
+    candle_core::safetensors::save(&post, dir.path().join("post_stats.safetensors"))?;
+    edit_json(&dir.path().join("policy_postprocessor.json"), |p| p["steps"][0]["state_file"] = "post_stats.safetensors".into())?;
+    let policy = ActPolicy::load_dir(dir.path(), &Device::Cpu)?;
+    let (chunk, _) = policy.predict_chunk(&batch(&inputs))?;
+    let want = restated(&expected, &pre, &post)?;
+    let d = (chunk - &want)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    assert!(d < 1e-4, "chunk differs from the postprocessor's un-normalization by {d}");
+
+    // Saved and reloaded, the policy keeps both sets of statistics.
+    let out = tempfile::tempdir()?;
+    policy.save_as(out.path(), maq_act::CheckpointFormat::LeRobot)?;
+    let (again, _) = ActPolicy::load_dir(out.path(), &Device::Cpu)?.predict_chunk(&batch(&inputs))?;
+    assert!((again - &want)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-4);
+
+    // Without a postprocessor, LeRobot cannot un-normalize: neither can we.
+    std::fs::remove_file(dir.path().join("policy_postprocessor.json"))?;
+    let e = load_error(dir.path());
+    assert!(e.contains("policy_postprocessor.json") && e.contains("missing"), "{e}");
+    Ok(())
+}
+
+#[test]
+fn legacy_checkpoints_unnormalize_with_their_unnormalize_outputs_buffers() -> Result<()> {
+    let (inputs, expected) = support::e2e(&fixture())?;
+    let dir = policy_dir(Layout::Buffers)?;
+    let path = dir.path().join("model.safetensors");
+    let mut weights = candle_core::safetensors::load(&path, &Device::Cpu)?;
+    let pre = HashMap::from([
+        ("action.mean".to_string(), weights["normalize_targets.buffer_action.mean"].clone()),
+        ("action.std".to_string(), weights["normalize_targets.buffer_action.std"].clone()),
+    ]);
+    let post = shifted(&pre)?;
+    weights.insert("unnormalize_outputs.buffer_action.mean".into(), post["action.mean"].clone());
+    weights.insert("unnormalize_outputs.buffer_action.std".into(), post["action.std"].clone());
+    candle_core::safetensors::save(&weights, &path)?;
+    let (chunk, _) = ActPolicy::load_dir(dir.path(), &Device::Cpu)?.predict_chunk(&batch(&inputs))?;
+    let d = (chunk - restated(&expected, &pre, &post)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+    assert!(d < 1e-4, "chunk differs from the unnormalize_outputs un-normalization by {d}");
+
+    weights.retain(|k, _| !k.starts_with("unnormalize_outputs."));
+    candle_core::safetensors::save(&weights, &path)?;
+    let e = load_error(dir.path());
+    assert!(e.contains("unnormalize_outputs") && e.contains("action.mean"), "{e}");
     Ok(())
 }
