@@ -12,11 +12,12 @@
 //! - the [`Policy`] trait;
 //! - shared, differentiable model blocks in [`nn`], training utilities in [`train`], parameter audits and
 //!   seeded initialization in [`params`], atomic file writes in [`io`], checkpoint checks (safetensors headers,
-//!   expected shapes, finiteness) in [`weights`].
+//!   expected shapes, finiteness) in [`weights`], seeded mutation fuzzing for the readers' tests in [`fuzzing`].
 
 pub mod balance;
 pub mod device;
 pub mod error;
+pub mod fuzzing;
 pub mod io;
 pub mod normalize;
 pub mod nn;
