@@ -15,7 +15,7 @@ mod stats;
 mod video;
 
 pub use lerobot::{is_lerobot_dir, lerobot_kind, read_lerobot, write_lerobot, LeRobotDataset, LeRobotOptions};
-pub use mcap_file::{open_mcap, read_mcap, write_mcap, ReadOptions, TopicMap};
+pub use mcap_file::{open_mcap, read_mcap, read_mcap_bytes, write_mcap, ReadOptions, TopicMap};
 pub use sampler::ChunkSampler;
 pub use stats::{compute_stats, FeatureStats};
 
@@ -45,8 +45,11 @@ pub enum FrameValues {
 /// Frame `frame` of an image feature `(3, H, W)` (u8, or f32 in [0, 1]) encoded as PNG: the one encoding
 /// both episode-file writers (MCAP, LeRobot) store cameras in.
 pub(crate) fn frame_png(values: &FrameValues, frame: usize, shape: &[usize]) -> Result<Vec<u8>> {
-    let (h, w) = (shape[1], shape[2]);
+    let &[3, h, w] = shape else { return Err(Error::Invalid(format!("an image feature has shape {shape:?}, not [3, H, W]"))) };
     let n = 3 * h * w;
+    if values.len() < (frame + 1) * n {
+        return Err(Error::Invalid(format!("frame {frame} of a {shape:?} image feature is missing")));
+    }
     let px = |i: usize| -> u8 {
         match values {
             FrameValues::U8(v) => v[frame * n + i],
