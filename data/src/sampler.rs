@@ -8,6 +8,9 @@ use rand::{Rng, SeedableRng};
 
 use crate::{Episode, EpisodeDataset, Error, FrameValues, Result};
 
+/// The most values one batch tensor may hold (1 GiB of f32).
+pub const MAX_BATCH_VALUES: usize = 1 << 28;
+
 /// Samples `(observation at t, actions t..t+chunk)` batches deterministically from `(seed, step)`. As a
 /// [`BatchSource`] it prepares step `s + 1`'s batch on a worker thread while step `s` trains, so episode
 /// decoding (images, lazily read datasets) stays off the training thread.
@@ -28,17 +31,36 @@ struct SamplerCore {
 }
 
 impl ChunkSampler {
+    /// Checks the sizes against the dataset first: a batch of at most as many samples as the dataset has
+    /// frames (more would only repeat them), and no batch tensor over [`MAX_BATCH_VALUES`] values.
     pub fn new(dataset: Arc<dyn EpisodeDataset>, chunk_size: usize, batch_size: usize, seed: u64) -> Result<Self> {
         if chunk_size == 0 || batch_size == 0 {
-            return Err(Error::Invalid(format!("chunk size ({chunk_size}) and batch size ({batch_size}) must be positive")));
+            return Err(Error::Invalid(format!("chunk size ({chunk_size}) and batch size ({batch_size}) must be at least 1")));
         }
         let mut offsets = vec![0];
         for i in 0..dataset.num_episodes() {
             let n = dataset.episode(i)?.frames;
-            offsets.push(offsets.last().unwrap() + n);
+            offsets.push(offsets[i] + n);
         }
-        if *offsets.last().unwrap() == 0 {
+        let total = offsets[offsets.len() - 1];
+        if total == 0 {
             return Err(Error::Invalid("the dataset has no frames".into()));
+        }
+        if batch_size > total {
+            return Err(Error::Invalid(format!(
+                "batch size {batch_size} is larger than the dataset's {total} frames ({} episodes): a batch would repeat samples; use at most {total}",
+                dataset.num_episodes()
+            )));
+        }
+        for f in dataset.features() {
+            let frames = if f.kind == FeatureKind::Action { chunk_size } else { 1 };
+            let values = f.shape.iter().try_fold(batch_size.saturating_mul(frames), |n, d| n.checked_mul(*d));
+            if values.is_none_or(|v| v > MAX_BATCH_VALUES) {
+                return Err(Error::Invalid(format!(
+                    "a batch of {batch_size} × {frames} × {:?} values of '{}' is over {MAX_BATCH_VALUES} values: lower the batch or chunk size",
+                    f.shape, f.name
+                )));
+            }
         }
         let core = SamplerCore { dataset, chunk_size, batch_size, seed, offsets, device: Device::Cpu };
         Ok(Self { core: Arc::new(core), prefetch: None })
@@ -56,7 +78,7 @@ impl ChunkSampler {
 
 impl SamplerCore {
     fn total_frames(&self) -> usize {
-        *self.offsets.last().unwrap()
+        self.offsets[self.offsets.len() - 1]
     }
 
     /// Episode and frame of global frame index `g`.
@@ -74,15 +96,17 @@ impl SamplerCore {
             let per_frame: usize = f.shape.iter().product();
             let frames = if f.kind == FeatureKind::Action { self.chunk_size } else { 1 };
             let mut data = Vec::with_capacity(self.batch_size * frames * per_frame);
-            for ((_, t), ep) in picks.iter().zip(&episodes) {
-                let values = &ep.values.iter().find(|(n, _)| *n == f.name).expect("validated feature").1;
+            for ((e, t), ep) in picks.iter().zip(&episodes) {
+                // Episodes come from any dataset implementation, so their layout is checked, not assumed.
+                let missing = || Error::Invalid(format!("episode {e} lacks values of '{}' for its {} frames", f.name, ep.frames));
+                let values = &ep.values.iter().find(|(n, _)| *n == f.name).ok_or_else(missing)?.1;
                 for k in 0..frames {
                     // Past the episode end the last frame repeats (and is marked as padding for actions).
                     let frame = (t + k).min(ep.frames - 1);
                     let range = frame * per_frame..(frame + 1) * per_frame;
                     match values {
-                        FrameValues::F32(v) => data.extend_from_slice(&v[range]),
-                        FrameValues::U8(v) => data.extend(v[range].iter().map(|x| *x as f32 / 255.0)),
+                        FrameValues::F32(v) => data.extend_from_slice(v.get(range).ok_or_else(missing)?),
+                        FrameValues::U8(v) => data.extend(v.get(range).ok_or_else(missing)?.iter().map(|x| *x as f32 / 255.0)),
                     }
                 }
             }

@@ -32,9 +32,9 @@ fn episode(e: usize, n: usize) -> Episode {
 
 #[test]
 fn chunks_are_consistent_padded_and_deterministic() -> Result<(), Box<dyn std::error::Error>> {
-    let ds = Arc::new(InMemoryDataset::new(features(), 50.0, vec![episode(0, 3), episode(1, 7)])?);
+    let ds = Arc::new(InMemoryDataset::new(features(), 50.0, vec![episode(0, 3), episode(1, 7), episode(2, 7)])?);
     let sampler = ChunkSampler::new(ds, 4, 16, 9)?;
-    assert_eq!(sampler.total_frames(), 10);
+    assert_eq!(sampler.total_frames(), 17);
     let b = sampler.sample(5)?;
     let state = b.get("observation.state")?.to_vec2::<f32>()?;
     let action = b.get("action")?.to_vec3::<f32>()?;
@@ -73,6 +73,20 @@ fn prefetched_batches_equal_sampled_ones() -> Result<(), Box<dyn std::error::Err
         }
     }
     Ok(())
+}
+
+/// Batch sizes the dataset cannot fill, and batches too large to hold, are refused with the sizes named
+/// (batch size 0 used to surface as candle's "empty tensor for reduce" in the trainer).
+#[test]
+fn impossible_batch_sizes_are_refused_clearly() {
+    let ds = Arc::new(InMemoryDataset::new(features(), 50.0, vec![episode(0, 3), episode(1, 7)]).unwrap());
+    let e = ChunkSampler::new(ds.clone(), 4, 100_000, 0).err().expect("100000 > 10 frames").to_string();
+    assert!(e.contains("batch size 100000") && e.contains("10 frames") && e.contains("at most 10"), "{e}");
+    assert!(ChunkSampler::new(ds.clone(), 4, 10, 0).is_ok(), "as many samples as frames");
+    let e = ChunkSampler::new(ds.clone(), 4, 0, 0).err().expect("batch 0").to_string();
+    assert!(e.contains("batch size (0)") && e.contains("at least 1"), "{e}");
+    let e = ChunkSampler::new(ds, 1_000_000_000, 8, 0).err().expect("chunk 10^9").to_string();
+    assert!(e.contains("'action'") && e.contains("1000000000"), "{e}");
 }
 
 #[test]
