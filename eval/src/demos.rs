@@ -53,6 +53,39 @@ pub struct DemoConfig {
     pub image_size: Option<(usize, usize)>,
 }
 
+/// The largest camera side [`DemoConfig::validate`] accepts, in pixels.
+pub const MAX_IMAGE_SIDE: usize = 4096;
+/// The most episodes per task.
+pub const MAX_EPISODES_PER_TASK: usize = 100_000;
+/// The most camera bytes one generation may hold in memory (demos are kept in memory until written).
+pub const MAX_IMAGE_BYTES: u64 = 32 << 30;
+
+impl DemoConfig {
+    /// Sizes a generation can run with: at least one task and episode, camera sides in
+    /// `1..=`[`MAX_IMAGE_SIDE`], and all the episodes' images within [`MAX_IMAGE_BYTES`] (they stay in
+    /// memory until the dataset is written) — checked before anything is simulated or allocated.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(crate::Error::Sim(format!("demo generation: {m}")));
+        if self.tasks.is_empty() || !(1..=MAX_EPISODES_PER_TASK).contains(&self.episodes_per_task) {
+            return bad(format!("need at least one task and 1..={MAX_EPISODES_PER_TASK} episodes per task, got {} tasks × {}", self.tasks.len(), self.episodes_per_task));
+        }
+        let Some((h, w)) = self.image_size else { return Ok(()) };
+        if !(1..=MAX_IMAGE_SIDE).contains(&h) || !(1..=MAX_IMAGE_SIDE).contains(&w) {
+            return bad(format!("camera image {h}x{w}: each side must be between 1 and {MAX_IMAGE_SIDE} pixels"));
+        }
+        let frames: u64 = self.tasks.iter().map(|t| (self.episodes_per_task * t.episode_len()) as u64).sum();
+        let bytes = frames.saturating_mul(3 * h as u64 * w as u64);
+        if bytes > MAX_IMAGE_BYTES {
+            return bad(format!(
+                "{frames} frames of {h}x{w} camera images are {:.1} GiB, over the {} GiB held in memory: fewer episodes or smaller images",
+                bytes as f64 / (1u64 << 30) as f64,
+                MAX_IMAGE_BYTES >> 30
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// How generation went: per task, successful episodes kept over attempts.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DemoSummary {
@@ -108,6 +141,7 @@ impl ExpertRun {
 /// `episodes_per_task` successful expert episodes per task (failed attempts are skipped and counted);
 /// `progress` is called after each kept episode.
 pub fn generate_demos(cfg: &DemoConfig, progress: &mut dyn FnMut()) -> Result<(InMemoryDataset, DemoSummary)> {
+    cfg.validate()?;
     let mut episodes = Vec::new();
     let mut per_task = Vec::new();
     for &task in &cfg.tasks {
@@ -155,5 +189,18 @@ mod tests {
         assert_eq!(again.episode(3).unwrap().values, ep.values);
         let other = generate_demos(&DemoConfig { seed: 5, ..cfg }, &mut || {}).unwrap().0;
         assert_ne!(other.episode(3).unwrap().values, ep.values);
+    }
+
+    /// `data generate --image 100000x100000` asked for 30 GB per frame before anything was checked.
+    #[test]
+    fn absurd_generation_sizes_are_refused_before_simulating() {
+        let cfg = DemoConfig { tasks: vec![Task::TransferCube], episodes_per_task: 1, seed: 0, image_size: Some((100_000, 100_000)) };
+        let e = generate_demos(&cfg, &mut || panic!("nothing is generated")).unwrap_err().to_string();
+        assert!(e.contains("100000x100000") && e.contains("4096"), "{e}");
+        let many = DemoConfig { episodes_per_task: 50_000, image_size: Some((2048, 2048)), ..cfg.clone() };
+        assert!(many.validate().unwrap_err().to_string().contains("GiB"));
+        assert!(DemoConfig { episodes_per_task: 0, ..cfg.clone() }.validate().is_err());
+        assert!(DemoConfig { episodes_per_task: usize::MAX, image_size: None, ..cfg.clone() }.validate().is_err());
+        assert!(DemoConfig { image_size: Some((480, 640)), ..cfg }.validate().is_ok());
     }
 }
