@@ -26,12 +26,21 @@
 //!   receipt to reply sent), as openpi reports it.
 //!
 //! One thread per connection; the policy sits behind a mutex, so concurrent clients take turns at the model.
-//! Memory is bounded by `max_connections × max_message_size` plus each request's decoded tensors.
+//! Connections are limited and kept moving ([`slots`], [`stream`]): the HTTP handshake must arrive within
+//! `handshake_timeout`, a request must not stall for `frame_timeout` (and be whole within six), and a connection without a
+//! request for `idle_timeout` is closed (1001); when every slot is taken, the connection idle longest (at
+//! least `evict_idle_after`) is closed (1013, try again later) to let a new client in, and a client refused
+//! under load gets a readable `503` with a body. Request frames of 1 MiB and more reserve their size from
+//! `max_bytes_in_flight` before their payload is read, and a connection drops its buffers after a large
+//! request, so memory is bounded by that budget plus each request's decoded tensors, not by
+//! `max_connections × max_message_size`.
 //! [`PolicyServer::serve`] returns once the [`ShutdownHandle`] is triggered, after every in-flight request
 //! has been answered and every client has been sent a close frame (1001, going away).
 
 pub mod msgpack;
 pub mod observation;
+pub mod slots;
+pub mod stream;
 
 use std::io::{ErrorKind, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
@@ -49,14 +58,21 @@ use tungstenite::{Message, WebSocket};
 use crate::executor::{ChunkExecutor, OpenLoopExecutor, TemporalEnsembler};
 use crate::rollout::{ChunkPolicy, Execution};
 pub use observation::{describe_inputs, parse_request, CameraMap, Request};
+use slots::{Admission, ConnState, Slots};
+use stream::{ByteBudget, FrameStream, LARGE_FRAME};
 
 /// How often an idle connection and the accept loop look at the shutdown flag.
 const POLL: Duration = Duration::from_millis(50);
 /// A client that does not read its reply for this long is dropped (its thread would otherwise hang).
 const WRITE_TIMEOUT: Duration = Duration::from_secs(30);
-/// The HTTP upgrade request must arrive within this time and size.
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+/// The HTTP upgrade request must fit in this size.
 const MAX_HTTP_HEAD: usize = 16 * 1024;
+/// A request must arrive whole within this many `frame_timeout`s of its first byte (a minute by default),
+/// however steadily it trickles in.
+const WHOLE_REQUEST_TIMEOUTS: u32 = 6;
+/// At most this many refused clients are answered at once (each by a short-lived thread that reads their
+/// request before answering, so that they see the 503 rather than a reset); more are closed at once.
+const MAX_REFUSING: usize = 32;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -78,15 +94,43 @@ pub struct ServerConfig {
     pub cameras: CameraMap,
     /// The largest request accepted, in bytes (frame and message alike: clients send one frame).
     pub max_message_size: usize,
-    /// Connections served at once; more are answered `503` and closed.
+    /// Connections served at once; more are answered `503` and closed (see `evict_idle_after`).
     pub max_connections: usize,
     /// One line per connection and per error on stderr.
     pub log: bool,
+    /// The HTTP upgrade request must arrive whole within this time of connecting.
+    pub handshake_timeout: Duration,
+    /// A request that has begun must not go this long without a byte, and must be whole within six times
+    /// this (a client stalled mid-frame holds a slot and its buffers); it is closed with 1008 (policy
+    /// violation). Time spent waiting for `max_bytes_in_flight` does not count.
+    pub frame_timeout: Duration,
+    /// A connection without a request for this long is closed with 1001; `None`: never.
+    pub idle_timeout: Option<Duration>,
+    /// When every connection slot is taken, a new client gets the slot of the connection idle longest if
+    /// that one has been idle at least this long (it is closed with 1013, try again later); `None`: new
+    /// clients are refused with 503 instead.
+    pub evict_idle_after: Option<Duration>,
+    /// Bytes of request frames of 1 MiB or more held at once over all connections: a larger frame waits
+    /// (the client is slowed by TCP) until its size is free. A frame over the whole budget takes all of it.
+    pub max_bytes_in_flight: usize,
 }
 
 impl Default for ServerConfig {
     fn default() -> Self {
-        Self { host: "127.0.0.1".into(), port: 8000, execution: None, cameras: CameraMap::default(), max_message_size: 64 << 20, max_connections: 16, log: true }
+        Self {
+            host: "127.0.0.1".into(),
+            port: 8000,
+            execution: None,
+            cameras: CameraMap::default(),
+            max_message_size: 64 << 20,
+            max_connections: 16,
+            log: true,
+            handshake_timeout: Duration::from_secs(10),
+            frame_timeout: Duration::from_secs(10),
+            idle_timeout: Some(Duration::from_secs(60)),
+            evict_idle_after: Some(Duration::from_secs(5)),
+            max_bytes_in_flight: 256 << 20,
+        }
     }
 }
 
@@ -109,6 +153,10 @@ pub struct ServeStats {
     pub connections: usize,
     pub requests: usize,
     pub errors: usize,
+    /// Connections answered 503 (every slot busy).
+    pub refused: usize,
+    /// Idle connections closed to let a new client in.
+    pub evicted: usize,
 }
 
 /// State every connection thread shares.
@@ -119,7 +167,10 @@ struct Shared<P> {
     config: ServerConfig,
     metadata_frame: Vec<u8>,
     shutdown: ShutdownHandle,
-    active: AtomicUsize,
+    slots: Slots,
+    budget: Arc<ByteBudget>,
+    /// Threads answering refused clients.
+    refusing: Arc<AtomicUsize>,
     requests: AtomicUsize,
     errors: AtomicUsize,
 }
@@ -138,8 +189,12 @@ impl<P: ChunkPolicy + Send + 'static> PolicyServer<P> {
         let inputs = policy.inputs().to_vec();
         let chunk_size = policy.chunk_size();
         config.cameras = std::mem::take(&mut config.cameras).with_defaults(&inputs).map_err(ServerError::Config)?;
-        if config.max_message_size == 0 || config.max_connections == 0 {
-            return Err(ServerError::Config("max_message_size and max_connections must be at least 1".into()));
+        if config.max_message_size == 0 || config.max_connections == 0 || config.max_bytes_in_flight == 0 {
+            return Err(ServerError::Config("max_message_size, max_connections and max_bytes_in_flight must be at least 1".into()));
+        }
+        let timeouts = [config.handshake_timeout, config.frame_timeout].into_iter().chain(config.idle_timeout);
+        if timeouts.chain(config.evict_idle_after).any(|t| t.is_zero()) {
+            return Err(ServerError::Config("the handshake, frame, idle and eviction timeouts must be positive (None turns the last two off)".into()));
         }
         let (execution, rows) = match config.execution {
             None => ("chunk".to_string(), chunk_size),
@@ -172,10 +227,12 @@ impl<P: ChunkPolicy + Send + 'static> PolicyServer<P> {
             policy: Mutex::new(policy),
             inputs,
             chunk_size,
+            slots: Slots::new(config.max_connections, config.evict_idle_after),
+            budget: Arc::new(ByteBudget::new(config.max_bytes_in_flight as u64)),
+            refusing: Arc::new(AtomicUsize::new(0)),
             config,
             metadata_frame,
             shutdown: ShutdownHandle::default(),
-            active: AtomicUsize::new(0),
             requests: AtomicUsize::new(0),
             errors: AtomicUsize::new(0),
         };
@@ -198,29 +255,34 @@ impl<P: ChunkPolicy + Send + 'static> PolicyServer<P> {
     /// Serves until shut down; then finishes in-flight requests, closes every connection and returns.
     pub fn serve(self) -> Result<ServeStats, ServerError> {
         let mut threads: Vec<JoinHandle<()>> = Vec::new();
-        let mut connections = 0;
+        let mut stats = ServeStats::default();
         while !self.shared.shutdown.is_shutdown() {
             match self.listener.accept() {
                 Ok((stream, peer)) => {
                     threads.retain(|t| !t.is_finished());
-                    connections += 1;
-                    if self.shared.active.load(Ordering::SeqCst) >= self.shared.config.max_connections {
-                        let _ = stream.set_nonblocking(false);
-                        let _ = stream.set_write_timeout(Some(POLL));
-                        let _ = (&stream).write_all(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 21\r\nConnection: close\r\n\r\ntoo many connections\n");
-                        self.shared.log(&format!("{peer}: refused (already {} connections)", self.shared.config.max_connections));
-                        continue;
+                    stats.connections += 1;
+                    let (state, evicted) = match self.shared.slots.admit() {
+                        Admission::Admitted { state, evicted } => (state, evicted),
+                        Admission::Full => {
+                            stats.refused += 1;
+                            self.shared.refuse(stream, peer);
+                            continue;
+                        }
+                    };
+                    if evicted {
+                        stats.evicted += 1;
+                        self.shared.log(&format!("{peer}: all {} slots taken: closing the connection idle longest", self.shared.config.max_connections));
                     }
-                    self.shared.active.fetch_add(1, Ordering::SeqCst);
                     let shared = self.shared.clone();
+                    let slot = state.clone();
                     let spawned = std::thread::Builder::new().name(format!("maq-serve {peer}")).spawn(move || {
-                        shared.connection(stream, peer);
-                        shared.active.fetch_sub(1, Ordering::SeqCst);
+                        shared.connection(stream, peer, &slot);
+                        shared.slots.leave(&slot);
                     });
                     match spawned {
                         Ok(t) => threads.push(t),
                         Err(e) => {
-                            self.shared.active.fetch_sub(1, Ordering::SeqCst);
+                            self.shared.slots.leave(&state);
                             self.shared.log(&format!("{peer}: cannot start a thread: {e}"));
                         }
                     }
@@ -237,7 +299,9 @@ impl<P: ChunkPolicy + Send + 'static> PolicyServer<P> {
             // A panicked connection thread already dropped its client; nothing more to do for it.
             let _ = t.join();
         }
-        Ok(ServeStats { connections, requests: self.shared.requests.load(Ordering::SeqCst), errors: self.shared.errors.load(Ordering::SeqCst) })
+        stats.requests = self.shared.requests.load(Ordering::SeqCst);
+        stats.errors = self.shared.errors.load(Ordering::SeqCst);
+        Ok(stats)
     }
 }
 
@@ -248,8 +312,9 @@ fn new_executor(e: Execution, chunk_size: usize) -> Result<Box<dyn ChunkExecutor
     })
 }
 
-/// Reads an HTTP request head (through the blank line); returns it and any bytes read past it.
-fn read_http_head(stream: &mut TcpStream, shutdown: &ShutdownHandle) -> std::io::Result<(Vec<u8>, Vec<u8>)> {
+/// Reads an HTTP request head (through the blank line) within `timeout`; returns it and any bytes read
+/// past it. Gives up when the server shuts down or the connection's slot is given away.
+fn read_http_head(stream: &mut TcpStream, shutdown: &ShutdownHandle, timeout: Duration, slot: Option<&ConnState>) -> std::io::Result<(Vec<u8>, Vec<u8>)> {
     let started = Instant::now();
     let mut buf = Vec::with_capacity(1024);
     let mut chunk = [0u8; 4096];
@@ -261,8 +326,8 @@ fn read_http_head(stream: &mut TcpStream, shutdown: &ShutdownHandle) -> std::io:
         if buf.len() > MAX_HTTP_HEAD {
             return Err(std::io::Error::new(ErrorKind::InvalidData, format!("HTTP request head over {MAX_HTTP_HEAD} bytes")));
         }
-        if started.elapsed() > HANDSHAKE_TIMEOUT || shutdown.is_shutdown() {
-            return Err(std::io::Error::new(ErrorKind::TimedOut, "no complete HTTP request"));
+        if started.elapsed() > timeout || shutdown.is_shutdown() || slot.is_some_and(|s| s.evicted()) {
+            return Err(std::io::Error::new(ErrorKind::TimedOut, format!("no complete HTTP request within {:.1} s", started.elapsed().as_secs_f64())));
         }
         match stream.read(&mut chunk) {
             Ok(0) => return Err(std::io::Error::new(ErrorKind::UnexpectedEof, "closed before the HTTP request ended")),
@@ -279,6 +344,33 @@ fn http_response(stream: &mut TcpStream, status: &str, body: &str) {
     let _ = stream.flush();
 }
 
+/// Answers a client refused under load: reads its request first (closing a socket with unread input
+/// sends a reset, which the client may see before the response), answers `503` with a body, and waits
+/// briefly for the client to close. Returns once done; at most a few seconds.
+fn refuse(mut stream: TcpStream, body: &str) {
+    let _ = stream.set_nonblocking(false);
+    let _ = stream.set_read_timeout(Some(POLL));
+    let _ = stream.set_write_timeout(Some(Duration::from_secs(1)));
+    let _ = read_http_head(&mut stream, &ShutdownHandle::default(), Duration::from_secs(2), None);
+    let response = format!(
+        "HTTP/1.1 503 Service Unavailable\r\nContent-Type: text/plain\r\nRetry-After: 1\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+        body.len()
+    );
+    let _ = stream.write_all(response.as_bytes());
+    let _ = stream.flush();
+    let _ = stream.shutdown(std::net::Shutdown::Write);
+    let deadline = Instant::now() + Duration::from_secs(1);
+    let mut sink = [0u8; 4096];
+    while Instant::now() < deadline {
+        match stream.read(&mut sink) {
+            Ok(0) => break,
+            Ok(_) => {}
+            Err(e) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted) => {}
+            Err(_) => break,
+        }
+    }
+}
+
 /// What ended a connection's request loop.
 enum End {
     /// The client closed or vanished.
@@ -287,6 +379,8 @@ enum End {
     Error(String, CloseCode),
     /// Shutdown: close with 1001.
     Shutdown,
+    /// Close with this code and reason (idle, or its slot given to a new client).
+    Close(CloseCode, String),
 }
 
 impl<P: ChunkPolicy> Shared<P> {
@@ -296,51 +390,86 @@ impl<P: ChunkPolicy> Shared<P> {
         }
     }
 
-    fn connection(&self, mut stream: TcpStream, peer: SocketAddr) {
+    /// Answers a client refused because every slot is busy, on a thread of its own when few are.
+    fn refuse(&self, stream: TcpStream, peer: SocketAddr) {
+        let max = self.config.max_connections;
+        self.log(&format!("{peer}: refused (all {max} connections busy)"));
+        let body = format!("maq serve: all {max} connections are busy; try again later\n");
+        if self.refusing.fetch_add(1, Ordering::SeqCst) >= MAX_REFUSING {
+            // Too many at once: answer without reading (the client may see a reset instead).
+            self.refusing.fetch_sub(1, Ordering::SeqCst);
+            let mut stream = stream;
+            let _ = stream.set_nonblocking(false);
+            let _ = stream.set_write_timeout(Some(POLL));
+            http_response(&mut stream, "503 Service Unavailable", &body);
+            return;
+        }
+        let refusing = self.refusing.clone();
+        let spawned = std::thread::Builder::new().name(format!("maq-serve refuse {peer}")).spawn(move || {
+            refuse(stream, &body);
+            refusing.fetch_sub(1, Ordering::SeqCst);
+        });
+        if spawned.is_err() {
+            self.refusing.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+
+    /// Reads the HTTP request and answers it: `/healthz`, an error, or the websocket upgrade, for which
+    /// it returns the socket and the bytes read past the request.
+    fn handshake(&self, mut stream: TcpStream, peer: SocketAddr, slot: &ConnState) -> Option<(TcpStream, Vec<u8>)> {
         // Accepted sockets may inherit the listener's non-blocking mode on some platforms.
         let setup = stream.set_nonblocking(false).and_then(|_| stream.set_nodelay(true)).and_then(|_| stream.set_read_timeout(Some(POLL))).and_then(|_| stream.set_write_timeout(Some(WRITE_TIMEOUT)));
         if let Err(e) = setup {
             self.log(&format!("{peer}: socket setup failed: {e}"));
-            return;
+            return None;
         }
-        let (head, rest) = match read_http_head(&mut stream, &self.shutdown) {
+        let (head, rest) = match read_http_head(&mut stream, &self.shutdown, self.config.handshake_timeout, Some(slot)) {
             Ok(h) => h,
             Err(e) => {
                 self.log(&format!("{peer}: dropped: {e}"));
-                return;
+                return None;
             }
         };
         let mut headers = [httparse::EMPTY_HEADER; 64];
         let mut request = httparse::Request::new(&mut headers);
         if !matches!(request.parse(&head), Ok(httparse::Status::Complete(_))) {
             http_response(&mut stream, "400 Bad Request", "not an HTTP request\n");
-            return;
+            return None;
         }
         let header = |name: &str| request.headers.iter().find(|h| h.name.eq_ignore_ascii_case(name)).map(|h| String::from_utf8_lossy(h.value).to_string());
         if request.method == Some("GET") && request.path == Some("/healthz") {
             http_response(&mut stream, "200 OK", "OK\n");
-            return;
+            return None;
         }
         let upgrade = header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket"));
         let Some(key) = header("sec-websocket-key").filter(|_| upgrade && request.method == Some("GET")) else {
             http_response(&mut stream, "426 Upgrade Required", "this is an openpi websocket policy server: connect with a websocket client, or GET /healthz\n");
-            return;
+            return None;
         };
         if header("sec-websocket-version").as_deref() != Some("13") {
             http_response(&mut stream, "400 Bad Request", "Sec-WebSocket-Version must be 13\n");
-            return;
+            return None;
         }
         let accept = tungstenite::handshake::derive_accept_key(key.trim().as_bytes());
         let response = format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n\r\n");
-        if stream.write_all(response.as_bytes()).is_err() {
-            return;
-        }
+        stream.write_all(response.as_bytes()).ok()?;
+        Some((stream, rest))
+    }
+
+    /// A websocket over `stream` (through [`FrameStream`], which sees every byte tungstenite reads).
+    fn websocket(&self, stream: FrameStream) -> WebSocket<FrameStream> {
         let limit = self.config.max_message_size;
         // Reads in 1 MiB steps: a 480×640 camera is 0.9 MB, so one request is a few reads, not dozens.
         let ws_config = WebSocketConfig::default().max_message_size(Some(limit)).max_frame_size(Some(limit)).read_buffer_size(1 << 20);
-        let mut ws = WebSocket::from_partially_read(stream, rest, Role::Server, Some(ws_config));
+        WebSocket::from_raw_socket(stream, Role::Server, Some(ws_config))
+    }
+
+    fn connection(&self, stream: TcpStream, peer: SocketAddr, slot: &ConnState) {
+        let Some((stream, rest)) = self.handshake(stream, peer, slot) else { return };
+        let stream = FrameStream::new(stream, rest, self.budget.clone()).with_message_deadline(self.config.frame_timeout * WHOLE_REQUEST_TIMEOUTS);
+        let ws = self.websocket(stream);
         self.log(&format!("{peer}: connected"));
-        let end = self.requests(&mut ws);
+        let (mut ws, end) = self.requests(ws, slot);
         let (code, reason) = match end {
             End::Gone => {
                 self.log(&format!("{peer}: disconnected"));
@@ -353,9 +482,13 @@ impl<P: ChunkPolicy> Shared<P> {
                 if ws.send(Message::text(message)).is_err() {
                     return;
                 }
-                (code, "error: see the previous text frame")
+                (code, "error: see the previous text frame".to_string())
             }
-            End::Shutdown => (CloseCode::Away, "server shutting down"),
+            End::Shutdown => (CloseCode::Away, "server shutting down".to_string()),
+            End::Close(code, reason) => {
+                self.log(&format!("{peer}: {reason}"));
+                (code, reason)
+            }
         };
         let _ = ws.close(Some(CloseFrame { code, reason: reason.into() }));
         // Wait briefly for the client's close reply so that it sees a clean close, not a reset.
@@ -370,53 +503,93 @@ impl<P: ChunkPolicy> Shared<P> {
         self.log(&format!("{peer}: closed ({})", u16::from(code)));
     }
 
-    /// The request loop of one websocket connection.
-    fn requests(&self, ws: &mut WebSocket<TcpStream>) -> End {
+    /// Why a connection waiting for its next request is to end, if it is: its slot was given away, its
+    /// request stalled, or it has been idle too long.
+    fn expired(&self, stream: &FrameStream, slot: &ConnState) -> Option<End> {
+        if slot.evicted() {
+            return Some(End::Close(CloseCode::Again, "idle: its slot was given to a new client; reconnect".into()));
+        }
+        if let (Some(since), Some(quiet)) = (stream.partial_since(), stream.quiet_for()) {
+            let limit = self.config.frame_timeout;
+            let message = if quiet > limit {
+                Some(format!("the request stalled: no byte of it for {:.1} s", quiet.as_secs_f64()))
+            } else if since.elapsed() > limit * WHOLE_REQUEST_TIMEOUTS {
+                Some(format!("the request did not arrive whole within {:.0} s of its first byte", since.elapsed().as_secs_f64()))
+            } else {
+                None
+            };
+            if let Some(message) = message {
+                return Some(End::Error(message, CloseCode::Policy));
+            }
+        }
+        let idle = self.config.idle_timeout.filter(|t| !stream.in_message() && slot.idle_for() > *t)?;
+        Some(End::Close(CloseCode::Away, format!("idle: no request for {:.0} s", idle.as_secs_f64())))
+    }
+
+    /// The request loop of one websocket connection; returns the websocket (it may have been rebuilt) and
+    /// why the loop ended.
+    fn requests(&self, mut ws: WebSocket<FrameStream>, slot: &ConnState) -> (WebSocket<FrameStream>, End) {
         if ws.send(Message::binary(self.metadata_frame.clone())).is_err() {
-            return End::Gone;
+            return (ws, End::Gone);
         }
         let mut executor = match self.config.execution.map(|e| new_executor(e, self.chunk_size)).transpose() {
             Ok(e) => e,
-            Err(e) => return End::Error(e, CloseCode::Error),
+            Err(e) => return (ws, End::Error(e, CloseCode::Error)),
         };
         let mut prev_total_ms = None;
         loop {
             let frame = match ws.read() {
                 Ok(Message::Binary(bytes)) => bytes,
-                Ok(Message::Text(_)) => return End::Error("requests are msgpack in binary frames, not text".into(), CloseCode::Error),
+                Ok(Message::Text(_)) => return (ws, End::Error("requests are msgpack in binary frames, not text".into(), CloseCode::Error)),
                 Ok(Message::Close(_)) => {
                     // Reading on sends tungstenite's close reply and ends with ConnectionClosed.
                     while ws.read().is_ok() {}
-                    return End::Gone;
+                    return (ws, End::Gone);
                 }
                 // Pings are answered by tungstenite itself on the next read or write.
                 Ok(_) => continue,
                 Err(tungstenite::Error::Io(e)) if matches!(e.kind(), ErrorKind::WouldBlock | ErrorKind::TimedOut) => {
                     if self.shutdown.is_shutdown() {
-                        return End::Shutdown;
+                        return (ws, End::Shutdown);
                     }
+                    if let Some(end) = self.expired(ws.get_ref(), slot) {
+                        return (ws, end);
+                    }
+                    slot.set_busy(ws.get_ref().in_message());
                     continue;
                 }
                 Err(tungstenite::Error::Capacity(e)) => {
-                    return End::Error(format!("request too large ({e}); the server accepts up to {} bytes (--max-message-size)", self.config.max_message_size), CloseCode::Size)
+                    let message = format!("request too large ({e}); the server accepts up to {} bytes (--max-message-size)", self.config.max_message_size);
+                    return (ws, End::Error(message, CloseCode::Size));
                 }
-                Err(tungstenite::Error::Protocol(e)) => return End::Error(format!("websocket protocol error: {e}"), CloseCode::Protocol),
-                Err(_) => return End::Gone,
+                Err(tungstenite::Error::Protocol(e)) => return (ws, End::Error(format!("websocket protocol error: {e}"), CloseCode::Protocol)),
+                Err(_) => return (ws, End::Gone),
             };
+            slot.set_busy(true);
             let received = Instant::now();
             let reply = match self.reply(&frame, &mut executor, prev_total_ms) {
                 Ok(r) => r,
-                Err(e) => return End::Error(e, CloseCode::Error),
+                Err(e) => return (ws, End::Error(e, CloseCode::Error)),
             };
+            let large = frame.len() as u64 >= LARGE_FRAME;
             drop(frame);
             if ws.send(Message::binary(reply)).is_err() {
-                return End::Gone;
+                return (ws, End::Gone);
             }
+            ws.get_mut().release();
+            if large {
+                // tungstenite keeps a buffer the size of the largest frame for as long as the connection
+                // lasts; between messages it holds no bytes (FrameStream stops at message ends), so the
+                // websocket can be rebuilt around the socket and the buffer returned.
+                ws = self.websocket(ws.into_inner());
+            }
+            slot.touch();
+            slot.set_busy(ws.get_ref().in_message());
             self.requests.fetch_add(1, Ordering::SeqCst);
             prev_total_ms = Some(received.elapsed().as_secs_f64() * 1e3);
             // A client sending back to back never lets the read time out: look at the flag here too.
             if self.shutdown.is_shutdown() {
-                return End::Shutdown;
+                return (ws, End::Shutdown);
             }
         }
     }
