@@ -1,6 +1,7 @@
 //! `maq serve`: a checkpoint behind openpi's websocket policy protocol (see `maq_eval::server`).
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use anyhow::Context;
 use clap::Args;
@@ -55,14 +56,39 @@ pub struct ServeArgs {
     /// Largest request accepted, in MiB
     #[arg(long, default_value_t = 64)]
     max_message_size: usize,
-    /// Clients served at once (more are refused with 503); the model serves them in turn
+    /// Clients served at once; the model serves them in turn. A client over the limit takes the slot of the
+    /// longest-idle connection if that one has idled --evict-idle-after seconds, else gets a 503
     #[arg(long, default_value_t = 16)]
     max_connections: usize,
+    /// Seconds the HTTP upgrade request may take to arrive
+    #[arg(long, default_value_t = 10.0, value_parser = parse_seconds)]
+    handshake_timeout: f64,
+    /// Seconds a request that has begun may go without a byte (a client stalled mid-frame is closed, 1008)
+    #[arg(long, default_value_t = 10.0, value_parser = parse_seconds)]
+    frame_timeout: f64,
+    /// Close a connection that sent no request for this many seconds (1001); 0 = never
+    #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
+    idle_timeout: f64,
+    /// At the connection limit, a new client replaces the longest-idle connection once it has idled this many
+    /// seconds (closed with 1013, try again later); 0 = never (new clients get 503)
+    #[arg(long, default_value_t = 5.0, value_parser = parse_seconds)]
+    evict_idle_after: f64,
+    /// MiB of large request frames (≥ 1 MiB) held at once over all connections; larger ones wait their turn
+    #[arg(long, default_value_t = 256)]
+    max_mib_in_flight: usize,
     /// No per-connection log lines on stderr
     #[arg(long)]
     quiet: bool,
     #[command(flatten)]
     runtime: RuntimeArgs,
+}
+
+/// Seconds, non-negative and finite (at most a day).
+fn parse_seconds(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(s) if (0.0..=86_400.0).contains(&s) => Ok(s),
+        _ => Err(format!("'{text}' is not a number of seconds from 0 to 86400")),
+    }
 }
 
 pub fn run(args: ServeArgs, cli: &Cli) -> anyhow::Result<()> {
@@ -96,6 +122,11 @@ pub fn run(args: ServeArgs, cli: &Cli) -> anyhow::Result<()> {
         max_message_size: args.max_message_size.checked_mul(1 << 20).context("--max-message-size is too large")?,
         max_connections: args.max_connections,
         log: !args.quiet,
+        handshake_timeout: Duration::from_secs_f64(args.handshake_timeout),
+        frame_timeout: Duration::from_secs_f64(args.frame_timeout),
+        idle_timeout: (args.idle_timeout > 0.0).then(|| Duration::from_secs_f64(args.idle_timeout)),
+        evict_idle_after: (args.evict_idle_after > 0.0).then(|| Duration::from_secs_f64(args.evict_idle_after)),
+        max_bytes_in_flight: args.max_mib_in_flight.checked_mul(1 << 20).context("--max-mib-in-flight is too large")?,
     };
     let server = PolicyServer::bind(policy, config, rmpv::Value::Map(metadata)).context("cannot start the server")?;
     let addr = server.local_addr()?;

@@ -10,6 +10,7 @@ pub mod demos;
 pub mod executor;
 pub mod plot;
 pub mod rollout;
+pub mod scripted;
 pub mod server;
 pub mod sim;
 pub mod trace;
@@ -20,6 +21,7 @@ pub use plot::{
 };
 pub use server::{CameraMap, PolicyServer, ServeStats, ServerConfig, ServerError, ShutdownHandle};
 pub use rollout::{EpisodeOutcome, Execution, RolloutConfig, TaskReport};
+pub use scripted::FnPolicy;
 pub use trace::{RoutingTrace, StageAgreement, TraceRow};
 
 #[derive(Debug, thiserror::Error)]

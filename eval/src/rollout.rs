@@ -281,43 +281,20 @@ mod tests {
         assert_eq!(bootstrap_mean_interval(&[3.0; 4], 0), (3.0, 3.0));
     }
 
-    /// A policy that commands the arms to stay where they are.
-    struct HoldStill {
-        spec: maq::PolicySpec,
-        queries: maq::PlaceholderQueries,
-    }
-
-    impl Policy for HoldStill {
-        fn spec(&self) -> &maq::PolicySpec {
-            &self.spec
-        }
-        fn query_provider(&self) -> &dyn maq::QueryProvider {
-            &self.queries
-        }
-        fn forward(&self, batch: &Batch, _mode: maq::Mode) -> maq::Result<maq::PolicyOutput> {
-            // Chunk = the current state; gates favour query 1.
+    /// A policy that commands the arms to stay where they are: chunk = the current state; gates favour
+    /// query 1.
+    fn hold_still(inputs: Vec<Feature>) -> crate::FnPolicy<impl Fn(&Batch) -> crate::scripted::ScriptOutput + Send + Sync> {
+        crate::FnPolicy::new(inputs, 1, ACTION_DIM, |batch: &Batch| {
             let state = batch.get(STATE)?.clone();
             let b = state.dim(0)?;
-            let gates = Tensor::from_vec([0.2f32, 0.8].repeat(b), (b, 2), &Device::Cpu)?;
-            let routing = maq::Routing { logits: gates.clone(), gates, temperature: 1.0 };
-            Ok(maq::PolicyOutput { actions: state.unsqueeze(1)?, routing: Some(routing), losses: Vec::new() })
-        }
-        fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
-            Ok(actions.clone())
-        }
-        fn trainable_groups(&self) -> Vec<maq::TrainableGroup> {
-            Vec::new()
-        }
-        fn save(&self, _dir: &std::path::Path) -> maq::Result<()> {
-            Err(maq::Error::Config("a test policy".into()))
-        }
+            Ok((state.unsqueeze(1)?, Some(Tensor::from_vec([0.2f32, 0.8].repeat(b), (b, 2), &Device::Cpu)?)))
+        })
     }
 
     #[test]
     fn a_policy_that_holds_still_fails_and_its_gates_are_traced() {
         let inputs = crate::demos::sim_features(None).into_iter().filter(|f| f.kind != maq::FeatureKind::Action).collect();
-        let spec = maq::PolicySpec { backbone: "hold-still".into(), inputs, action_dim: ACTION_DIM, chunk_size: 1 };
-        let policy = HoldStill { spec, queries: maq::PlaceholderQueries::zeros(1, 2, candle_core::DType::F32, &Device::Cpu) };
+        let policy = hold_still(inputs);
         let cfg = RolloutConfig { task: Task::TransferCube, episodes: 5, seed: 0, execution: Execution::OpenLoop(1), parallel: 2, first_episode: 0 };
         let mut trace = RoutingTrace::default();
         let mut done = Vec::new();

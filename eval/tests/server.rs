@@ -5,49 +5,24 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::Duration;
 
-use candle_core::{DType, Device, Tensor};
-use maq::{Batch, Feature, FeatureKind, Mode, PlaceholderQueries, Policy, PolicyOutput, PolicySpec, QueryProvider, Routing, TrainableGroup};
+use candle_core::{Device, Tensor};
+use maq::{Batch, Feature, FeatureKind};
 use maq_eval::server::{PolicyServer, ServerConfig};
-use maq_eval::{Execution, ServerError};
+use maq_eval::{Execution, FnPolicy, ServerError};
 use tungstenite::Message;
 
 /// Chunk row t = state + t, gates (0.25, 0.75): easy to check through the wire.
-struct Offsets {
-    spec: PolicySpec,
-    queries: PlaceholderQueries,
-}
+struct Offsets;
 
 impl Offsets {
     #[allow(clippy::new_ret_no_self)]
-    fn new() -> Box<dyn Policy> {
+    fn new() -> Box<dyn maq::Policy> {
         let inputs = vec![Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![2] }];
-        let spec = PolicySpec { backbone: "offsets".into(), inputs, action_dim: 2, chunk_size: 4 };
-        Box::new(Self { spec, queries: PlaceholderQueries::zeros(4, 2, DType::F32, &Device::Cpu) })
-    }
-}
-
-impl Policy for Offsets {
-    fn spec(&self) -> &PolicySpec {
-        &self.spec
-    }
-    fn query_provider(&self) -> &dyn QueryProvider {
-        &self.queries
-    }
-    fn forward(&self, batch: &Batch, _mode: Mode) -> maq::Result<PolicyOutput> {
-        let state = batch.get("observation.state")?.to_vec2::<f32>()?;
-        let rows: Vec<f32> = (0..4).flat_map(|t| state[0].iter().map(move |s| s + t as f32)).collect();
-        let gates = Tensor::new(&[[0.25f32, 0.75]], &Device::Cpu)?;
-        let routing = Routing { logits: gates.clone(), gates, temperature: 1.0 };
-        Ok(PolicyOutput { actions: Tensor::from_vec(rows, (1, 4, 2), &Device::Cpu)?, routing: Some(routing), losses: Vec::new() })
-    }
-    fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
-        Ok(actions.clone())
-    }
-    fn trainable_groups(&self) -> Vec<TrainableGroup> {
-        Vec::new()
-    }
-    fn save(&self, _dir: &std::path::Path) -> maq::Result<()> {
-        Err(maq::Error::Config("a test policy".into()))
+        Box::new(FnPolicy::new(inputs, 4, 2, |batch: &Batch| {
+            let state = batch.get("observation.state")?.to_vec2::<f32>()?;
+            let rows: Vec<f32> = (0..4).flat_map(|t| state[0].iter().map(move |s| s + t as f32)).collect();
+            Ok((Tensor::from_vec(rows, (1, 4, 2), &Device::Cpu)?, Some(Tensor::new(&[[0.25f32, 0.75]], &Device::Cpu)?)))
+        }))
     }
 }
 

@@ -11,12 +11,14 @@
 //! - the temperature schedule and load-balancing loss;
 //! - the [`Policy`] trait and the [`Backbone`] trait an adapter crate exports once (the command's registry);
 //! - shared, differentiable model blocks in [`nn`], training utilities in [`train`], parameter audits and
-//!   seeded initialization in [`params`], atomic file writes in [`io`].
+//!   seeded initialization in [`params`], atomic file writes in [`io`], checkpoint checks (safetensors headers,
+//!   expected shapes, finiteness) in [`weights`], seeded mutation fuzzing for the readers' tests in [`fuzzing`].
 
 pub mod backbone;
 pub mod balance;
 pub mod device;
 pub mod error;
+pub mod fuzzing;
 pub mod io;
 pub mod normalize;
 pub mod nn;
@@ -27,6 +29,7 @@ pub mod router;
 pub mod schedule;
 pub mod train;
 pub mod trainer;
+pub mod weights;
 
 pub use backbone::{
     preset_name, Backbone, BackboneOption, BackboneOptions, DatasetSummary, LoadRequest, LoraRequest, ModelRequest, OptionKind, Preset,
@@ -46,3 +49,4 @@ pub use query::{
 };
 pub use router::{LatentPoolingRouter, MeanPoolingRouter, Router, RouterConfig, TokenPreservingRouter};
 pub use schedule::{LrSchedule, TemperatureSchedule};
+pub use weights::SafetensorsHeader;

@@ -3,7 +3,7 @@
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{
@@ -32,6 +32,9 @@ pub struct ActPolicy {
     act: ActModel,
     cfg: ActConfig,
     normalizer: Normalizer,
+    /// Un-normalizes predicted actions: LeRobot's postprocessor statistics, which may differ from the
+    /// preprocessor's; the same as `normalizer` for policies built here.
+    unnormalizer: Normalizer,
     spec: PolicySpec,
     /// Every tensor of the network (trainable ones and frozen buffers), named as under `model.`.
     varmap: VarMap,
@@ -51,7 +54,7 @@ impl ActPolicy {
             action_dim: cfg.action_dim(),
             chunk_size: cfg.chunk_size,
         };
-        Ok(Self { act, cfg, normalizer, spec, varmap, frozen, device })
+        Ok(Self { act, cfg, unnormalizer: normalizer.clone(), normalizer, spec, varmap, frozen, device })
     }
 
     /// A freshly initialized policy (weights from `seed`) with the given normalization.
@@ -61,37 +64,23 @@ impl ActPolicy {
         Self::from_varmap(cfg, normalizer, varmap, vb)
     }
 
-    /// Loads a LeRobot ACT policy directory or a `maq` ACT checkpoint. Every network tensor must be in the
-    /// file with its shape, and the file may hold nothing else but buffers and normalization statistics.
+    /// Loads a LeRobot ACT policy directory or a `maq` ACT checkpoint. The config is checked against the
+    /// weights file's header before any tensor is read; every network tensor must be in the file with its
+    /// shape and finite, and the file may hold nothing else but buffers and normalization statistics.
+    /// Actions are un-normalized with the postprocessor's statistics (or `unnormalize_outputs.*`), as LeRobot does.
     pub fn load_dir(path: &Path, device: &Device) -> crate::Result<Self> {
         let dir = checkpoint::resolve_dir(path);
         let cfg = checkpoint::read_config(&dir)?;
-        let weights = checkpoint::read_weights(&dir, device)?;
+        let weights = checkpoint::read_checked_weights(&dir, &cfg, device)?;
         let normalizer = checkpoint::read_normalizer(&dir, &cfg, &weights, device)?;
+        let unnormalizer = checkpoint::read_unnormalizer(&dir, &cfg, &weights, device)?;
         let model_path = dir.join(checkpoint::MODEL_FILE);
-        // The names the network asks for, from its real constructor on the shape recorder.
-        let (_, expected) = maq::ParamCount::record(DType::F32, |vb| ActModel::new(&cfg, vb).map_err(|e| maq::Error::Config(e.to_string())))?;
-        let expected = expected.shapes();
-        let mut missing: Vec<&String> = expected.keys().filter(|n| !weights.contains_key(&format!("model.{n}"))).collect();
-        missing.sort();
-        if !missing.is_empty() {
-            return Err(Error::Checkpoint { path: model_path, message: format!("missing tensors: {missing:?}") });
-        }
-        let mut unexpected: Vec<&String> =
-            weights.keys().filter(|k| !is_auxiliary_key(k) && !k.strip_prefix("model.").is_some_and(|n| expected.contains_key(n))).collect();
-        unexpected.sort();
-        if !unexpected.is_empty() {
-            return Err(Error::Checkpoint { path: model_path, message: format!("unexpected tensors (another architecture?): {unexpected:?}") });
-        }
         let varmap = VarMap::new();
-        {
-            let mut data = varmap.data().lock().expect("varmap lock");
-            for name in expected.keys() {
-                data.insert(name.clone(), Var::from_tensor(&weights[&format!("model.{name}")].to_dtype(DType::F32)?)?);
-            }
-        }
+        let network = weights.iter().filter(|(k, _)| !is_auxiliary_key(k)).filter_map(|(k, t)| Some((k.strip_prefix("model.")?.to_string(), t)));
+        maq::weights::insert_f32_vars(&varmap, network)?;
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
-        Self::from_varmap(cfg, normalizer, varmap, vb).map_err(|e| checkpoint_path(&model_path, e))
+        let policy = Self::from_varmap(cfg, normalizer, varmap, vb).map_err(|e| checkpoint_path(&model_path, e))?;
+        Ok(Self { unnormalizer, ..policy })
     }
 
     pub fn config(&self) -> &ActConfig {
@@ -105,6 +94,11 @@ impl ActPolicy {
 
     pub fn normalizer(&self) -> &Normalizer {
         &self.normalizer
+    }
+
+    /// The normalizer predicted actions are un-normalized with.
+    pub fn unnormalizer(&self) -> &Normalizer {
+        &self.unnormalizer
     }
 
     pub fn network(&self) -> &ActModel {
@@ -183,7 +177,7 @@ impl ActPolicy {
         }
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
         maq::io::save_safetensors(&tensors, &dir.join(checkpoint::MODEL_FILE))?;
-        checkpoint::write_processors(dir, &cfg, &self.normalizer)?;
+        checkpoint::write_processors(dir, &cfg, &self.normalizer, &self.unnormalizer)?;
         maq::io::write_json(&cfg, &dir.join(checkpoint::CONFIG_FILE))?;
         Ok(())
     }
@@ -203,7 +197,7 @@ impl Policy for ActPolicy {
     }
 
     fn unnormalize_actions(&self, actions: &Tensor) -> maq::Result<Tensor> {
-        self.normalizer.unnormalize(self.action_name(), actions)
+        self.unnormalizer.unnormalize(self.action_name(), actions)
     }
 
     /// LeRobot's optimizer groups: the vision backbone (`lr_backbone`) and everything else.
