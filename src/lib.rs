@@ -131,8 +131,9 @@ pub fn run(backbones: &[&dyn Backbone], args: impl IntoIterator<Item = impl Into
     let matches = command(&registry).try_get_matches_from(args).unwrap_or_else(|e| e.exit());
     let options = backbone_options(&registry, &matches);
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
-    if !matches!(cli.command, Command::Serve(_)) {
-        process::exit_quietly_on_closed_stdout();
+    match cli.command {
+        Command::Serve(_) => process::return_freed_memory(),
+        _ => process::exit_quietly_on_closed_stdout(),
     }
     let ctx = Context { registry, options };
     match cli.command {

@@ -35,6 +35,14 @@ fn keep_freed_memory() {
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
 }
 
+/// mimalloc's default again (purge freed memory after 10 ms), for `maq serve`: a server idles between
+/// requests, and a burst of large frames must not stay resident after it (issue 14: 1.45 GB idle after 16
+/// concurrent 60 MiB frames), while its forward passes are few enough that page faults do not matter.
+pub fn return_freed_memory() {
+    // SAFETY: as in keep_freed_memory.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, 10) }
+}
+
 /// Leaves the parallel work to rayon's pool (gemm and maq's own CPU kernels) unless the user sets
 /// `CANDLE_NUM_THREADS`. candle runs its element-wise ops on a second pool whose workers spin for a while
 /// after each op, so with both pools at full size twice as many threads as cores compete. Measured on this

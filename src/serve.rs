@@ -66,8 +66,9 @@ pub struct ServeArgs {
     /// Seconds a request that has begun may go without a byte (a client stalled mid-frame is closed, 1008)
     #[arg(long, default_value_t = 10.0, value_parser = parse_seconds)]
     frame_timeout: f64,
-    /// Close a connection that sent no request for this many seconds (1001); 0 = never
-    #[arg(long, default_value_t = 60.0, value_parser = parse_seconds)]
+    /// Close a connection that sent no request for this many seconds (1001); 0 = never. Clients between
+    /// episodes idle; at the connection limit the longest-idle one gives way anyway (--evict-idle-after)
+    #[arg(long, default_value_t = 600.0, value_parser = parse_seconds)]
     idle_timeout: f64,
     /// At the connection limit, a new client replaces the longest-idle connection once it has idled this many
     /// seconds (closed with 1013, try again later); 0 = never (new clients get 503)

@@ -44,10 +44,10 @@ pub struct TrainArgs {
     #[arg(long)]
     steps: Option<usize>,
     /// Samples per micro-batch
-    #[arg(long, default_value_t = 8)]
+    #[arg(long, default_value_t = 8, value_parser = at_least_one)]
     batch_size: usize,
     /// Micro-batches whose gradients add up to one optimizer step
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = at_least_one)]
     grad_accum: usize,
     /// Learning rate [default: the backbone's reference recipe (ACT: the config's optimizer_lr)]
     #[arg(long)]
@@ -95,6 +95,13 @@ pub struct TrainArgs {
     merge: bool,
     #[command(flatten)]
     runtime: RuntimeArgs,
+}
+
+fn at_least_one(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!("'{text}' is not a whole number of at least 1")),
+    }
 }
 
 /// Flags that override the backbone's recipe.

@@ -127,7 +127,7 @@ impl Default for ServerConfig {
             log: true,
             handshake_timeout: Duration::from_secs(10),
             frame_timeout: Duration::from_secs(10),
-            idle_timeout: Some(Duration::from_secs(60)),
+            idle_timeout: Some(Duration::from_secs(600)),
             evict_idle_after: Some(Duration::from_secs(5)),
             max_bytes_in_flight: 256 << 20,
         }
