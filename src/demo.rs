@@ -129,6 +129,7 @@ pub fn run(args: DemoArgs, cli: &Cli) -> anyhow::Result<()> {
             resume: false,
             overrides: RecipeOverrides::default(),
             out: args.out.join(&name),
+            validation: None,
         };
         if maq::trainer::holds_run(&job.out) {
             // The demo owns its output directory: a rerun replaces its own earlier runs.

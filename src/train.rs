@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use clap::Args;
-use maq::trainer::{latest_checkpoint, Start, Trainer, TrainerConfig};
+use maq::trainer::{latest_checkpoint, Start, Trainer, TrainerConfig, Validation};
 use maq::{Backbone, DatasetSummary, LoraRequest, LrSchedule, Policy, Runtime, TrainRequest, TrainingRecipe};
 use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
 
@@ -34,6 +34,17 @@ pub struct TrainArgs {
     /// e.g. one demo file per task
     #[arg(long, required = true)]
     dataset: Vec<PathBuf>,
+    /// Held-out dataset (same features; repeat it for several files): its L1 in inference mode is measured
+    /// every --val-every steps and after the last, as `val_l1` in metrics.csv. The normalization statistics
+    /// stay the training set's
+    #[arg(long)]
+    val_dataset: Vec<PathBuf>,
+    /// Measure the validation L1 every this many steps
+    #[arg(long, value_name = "N", default_value_t = 500, requires = "val_dataset", value_parser = clap::value_parser!(u64).range(1..))]
+    val_every: u64,
+    /// Validate on the chunks starting at every K-th frame of each held-out episode (1: every frame)
+    #[arg(long, value_name = "K", default_value_t = 1, requires = "val_dataset", value_parser = clap::value_parser!(u64).range(1..))]
+    val_stride: u64,
     /// Frame rate to align a foreign MCAP recording on (files written by maq and LeRobot datasets carry theirs)
     #[arg(long)]
     fps: Option<f64>,
@@ -142,6 +153,16 @@ pub struct TrainJob<'a> {
     pub resume: bool,
     pub overrides: RecipeOverrides,
     pub out: PathBuf,
+    /// A held-out set to measure during the run.
+    pub validation: Option<ValidationJob>,
+}
+
+/// A held-out dataset, measured every `every` steps on the chunks starting at every `stride`-th frame.
+pub struct ValidationJob {
+    pub dataset: Arc<dyn EpisodeDataset>,
+    pub name: String,
+    pub every: usize,
+    pub stride: usize,
 }
 
 /// What a run did.
@@ -163,6 +184,9 @@ fn run_settings(job: &TrainJob) -> BTreeMap<String, String> {
         ("grad_accum".to_string(), job.grad_accum.to_string()),
     ]);
     settings.insert("lora".into(), job.lora.map(|l| format!("r {} alpha {} dropout {}", l.rank, l.alpha, l.dropout)).unwrap_or_else(|| "none".into()));
+    // metrics.csv has a val_l1 column exactly when validating, so a resumed run must validate alike.
+    let validation = job.validation.as_ref().map(|v| format!("{} every {} stride {}", v.name, v.every, v.stride));
+    settings.insert("validation".into(), validation.unwrap_or_else(|| "none".into()));
     settings
 }
 
@@ -251,7 +275,13 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     };
     let chunk_size = policy.spec().chunk_size;
     let mut sampler = ChunkSampler::new(job.dataset.clone(), chunk_size, job.batch_size, job.seed)?;
-    let trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
+    let mut trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
+    if let Some(v) = &job.validation {
+        let stats = FeatureStats::flat(&compute_stats(v.dataset.as_ref())?)?;
+        check_dataset_fits(policy.as_ref(), &DatasetSummary { name: &v.name, features: v.dataset.features(), stats: &stats })?;
+        let batches = ChunkSampler::new(v.dataset.clone(), chunk_size, job.batch_size, 0)?.every_chunk(v.stride)?;
+        trainer = trainer.with_validation(Validation { batches, every: v.every })?;
+    }
     let start_step = if resumed { latest_checkpoint(&job.out)?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
     let progress = Progress::new(label, steps as u64, start_step as u64, "steps");
     let started = Instant::now();
@@ -261,6 +291,9 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
         let terms: Vec<String> = r.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
         progress.set_message(format!("loss {:.4} ({})", r.loss, terms.join(", ")));
         progress.inc(1);
+        if let Some(v) = r.val_l1 {
+            progress.println(format!("{label} step {}: validation L1 {v:.4}", r.step + 1));
+        }
         if let Some(dir) = &r.checkpoint {
             progress.println(format!("{label} step {}: checkpoint {}", r.step + 1, dir.display()));
         }
@@ -310,6 +343,15 @@ pub fn run(args: TrainArgs, cli: &Cli, lora_required: bool) -> anyhow::Result<()
         move_run_aside(&args.out)?;
     }
     let dataset = crate::data::open_datasets(&args.dataset, args.fps)?;
+    let validation = match args.val_dataset.as_slice() {
+        [] => None,
+        files => Some(ValidationJob {
+            dataset: crate::data::open_datasets(files, args.fps)?,
+            name: files.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + "),
+            every: args.val_every as usize,
+            stride: args.val_stride as usize,
+        }),
+    };
     let job = TrainJob {
         backbone,
         model: args.model.request(&cli.options, args.chunk_size),
@@ -332,6 +374,7 @@ pub fn run(args: TrainArgs, cli: &Cli, lora_required: bool) -> anyhow::Result<()
             lr_decay_every: args.lr_decay_every,
         },
         out: args.out.clone(),
+        validation,
     };
     let label = if lora_required { "finetune" } else { "train" };
     let trained = train(&job, label)?;

@@ -171,3 +171,100 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     let e = err(maq(&["data", "generate", "--episodes", "1", "--image", "none", "--out", data.to_str().unwrap()]));
     assert!(e.contains("--overwrite"), "{e}");
 }
+
+/// State + object-state episodes `first..first + n` (20 frames): the action is a smooth function of the
+/// observation, so a policy trained on some episodes predicts held-out ones better as it trains.
+fn state_dataset(first: usize, n: usize) -> InMemoryDataset {
+    let features = vec![
+        Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![2] },
+        Feature { name: "observation.environment_state".into(), kind: FeatureKind::Env, shape: vec![2] },
+        Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![2] },
+    ];
+    let episodes = (first..first + n)
+        .map(|e| {
+            let frames = 20;
+            let goal = [(e as f32 * 0.9).sin(), (e as f32 * 1.3).cos()];
+            let state: Vec<f32> = (0..frames).flat_map(|t| [goal[0] * t as f32 / 20.0, goal[1] * t as f32 / 20.0]).collect();
+            let env: Vec<f32> = (0..frames).flat_map(|_| goal).collect();
+            let action: Vec<f32> = state.chunks(2).flat_map(|s| [s[0] + 0.1 * goal[0], s[1] + 0.1 * goal[1]]).collect();
+            Episode {
+                frames,
+                task: None,
+                stages: None,
+                values: vec![
+                    ("observation.state".into(), FrameValues::F32(state)),
+                    ("observation.environment_state".into(), FrameValues::F32(env)),
+                    ("action".into(), FrameValues::F32(action)),
+                ],
+            }
+        })
+        .collect();
+    InMemoryDataset::new(features, 50.0, episodes).unwrap()
+}
+
+/// `--val-dataset`: the held-out L1 lands in metrics.csv every --val-every steps and after the last, falls as
+/// the policy learns, is printed, binds --resume, and `maq inspect metrics` plots and summarizes it.
+#[test]
+fn validation_l1_is_measured_resumed_alike_and_plotted() {
+    let dir = tempfile::tempdir().unwrap();
+    let (train_a, train_b, val) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"), dir.path().join("val.mcap"));
+    write_mcap(&train_a, &state_dataset(0, 4)).unwrap();
+    write_mcap(&train_b, &state_dataset(4, 4)).unwrap();
+    write_mcap(&val, &state_dataset(8, 2)).unwrap();
+    let config = dir.path().join("act.json");
+    std::fs::write(&config, r#"{"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "n_decoder_layers": 1,
+        "n_vae_encoder_layers": 1, "latent_dim": 4, "chunk_size": 4, "n_action_steps": 4, "optimizer_lr": 0.001, "dropout": 0.0}"#).unwrap();
+    let out = dir.path().join("run");
+    let train = |steps: &str, extra: &[&str]| {
+        let base = ["train", "--dataset", train_a.to_str().unwrap(), "--dataset", train_b.to_str().unwrap(), "--config", config.to_str().unwrap(),
+            "--out", out.to_str().unwrap(), "--steps", steps, "--batch-size", "8", "--checkpoint-every", "20"];
+        maq(&[&base[..], extra].concat())
+    };
+    let with_val = ["--val-dataset", val.to_str().unwrap(), "--val-every", "20", "--val-stride", "3"];
+    let res = train("50", &with_val);
+    let stderr = String::from_utf8_lossy(&res.stderr).into_owned();
+    assert!(res.status.success(), "{stderr}");
+    assert!(stderr.contains("train step 20: validation L1 "), "{stderr}");
+    let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    assert_eq!(header.last(), Some(&"val_l1"), "{header:?}");
+    let val_rows: Vec<(usize, f64)> = csv
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (!f[header.len() - 1].is_empty()).then(|| (f[0].parse::<usize>().unwrap() + 1, f[header.len() - 1].parse::<f64>().unwrap()))
+        })
+        .collect();
+    assert_eq!(val_rows.iter().map(|(s, _)| *s).collect::<Vec<_>>(), [20, 40, 50], "every 20 steps and after the last");
+    assert!(val_rows.iter().all(|(_, v)| v.is_finite() && *v > 0.0), "{val_rows:?}");
+    assert!(val_rows[2].1 < val_rows[0].1, "the held-out L1 did not fall: {val_rows:?}");
+
+    // A resumed run must validate as it started; with the same flags it continues the curve.
+    let e = String::from_utf8_lossy(&train("60", &["--resume"]).stderr).into_owned();
+    assert!(e.contains("validation was") && e.contains("now none"), "{e}");
+    let res = train("60", &[&with_val[..], &["--resume"]].concat());
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    let csv = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 61);
+    assert!(!csv.lines().last().unwrap().ends_with(','), "the last step is validated");
+
+    // Held-out files must carry what the policy reads.
+    let wrong = dir.path().join("wrong.mcap");
+    write_mcap(&wrong, &dataset()).unwrap();
+    let other = dir.path().join("other");
+    let e = maq(&["train", "--dataset", train_a.to_str().unwrap(), "--config", config.to_str().unwrap(), "--out", other.to_str().unwrap(), "--steps", "2", "--val-dataset", wrong.to_str().unwrap()]);
+    let e = String::from_utf8_lossy(&e.stderr).into_owned();
+    assert!(e.contains("wrong.mcap") && e.contains("observation.environment_state"), "{e}");
+    let e = String::from_utf8_lossy(&maq(&["train", "--dataset", train_a.to_str().unwrap(), "--out", "x", "--val-every", "5"]).stderr).into_owned();
+    assert!(e.contains("--val-dataset"), "--val-every needs --val-dataset: {e}");
+
+    // The curves: one PNG, and per run the validation summary.
+    let plots = dir.path().join("plots");
+    let res = maq(&["inspect", "metrics", "--metrics", out.to_str().unwrap(), "--out", plots.to_str().unwrap(), "--window", "10"]);
+    let stderr = String::from_utf8_lossy(&res.stderr).into_owned();
+    assert!(res.status.success(), "{stderr}");
+    assert_eq!(String::from_utf8_lossy(&res.stdout).trim(), plots.join("loss_curves.png").display().to_string());
+    assert_eq!(image::image_dimensions(plots.join("loss_curves.png")).unwrap(), (900, 460));
+    assert!(stderr.starts_with("run: 60 steps, training l1 ") && stderr.contains("validation L1 best") && stderr.contains("flat (within 5 % of best) from step"), "{stderr}");
+}

@@ -52,6 +52,20 @@ impl ChunkSampler {
     pub fn sample(&self, step: usize) -> Result<Batch> {
         self.core.sample(step)
     }
+
+    /// A fixed evaluation set: the chunks starting at frames 0, `stride`, 2·`stride`, … of every episode,
+    /// in order, as batches of at most the batch size (the last may be smaller). The same dataset gives the
+    /// same batches whatever the seed, so a validation loss computed on them is comparable across steps and runs.
+    pub fn every_chunk(&self, stride: usize) -> Result<Vec<Batch>> {
+        if stride == 0 {
+            return Err(Error::Invalid("the chunk stride must be positive".into()));
+        }
+        let core = &self.core;
+        let picks: Vec<(usize, usize)> = (0..core.offsets.len() - 1)
+            .flat_map(|e| (0..core.offsets[e + 1] - core.offsets[e]).step_by(stride).map(move |t| (e, t)))
+            .collect();
+        picks.chunks(core.batch_size).map(|p| core.batch_of(p)).collect()
+    }
 }
 
 impl SamplerCore {
@@ -68,12 +82,18 @@ impl SamplerCore {
     fn sample(&self, step: usize) -> Result<Batch> {
         let mut rng = rand::rngs::StdRng::seed_from_u64(self.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ step as u64);
         let picks: Vec<(usize, usize)> = (0..self.batch_size).map(|_| self.locate(rng.random_range(0..self.total_frames()))).collect();
+        self.batch_of(&picks)
+    }
+
+    /// The batch of the chunks starting at `picks` (episode, frame).
+    fn batch_of(&self, picks: &[(usize, usize)]) -> Result<Batch> {
+        let batch_size = picks.len();
         let episodes: Vec<Arc<Episode>> = picks.iter().map(|(e, _)| self.dataset.episode(*e)).collect::<Result<_>>()?;
         let mut batch = Batch::new();
         for f in self.dataset.features() {
             let per_frame: usize = f.shape.iter().product();
             let frames = if f.kind == FeatureKind::Action { self.chunk_size } else { 1 };
-            let mut data = Vec::with_capacity(self.batch_size * frames * per_frame);
+            let mut data = Vec::with_capacity(batch_size * frames * per_frame);
             for ((_, t), ep) in picks.iter().zip(&episodes) {
                 let values = &ep.values.iter().find(|(n, _)| *n == f.name).expect("validated feature").1;
                 for k in 0..frames {
@@ -86,7 +106,7 @@ impl SamplerCore {
                     }
                 }
             }
-            let mut shape = vec![self.batch_size];
+            let mut shape = vec![batch_size];
             if f.kind == FeatureKind::Action {
                 shape.push(self.chunk_size);
             }
@@ -98,7 +118,7 @@ impl SamplerCore {
                     .zip(&episodes)
                     .flat_map(|((_, t), ep)| (0..self.chunk_size).map(move |k| (t + k >= ep.frames) as u8))
                     .collect();
-                batch = batch.with("action_is_pad", Tensor::from_vec(pad, (self.batch_size, self.chunk_size), &self.device)?);
+                batch = batch.with("action_is_pad", Tensor::from_vec(pad, (batch_size, self.chunk_size), &self.device)?);
             }
         }
         batch.instructions = episodes.iter().map(|e| e.task.clone().unwrap_or_default()).collect();

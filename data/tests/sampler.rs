@@ -58,6 +58,33 @@ fn chunks_are_consistent_padded_and_deterministic() -> Result<(), Box<dyn std::e
     Ok(())
 }
 
+/// The validation set: every `stride`-th start of every episode, in order, in batches of the batch size
+/// (the last one short), padded like training chunks, and independent of the seed.
+#[test]
+fn every_chunk_is_a_fixed_ordered_set() -> Result<(), Box<dyn std::error::Error>> {
+    let ds = Arc::new(InMemoryDataset::new(features(), 50.0, vec![episode(0, 3), episode(1, 7)])?);
+    let batches = ChunkSampler::new(ds.clone(), 4, 3, 9)?.every_chunk(2)?;
+    // Starts: episode 0 at 0, 2; episode 1 at 0, 2, 4, 6 → 6 chunks in batches of 3.
+    assert_eq!(batches.len(), 2);
+    let mut states: Vec<f32> = Vec::new();
+    for b in &batches {
+        states.extend(b.get("observation.state")?.flatten_all()?.to_vec1::<f32>()?);
+    }
+    assert_eq!(states, [0.0, 2.0, 100.0, 102.0, 104.0, 106.0]);
+    let last = &batches[1];
+    assert_eq!(last.get("action")?.dims(), [3, 4, 1]);
+    // Episode 1 starting at 6 (its last frame): one real action, then padding that repeats it.
+    assert_eq!(last.get("action")?.to_vec3::<f32>()?[2], [[106.5], [106.5], [106.5], [106.5]]);
+    assert_eq!(last.get("action_is_pad")?.to_vec2::<u8>()?[2], [0, 1, 1, 1]);
+    let short = ChunkSampler::new(ds.clone(), 4, 4, 1)?.every_chunk(2)?;
+    let sizes: Vec<usize> = short.iter().map(|b| b.get("action").map(|a| a.dims()[0])).collect::<Result<_, _>>()?;
+    assert_eq!(sizes, [4, 2], "the last batch is short");
+    let other_seed = ChunkSampler::new(ds.clone(), 4, 3, 1234)?.every_chunk(2)?;
+    assert_eq!(other_seed[0].get("observation.state")?.flatten_all()?.to_vec1::<f32>()?, [0.0, 2.0, 100.0], "the seed does not matter");
+    assert!(ChunkSampler::new(ds, 4, 3, 9)?.every_chunk(0).unwrap_err().to_string().contains("stride"));
+    Ok(())
+}
+
 /// The batch source prepares the next step's batch on a worker thread; whatever order the steps come in
 /// (a resumed run jumps), each step gets exactly its own batch.
 #[test]

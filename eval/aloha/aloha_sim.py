@@ -39,6 +39,36 @@ TASKS = {
         "env_state_dim": 14,
     },
 }
+# One observation space for both tasks (a policy trained jointly on them): the task's object state zero-padded
+# to the widest task's (14: peg + socket; the cube's 7 sit where the peg's are, both being what the right hand
+# picks) followed by a one-hot of the task in TASKS order. The one-hot tells the tasks apart explicitly, as the
+# paper's instruction would, without a language encoder in the state-based ACT.
+OBJECT_STATE_DIM = max(t["env_state_dim"] for t in TASKS.values())
+JOINT_ENV_STATE_DIM = OBJECT_STATE_DIM + len(TASKS)
+
+
+def joint_env_state(task, env_state):
+    """The joint layout of `env_state` ((E,) or (T, E), the task's own object state): (…, JOINT_ENV_STATE_DIM)."""
+    env_state = np.asarray(env_state, dtype=np.float64)
+    width = TASKS[task]["env_state_dim"]
+    if env_state.shape[-1] != width:
+        raise ValueError(f"{task}: object state has {env_state.shape[-1]} values, expected {width}")
+    out = np.zeros(env_state.shape[:-1] + (JOINT_ENV_STATE_DIM,))
+    out[..., :width] = env_state
+    out[..., OBJECT_STATE_DIM + list(TASKS).index(task)] = 1.0
+    return out
+
+
+def env_state_layout(task, width):
+    """Which layout a policy reading a `width`-wide environment state expects on `task`: "task" (the task's
+    own object state) or "joint" ([`joint_env_state`]); a ValueError names both widths otherwise."""
+    if width == TASKS[task]["env_state_dim"]:
+        return "task"
+    if width == JOINT_ENV_STATE_DIM:
+        return "joint"
+    raise ValueError(f"the policy reads a {width}-d environment state; {task} has {TASKS[task]['env_state_dim']} (its own) or {JOINT_ENV_STATE_DIM} (the joint layout of both tasks)")
+
+
 MAX_REWARD = 4
 EPISODE_STEPS = 400  # gym-aloha registers 300, too short: the scripted insertion first succeeds near step 340
 # MuJoCo 3.x makes the EE XMLs' soft mocap weld (solimp .25 .25) let the wrist sag ≈25° and grasps miss;

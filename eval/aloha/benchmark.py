@@ -3,7 +3,9 @@
     benchmark.py demos --task transfer-cube|insertion --episodes N --seed S [--image HxW [--no-env-state]] --out F.mcap
     benchmark.py eval  --maq BIN --checkpoint DIR --task transfer-cube|insertion --episodes 50 --seed S
                        [--temporal-ensemble M | --n-action-steps K] [--json OUT]
-    benchmark.py table --maq BIN [--out runs/aloha] ...   (the whole study: demos → train → eval → table)
+    benchmark.py table --maq BIN [--out runs/aloha] ...   (the per-task study: demos → train → eval → table)
+    benchmark.py joint --maq BIN [--out runs/aloha-joint] ...   (the paper's protocol: joint training, seeds,
+                       both execution modes, return, routing by stage; see joint_study.py)
     benchmark.py serve-timing --maq BIN --checkpoint DIR [--requests 50]
 
 Seeds: episode i of `eval --seed S` uses object-pose seed S + i, exactly as
@@ -66,8 +68,10 @@ def progress(done, total, label, started):
 def cmd_demos(args):
     spec = aloha_sim.TASKS[args.task]
     features = [("observation.state", "STATE", [14])]
+    if args.joint and args.no_env_state:
+        sys.exit("demos: --joint lays out the environment state for both tasks; it cannot go with --no-env-state")
     if not args.no_env_state:
-        features.append(("observation.environment_state", "ENV", [spec["env_state_dim"]]))
+        features.append(("observation.environment_state", "ENV", [aloha_sim.JOINT_ENV_STATE_DIM if args.joint else spec["env_state_dim"]]))
     if args.image:
         features.append(("observation.images.top", "VISUAL", [3, *args.image]))
     features.append(("action", "ACTION", [14]))
@@ -79,7 +83,8 @@ def cmd_demos(args):
         demo = aloha_sim.record_demo(args.task, seed + attempts, camera=args.image)
         attempts += 1
         if demo["max_reward"] == aloha_sim.MAX_REWARD:
-            frames = {"observation.state": demo["state"], "observation.environment_state": demo["env_state"], "action": demo["action"]}
+            env_state = aloha_sim.joint_env_state(args.task, demo["env_state"]) if args.joint else demo["env_state"]
+            frames = {"observation.state": demo["state"], "observation.environment_state": env_state, "action": demo["action"]}
             if args.image:
                 frames["observation.images.top"] = demo["top"]
             if args.max_frames:
@@ -159,25 +164,40 @@ def policy_camera(inputs):
     return camera
 
 
-def request(obs, inputs, camera):
+def request(obs, inputs, camera, task=None, layout="task"):
     out = {"observation.state": np.asarray(obs["qpos"], dtype=np.float32)}
     if "observation.environment_state" in inputs:
-        out["observation.environment_state"] = np.asarray(obs["env_state"], dtype=np.float32)
+        env_state = aloha_sim.joint_env_state(task, obs["env_state"]) if layout == "joint" else obs["env_state"]
+        out["observation.environment_state"] = np.asarray(env_state, dtype=np.float32)
     if camera is not None:
         out["observation.images.top"] = obs["top"]  # uint8 (H, W, 3); the server scales and transposes it
     return out
 
 
-def rollout(policy, env, seed, inputs, camera, max_steps):
+def stage_label(max_reward_so_far):
+    """The stage of a request: the highest reward level the episode has reached so far (see STAGES)."""
+    return STAGES[int(max_reward_so_far)]
+
+
+# Stage labels from gym-aloha's reward levels, named as the primitive both tasks share at that level:
+# 0 nothing touched yet; 1 grasped (cube: the right gripper touches it; insertion: both grippers touch their
+# object); 2 lifted (off the table); 3 the two meet (cube: the left gripper touches it; insertion: the peg
+# touches the socket). Level 4 is success, after which the episode stops.
+STAGES = ["reach", "grasp", "lift-carry", "meet"]
+
+
+def rollout(policy, env, seed, inputs, camera, max_steps, task=None, layout="task"):
     """One episode; stops early once reward 4 is reached (it cannot rise further, as gym-aloha terminates
-    there too). Returns (max reward, steps, round-trip ms list, infer ms list, dominant query per request)."""
+    there too). Returns a dict: max reward, steps, the episode return (per-step rewards summed over
+    `max_steps`; after an early stop at success the remaining steps count at reward 4), round-trip and infer
+    ms per request, and per request with gates its step, stage and gates."""
     obs = env.reset(seed)
-    max_reward, step, pending = 0.0, 0, []
-    round_trip, infer, dominant = [], [], []
+    max_reward, step, pending, total = 0.0, 0, [], 0.0
+    round_trip, infer, routing = [], [], []
     first = True
     while step < max_steps:
         if not pending:
-            req = request(obs, inputs, camera)
+            req = request(obs, inputs, camera, task, layout)
             if first:
                 req["reset"] = True  # a new episode: the server drops its temporal-ensemble history
                 first = False
@@ -186,17 +206,40 @@ def rollout(policy, env, seed, inputs, camera, max_steps):
             round_trip.append((time.perf_counter() - t) * 1e3)
             infer.append(float(reply.get("server_timing", {}).get("infer_ms", float("nan"))))
             if "gates" in reply:
-                dominant.append(int(np.argmax(reply["gates"])))
+                routing.append((step, stage_label(max_reward), [float(g) for g in reply["gates"]]))
             pending = list(np.asarray(reply["actions"], dtype=np.float64))
         obs, reward = env.step(pending.pop(0))
         step += 1
+        total += reward
         max_reward = max(max_reward, reward)
         if max_reward >= aloha_sim.MAX_REWARD:
+            total += aloha_sim.MAX_REWARD * (max_steps - step)
             break
-    return max_reward, step, round_trip, infer, dominant
+    return {"max_reward": max_reward, "steps": step, "return": total, "round_trip": round_trip, "infer": infer, "routing": routing}
 
 
-def evaluate(maq, checkpoint, task, episodes, seed, execution_args, label=None, max_steps=aloha_sim.EPISODE_STEPS):
+def stage_shares(routing_rows, num_queries):
+    """Per stage: the requests in it and the share of them each query dominated (argmax of the gates)."""
+    out = {}
+    for stage in STAGES:
+        dominant = [int(np.argmax(g)) for _, st, g in routing_rows if st == stage]
+        if dominant:
+            out[stage] = {"requests": len(dominant), "dominant_share": [dominant.count(k) / len(dominant) for k in range(num_queries)]}
+    return out
+
+
+def write_routing_csv(path, task, rows):
+    """The requests' gates as a `maq inspect routing` trace: episode,step,task,stage,gate_0,… (atomically)."""
+    n = len(rows[0][3]) if rows else 0
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        f.write("episode,step,task,stage," + ",".join(f"gate_{k}" for k in range(n)) + "\n")
+        for episode, step, stage, gates in rows:
+            f.write(f"{episode},{step},{task},{stage}," + ",".join(f"{g:.6g}" for g in gates) + "\n")
+    os.replace(tmp, path)
+
+
+def evaluate(maq, checkpoint, task, episodes, seed, execution_args, label=None, max_steps=aloha_sim.EPISODE_STEPS, trace=None):
     from openpi_client import websocket_client_policy
 
     if seed < 0 or seed + episodes > DEMO_SEED_BASE:
@@ -210,21 +253,26 @@ def evaluate(maq, checkpoint, task, episodes, seed, execution_args, label=None, 
         camera = policy_camera(inputs)
         env = aloha_sim.BenchmarkEnv(task, camera)
         spec = aloha_sim.TASKS[task]
-        if inputs.get("observation.environment_state", [spec["env_state_dim"]])[0] != spec["env_state_dim"]:
-            sys.exit(f"the policy reads a {inputs['observation.environment_state'][0]}-d environment state; {task} has {spec['env_state_dim']}")
-        results, round_trip, infer, dominant = [], [], [], []
+        layout = "task"
+        if "observation.environment_state" in inputs:
+            try:
+                layout = aloha_sim.env_state_layout(task, int(inputs["observation.environment_state"][0]))
+            except ValueError as e:
+                sys.exit(str(e))
+        results, round_trip, infer, routing = [], [], [], []
         for i in range(episodes):
-            r, steps, rt, inf, dom = rollout(policy, env, seed + i, inputs, camera, max_steps)
-            results.append({"seed": seed + i, "max_reward": r, "steps": steps})
-            round_trip += rt
-            infer += inf
-            dominant += dom
+            ep = rollout(policy, env, seed + i, inputs, camera, max_steps, task, layout)
+            results.append({"seed": seed + i, "max_reward": ep["max_reward"], "steps": ep["steps"], "return": ep["return"]})
+            round_trip += ep["round_trip"]
+            infer += ep["infer"]
+            routing += [(i, step, stage, gates) for step, stage, gates in ep["routing"]]
             progress(i + 1, episodes, f"{task} eval", started)
     finally:
         code = server.stop()
     if code != 0:
         sys.exit(f"maq serve exited with status {code}: {server.proc.stderr.read().strip()}")
     rewards = [r["max_reward"] for r in results]
+    returns = [r["return"] for r in results]
     successes = sum(r == aloha_sim.MAX_REWARD for r in rewards)
     lo, hi = wilson_interval(successes, episodes)
     queries = meta.get("queries", "fixed")
@@ -236,6 +284,7 @@ def evaluate(maq, checkpoint, task, episodes, seed, execution_args, label=None, 
         "queries": queries,
         "num_queries": meta.get("num_queries"),
         "execution": meta.get("execution"),
+        "env_state_layout": layout if "observation.environment_state" in inputs else None,
         "camera": list(camera) if camera else None,
         "episodes": episodes,
         "seeds": [seed, seed + episodes - 1],
@@ -245,25 +294,33 @@ def evaluate(maq, checkpoint, task, episodes, seed, execution_args, label=None, 
         "success_wilson95": [lo, hi],
         "mean_max_reward": float(np.mean(rewards)),
         "max_reward_histogram": [sum(int(r) == k for r in rewards) for k in range(aloha_sim.MAX_REWARD + 1)],
+        "mean_return": float(np.mean(returns)),
+        "return_note": f"per-step rewards summed over {max_steps} steps; an episode stopped at success counts its remaining steps at reward {aloha_sim.MAX_REWARD}",
         "requests": len(round_trip),
         "round_trip_ms_median": float(np.median(round_trip)),
         "infer_ms_median": float(np.nanmedian(infer)),
         "wall_s": round(time.time() - started, 1),
         "episodes_detail": results,
     }
-    if dominant:
-        summary["dominant_query_share"] = [dominant.count(k) / len(dominant) for k in range(int(meta["num_queries"]))]
+    if routing:
+        n = int(meta["num_queries"])
+        dominant = [int(np.argmax(g)) for _, _, _, g in routing]
+        summary["dominant_query_share"] = [dominant.count(k) / len(dominant) for k in range(n)]
+        summary["stage_dominant_share"] = stage_shares([(s, st, g) for _, s, st, g in routing], n)
+        summary["stage_note"] = "stage of a request = the highest reward level reached before it: " + ", ".join(f"{k} {name}" for k, name in enumerate(STAGES))
+        if trace:
+            write_routing_csv(trace, task, routing)
     return summary
 
 
 def markdown_header():
-    return "| policy | task | success % (95% CI) | mean max reward | max reward 0/1/2/3/4 |\n| --- | --- | --- | --- | --- |"
+    return "| policy | task | success % (95% CI) | mean max reward | max reward 0/1/2/3/4 | mean return |\n| --- | --- | --- | --- | --- | --- |"
 
 
 def markdown_row(s):
     lo, hi = s["success_wilson95"]
     hist = "/".join(str(c) for c in s["max_reward_histogram"])
-    return f"| {s['label']} | {s['task']} | {100 * s['success_rate']:.1f} ({100 * lo:.1f}–{100 * hi:.1f}) | {s['mean_max_reward']:.2f} | {hist} |"
+    return f"| {s['label']} | {s['task']} | {100 * s['success_rate']:.1f} ({100 * lo:.1f}–{100 * hi:.1f}) | {s['mean_max_reward']:.2f} | {hist} | {s['mean_return']:.1f} |"
 
 
 def execution_args(args):
@@ -281,7 +338,7 @@ def write_json(path, value):
 
 
 def cmd_eval(args):
-    summary = evaluate(args.maq, args.checkpoint, args.task, args.episodes, args.seed, execution_args(args))
+    summary = evaluate(args.maq, args.checkpoint, args.task, args.episodes, args.seed, execution_args(args), trace=args.trace)
     if args.json:
         write_json(args.json, summary)
     print(markdown_header())
@@ -379,7 +436,7 @@ def cmd_table(args):
     for task in tasks:
         path = os.path.join(args.out, f"demos-{task}.mcap")
         if not os.path.exists(path):
-            cmd_demos(argparse.Namespace(task=task, episodes=args.demos, seed=0, image=None, no_env_state=False, max_frames=None, out=path))
+            cmd_demos(argparse.Namespace(task=task, episodes=args.demos, seed=0, image=None, no_env_state=False, max_frames=None, joint=False, out=path))
     # 2. training, `--jobs` runs at a time (finished runs are skipped, cut ones resumed)
     runs = [(task, policy, s) for policy in policies for task in tasks for s in range(args.train_seeds)]
     todo = []
@@ -465,6 +522,7 @@ def main(argv=None):
     d.add_argument("--image", type=parse_image, default=None, help="also record the top camera at HxW (e.g. 480x640); default: none")
     d.add_argument("--no-env-state", action="store_true", help="leave out observation.environment_state (the object poses): for image-based policies")
     d.add_argument("--max-frames", type=int, default=None, help="keep only each episode's first frames (tiny files for pipeline checks)")
+    d.add_argument("--joint", action="store_true", help=f"the environment state in the layout of a policy for both tasks: object state zero-padded to {aloha_sim.OBJECT_STATE_DIM} + task one-hot ({aloha_sim.JOINT_ENV_STATE_DIM} in all)")
     d.add_argument("--out", required=True, help="MCAP file to write (atomically)")
     d.set_defaults(func=cmd_demos)
 
@@ -478,6 +536,7 @@ def main(argv=None):
     ex.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M", help="ACT's temporal ensembling, w_i = exp(-M i) (default 0.01)")
     ex.add_argument("--n-action-steps", type=positive_int, default=None, metavar="K", help="execute K actions of each chunk open loop instead")
     e.add_argument("--json", default=None, help="write the results (and every episode's max reward) here")
+    e.add_argument("--trace", default=None, help="MAQ policies: write every request's gates and stage as a routing trace CSV (for `maq inspect routing`)")
     e.set_defaults(func=cmd_eval)
 
     st = sub.add_parser("serve-timing", help="time `maq serve` with a real observation: round trip vs the server's infer_ms")
@@ -504,6 +563,10 @@ def main(argv=None):
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--temporal-ensemble", type=float, default=0.01, metavar="M")
     t.set_defaults(func=cmd_table)
+
+    import joint_study  # the paper's protocol (imports this module, so not at the top)
+
+    joint_study.add_parser(sub)
 
     args = ap.parse_args(argv)
     args.func(args)

@@ -4,8 +4,10 @@
 //! ([`demos`]), batched rollouts with success intervals and routing on labelled expert episodes
 //! ([`rollout`]), chunk executors (open loop, temporal ensembling), routing traces that measure how well
 //! the dominant query tracks the expert's stage, and routing plots as PNG ([`plot`]: gates over time,
-//! mean gate per task/stage and query), and the policy server speaking openpi's websocket protocol ([`server`]).
+//! mean gate per task/stage and query), training curves from a run's metrics.csv ([`curves`]), and the policy
+//! server speaking openpi's websocket protocol ([`server`]).
 
+pub mod curves;
 pub mod demos;
 pub mod executor;
 pub mod plot;
@@ -14,6 +16,7 @@ pub mod server;
 pub mod sim;
 pub mod trace;
 
+pub use curves::{plot_training_curves, CurveError, CurveSummary, TrainingCurve};
 pub use executor::{ChunkExecutor, ExecutorError, OpenLoopExecutor, TemporalEnsembler};
 pub use plot::{
     heat_colour, plot_gates_over_time, plot_query_usage, plot_routing, plot_task_gates_over_time, query_colour, query_usage, stage_colour, PlotError, QueryUsage, UsageRow,

@@ -59,11 +59,11 @@ pub enum PlotError {
     Write(#[from] maq::Error),
 }
 
-type DrawResult = Result<(), Box<dyn std::error::Error>>;
-type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
+pub(crate) type DrawResult = Result<(), Box<dyn std::error::Error>>;
+pub(crate) type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
 /// Family name the bundled font is registered under; plotters' own defaults (axis labels) ask for it too.
-const FONT: &str = "sans-serif";
+pub(crate) const FONT: &str = "sans-serif";
 static DEJAVU_SANS: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 
 /// Registers the bundled font once per process; `false` only if the bundled file were not a font.
@@ -148,7 +148,7 @@ pub fn heat_colour(t: f64) -> (u8, u8, u8) {
     (mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
 }
 
-fn rgb((r, g, b): (u8, u8, u8)) -> RGBColor {
+pub(crate) fn rgb((r, g, b): (u8, u8, u8)) -> RGBColor {
     RGBColor(r, g, b)
 }
 
@@ -189,7 +189,7 @@ fn stage_order(trace: &RoutingTrace) -> Vec<String> {
 }
 
 /// Draws into an in-memory RGB buffer, encodes PNG and writes it atomically.
-fn render_png(path: &Path, (w, h): (u32, u32), draw: impl FnOnce(&Area<'_>) -> DrawResult) -> Result<(), PlotError> {
+pub(crate) fn render_png(path: &Path, (w, h): (u32, u32), draw: impl FnOnce(&Area<'_>) -> DrawResult) -> Result<(), PlotError> {
     let draw_error = |message: String| PlotError::Draw { path: path.to_path_buf(), message };
     if !font_registered() {
         return Err(draw_error("the bundled font eval/assets/DejaVuSans.ttf is not a readable font".into()));
@@ -211,7 +211,7 @@ fn render_png(path: &Path, (w, h): (u32, u32), draw: impl FnOnce(&Area<'_>) -> D
 }
 
 /// Shortens `text` with an ellipsis until it is at most `max_px` wide in `font`.
-fn fit(area: &Area<'_>, text: &str, font: &TextStyle<'_>, max_px: u32) -> Result<String, Box<dyn std::error::Error>> {
+pub(crate) fn fit(area: &Area<'_>, text: &str, font: &TextStyle<'_>, max_px: u32) -> Result<String, Box<dyn std::error::Error>> {
     if area.estimate_text_size(text, font)?.0 <= max_px {
         return Ok(text.to_string());
     }

@@ -2,7 +2,8 @@
 //! groups, LR schedule, gradient clipping, a metrics CSV, atomic periodic checkpoints and exact resume.
 //!
 //! Output directory layout:
-//! - `metrics.csv`: one row per step (`step, loss, <loss terms>, lr_factor, grad_norm, seconds`);
+//! - `metrics.csv`: one row per step (`step, loss, <loss terms>, lr_factor, grad_norm, seconds`, and with a
+//!   [`Validation`] set `val_l1`, filled on the steps it was measured);
 //! - `checkpoints/step_<N>/`: the policy as [`Policy::save`] writes it, `optimizer.safetensors` and
 //!   `trainer_state.json`; `checkpoints/LATEST` names the newest one.
 //!
@@ -19,7 +20,7 @@ use candle_core::backprop::GradStore;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
-use crate::policy::{BatchSource, Mode, Policy};
+use crate::policy::{Batch, BatchSource, Mode, Policy};
 use crate::train::AdamWConfig;
 use crate::schedule::LrSchedule;
 use crate::train::{clip_grad_norm, AdamW, ParamGroup};
@@ -72,6 +73,46 @@ pub struct StepReport {
     pub seconds: f64,
     /// Set when this step wrote a checkpoint.
     pub checkpoint: Option<PathBuf>,
+    /// The validation L1 after this step, when it was measured ([`Validation`]).
+    pub val_l1: Option<f64>,
+}
+
+/// A held-out set the trainer measures every `every` steps and after the last: the mean of the policy's
+/// `l1` loss term over `batches` in inference mode (no dropout, no CVAE posterior, the final router
+/// temperature), each batch weighted by its size. Fixed batches (e.g. `ChunkSampler::every_chunk` of
+/// held-out episodes) make the value comparable from step to step and across runs.
+pub struct Validation {
+    pub batches: Vec<Batch>,
+    pub every: usize,
+}
+
+impl Validation {
+    fn check(&self) -> Result<()> {
+        if self.every == 0 {
+            return Err(Error::Config("validation needs a positive interval (every N steps)".into()));
+        }
+        if self.batches.is_empty() {
+            return Err(Error::Config("the validation set has no batches".into()));
+        }
+        Ok(())
+    }
+
+    /// The validation L1 of `policy`.
+    pub fn l1(&self, policy: &dyn Policy) -> Result<f64> {
+        let (mut sum, mut count) = (0f64, 0usize);
+        for batch in &self.batches {
+            let batch = policy.spec().select(batch.clone());
+            let out = policy.forward(&batch, Mode::Eval)?;
+            let l1 = out.losses.iter().find(|(n, _)| n == "l1").ok_or_else(|| {
+                let names: Vec<&str> = out.losses.iter().map(|(n, _)| n.as_str()).collect();
+                Error::Config(format!("validation needs an 'l1' loss term, but this policy's inference pass gives {names:?} (does the validation set carry actions?)"))
+            })?;
+            let n = out.actions.dim(0)?;
+            sum += l1.1.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()? * n as f64;
+            count += n;
+        }
+        Ok(sum / count as f64)
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -98,6 +139,7 @@ pub struct Trainer {
     cfg: TrainerConfig,
     out: PathBuf,
     device: Device,
+    validation: Option<Validation>,
 }
 
 const OPTIMIZER_FILE: &str = "optimizer.safetensors";
@@ -147,7 +189,14 @@ impl Trainer {
             return Err(Error::Config(format!("weight decays must be non-negative, AdamW's betas in [0, 1) and eps positive ({cfg:?})")));
         }
         cfg.lr_schedule.validate()?;
-        Ok(Self { cfg, out: out.to_path_buf(), device: device.clone() })
+        Ok(Self { cfg, out: out.to_path_buf(), device: device.clone(), validation: None })
+    }
+
+    /// Measures `validation` during the run (a `val_l1` column in metrics.csv and in the step reports).
+    pub fn with_validation(mut self, validation: Validation) -> Result<Self> {
+        validation.check()?;
+        self.validation = Some(validation);
+        Ok(self)
     }
 
     fn checkpoints(&self) -> PathBuf {
@@ -322,24 +371,31 @@ impl Trainer {
                 None => metrics.insert(self.metrics_file(start)?),
             };
             if file.metadata().map(|m| m.len() == 0).unwrap_or(false) {
-                let header: Vec<String> = ["step", "loss"].iter().map(|s| s.to_string()).chain(terms.iter().map(|(n, _)| n.clone())).chain(["lr_factor", "grad_norm", "seconds"].iter().map(|s| s.to_string())).collect();
+                let header: Vec<String> = ["step", "loss"].iter().map(|s| s.to_string()).chain(terms.iter().map(|(n, _)| n.clone())).chain(["lr_factor", "grad_norm", "seconds"].iter().map(|s| s.to_string()))
+                    .chain(self.validation.as_ref().map(|_| "val_l1".to_string()))
+                    .collect();
                 writeln!(file, "{}", header.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
             }
             let seconds = t0.elapsed().as_secs_f64();
+            let done = step + 1;
+            let val_l1 = match &self.validation {
+                Some(v) if done % v.every == 0 || done == self.cfg.steps => Some(v.l1(policy.as_ref())?),
+                _ => None,
+            };
             let row: Vec<String> = [step.to_string(), loss.to_string()]
                 .into_iter()
                 .chain(terms.iter().map(|(_, v)| v.to_string()))
                 .chain([lr_factor.to_string(), grad_norm.to_string(), format!("{seconds:.4}")])
+                .chain(self.validation.as_ref().map(|_| val_l1.map(|v| v.to_string()).unwrap_or_default()))
                 .collect();
             writeln!(file, "{}", row.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
-            let done = step + 1;
             let checkpoint = if done == self.cfg.steps || (self.cfg.checkpoint_every > 0 && done % self.cfg.checkpoint_every == 0) {
                 file.flush().map_err(|e| Error::io(&metrics_path, e))?;
                 Some(self.save_checkpoint(policy.as_ref(), &opt, done)?)
             } else {
                 None
             };
-            on_step(&StepReport { step, loss, terms, lr_factor, grad_norm, seconds, checkpoint });
+            on_step(&StepReport { step, loss, terms, lr_factor, grad_norm, seconds, checkpoint, val_l1 });
         }
         Ok(policy)
     }
