@@ -247,6 +247,22 @@ def _waypoints(task, start_left, start_right, objects, rng):
     return left, right
 
 
+# The experts' phases, from the waypoint steps in _waypoints, under names both tasks share: the right hand
+# (and in insertion the left too) approaches above its object, descends, closes, lifts and carries it to the
+# meeting point; "meet" is the handover (the left hand reaches around the cube and closes) or the insertion
+# (both push together); "finish" is the cube released and both hands moving apart, or the insertion held.
+EXPERT_PHASES = {
+    "transfer-cube": [(0, "approach"), (90, "descend"), (130, "close"), (170, "lift-carry"), (220, "meet"), (315, "finish")],
+    "insertion": [(0, "approach"), (120, "descend"), (170, "close"), (220, "lift-carry"), (285, "meet"), (340, "finish")],
+}
+PHASE_NAMES = [name for _, name in EXPERT_PHASES["insertion"]]
+
+
+def expert_phase(task, step):
+    """The expert's phase at `step` of an episode of `task`."""
+    return [name for start, name in EXPERT_PHASES[task] if start <= step][-1]
+
+
 def _interpolate(waypoints, t):
     """Linear interpolation between the waypoints around step t (xyz, quat and gripper alike)."""
     for (t0, p0, q0, g0), (t1, p1, q1, g1) in zip(waypoints, waypoints[1:]):

@@ -7,6 +7,7 @@
     benchmark.py joint --maq BIN [--out runs/aloha-joint] ...   (the paper's protocol: joint training, seeds,
                        both execution modes, return, routing by stage; see joint_study.py)
     benchmark.py serve-timing --maq BIN --checkpoint DIR [--requests 50]
+    benchmark.py replay-routing --maq BIN --checkpoint DIR --task T [--episodes 10]   (MAQ gates per expert phase)
 
 Seeds: episode i of `eval --seed S` uses object-pose seed S + i, exactly as
 `gym.make(<gym id>).reset(seed=S + i)` would; episode i of `demos --seed S` uses 1,000,000 + S + i, so
@@ -33,6 +34,8 @@ import aloha_sim  # noqa: E402
 import episodes_mcap  # noqa: E402
 
 DEMO_SEED_BASE = 1_000_000
+# Demonstrations the router is replayed along (replay-routing): the held-out ones of the joint study.
+REPLAY_DEMO_SEED = 5000
 FPS = 50
 
 
@@ -182,7 +185,8 @@ def stage_label(max_reward_so_far):
 # Stage labels from gym-aloha's reward levels, named as the primitive both tasks share at that level:
 # 0 nothing touched yet; 1 grasped (cube: the right gripper touches it; insertion: both grippers touch their
 # object); 2 lifted (off the table); 3 the two meet (cube: the left gripper touches it; insertion: the peg
-# touches the socket). Level 4 is success, after which the episode stops.
+# touches the socket). Level 4 is success, after which the episode stops. The scripted experts go from 2 to 4
+# in one step (the objects meet at the moment of success), so "meet" marks a first contact that missed.
 STAGES = ["reach", "grasp", "lift-carry", "meet"]
 
 
@@ -218,10 +222,10 @@ def rollout(policy, env, seed, inputs, camera, max_steps, task=None, layout="tas
     return {"max_reward": max_reward, "steps": step, "return": total, "round_trip": round_trip, "infer": infer, "routing": routing}
 
 
-def stage_shares(routing_rows, num_queries):
+def stage_shares(routing_rows, num_queries, stages=None):
     """Per stage: the requests in it and the share of them each query dominated (argmax of the gates)."""
     out = {}
-    for stage in STAGES:
+    for stage in stages or STAGES:
         dominant = [int(np.argmax(g)) for _, st, g in routing_rows if st == stage]
         if dominant:
             out[stage] = {"requests": len(dominant), "dominant_share": [dominant.count(k) / len(dominant) for k in range(num_queries)]}
@@ -311,6 +315,83 @@ def evaluate(maq, checkpoint, task, episodes, seed, execution_args, label=None, 
         if trace:
             write_routing_csv(trace, task, routing)
     return summary
+
+
+def dominant_vs_stage(rows):
+    """NMI I(q; s) / sqrt(H(q) H(s)) between the dominant query and the stage, and purity (the share of requests
+    whose stage is the most common stage of their dominant query), as `maq inspect routing` reports them."""
+    pairs = [(int(np.argmax(g)), st) for _, _, st, g in rows]
+    n = len(pairs)
+    if n == 0:
+        return None
+    from collections import Counter
+
+    joint, q, st = Counter(pairs), Counter(p[0] for p in pairs), Counter(p[1] for p in pairs)
+    mi = sum(c / n * math.log((c / n) / ((q[a] / n) * (st[b] / n))) for (a, b), c in joint.items())
+    h = lambda counts: -sum(c / n * math.log(c / n) for c in counts.values())
+    hq, hs = h(q), h(st)
+    nmi = mi / math.sqrt(hq * hs) if hq > 0 and hs > 0 else 0.0
+    purity = sum(max(c for (a, _), c in joint.items() if a == query) for query in q) / n
+    return {"requests": n, "nmi": nmi, "purity": purity}
+
+
+def replay_routing(maq, checkpoint, task, episodes, trace=None):
+    """The router's gates along the scripted expert's own trajectories (the held-out demonstration seeds of
+    `joint_study`, offset 5000): each step's observation is sent as a request (chunks are not executed) and
+    its gates are labelled with the expert's waypoint phase (aloha_sim.EXPERT_PHASES)."""
+    from openpi_client import websocket_client_policy
+
+    server = Server(maq, checkpoint, [])
+    started, rows, used, tried = time.time(), [], 0, 0
+    try:
+        policy = websocket_client_policy.WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+        meta = policy.get_server_metadata()
+        inputs = meta["inputs"]
+        if meta.get("queries") != "maq":
+            sys.exit("replay-routing: the policy does not route (fixed queries): there are no gates to record")
+        if policy_camera(inputs) is not None:
+            sys.exit("replay-routing: only state policies (the experts' demonstrations carry no camera here)")
+        layout = aloha_sim.env_state_layout(task, int(inputs["observation.environment_state"][0])) if "observation.environment_state" in inputs else "task"
+        while used < episodes:
+            if tried >= 2 * episodes + 10:
+                sys.exit(f"replay-routing: only {used} of {tried} expert replays succeeded on {task}")
+            demo = aloha_sim.record_demo(task, DEMO_SEED_BASE + REPLAY_DEMO_SEED + tried)
+            tried += 1
+            if demo["max_reward"] != aloha_sim.MAX_REWARD:
+                continue
+            for t in range(len(demo["action"])):
+                req = request({"qpos": demo["state"][t], "env_state": demo["env_state"][t]}, inputs, None, task, layout)
+                reply = policy.infer(req)
+                rows.append((used, t, aloha_sim.expert_phase(task, t), [float(g) for g in reply["gates"]]))
+            used += 1
+            progress(used, episodes, f"{task} replay", started)
+    finally:
+        server.stop()
+    n = int(meta["num_queries"])
+    if trace:
+        write_routing_csv(trace, task, rows)
+    return {
+        "task": task,
+        "checkpoint": meta.get("checkpoint", checkpoint),
+        "episodes": used,
+        "demo_seeds": [DEMO_SEED_BASE + REPLAY_DEMO_SEED, DEMO_SEED_BASE + REPLAY_DEMO_SEED + tried - 1],
+        "requests": len(rows),
+        "stage_note": "stage of a request = the scripted expert's waypoint phase at that step: " + ", ".join(aloha_sim.PHASE_NAMES),
+        "stage_dominant_share": stage_shares([(st, ph, g) for _, st, ph, g in rows], n, aloha_sim.PHASE_NAMES),
+        "dominant_vs_stage": dominant_vs_stage(rows),
+        "wall_s": round(time.time() - started, 1),
+    }
+
+
+def cmd_replay_routing(args):
+    summary = replay_routing(args.maq, args.checkpoint, args.task, args.episodes, args.trace)
+    if args.json:
+        write_json(args.json, summary)
+    print(f"{summary['task']}: {summary['requests']} requests over {summary['episodes']} expert episodes; dominant query vs phase: NMI {summary['dominant_vs_stage']['nmi']:.3f}, purity {summary['dominant_vs_stage']['purity']:.3f}")
+    print("| phase | requests | top query | its share |\n| --- | --- | --- | --- |")
+    for phase, v in summary["stage_dominant_share"].items():
+        top = int(np.argmax(v["dominant_share"]))
+        print(f"| {phase} | {v['requests']} | q{top} | {v['dominant_share'][top]:.2f} |")
 
 
 def markdown_header():
@@ -538,6 +619,15 @@ def main(argv=None):
     e.add_argument("--json", default=None, help="write the results (and every episode's max reward) here")
     e.add_argument("--trace", default=None, help="MAQ policies: write every request's gates and stage as a routing trace CSV (for `maq inspect routing`)")
     e.set_defaults(func=cmd_eval)
+
+    rr = sub.add_parser("replay-routing", help="MAQ policies: the gates along the scripted expert's trajectories, per expert phase")
+    rr.add_argument("--maq", default="maq")
+    rr.add_argument("--checkpoint", required=True)
+    rr.add_argument("--task", required=True, choices=list(aloha_sim.TASKS))
+    rr.add_argument("--episodes", type=positive_int, default=10, help="expert episodes (demo seeds 1,005,000 + i: the joint study's held-out ones)")
+    rr.add_argument("--json", default=None)
+    rr.add_argument("--trace", default=None, help="write the gates and phases as a routing trace CSV (for `maq inspect routing`)")
+    rr.set_defaults(func=cmd_replay_routing)
 
     st = sub.add_parser("serve-timing", help="time `maq serve` with a real observation: round trip vs the server's infer_ms")
     st.add_argument("--maq", default="maq")

@@ -11,8 +11,10 @@ what results.json holds.
 Layout of OUT:
 - demos-<task>.mcap (training, demo seed offset 0) and val-<task>.mcap (held out, offset 5000), in the joint
   observation layout (aloha_sim.joint_env_state);
-- <policy>-s<seed>/: the `maq train --out` directory (metrics.csv with val_l1, checkpoints/), its train.log,
-  routing-<task>.csv (MAQ, temporal ensemble: every request's gates and stage) and plots/ (loss curves);
+- <policy>-s<seed>/: the `maq train --out` directory (metrics.csv with val_l1, checkpoints/), plots/ (loss
+  curves), and for MAQ routing-<task>.csv (temporal-ensemble rollouts: every request's gates and reward stage)
+  and replay-routing-<task>.csv (the gates along the held-out expert demonstrations, by waypoint phase);
+  <policy>-s<seed>.train.log beside it;
 - curves-<policy>.png: the loss curves of a variant's seeds (`maq inspect metrics`);
 - results.json, table.md.
 """
@@ -38,7 +40,7 @@ PAPER_TABLE1 = {
     "maq16": {"insertion": ("0.57 ± 0.01", "413.07 ± 10.28"), "transfer-cube": ("1.00 ± 0.00", "693.88 ± 12.87")},
 }
 TASKS = list(aloha_sim.TASKS)
-VAL_DEMO_SEED = 5000
+VAL_DEMO_SEED = benchmark.REPLAY_DEMO_SEED  # the held-out demos are also those the router is replayed along
 MODES = ("te", "open")
 MODE_NAMES = {"te": "temporal ensemble", "open": "open-loop chunks"}
 
@@ -174,6 +176,12 @@ def evaluate_run(args, policy, seed, checkpoint, results, results_path):
             entry["evals"][key] = summary
             benchmark.write_json(results_path, results)
             print(benchmark.markdown_row(summary), file=sys.stderr, flush=True)
+        key = f"{task}/replay"
+        if POLICIES[policy][0] == "maq" and key not in entry["evals"]:
+            print(f"[{time.strftime('%H:%M:%S')}] replay-routing {name} {task}", file=sys.stderr, flush=True)
+            trace = os.path.join(args.out, name, f"replay-routing-{task}.csv")
+            entry["evals"][key] = benchmark.replay_routing(args.maq, checkpoint, task, args.val_demos, trace)
+            benchmark.write_json(results_path, results)
 
 
 def chunk_size(config):
@@ -255,15 +263,21 @@ def per_seed_rows(results, policies):
     return lines
 
 
-def routing_consistency(run):
+ROUTING_SOURCES = {
+    "te": ("the policy's own rollouts, temporal ensemble; a request's stage is the highest reward level reached before it", benchmark.STAGES),
+    "replay": ("the router along the held-out expert demonstrations; a request's stage is the expert's waypoint phase", aloha_sim.PHASE_NAMES),
+}
+
+
+def routing_consistency(run, source):
     """Per stage: each task's dominant query and its share, and the histogram intersection of the two
     tasks' dominant-query distributions (1: the same queries in the same proportions; 0: disjoint)."""
     out = {}
-    te = {t: run["evals"].get(f"{t}/te", {}).get("stage_dominant_share") for t in TASKS}
-    if not all(te.values()):
+    shares_by_task = {t: run["evals"].get(f"{t}/{source}", {}).get("stage_dominant_share") for t in TASKS}
+    if not all(shares_by_task.values()):
         return None
-    for stage in benchmark.STAGES:
-        shares = {t: te[t].get(stage) for t in TASKS}
+    for stage in ROUTING_SOURCES[source][1]:
+        shares = {t: shares_by_task[t].get(stage) for t in TASKS}
         if not all(shares.values()):
             continue
         a, b = (np.array(shares[t]["dominant_share"]) for t in TASKS)
@@ -276,7 +290,7 @@ def routing_consistency(run):
     return out
 
 
-def routing_rows(results, policies):
+def routing_rows(results, policies, source):
     """Per MAQ variant and stage: the top query's share within each task (mean ± std over seeds), in how many
     seeds both tasks' top query is the same, and the cross-task overlap (mean ± std over seeds). Query
     indices are a seed's own (each seed learns its own order), so seeds are compared only through these."""
@@ -286,8 +300,8 @@ def routing_rows(results, policies):
         if POLICIES[policy][0] != "maq":
             continue
         runs = sorted((r for r in results["runs"].values() if r["policy"] == policy), key=lambda r: r["train_seed"])
-        per_seed = [c for c in (routing_consistency(r) for r in runs) if c]
-        for stage in benchmark.STAGES:
+        per_seed = [c for c in (routing_consistency(r, source) for r in runs) if c]
+        for stage in ROUTING_SOURCES[source][1]:
             got = [c[stage] for c in per_seed if stage in c]
             if not got:
                 continue
@@ -299,6 +313,24 @@ def routing_rows(results, policies):
             m, s = mean_std(g["overlap"] for g in got)
             cells.append(f"{m:.2f} ± {s:.2f}")
             lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def agreement_rows(results, policies):
+    """Per MAQ variant and task: how well the dominant query tracks the expert's phase along the replayed
+    demonstrations (NMI and purity, as `maq inspect routing` defines them), mean ± std over seeds."""
+    head = ["policy", "seeds"] + [f"{t}: NMI / purity" for t in TASKS]
+    lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+    for policy in policies:
+        runs = [r for r in results["runs"].values() if r["policy"] == policy and all(f"{t}/replay" in r["evals"] for t in TASKS)]
+        if POLICIES[policy][0] != "maq" or not runs:
+            continue
+        cells = [LABELS[policy], str(len(runs))]
+        for t in TASKS:
+            agree = [r["evals"][f"{t}/replay"]["dominant_vs_stage"] for r in runs]
+            (nm, ns), (pm, ps) = mean_std(a["nmi"] for a in agree), mean_std(a["purity"] for a in agree)
+            cells.append(f"{nm:.2f} ± {ns:.2f} / {pm:.2f} ± {ps:.2f}")
+        lines.append("| " + " | ".join(cells) + " |")
     return lines
 
 
@@ -339,8 +371,10 @@ def render(results, policies):
         out += [f"**{MODE_NAMES[mode]}**" + (f" (m = {p['temporal_ensemble']})" if mode == "te" else " (a new chunk every chunk-length steps)"), ""]
         out += table_rows(results, policies, mode) + [""]
     out += per_seed_rows(results, policies) + [""]
-    out += ["**Routing by stage** (temporal ensemble; a request's stage is the highest reward level reached before it: " + ", ".join(f"{k} {s}" for k, s in enumerate(benchmark.STAGES)) + ")", ""]
-    out += routing_rows(results, policies) + [""]
+    for source, (what, stages) in ROUTING_SOURCES.items():
+        out += [f"**Routing by stage** ({what}: " + ", ".join(stages) + ")", ""]
+        out += routing_rows(results, policies, source) + [""]
+    out += ["Dominant query vs expert phase along the replayed demonstrations:", ""] + agreement_rows(results, policies) + [""]
     out += ["**Cost**", ""] + cost_rows(results, policies) + [""]
     return "\n".join(out)
 
