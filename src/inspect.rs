@@ -92,7 +92,7 @@ fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
     if !args.label.is_empty() && args.label.len() != args.metrics.len() {
         anyhow::bail!("{} --label for {} --metrics: give one label per run, or none", args.label.len(), args.metrics.len());
     }
-    if !(args.flat_tolerance >= 0.0) {
+    if args.flat_tolerance.is_nan() || args.flat_tolerance < 0.0 {
         anyhow::bail!("--flat-tolerance must be a non-negative fraction, got {}", args.flat_tolerance);
     }
     let mut curves = Vec::new();

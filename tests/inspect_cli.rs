@@ -97,7 +97,7 @@ fn metrics_csv(path: &Path, steps: usize, val: bool) {
         let l1 = 1.0 / (1.0 + s as f64 / 10.0);
         text += &format!("{s},{},{l1},0.01,1,1,0.05", l1 + 0.01);
         if val {
-            text += &if (s + 1) % 10 == 0 { format!(",{}", 0.2 + 0.5 / (1.0 + s as f64)) } else { ",".into() };
+            text += &if s % 10 == 9 { format!(",{}", 0.2 + 0.5 / (1.0 + s as f64)) } else { ",".into() };
         }
         text += "\n";
     }
