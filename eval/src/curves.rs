@@ -120,6 +120,13 @@ impl TrainingCurve {
     }
 }
 
+/// `v` with three significant digits, without an exponent for the values a loss takes (0.0447, 0.12, 1.5, 12).
+fn significant(v: f64) -> String {
+    // The epsilon keeps 10^-1 computed as 0.0999… in its decade.
+    let decimals = (2 - (v.abs().log10() + 1e-9).floor() as i64).clamp(0, 8) as usize;
+    format!("{v:.decimals$}")
+}
+
 /// Lower and upper ends of a log axis that holds every positive value (a decade if there is one value).
 fn log_range(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
     let (lo, hi) = values.filter(|v| v.is_finite() && *v > 0.0).fold((f64::INFINITY, 0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
@@ -127,7 +134,7 @@ fn log_range(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
 }
 
 /// Plots the runs' training curves (trailing mean over `window` steps, thin) and validation L1 (thick, with
-/// markers), one colour per run, on a log scale, to `path`.
+/// markers), one colour per run, on a log scale, to `path`. Values that are not positive are left out.
 pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path) -> Result<(), CurveError> {
     if curves.is_empty() {
         return Err(CurveError::NoCurves);
@@ -144,7 +151,8 @@ pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(62)
-            .build_cartesian_2d(0f64..x1, (y0..y1).log_scale())?;
+            // log10 of the values on a linear axis: ticks evenly spaced in log space, labelled with the values.
+            .build_cartesian_2d(0f64..x1, y0.log10()..y1.log10())?;
         chart
             .configure_mesh()
             .x_desc("step")
@@ -152,7 +160,7 @@ pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path
             .x_labels(10)
             .y_labels(10)
             .x_label_formatter(&|v| format!("{v:.0}"))
-            .y_label_formatter(&|v| format!("{v:.3}"))
+            .y_label_formatter(&|v| significant(10f64.powf(*v)))
             .label_style((FONT, 13))
             .axis_desc_style((FONT, 14))
             .bold_line_style(RGBColor(220, 220, 220))
@@ -160,8 +168,8 @@ pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path
             .draw()?;
         for (i, (curve, train)) in curves.iter().zip(&smoothed).enumerate() {
             let colour = rgb(query_colour(i));
-            chart.draw_series(LineSeries::new(train.iter().map(|(s, v)| (*s as f64, *v)), colour.mix(0.55).stroke_width(1)))?;
-            let val: Vec<(f64, f64)> = curve.val.iter().map(|(s, v)| (*s as f64, *v)).collect();
+            chart.draw_series(LineSeries::new(train.iter().filter(|(_, v)| *v > 0.0).map(|(s, v)| (*s as f64, v.log10())), colour.mix(0.55).stroke_width(1)))?;
+            let val: Vec<(f64, f64)> = curve.val.iter().filter(|(_, v)| *v > 0.0).map(|(s, v)| (*s as f64, v.log10())).collect();
             chart.draw_series(LineSeries::new(val.iter().copied(), colour.stroke_width(3)))?;
             chart.draw_series(val.iter().map(|p| Circle::new(*p, 3, colour.filled())))?;
         }
@@ -217,6 +225,11 @@ mod tests {
         let c = TrainingCurve::read_csv(&write(dir.path(), "step,loss,lr_factor,grad_norm,seconds\n0,3,1,1,0.1\n"), "x").unwrap();
         assert_eq!((c.train_column.as_str(), c.train.as_slice(), c.val.is_empty()), ("loss", &[(1usize, 3.0)][..], true));
         assert_eq!(c.summary(10, 0.05).flat_step, None);
+    }
+
+    #[test]
+    fn axis_labels_have_three_significant_digits() {
+        assert_eq!([0.044_72, 0.123_4, 1.5, 12.34, 10f64.powf(-1.0)].map(significant), ["0.0447", "0.123", "1.50", "12.3", "0.100"]);
     }
 
     #[test]
