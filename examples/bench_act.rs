@@ -7,13 +7,12 @@
 
 use std::time::Instant;
 
-
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use maq::params::seeded_var_builder;
 use maq::train::{masked_l1_loss, AdamW, AdamWConfig, L1Reduction, ParamGroup};
 use maq::FeatureKind;
-use maq_act::{kl_divergence, ActModel, ActConfig, ActInputs, FeatureDef};
+use maq_act::{kl_divergence, ActConfig, ActInputs, ActModel, FeatureDef};
 
 fn config(name: &str, queries: &str) -> ActConfig {
     let mut cfg = ActConfig::aloha();
@@ -53,7 +52,8 @@ impl Subject {
         let varmap = VarMap::new();
         let act = ActModel::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, dev))?;
         let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
-        let vars = varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+        let vars =
+            varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
         let opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-5, weight_decay: 1e-4, vars }], AdamWConfig::default())?;
         Ok(Self { queries: queries.into(), cfg, act, opt, times: Vec::new() })
     }
@@ -64,7 +64,8 @@ impl Subject {
         if train {
             let out = self.act.forward(inputs, Some(&maq::nn::TrainRng::for_step(0, i)), i)?;
             let (mu, logvar) = out.latent.expect("VAE");
-            let mut loss = (masked_l1_loss(&out.actions, actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
+            let mut loss =
+                (masked_l1_loss(&out.actions, actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
             if let Some(aux) = out.query.aux_loss {
                 loss = (loss + aux)?;
             }

@@ -8,7 +8,6 @@
 
 use std::time::Instant;
 
-
 use candle_core::{Device, Var};
 use maq_act::im2col::{Conv2dNhwc, ConvAlgorithm, Im2Col};
 use maq_act::winograd::{F2X2_3X3, F4X4_3X3};
@@ -56,15 +55,24 @@ fn main() -> candle_core::Result<()> {
         let weight = Var::randn(0f32, 0.05, (c, c, 3, 3), &dev)?;
         for algorithm in algorithms {
             let constant = match algorithm {
-                ConvAlgorithm::Winograd(wg) => Some(std::sync::Arc::new(wg.transform_weight(&weight.flatten_all()?.to_vec1::<f32>()?, c, c, false))),
+                ConvAlgorithm::Winograd(wg) => {
+                    Some(std::sync::Arc::new(wg.transform_weight(&weight.flatten_all()?.to_vec1::<f32>()?, c, c, false)))
+                }
                 ConvAlgorithm::Im2Col => None,
             };
             let op = |transformed_weight| Conv2dNhwc { geometry, algorithm, transformed_weight };
             let fwd_const = median_ms(iters, || x.as_tensor().apply_op2_no_bwd(weight.as_tensor(), &op(constant.clone())).map(drop))?;
             let fwd = median_ms(iters, || x.as_tensor().apply_op2_no_bwd(weight.as_tensor(), &op(None)).map(drop))?;
             let fwd_bwd = median_ms(iters, || x.as_tensor().apply_op2(weight.as_tensor(), op(None))?.sum_all()?.backward().map(drop))?;
-            let mark = |trained| if ConvAlgorithm::choose(geometry, (c, c), (b, h, w), trained).name() == algorithm.name() { "✓" } else { "" };
-            println!("| ({b}, {h}, {w}, {c}) | {} | {fwd_const:.2} {} | {fwd:.2} {} | {fwd_bwd:.2} {} |", algorithm.name(), mark(false), mark(true), mark(true));
+            let mark =
+                |trained| if ConvAlgorithm::choose(geometry, (c, c), (b, h, w), trained).name() == algorithm.name() { "✓" } else { "" };
+            println!(
+                "| ({b}, {h}, {w}, {c}) | {} | {fwd_const:.2} {} | {fwd:.2} {} | {fwd_bwd:.2} {} |",
+                algorithm.name(),
+                mark(false),
+                mark(true),
+                mark(true)
+            );
         }
     }
     Ok(())

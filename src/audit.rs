@@ -49,8 +49,13 @@ pub fn run(args: AuditArgs, cli: &Cli) -> anyhow::Result<()> {
     let audit = backbone.audit(&request)?;
     let memory = match args.memory {
         true if backbone.lora_targets().is_none() => {
-            let with_lora: Vec<&str> = cli.registry.names().into_iter().filter(|n| cli.registry.get(n).is_ok_and(|b| b.lora_targets().is_some())).collect();
-            bail!("--memory projects LoRA fine-tuning, which {} does not offer (backbones with LoRA targets: {})", backbone.name(), with_lora.join(", "))
+            let with_lora: Vec<&str> =
+                cli.registry.names().into_iter().filter(|n| cli.registry.get(n).is_ok_and(|b| b.lora_targets().is_some())).collect();
+            bail!(
+                "--memory projects LoRA fine-tuning, which {} does not offer (backbones with LoRA targets: {})",
+                backbone.name(),
+                with_lora.join(", ")
+            )
         }
         true => Some(backbone.finetune_memory(&request, args.lora_rank, maq::ComputeDtype::Bf16)?),
         false => None,
@@ -81,13 +86,21 @@ fn memory_table(m: &FinetuneMemory, rank: usize) -> String {
     ];
     let mut out = "
 projected LoRA fine-tuning memory (activations not included)
-".to_string();
+"
+    .to_string();
     for (name, n, b) in rows {
-        out += &format!("  {name:<44} {n:>15}  {b:>10}
-");
+        out += &format!(
+            "  {name:<44} {n:>15}  {b:>10}
+"
+        );
     }
-    out += &format!("  {:<44} {:>15}  {:>10}
-", "total", "", gib(m.total_bytes));
+    out += &format!(
+        "  {:<44} {:>15}  {:>10}
+",
+        "total",
+        "",
+        gib(m.total_bytes)
+    );
     out
 }
 

@@ -31,7 +31,8 @@ enum DataCommand {
         json: bool,
     },
     /// Convert between MCAP episode files and LeRobot v3.0 datasets
-    #[command(long_about = "Convert between an MCAP episode file and a LeRobot v3.0 dataset directory; the direction \
+    #[command(
+        long_about = "Convert between an MCAP episode file and a LeRobot v3.0 dataset directory; the direction \
         follows the input. A directory with meta/info.json becomes an MCAP file (OUT ends in .mcap): action, \
         observation.state, observation.environment_state and the observation.images.* cameras, with each episode's task. \
         An .mcap file becomes a LeRobot dataset directory at OUT (which must not exist), cameras stored as png images \
@@ -39,7 +40,8 @@ enum DataCommand {
         stored as mp4 video need a maq built with `--features video` and the ffmpeg command, or --feature to \
         leave them out.",
         after_help = "Examples:\n  maq data convert ~/.cache/huggingface/lerobot/lerobot/aloha_sim_insertion_human demos.mcap\n  \
-        maq data convert demos.mcap datasets/aloha_insertion\n  maq data convert robot_bag.mcap datasets/robot --fps 30")]
+        maq data convert demos.mcap datasets/aloha_insertion\n  maq data convert robot_bag.mcap datasets/robot --fps 30"
+    )]
     Convert {
         /// LeRobot v3.0 dataset directory or .mcap file
         input: PathBuf,
@@ -109,7 +111,8 @@ pub fn open_datasets(paths: &[PathBuf], fps: Option<f64>) -> anyhow::Result<Arc<
     match paths {
         [one] => open_dataset(one, fps, &[]),
         several => {
-            let parts = several.iter().map(|p| Ok((p.display().to_string(), open_dataset(p, fps, &[])?))).collect::<anyhow::Result<Vec<_>>>()?;
+            let parts =
+                several.iter().map(|p| Ok((p.display().to_string(), open_dataset(p, fps, &[])?))).collect::<anyhow::Result<Vec<_>>>()?;
             Ok(Arc::new(maq_data::ConcatDataset::new(parts)?))
         }
     }
@@ -191,7 +194,11 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
             let ds = open_dataset(&input, fps, &features).with_context(|| format!("reading {}", input.display()))?;
             if maq_data::is_lerobot_dir(&input) {
                 if output.extension().is_none_or(|e| e != "mcap") {
-                    bail!("{} is a LeRobot dataset, so OUT is an MCAP file and must end in .mcap (got {})", input.display(), output.display());
+                    bail!(
+                        "{} is a LeRobot dataset, so OUT is an MCAP file and must end in .mcap (got {})",
+                        input.display(),
+                        output.display()
+                    );
                 }
                 maq_data::write_mcap(&output, ds.as_ref())?;
             } else {

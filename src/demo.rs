@@ -140,7 +140,14 @@ pub fn run(args: DemoArgs, cli: &Cli) -> anyhow::Result<()> {
         let report = evaluate(trained.policy.as_ref(), &trained.checkpoint, &settings, &name)?;
         write_outputs(&report, &args.out.join(&name).join("eval"))?;
         let describe = trained.policy.describe();
-        runs.push(PolicyRun { name, describe, train_seconds: trained.seconds, final_loss: trained.last.map(|(_, l)| l), trainer: trained.trainer, report });
+        runs.push(PolicyRun {
+            name,
+            describe,
+            train_seconds: trained.seconds,
+            final_loss: trained.last.map(|(_, l)| l),
+            trainer: trained.trainer,
+            report,
+        });
     }
 
     eprintln!("4/4 report");
@@ -149,7 +156,8 @@ pub fn run(args: DemoArgs, cli: &Cli) -> anyhow::Result<()> {
     // policy routing on its own.
     let mut plots = maq_eval::plot_routing(&maq.report.stage_trace, None, &args.out.join("plots").join("expert-episodes"), 1)?;
     plots.extend(maq_eval::plot_routing(&maq.report.rollout_trace, None, &args.out.join("plots").join("rollouts"), 1)?);
-    let machine = Machine { cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1), load: [load_at_start, load_average()] };
+    let machine =
+        Machine { cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1), load: [load_at_start, load_average()] };
     let setup = Setup { backbone: backbone.name(), preset: &preset, tasks: &tasks, episodes, frames, demo_seconds };
     let report = render_report(&args, &setup, &runs, &plots, &machine, started.elapsed().as_secs_f64());
     let path = args.out.join("report.md");
@@ -161,10 +169,12 @@ pub fn run(args: DemoArgs, cli: &Cli) -> anyhow::Result<()> {
 
 /// Success per policy and task, one row each.
 fn summary_table(runs: &[PolicyRun]) -> String {
-    let mut out = String::from("| policy | task | success % (95% CI) | mean max reward | stage NMI | stage purity |\n|---|---|---|---|---|---|\n");
+    let mut out =
+        String::from("| policy | task | success % (95% CI) | mean max reward | stage NMI | stage purity |\n|---|---|---|---|---|---|\n");
     for run in runs {
         for t in &run.report.tasks {
-            let (nmi, purity) = t.stage_agreement.map(|a| (format!("{:.3}", a.nmi), format!("{:.3}", a.purity))).unwrap_or(("–".into(), "–".into()));
+            let (nmi, purity) =
+                t.stage_agreement.map(|a| (format!("{:.3}", a.nmi), format!("{:.3}", a.purity))).unwrap_or(("–".into(), "–".into()));
             let _ = writeln!(
                 out,
                 "| {} | {} | {:.1} ({:.1}–{:.1}) | {:.2} | {nmi} | {purity} |",
@@ -199,7 +209,13 @@ struct Setup<'a> {
 fn render_report(args: &DemoArgs, setup: &Setup, runs: &[PolicyRun], plots: &[PathBuf], machine: &Machine, total_seconds: f64) -> String {
     let mut r = String::new();
     let _ = writeln!(r, "# maq demo: {} vs maq-{} in the built-in simulator\n", setup.backbone, setup.backbone);
-    let _ = writeln!(r, "`maq demo{}` (maq {}), {:.0} s in all.\n", if args.quick { " --quick" } else { "" }, env!("CARGO_PKG_VERSION"), total_seconds);
+    let _ = writeln!(
+        r,
+        "`maq demo{}` (maq {}), {:.0} s in all.\n",
+        if args.quick { " --quick" } else { "" },
+        env!("CARGO_PKG_VERSION"),
+        total_seconds
+    );
     let _ = writeln!(r, "## Success\n\n{}", summary_table(runs));
     let _ = writeln!(r, "Success = reward 4 reached during the episode; 95% Wilson intervals over the evaluation episodes. Stage NMI / purity: how well the MAQ policy's dominant query tracks the expert's stage on held-out expert episodes (0 = unrelated, 1 = one query per stage).\n");
     for run in runs {
@@ -210,8 +226,19 @@ fn render_report(args: &DemoArgs, setup: &Setup, runs: &[PolicyRun], plots: &[Pa
     }
     let _ = writeln!(r, "## Settings\n");
     let tasks: Vec<&str> = setup.tasks.iter().map(|t| t.name()).collect();
-    let _ = writeln!(r, "- Demonstrations: {} successful scripted-expert episodes per task ({}), {} frames at 50 fps, seed {}.", setup.episodes, tasks.join(", "), setup.frames, args.seed);
-    let inputs = if args.camera.and_then(|c| c.0).is_some() { "arm state (8), object state (8) and the top camera" } else { "arm state (8) and object state (8: object positions and the task one-hot)" };
+    let _ = writeln!(
+        r,
+        "- Demonstrations: {} successful scripted-expert episodes per task ({}), {} frames at 50 fps, seed {}.",
+        setup.episodes,
+        tasks.join(", "),
+        setup.frames,
+        args.seed
+    );
+    let inputs = if args.camera.and_then(|c| c.0).is_some() {
+        "arm state (8), object state (8) and the top camera"
+    } else {
+        "arm state (8) and object state (8: object positions and the task one-hot)"
+    };
     let _ = writeln!(r, "- Inputs: {inputs}; actions: the arms' 8 position/gripper targets.");
     for run in runs {
         let t = &run.trainer;
@@ -240,7 +267,8 @@ fn render_report(args: &DemoArgs, setup: &Setup, runs: &[PolicyRun], plots: &[Pa
     );
     for run in runs {
         let loss = run.final_loss.map(|l| format!(" (final loss {l:.4})")).unwrap_or_default();
-        let _ = writeln!(r, "| train {}{loss} | {:.1} |\n| evaluate {} | {:.1} |", run.name, run.train_seconds, run.name, run.report.seconds);
+        let _ =
+            writeln!(r, "| train {}{loss} | {:.1} |\n| evaluate {} | {:.1} |", run.name, run.train_seconds, run.name, run.report.seconds);
     }
     if !plots.is_empty() {
         let _ = writeln!(r, "\n## Routing (maq-{})\n\nOn held-out expert episodes (background bands: the expert's stage), then in the policy's own rollouts.\n", setup.backbone);

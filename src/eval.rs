@@ -6,9 +6,9 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
+use maq::Policy;
 use maq_eval::rollout::{rollout, routing_on_expert_episodes};
 use maq_eval::sim::Task;
-use maq::Policy;
 use maq_eval::{Execution, RolloutConfig, RoutingTrace, StageAgreement, TaskReport};
 use serde::Serialize;
 
@@ -95,7 +95,8 @@ pub struct EvalReport {
 /// Evaluates `policy` on every task of `settings`, with a progress bar labelled `label`.
 pub fn evaluate(policy: &dyn Policy, checkpoint: &Path, settings: &EvalSettings, label: &str) -> anyhow::Result<EvalReport> {
     let started = Instant::now();
-    let tasks: Vec<Task> = settings.tasks.iter().map(|t| Task::from_name(t).with_context(|| format!("unknown task {t}"))).collect::<anyhow::Result<_>>()?;
+    let tasks: Vec<Task> =
+        settings.tasks.iter().map(|t| Task::from_name(t).with_context(|| format!("unknown task {t}"))).collect::<anyhow::Result<_>>()?;
     let per_task = settings.episodes * settings.seeds.len();
     let bar = Progress::new(label, (tasks.len() * per_task) as u64, 0, "episodes");
     let mut rollout_trace = RoutingTrace::default();
@@ -105,7 +106,14 @@ pub fn evaluate(policy: &dyn Policy, checkpoint: &Path, settings: &EvalSettings,
         bar.set_message(task.name().to_string());
         let mut outcomes = Vec::new();
         for (j, &seed) in settings.seeds.iter().enumerate() {
-            let cfg = RolloutConfig { task, episodes: settings.episodes, seed, execution: settings.execution, parallel: settings.parallel, first_episode: j * settings.episodes };
+            let cfg = RolloutConfig {
+                task,
+                episodes: settings.episodes,
+                seed,
+                execution: settings.execution,
+                parallel: settings.parallel,
+                first_episode: j * settings.episodes,
+            };
             let offset = (i * per_task + j * settings.episodes) as u64;
             outcomes.extend(
                 rollout(&cfg, policy, &mut rollout_trace, &mut |done| bar.set_position(offset + done as u64))
@@ -139,7 +147,8 @@ fn pct(x: f64) -> String {
 pub fn table(report: &EvalReport) -> String {
     let mut out = String::from("| task | episodes | success % | 95% CI | mean max reward (95% CI) | max reward 0/1/2/3/4 | NMI | purity |\n|---|---|---|---|---|---|---|---|\n");
     for t in &report.tasks {
-        let (nmi, purity) = t.stage_agreement.map(|a| (format!("{:.3}", a.nmi), format!("{:.3}", a.purity))).unwrap_or(("–".into(), "–".into()));
+        let (nmi, purity) =
+            t.stage_agreement.map(|a| (format!("{:.3}", a.nmi), format!("{:.3}", a.purity))).unwrap_or(("–".into(), "–".into()));
         let counts: Vec<String> = t.max_reward_counts.iter().map(|c| c.to_string()).collect();
         out += &format!(
             "| {} | {} | {} | {}–{} | {:.2} ({:.2}–{:.2}) | {} | {nmi} | {purity} |\n",

@@ -57,6 +57,13 @@ pub fn run(args: InferArgs, cli: &Cli) -> anyhow::Result<()> {
         out.insert("gates".into(), routing.gates.contiguous()?);
     }
     maq::io::save_safetensors(&out, &args.out)?;
-    eprintln!("wrote {} ({} × {} × {} actions{})", args.out.display(), dims[0], dims[1], dims[2], if out.contains_key("gates") { ", gates" } else { "" });
+    eprintln!(
+        "wrote {} ({} × {} × {} actions{})",
+        args.out.display(),
+        dims[0],
+        dims[1],
+        dims[2],
+        if out.contains_key("gates") { ", gates" } else { "" }
+    );
     Ok(())
 }

@@ -99,7 +99,11 @@ fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
     for (i, path) in args.metrics.iter().enumerate() {
         let csv = if path.is_dir() { path.join("metrics.csv") } else { path.clone() };
         let run_dir = csv.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let default_label = run_dir.canonicalize().ok().and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned())).unwrap_or_else(|| csv.display().to_string());
+        let default_label = run_dir
+            .canonicalize()
+            .ok()
+            .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .unwrap_or_else(|| csv.display().to_string());
         let label = args.label.get(i).cloned().unwrap_or(default_label);
         curves.push(maq_eval::TrainingCurve::read_csv(&csv, &label)?);
     }
@@ -112,7 +116,10 @@ fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
         let s = c.summary(window, args.flat_tolerance);
         let val = match (s.best_val, s.final_val, s.flat_step) {
             (Some((bs, bv)), Some((fs, fv)), Some(flat)) => {
-                format!("; validation L1 best {bv:.4} at step {bs}, final {fv:.4} at step {fs}, flat (within {:.0} % of best) from step {flat}", 100.0 * args.flat_tolerance)
+                format!(
+                    "; validation L1 best {bv:.4} at step {bs}, final {fv:.4} at step {fs}, flat (within {:.0} % of best) from step {flat}",
+                    100.0 * args.flat_tolerance
+                )
             }
             _ => "; no validation L1 (train with --val-dataset)".to_string(),
         };

@@ -57,14 +57,16 @@ enum Command {
         uninterrupted run.")]
     Train(train::TrainArgs),
     /// Fine-tune a policy with LoRA on a frozen base (`maq train --lora`), e.g. OpenVLA-OFT
-    #[command(long_about = "Fine-tune a backbone that declares LoRA targets (OpenVLA-OFT: every linear layer of the vision \
+    #[command(
+        long_about = "Fine-tune a backbone that declares LoRA targets (OpenVLA-OFT: every linear layer of the vision \
         towers, projector and LLM) while its base weights stay frozen; the modules the backbone trains in full \
         (OpenVLA-OFT: the proprio projector, the L1 head, FiLM) and the action queries (placeholders, or a Mixture \
         of Action Queries with --queries maq) train with them. This is `maq train --lora`: the same trainer, \
         progress, metrics, atomic checkpoints (with a PEFT-format lora_adapter/) and --resume; --merge also writes \
         the base with LoRA folded in as safetensors shards.",
         after_help = "Example:\n  maq data generate --env builtin:all --episodes 20 --image 64x80 --out demos.mcap\n  \
-        maq finetune --backbone openvla-oft --lora --preset tiny --dataset demos.mcap --out runs/oft --steps 200 --batch-size 4")]
+        maq finetune --backbone openvla-oft --lora --preset tiny --dataset demos.mcap --out runs/oft --steps 200 --batch-size 4"
+    )]
     Finetune(train::TrainArgs),
     /// Evaluate a checkpoint in the built-in simulator
     #[command(long_about = "Roll a checkpoint out in the built-in bimanual simulator (transfer-cube, insertion) with \
@@ -153,7 +155,8 @@ pub fn run(backbones: &[&dyn Backbone], args: impl IntoIterator<Item = impl Into
 /// on the subcommands that build or load policies.
 fn command(registry: &Registry) -> clap::Command {
     let names = registry.names();
-    let listing: Vec<String> = names.iter().map(|n| registry.get(n).map(|b| format!("  {n:<14} {}", b.description())).unwrap_or_default()).collect();
+    let listing: Vec<String> =
+        names.iter().map(|n| registry.get(n).map(|b| format!("  {n:<14} {}", b.description())).unwrap_or_default()).collect();
     let mut cmd = Cli::command().after_help(format!(
         "Backbones:\n{}\n\nStart with `maq audit --backbone {} --queries maq` to see what MAQ adds to a backbone.",
         listing.join("\n"),
@@ -182,11 +185,20 @@ fn command(registry: &Registry) -> clap::Command {
 /// Help texts whose defaults are the registered backbones' own, so that `--help` says what each does.
 fn registry_helps(registry: &Registry) -> Vec<(&'static str, String)> {
     let per_backbone = |f: &dyn Fn(&dyn Backbone) -> String| -> String {
-        registry.names().iter().filter_map(|n| registry.get(n).ok()).map(|b| format!("{}: {}", b.name(), f(b))).collect::<Vec<_>>().join("; ")
+        registry
+            .names()
+            .iter()
+            .filter_map(|n| registry.get(n).ok())
+            .map(|b| format!("{}: {}", b.name(), f(b)))
+            .collect::<Vec<_>>()
+            .join("; ")
     };
     vec![
         ("queries", format!("Action queries [default: the backbone's own ({})]", per_backbone(&|b| b.queries().default.to_string()))),
-        ("num_queries", format!("Number of mixed queries N, with --queries maq [default: {}]", per_backbone(&|b| b.queries().num_queries.to_string()))),
+        (
+            "num_queries",
+            format!("Number of mixed queries N, with --queries maq [default: {}]", per_backbone(&|b| b.queries().num_queries.to_string())),
+        ),
         ("router", format!("Router of the mixture, with --queries maq [default: {}]", per_backbone(&|b| b.queries().router.to_string()))),
         (
             "preset",
@@ -199,11 +211,14 @@ fn registry_helps(registry: &Registry) -> Vec<(&'static str, String)> {
 }
 
 fn option_arg(option: &maq::BackboneOption, owners: &[&str]) -> Arg {
-    let arg = Arg::new(option.name).long(option.name).help(format!("[{}] {}", owners.join(", "), option.help)).help_heading("Backbone options");
+    let arg =
+        Arg::new(option.name).long(option.name).help(format!("[{}] {}", owners.join(", "), option.help)).help_heading("Backbone options");
     match option.kind {
         OptionKind::Flag => arg.action(ArgAction::SetTrue),
         OptionKind::Value { value_name } => arg.value_name(value_name).action(ArgAction::Set),
-        OptionKind::Choice { value_name, values } => arg.value_name(value_name).value_parser(clap::builder::PossibleValuesParser::new(values)).action(ArgAction::Set),
+        OptionKind::Choice { value_name, values } => {
+            arg.value_name(value_name).value_parser(clap::builder::PossibleValuesParser::new(values)).action(ArgAction::Set)
+        }
     }
 }
 

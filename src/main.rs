@@ -2,9 +2,5 @@
 //! new backbone is its crate plus one line here.
 
 fn main() -> std::process::ExitCode {
-    maq_cli::main(&[
-        &maq_act::Act,
-        &maq_openvla_oft::OpenVlaOft,
-        &maq_clip_rt::ClipRt,
-    ])
+    maq_cli::main(&[&maq_act::Act, &maq_openvla_oft::OpenVlaOft, &maq_clip_rt::ClipRt])
 }

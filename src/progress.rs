@@ -29,7 +29,14 @@ impl Progress {
         let template = format!("{{prefix}} {{bar:30}} {{pos}}/{{len}} {unit}  {{per_sec}}  eta {{eta}}  {{msg}}");
         bar.set_style(ProgressStyle::with_template(&template).unwrap_or_else(|_| ProgressStyle::default_bar()));
         let terminal = std::io::stderr().is_terminal();
-        let progress = Self { bar, label: label.to_string(), unit, start, started: Instant::now(), last_line: (!terminal).then(|| Mutex::new(Instant::now())) };
+        let progress = Self {
+            bar,
+            label: label.to_string(),
+            unit,
+            start,
+            started: Instant::now(),
+            last_line: (!terminal).then(|| Mutex::new(Instant::now())),
+        };
         if !terminal {
             eprintln!("{label}: {start}/{total} {unit}");
         }

@@ -42,7 +42,11 @@ impl<'a> Registry<'a> {
     }
 
     pub fn get(&self, name: &str) -> anyhow::Result<&'a dyn Backbone> {
-        self.backbones.iter().copied().find(|b| b.name() == name).with_context(|| format!("unknown backbone '{name}' (registered: {})", self.names().join(", ")))
+        self.backbones
+            .iter()
+            .copied()
+            .find(|b| b.name() == name)
+            .with_context(|| format!("unknown backbone '{name}' (registered: {})", self.names().join(", ")))
     }
 
     /// Every backbone option once, with the backbones that declare it.
@@ -63,7 +67,8 @@ impl<'a> Registry<'a> {
     pub fn check_options(&self, backbone: &dyn Backbone, options: &BackboneOptions) -> anyhow::Result<()> {
         for name in options.names() {
             if !backbone.options().iter().any(|o| o.name == name) {
-                let owners: Vec<&str> = self.backbones.iter().filter(|b| b.options().iter().any(|o| o.name == name)).map(|b| b.name()).collect();
+                let owners: Vec<&str> =
+                    self.backbones.iter().filter(|b| b.options().iter().any(|o| o.name == name)).map(|b| b.name()).collect();
                 bail!("--{name} is an option of {}, not of {}", owners.join(", "), backbone.name());
             }
         }
@@ -92,7 +97,11 @@ impl<'a> Registry<'a> {
                 dir.display(),
                 self.names().join(", ")
             ),
-            several => bail!("{}: more than one backbone reads this layout ({})", dir.display(), several.iter().map(|b| b.name()).collect::<Vec<_>>().join(", ")),
+            several => bail!(
+                "{}: more than one backbone reads this layout ({})",
+                dir.display(),
+                several.iter().map(|b| b.name()).collect::<Vec<_>>().join(", ")
+            ),
         }
     }
 

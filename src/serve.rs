@@ -104,7 +104,12 @@ pub fn run(args: ServeArgs, cli: &Cli) -> anyhow::Result<()> {
         ("chunk_size".into(), (spec.chunk_size as u64).into()),
         (
             "inputs".into(),
-            rmpv::Value::Map(spec.inputs.iter().map(|f| (f.name.as_str().into(), rmpv::Value::Array(f.shape.iter().map(|d| (*d as u64).into()).collect()))).collect()),
+            rmpv::Value::Map(
+                spec.inputs
+                    .iter()
+                    .map(|f| (f.name.as_str().into(), rmpv::Value::Array(f.shape.iter().map(|d| (*d as u64).into()).collect())))
+                    .collect(),
+            ),
         ),
     ];
     if queries.kind() == QueryKind::Maq {

@@ -190,7 +190,10 @@ fn run_settings(job: &TrainJob) -> BTreeMap<String, String> {
         ("batch_size".to_string(), job.batch_size.to_string()),
         ("grad_accum".to_string(), job.grad_accum.to_string()),
     ]);
-    settings.insert("lora".into(), job.lora.map(|l| format!("r {} alpha {} dropout {}", l.rank, l.alpha, l.dropout)).unwrap_or_else(|| "none".into()));
+    settings.insert(
+        "lora".into(),
+        job.lora.map(|l| format!("r {} alpha {} dropout {}", l.rank, l.alpha, l.dropout)).unwrap_or_else(|| "none".into()),
+    );
     // metrics.csv has a val_l1 column exactly when validating, so a resumed run must validate alike.
     let validation = job.validation.as_ref().map(|v| format!("{} every {} stride {}", v.name, v.every, v.stride));
     settings.insert("validation".into(), validation.unwrap_or_else(|| "none".into()));
@@ -210,7 +213,8 @@ fn starting_policy(job: &TrainJob, summary: DatasetSummary) -> anyhow::Result<(B
             seed: job.seed,
             runtime: &job.runtime,
         };
-        let policy = job.backbone.build(&request).with_context(|| format!("building a {} policy for {}", job.backbone.name(), job.dataset_name))?;
+        let policy =
+            job.backbone.build(&request).with_context(|| format!("building a {} policy for {}", job.backbone.name(), job.dataset_name))?;
         return Ok((policy, false));
     }
     let (_, dir) = latest_checkpoint(&job.out)?.with_context(|| format!("--resume: {} holds no checkpoint", job.out.display()))?;
@@ -257,7 +261,10 @@ fn check_dataset_fits(policy: &dyn Policy, dataset: &DatasetSummary) -> anyhow::
 /// Trains `job` with a progress bar labelled `label`.
 pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     if job.overwrite_needed() {
-        bail!("{} already holds a training run: pass --resume to continue it, --overwrite to move it aside, or another --out", job.out.display());
+        bail!(
+            "{} already holds a training run: pass --resume to continue it, --overwrite to move it aside, or another --out",
+            job.out.display()
+        );
     }
     let stats = FeatureStats::flat(&compute_stats(job.dataset.as_ref())?)?;
     let summary = DatasetSummary { name: &job.dataset_name, features: job.dataset.features(), stats: &stats };

@@ -58,9 +58,10 @@ fn infer_on_the_reference_checkpoint_reproduces_open_clip() {
     // Any single camera name: CLIP-RT+ reads the batch's one camera.
     candle_core::safetensors::save(&[("observation.images.agentview", expected["images"].clone())].into_iter().collect(), &obs).unwrap();
     let out = dir.path().join("chunk.safetensors");
-    let mut args: Vec<String> = ["infer", "--checkpoint", ckpt.path().to_str().unwrap(), "--observation", obs.to_str().unwrap(), "--out", out.to_str().unwrap()]
-        .map(String::from)
-        .to_vec();
+    let mut args: Vec<String> =
+        ["infer", "--checkpoint", ckpt.path().to_str().unwrap(), "--observation", obs.to_str().unwrap(), "--out", out.to_str().unwrap()]
+            .map(String::from)
+            .to_vec();
     for i in instructions() {
         args.extend(["--instruction".to_string(), i]);
     }
@@ -95,7 +96,12 @@ fn serve_one(checkpoint: &Path, images: &Tensor, prompt: &str) -> (Value, Value)
     let mut stdout = BufReader::new(child.stdout.take().unwrap());
     let mut line = String::new();
     stdout.read_line(&mut line).unwrap();
-    let port: u16 = line.split("ws://127.0.0.1:").nth(1).and_then(|r| r.split_whitespace().next()).and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("{line:?}"));
+    let port: u16 = line
+        .split("ws://127.0.0.1:")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("{line:?}"));
     let stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
     stream.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
     let (mut ws, _) = tungstenite::client(format!("ws://127.0.0.1:{port}"), stream).unwrap();
@@ -106,7 +112,8 @@ fn serve_one(checkpoint: &Path, images: &Tensor, prompt: &str) -> (Value, Value)
     let metadata = read(&mut ws);
     let image = images.get(0).unwrap().permute((1, 2, 0)).unwrap(); // (H, W, 3)
     let dims = image.dims().to_vec();
-    let bytes: Vec<u8> = image.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8).collect();
+    let bytes: Vec<u8> =
+        image.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| (v * 255.0).round().clamp(0.0, 255.0) as u8).collect();
     let ndarray = Value::Map(vec![
         (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
         (Value::Binary(b"data".to_vec()), Value::Binary(bytes)),
@@ -151,7 +158,22 @@ fn a_tiny_policy_trains_reloads_and_runs_in_the_simulator() {
     let d = demos.to_str().unwrap();
     ok(&["data", "generate", "--env", "builtin:all", "--episodes", "2", "--image", "32x32", "--out", d]);
     let train = |extra: &[&str], out: &Path| {
-        let common = ["--backbone", "clip-rt", "--preset", "tiny", "--dataset", d, "--out", out.to_str().unwrap(), "--steps", "40", "--batch-size", "4", "--lr", "1e-3"];
+        let common = [
+            "--backbone",
+            "clip-rt",
+            "--preset",
+            "tiny",
+            "--dataset",
+            d,
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            "40",
+            "--batch-size",
+            "4",
+            "--lr",
+            "1e-3",
+        ];
         ok(&[extra, &common[..]].concat());
     };
     let placeholder = dir.path().join("placeholder");
@@ -172,12 +194,33 @@ fn a_tiny_policy_trains_reloads_and_runs_in_the_simulator() {
     let image = Tensor::rand(0f32, 1.0, (2, 3, 32, 32), &Device::Cpu).unwrap();
     candle_core::safetensors::save(&[("observation.images.top", image)].into_iter().collect(), &obs).unwrap();
     let out = dir.path().join("chunk.safetensors");
-    ok(&["infer", "--checkpoint", mixture.to_str().unwrap(), "--observation", obs.to_str().unwrap(), "--out", out.to_str().unwrap(), "--instruction", "transfer the cube"]);
+    ok(&[
+        "infer",
+        "--checkpoint",
+        mixture.to_str().unwrap(),
+        "--observation",
+        obs.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--instruction",
+        "transfer the cube",
+    ]);
     let chunk = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
     assert_eq!(chunk["action"].dims(), [2, 8, 8]);
     assert_eq!(chunk["gates"].dims(), [2, 16]);
 
-    let eval = ok(&["eval", "--checkpoint", mixture.to_str().unwrap(), "--env", "builtin:transfer-cube", "--episodes", "1", "--stage-episodes", "1", "--json"]);
+    let eval = ok(&[
+        "eval",
+        "--checkpoint",
+        mixture.to_str().unwrap(),
+        "--env",
+        "builtin:transfer-cube",
+        "--episodes",
+        "1",
+        "--stage-episodes",
+        "1",
+        "--json",
+    ]);
     let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
     assert_eq!(eval["tasks"][0]["episodes"], 1);
     assert!(eval["tasks"][0]["stage_agreement"]["nmi"].as_f64().is_some(), "gates traced against the expert's stages");

@@ -88,7 +88,18 @@ fn quick_demo_writes_a_report_with_real_numbers() {
     let labelled = std::fs::read_to_string(out.join("maq-act").join("eval").join("routing_stages.csv")).unwrap();
     assert!(labelled.contains("grasp"));
     // A checkpoint `maq infer` and `maq eval` take as is.
-    let eval = ok(&["eval", "--checkpoint", out.join("maq-act").to_str().unwrap(), "--env", "builtin:transfer-cube", "--episodes", "2", "--stage-episodes", "1", "--json"]);
+    let eval = ok(&[
+        "eval",
+        "--checkpoint",
+        out.join("maq-act").to_str().unwrap(),
+        "--env",
+        "builtin:transfer-cube",
+        "--episodes",
+        "2",
+        "--stage-episodes",
+        "1",
+        "--json",
+    ]);
     let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
     assert_eq!(eval["tasks"][0]["episodes"], 2);
     assert!(eval["tasks"][0]["stage_agreement"]["nmi"].as_f64().is_some());

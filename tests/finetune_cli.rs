@@ -42,7 +42,10 @@ fn dataset(action_dim: usize, camera: bool, task: bool) -> InMemoryDataset {
             let action: Vec<f32> = (0..n * action_dim).map(|i| sign * state[(i / action_dim) * 3 + i % 3] * 0.8 + 0.1).collect();
             let mut values = vec![("observation.state".into(), FrameValues::F32(state))];
             if camera {
-                values.push(("observation.images.top".into(), FrameValues::U8((0..n * 3 * 24 * 32).map(|i| ((i * 7 + e * 40) % 256) as u8).collect())));
+                values.push((
+                    "observation.images.top".into(),
+                    FrameValues::U8((0..n * 3 * 24 * 32).map(|i| ((i * 7 + e * 40) % 256) as u8).collect()),
+                ));
             }
             values.push(("action".into(), FrameValues::F32(action)));
             let task = task.then(|| if e % 2 == 0 { "push the block left".to_string() } else { "push the block right".to_string() });
@@ -85,8 +88,30 @@ fn finetune_resume_merge_and_infer() {
     let split = dir.path().join("split");
     let args = |out: &Path, steps: &'static str| -> Vec<String> {
         [
-            "finetune", "--backbone", "openvla-oft", "--lora", "--lora-rank", "4", "--preset", "tiny", "--queries", "maq", "--num-queries", "3",
-            "--dataset", d, "--out", out.to_str().unwrap(), "--steps", steps, "--batch-size", "4", "--lr", "3e-3", "--save-every", "12",
+            "finetune",
+            "--backbone",
+            "openvla-oft",
+            "--lora",
+            "--lora-rank",
+            "4",
+            "--preset",
+            "tiny",
+            "--queries",
+            "maq",
+            "--num-queries",
+            "3",
+            "--dataset",
+            d,
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--batch-size",
+            "4",
+            "--lr",
+            "3e-3",
+            "--save-every",
+            "12",
         ]
         .iter()
         .map(|s| s.to_string())
@@ -104,14 +129,16 @@ fn finetune_resume_merge_and_infer() {
     assert!(last < 0.8 * first, "L1 did not fall: first {first:.4}, last {last:.4} ({l1:?})");
     let ckpt = full.join("checkpoints/step_00000024");
     let adapter = read(&ckpt.join("lora_adapter/adapter_model.safetensors"));
-    let cfg: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ckpt.join("lora_adapter/adapter_config.json")).unwrap()).unwrap();
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ckpt.join("lora_adapter/adapter_config.json")).unwrap()).unwrap();
     assert_eq!((cfg["peft_type"].as_str(), cfg["r"].as_u64(), cfg["target_modules"].as_str()), (Some("LORA"), Some(4), Some("all-linear")));
     let q_b = &adapter["base_model.model.language_model.model.layers.0.self_attn.q_proj.lora_B.weight"];
     assert!(q_b.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0, "LoRA B trained");
     for f in ["model.safetensors", "normalizer.safetensors", "config.json", "optimizer.safetensors"] {
         assert!(ckpt.join(f).is_file(), "{f} missing from the checkpoint");
     }
-    let index: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(full.join("merged/model.safetensors.index.json")).unwrap()).unwrap();
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(full.join("merged/model.safetensors.index.json")).unwrap()).unwrap();
     assert!(index["weight_map"]["language_model.model.layers.0.self_attn.q_proj.weight"].is_string());
 
     // A run killed after its step-12 checkpoint (LATEST still names it), resumed to 24: the same
@@ -136,7 +163,8 @@ fn finetune_resume_merge_and_infer() {
     // `maq infer` on the run directory: the adapter reloads and gives the fine-tuned policy's actions.
     let s = Tensor::new(&[[0.1f32, -0.2, 0.3], [0.5, 0.0, -0.4]], &Device::Cpu).unwrap();
     let img = Tensor::rand(0f32, 1.0, (2, 3, 24, 32), &Device::Cpu).unwrap();
-    let obs: HashMap<String, Tensor> = [("observation.state".to_string(), s.clone()), ("observation.images.top".to_string(), img.clone())].into();
+    let obs: HashMap<String, Tensor> =
+        [("observation.state".to_string(), s.clone()), ("observation.images.top".to_string(), img.clone())].into();
     let obs_path = dir.path().join("obs.safetensors");
     candle_core::safetensors::save(&obs, &obs_path).unwrap();
     let pred = dir.path().join("pred.safetensors");
@@ -177,9 +205,28 @@ fn finetune_from_a_checkpoint() {
     let checkpoint = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/openvla_oft_ckpt/checkpoint");
     let out = dir.path().join("run");
     ok(&[
-        "finetune", "--backbone", "openvla-oft", "--lora", "--lora-rank", "4", "--checkpoint", checkpoint.to_str().unwrap(), "--preset", "tiny",
-        "--dataset", data.to_str().unwrap(), "--out", out.to_str().unwrap(), "--steps", "6", "--batch-size", "2", "--save-every", "6",
-        "--dtype", "bf16",
+        "finetune",
+        "--backbone",
+        "openvla-oft",
+        "--lora",
+        "--lora-rank",
+        "4",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--preset",
+        "tiny",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "6",
+        "--batch-size",
+        "2",
+        "--save-every",
+        "6",
+        "--dtype",
+        "bf16",
     ]);
     let ckpt = out.join("checkpoints/step_00000006");
     let saved: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ckpt.join("config.json")).unwrap()).unwrap();
@@ -191,11 +238,22 @@ fn finetune_from_a_checkpoint() {
 
     let s = Tensor::new(&[[0.1f32, -0.2, 0.3]], &Device::Cpu).unwrap();
     let img = Tensor::rand(0f32, 1.0, (1, 3, 24, 32), &Device::Cpu).unwrap();
-    let obs: HashMap<String, Tensor> = [("observation.state".to_string(), s.clone()), ("observation.images.top".to_string(), img.clone())].into();
+    let obs: HashMap<String, Tensor> =
+        [("observation.state".to_string(), s.clone()), ("observation.images.top".to_string(), img.clone())].into();
     let obs_path = dir.path().join("obs.safetensors");
     candle_core::safetensors::save(&obs, &obs_path).unwrap();
     let pred = dir.path().join("pred.safetensors");
-    ok(&["infer", "--checkpoint", out.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", pred.to_str().unwrap(), "--instruction", "push the block left"]);
+    ok(&[
+        "infer",
+        "--checkpoint",
+        out.to_str().unwrap(),
+        "--observation",
+        obs_path.to_str().unwrap(),
+        "--out",
+        pred.to_str().unwrap(),
+        "--instruction",
+        "push the block left",
+    ]);
     let policy = maq_openvla_oft::OftPolicy::load_dir(&ckpt, &Device::Cpu).unwrap();
     assert_eq!(policy.network().dtype(), candle_core::DType::BF16, "the base is rebuilt in the dtype it was trained in");
     let mut batch = Batch::new().with("observation.state", s).with("observation.images.top", img);
@@ -208,7 +266,19 @@ fn finetune_from_a_checkpoint() {
     assert_eq!(diff, 0.0, "maq infer differs from the reloaded policy by {diff}");
 
     // `--dtype f32` rebuilds the bf16-trained base in f32: the same policy within bf16's drift.
-    ok(&["infer", "--checkpoint", out.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", pred.to_str().unwrap(), "--instruction", "push the block left", "--dtype", "f32"]);
+    ok(&[
+        "infer",
+        "--checkpoint",
+        out.to_str().unwrap(),
+        "--observation",
+        obs_path.to_str().unwrap(),
+        "--out",
+        pred.to_str().unwrap(),
+        "--instruction",
+        "push the block left",
+        "--dtype",
+        "f32",
+    ]);
     let widened = &read(&pred)["action"];
     let norm = |t: &Tensor| t.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap();
     let relative = norm(&(widened - actions).unwrap()) / norm(actions);
@@ -225,10 +295,24 @@ fn bad_input_is_rejected_clearly() {
     let out = dir.path().join("run");
     let o = out.to_str().unwrap();
     let common = |data: &Path| -> Vec<String> {
-        ["finetune", "--backbone", "openvla-oft", "--preset", "tiny", "--dataset", data.to_str().unwrap(), "--out", o, "--steps", "2", "--batch-size", "2"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect()
+        [
+            "finetune",
+            "--backbone",
+            "openvla-oft",
+            "--preset",
+            "tiny",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--out",
+            o,
+            "--steps",
+            "2",
+            "--batch-size",
+            "2",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
     };
     let with = |base: Vec<String>, extra: &[&str]| fails(&base.iter().map(|s| s.as_str()).chain(extra.iter().copied()).collect::<Vec<_>>());
 
@@ -265,10 +349,40 @@ fn a_finetuned_policy_is_evaluated_in_the_builtin_simulator() {
     let s = |p: &Path| p.to_str().unwrap().to_string();
     ok(&["data", "generate", "--env", "builtin:transfer-cube", "--episodes", "1", "--image", "32x40", "--out", &s(&data)]);
     ok(&[
-        "finetune", "--backbone", "openvla-oft", "--lora", "--lora-rank", "4", "--preset", "tiny", "--queries", "maq", "--num-queries", "3",
-        "--dataset", &s(&data), "--out", &s(&run), "--steps", "2", "--batch-size", "2",
+        "finetune",
+        "--backbone",
+        "openvla-oft",
+        "--lora",
+        "--lora-rank",
+        "4",
+        "--preset",
+        "tiny",
+        "--queries",
+        "maq",
+        "--num-queries",
+        "3",
+        "--dataset",
+        &s(&data),
+        "--out",
+        &s(&run),
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
     ]);
-    ok(&["eval", "--checkpoint", &s(&run), "--env", "builtin:transfer-cube", "--episodes", "2", "--stage-episodes", "1", "--out", &s(&eval)]);
+    ok(&[
+        "eval",
+        "--checkpoint",
+        &s(&run),
+        "--env",
+        "builtin:transfer-cube",
+        "--episodes",
+        "2",
+        "--stage-episodes",
+        "1",
+        "--out",
+        &s(&eval),
+    ]);
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(eval.join("eval.json")).unwrap()).unwrap();
     assert_eq!(report["tasks"][0]["task"], "transfer-cube");
     assert_eq!(report["tasks"][0]["episodes"], 2);

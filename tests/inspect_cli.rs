@@ -92,7 +92,11 @@ fn inspect_routing_fails_clearly() {
 
 /// A metrics.csv as the trainer writes it: `steps` rows, the L1 falling, val_l1 every 10 steps (if `val`).
 fn metrics_csv(path: &Path, steps: usize, val: bool) {
-    let mut text = String::from(if val { "step,loss,l1,kl,lr_factor,grad_norm,seconds,val_l1\n" } else { "step,loss,l1,kl,lr_factor,grad_norm,seconds\n" });
+    let mut text = String::from(if val {
+        "step,loss,l1,kl,lr_factor,grad_norm,seconds,val_l1\n"
+    } else {
+        "step,loss,l1,kl,lr_factor,grad_norm,seconds\n"
+    });
     for s in 0..steps {
         let l1 = 1.0 / (1.0 + s as f64 / 10.0);
         text += &format!("{s},{},{l1},0.01,1,1,0.05", l1 + 0.01);
@@ -111,14 +115,30 @@ fn inspect_metrics_overlays_runs_and_reports_when_validation_is_flat() {
     metrics_csv(&a, 100, true);
     metrics_csv(&b, 60, false);
     let out = dir.path().join("curves");
-    let run = maq(&["inspect", "metrics", "--metrics", a.to_str().unwrap(), "--label", "seed 0", "--metrics", b.to_str().unwrap(), "--label", "seed 1", "--out", out.to_str().unwrap()]);
+    let run = maq(&[
+        "inspect",
+        "metrics",
+        "--metrics",
+        a.to_str().unwrap(),
+        "--label",
+        "seed 0",
+        "--metrics",
+        b.to_str().unwrap(),
+        "--label",
+        "seed 1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     let stderr = String::from_utf8(run.stderr).unwrap();
     assert!(run.status.success(), "{stderr}");
     assert_eq!(String::from_utf8(run.stdout).unwrap().trim(), out.join("loss_curves.png").display().to_string());
     assert_eq!(png_size(&out.join("loss_curves.png")), (900, 460));
     // val_l1 = 0.2 + 0.5 / step: best 0.205 at 100; within 5 % (≤ 0.21525) from step 40 (0.2125), not 30 (0.2167).
     assert!(stderr.contains("seed 0: 100 steps, training l1 "), "{stderr}");
-    assert!(stderr.contains("validation L1 best 0.2050 at step 100, final 0.2050 at step 100, flat (within 5 % of best) from step 40"), "{stderr}");
+    assert!(
+        stderr.contains("validation L1 best 0.2050 at step 100, final 0.2050 at step 100, flat (within 5 % of best) from step 40"),
+        "{stderr}"
+    );
     assert!(stderr.contains("seed 1: 60 steps") && stderr.contains("no validation L1 (train with --val-dataset)"), "{stderr}");
     let run = maq(&["inspect", "metrics", "--metrics", a.to_str().unwrap(), "--out", out.to_str().unwrap(), "--flat-tolerance", "0.2"]);
     assert!(String::from_utf8(run.stderr).unwrap().contains("flat (within 20 % of best) from step 20"));
@@ -135,7 +155,8 @@ fn inspect_metrics_fails_clearly() {
     };
     let a = dir.path().join("a.csv");
     metrics_csv(&a, 20, true);
-    let err = fail(&["inspect", "metrics", "--metrics", a.to_str().unwrap(), "--label", "x", "--label", "y", "--out", out.to_str().unwrap()]);
+    let err =
+        fail(&["inspect", "metrics", "--metrics", a.to_str().unwrap(), "--label", "x", "--label", "y", "--out", out.to_str().unwrap()]);
     assert!(err.contains("2 --label for 1 --metrics"), "{err}");
     let missing = dir.path().join("missing");
     let err = fail(&["inspect", "metrics", "--metrics", missing.to_str().unwrap(), "--out", out.to_str().unwrap()]);

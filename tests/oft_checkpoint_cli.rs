@@ -35,7 +35,15 @@ fn infer_runs_an_oft_checkpoint_like_the_reference() {
     let obs_path = write_observation(&reference, dir.path());
     let out_path = dir.path().join("out.safetensors");
     let ckpt = fixtures().join("checkpoint");
-    let mut args = vec!["infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", out_path.to_str().unwrap()];
+    let mut args = vec![
+        "infer",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--observation",
+        obs_path.to_str().unwrap(),
+        "--out",
+        out_path.to_str().unwrap(),
+    ];
     args.extend(["--oft-preset", "tiny", "--unnorm-key", "libero_spatial_no_noops"]);
     args.extend(["--instruction", "pick up the black bowl and place it on the plate", "--instruction", "Open the top drawer"]);
     let out = maq(&args);
@@ -71,9 +79,21 @@ fn infer_runs_a_film_checkpoint_like_the_reference() {
     let out_path = dir.path().join("out.safetensors");
     let ckpt = root.join("checkpoint");
     let out = maq(&[
-        "infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", out_path.to_str().unwrap(),
-        "--oft-preset", "tiny", "--unnorm-key", "libero_spatial_no_noops",
-        "--instruction", "pick up the black bowl and place it on the plate", "--instruction", "Open the top drawer",
+        "infer",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--observation",
+        obs_path.to_str().unwrap(),
+        "--out",
+        out_path.to_str().unwrap(),
+        "--oft-preset",
+        "tiny",
+        "--unnorm-key",
+        "libero_spatial_no_noops",
+        "--instruction",
+        "pick up the black bowl and place it on the plate",
+        "--instruction",
+        "Open the top drawer",
     ]);
     assert!(out.status.success(), "maq infer failed: {}", String::from_utf8_lossy(&out.stderr));
     let action = candle_core::safetensors::load(&out_path, &Device::Cpu).unwrap().remove("action").unwrap();

@@ -151,7 +151,11 @@ impl Obs {
     fn new(fixture: &Path) -> Obs {
         let (inputs, _) = support::e2e(fixture).unwrap();
         let first = |k: &str| inputs[k].get(0).unwrap().to_vec1::<f32>().unwrap();
-        Obs { state: first("observation.state"), env: first("observation.environment_state"), hwc: (0..H * W * 3).map(|i| ((i * 37) % 256) as u8).collect() }
+        Obs {
+            state: first("observation.state"),
+            env: first("observation.environment_state"),
+            hwc: (0..H * W * 3).map(|i| ((i * 37) % 256) as u8).collect(),
+        }
     }
 
     fn chw_f32(&self) -> Vec<f32> {
@@ -189,7 +193,15 @@ impl Obs {
         let (obs_path, out_path) = (dir.join("obs.safetensors"), dir.join("chunk.safetensors"));
         candle_core::safetensors::save(&obs, &obs_path).unwrap();
         let res = Command::new(env!("CARGO_BIN_EXE_maq"))
-            .args(["infer", "--checkpoint", checkpoint.to_str().unwrap(), "--observation", obs_path.to_str().unwrap(), "--out", out_path.to_str().unwrap()])
+            .args([
+                "infer",
+                "--checkpoint",
+                checkpoint.to_str().unwrap(),
+                "--observation",
+                obs_path.to_str().unwrap(),
+                "--out",
+                out_path.to_str().unwrap(),
+            ])
             .env("RAYON_NUM_THREADS", "1")
             .output()
             .unwrap();

@@ -60,8 +60,10 @@ fn policy(ds: &InMemoryDataset, maq: bool) -> Result<ActPolicy> {
         ));
     }
     let stats = FeatureStats::flat(&compute_stats(ds)?)?;
-    let norm_map: BTreeMap<String, NormMode> =
-        [("STATE", NormMode::MeanStd), ("ENV", NormMode::MeanStd), ("ACTION", NormMode::MeanStd)].into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+    let norm_map: BTreeMap<String, NormMode> = [("STATE", NormMode::MeanStd), ("ENV", NormMode::MeanStd), ("ACTION", NormMode::MeanStd)]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
     let features = maq_act::checkpoint::normalized_features(&cfg);
     let normalizer = Normalizer::new(1e-8, norm_map, &features, &stats)?;
     Ok(ActPolicy::new(cfg, normalizer, 0, &Device::Cpu)?)
@@ -118,7 +120,11 @@ fn loss_falls_and_checkpoints_are_written() -> Result<()> {
 fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     let ds = dataset()?;
     let straight_dir = tempfile::tempdir()?;
-    let straight = Trainer::new(trainer_config(6), straight_dir.path(), &Device::Cpu)?.run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {})?;
+    let straight = Trainer::new(trainer_config(6), straight_dir.path(), &Device::Cpu)?.run(
+        fresh(policy(&ds, false)?),
+        &mut sampler(&ds)?,
+        &mut |_| {},
+    )?;
 
     let dir = tempfile::tempdir()?;
     // Interrupted after the step-3 checkpoint...
@@ -126,7 +132,8 @@ fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     std::fs::write(dir.path().join("checkpoints/LATEST"), "step_00000003")?;
     // ...and resumed from it to the end.
     let mut steps = Vec::new();
-    let resumed = Trainer::new(trainer_config(6), dir.path(), &Device::Cpu)?.run(latest(dir.path())?, &mut sampler(&ds)?, &mut |r| steps.push(r.step))?;
+    let resumed = Trainer::new(trainer_config(6), dir.path(), &Device::Cpu)?
+        .run(latest(dir.path())?, &mut sampler(&ds)?, &mut |r| steps.push(r.step))?;
     assert_eq!(steps, vec![3, 4, 5]);
     let (a, b) = (weights(straight.as_ref()), weights(resumed.as_ref()));
     for (name, v) in &a {
@@ -146,7 +153,11 @@ fn resume_reproduces_an_uninterrupted_run() -> Result<()> {
     assert!(err.contains("seed"), "{err}");
     let mut other = trainer_config(6);
     other.settings.insert("batch_size".into(), "8".into());
-    let err = Trainer::new(other, dir.path(), &Device::Cpu)?.run(latest(dir.path())?, &mut sampler(&ds)?, &mut |_| {}).err().expect("another batch size cannot resume").to_string();
+    let err = Trainer::new(other, dir.path(), &Device::Cpu)?
+        .run(latest(dir.path())?, &mut sampler(&ds)?, &mut |_| {})
+        .err()
+        .expect("another batch size cannot resume")
+        .to_string();
     assert!(err.contains("batch_size was 4, now 8"), "{err}");
     Ok(())
 }
@@ -157,7 +168,11 @@ fn a_fresh_run_never_writes_into_another_run() -> Result<()> {
     let dir = tempfile::tempdir()?;
     Trainer::new(trainer_config(3), dir.path(), &Device::Cpu)?.run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {})?;
     let metrics = std::fs::read_to_string(dir.path().join("metrics.csv"))?;
-    let err = Trainer::new(trainer_config(2), dir.path(), &Device::Cpu)?.run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {}).err().expect("refused").to_string();
+    let err = Trainer::new(trainer_config(2), dir.path(), &Device::Cpu)?
+        .run(fresh(policy(&ds, false)?), &mut sampler(&ds)?, &mut |_| {})
+        .err()
+        .expect("refused")
+        .to_string();
     assert!(err.contains("already holds a training run"), "{err}");
     assert_eq!(std::fs::read_to_string(dir.path().join("metrics.csv"))?, metrics, "the earlier run's metrics are untouched");
     // A LATEST that names nothing says so, instead of naming a missing trainer_state.json.

@@ -50,11 +50,28 @@ fn train_resume_and_infer() {
     .unwrap();
     let out = dir.path().join("run");
     let base = |steps: &str| -> Vec<String> {
-        ["train", "--queries", "maq", "--num-queries", "3", "--dataset", data.to_str().unwrap(), "--config", config.to_str().unwrap(),
-         "--out", out.to_str().unwrap(), "--steps", steps, "--batch-size", "4", "--checkpoint-every", "3"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect()
+        [
+            "train",
+            "--queries",
+            "maq",
+            "--num-queries",
+            "3",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--batch-size",
+            "4",
+            "--checkpoint-every",
+            "3",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
     };
     let run = |args: Vec<String>| maq(&args.iter().map(|s| s.as_str()).collect::<Vec<_>>());
     let res = run(base("6"));
@@ -71,12 +88,16 @@ fn train_resume_and_infer() {
     // The checkpoint serves `maq infer`, with MAQ gates.
     let obs = dir.path().join("obs.safetensors");
     let mut t = std::collections::HashMap::new();
-    t.insert("observation.state".to_string(), candle_core::Tensor::zeros((1, 2), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap());
+    t.insert(
+        "observation.state".to_string(),
+        candle_core::Tensor::zeros((1, 2), candle_core::DType::F32, &candle_core::Device::Cpu).unwrap(),
+    );
     t.insert("observation.images.top".to_string(), candle_core::Tensor::full(0.5f32, (1, 3, 32, 32), &candle_core::Device::Cpu).unwrap());
     candle_core::safetensors::save(&t, &obs).unwrap();
     let chunk = dir.path().join("chunk.safetensors");
     let ckpt = out.join("checkpoints/step_00000009");
-    let res = maq(&["infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs.to_str().unwrap(), "--out", chunk.to_str().unwrap()]);
+    let res =
+        maq(&["infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs.to_str().unwrap(), "--out", chunk.to_str().unwrap()]);
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
     let got = candle_core::safetensors::load(&chunk, &candle_core::Device::Cpu).unwrap();
     assert_eq!(got["action"].dims(), [1, 4, 2]);
@@ -86,13 +107,25 @@ fn train_resume_and_infer() {
         let mut t = t.clone();
         t.insert("observation.images.top".to_string(), image);
         candle_core::safetensors::save(&t, &obs).unwrap();
-        let res = maq(&["infer", "--checkpoint", ckpt.to_str().unwrap(), "--observation", obs.to_str().unwrap(), "--out", chunk.to_str().unwrap()]);
+        let res = maq(&[
+            "infer",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--observation",
+            obs.to_str().unwrap(),
+            "--out",
+            chunk.to_str().unwrap(),
+        ]);
         assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
         candle_core::safetensors::load(&chunk, &candle_core::Device::Cpu).unwrap()["action"].clone()
     };
     let bytes = candle_core::Tensor::full(128u8, (1, 3, 32, 32), &candle_core::Device::Cpu).unwrap();
     let (a, b) = (infer(bytes.clone()), infer((bytes.to_dtype(candle_core::DType::F32).unwrap() / 255.0).unwrap()));
-    assert_eq!((a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "uint8 and [0, 1] images give the same chunk");
+    assert_eq!(
+        (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(),
+        0.0,
+        "uint8 and [0, 1] images give the same chunk"
+    );
 
     // `maq data info` describes the file.
     let info = maq(&["data", "info", data.to_str().unwrap(), "--json"]);
@@ -119,12 +152,17 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     let data = dir.path().join("demos.mcap");
     write_mcap(&data, &dataset()).unwrap();
     let config = dir.path().join("act.json");
-    std::fs::write(&config, r#"{"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "n_decoder_layers": 1,
-        "n_vae_encoder_layers": 1, "latent_dim": 4, "chunk_size": 4, "n_action_steps": 4}"#).unwrap();
+    std::fs::write(
+        &config,
+        r#"{"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "n_decoder_layers": 1,
+        "n_vae_encoder_layers": 1, "latent_dim": 4, "chunk_size": 4, "n_action_steps": 4}"#,
+    )
+    .unwrap();
     let run1 = dir.path().join("run1");
     let train = |out: &std::path::Path, extra: &[&str]| {
         let base = ["train", "--dataset", data.to_str().unwrap(), "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap()];
-        let defaults: Vec<&str> = [("--steps", "3"), ("--batch-size", "4")].iter().filter(|(f, _)| !extra.contains(f)).flat_map(|(f, v)| [*f, *v]).collect();
+        let defaults: Vec<&str> =
+            [("--steps", "3"), ("--batch-size", "4")].iter().filter(|(f, _)| !extra.contains(f)).flat_map(|(f, v)| [*f, *v]).collect();
         maq(&[&base[..], &defaults, extra].concat())
     };
     let ok = |res: std::process::Output| assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
@@ -144,7 +182,20 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     // Fine-tuning into MAQ-ACT with a learning rate too small to move a weight: the start is the checkpoint.
     let run2 = dir.path().join("run2");
     let ckpt = run1.join("checkpoints/step_00000003");
-    let tiny = ["--checkpoint", ckpt.to_str().unwrap(), "--queries", "maq", "--num-queries", "3", "--lr", "1e-30", "--lr-backbone", "1e-30", "--weight-decay", "0"];
+    let tiny = [
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--queries",
+        "maq",
+        "--num-queries",
+        "3",
+        "--lr",
+        "1e-30",
+        "--lr-backbone",
+        "1e-30",
+        "--weight-decay",
+        "0",
+    ];
     ok(train(&run2, &tiny));
     let load = |d: &std::path::Path| candle_core::safetensors::load(d.join("model.safetensors"), &candle_core::Device::Cpu).unwrap();
     let (before, after) = (load(&ckpt), load(&run2.join("checkpoints/step_00000003")));
@@ -163,7 +214,11 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
 
     // --overwrite moves the old run aside.
     ok(train(&run1, &["--overwrite"]));
-    let aside: Vec<_> = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with("run1.replaced-")).collect();
+    let aside: Vec<_> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("run1.replaced-"))
+        .collect();
     assert_eq!(aside.len(), 1);
     assert_eq!(std::fs::read_to_string(aside[0].path().join("metrics.csv")).unwrap(), metrics);
 
@@ -212,12 +267,31 @@ fn validation_l1_is_measured_resumed_alike_and_plotted() {
     write_mcap(&train_b, &state_dataset(4, 4)).unwrap();
     write_mcap(&val, &state_dataset(8, 2)).unwrap();
     let config = dir.path().join("act.json");
-    std::fs::write(&config, r#"{"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "n_decoder_layers": 1,
-        "n_vae_encoder_layers": 1, "latent_dim": 4, "chunk_size": 4, "n_action_steps": 4, "optimizer_lr": 0.001, "dropout": 0.0}"#).unwrap();
+    std::fs::write(
+        &config,
+        r#"{"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "n_decoder_layers": 1,
+        "n_vae_encoder_layers": 1, "latent_dim": 4, "chunk_size": 4, "n_action_steps": 4, "optimizer_lr": 0.001, "dropout": 0.0}"#,
+    )
+    .unwrap();
     let out = dir.path().join("run");
     let train = |steps: &str, extra: &[&str]| {
-        let base = ["train", "--dataset", train_a.to_str().unwrap(), "--dataset", train_b.to_str().unwrap(), "--config", config.to_str().unwrap(),
-            "--out", out.to_str().unwrap(), "--steps", steps, "--batch-size", "8", "--checkpoint-every", "20"];
+        let base = [
+            "train",
+            "--dataset",
+            train_a.to_str().unwrap(),
+            "--dataset",
+            train_b.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--batch-size",
+            "8",
+            "--checkpoint-every",
+            "20",
+        ];
         maq(&[&base[..], extra].concat())
     };
     let with_val = ["--val-dataset", val.to_str().unwrap(), "--val-every", "20", "--val-stride", "3"];
@@ -253,10 +327,23 @@ fn validation_l1_is_measured_resumed_alike_and_plotted() {
     let wrong = dir.path().join("wrong.mcap");
     write_mcap(&wrong, &dataset()).unwrap();
     let other = dir.path().join("other");
-    let e = maq(&["train", "--dataset", train_a.to_str().unwrap(), "--config", config.to_str().unwrap(), "--out", other.to_str().unwrap(), "--steps", "2", "--val-dataset", wrong.to_str().unwrap()]);
+    let e = maq(&[
+        "train",
+        "--dataset",
+        train_a.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        other.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--val-dataset",
+        wrong.to_str().unwrap(),
+    ]);
     let e = String::from_utf8_lossy(&e.stderr).into_owned();
     assert!(e.contains("wrong.mcap") && e.contains("observation.environment_state"), "{e}");
-    let e = String::from_utf8_lossy(&maq(&["train", "--dataset", train_a.to_str().unwrap(), "--out", "x", "--val-every", "5"]).stderr).into_owned();
+    let e = String::from_utf8_lossy(&maq(&["train", "--dataset", train_a.to_str().unwrap(), "--out", "x", "--val-every", "5"]).stderr)
+        .into_owned();
     assert!(e.contains("--val-dataset"), "--val-every needs --val-dataset: {e}");
 
     // The curves: one PNG, and per run the validation summary.
@@ -266,5 +353,10 @@ fn validation_l1_is_measured_resumed_alike_and_plotted() {
     assert!(res.status.success(), "{stderr}");
     assert_eq!(String::from_utf8_lossy(&res.stdout).trim(), plots.join("loss_curves.png").display().to_string());
     assert_eq!(image::image_dimensions(plots.join("loss_curves.png")).unwrap(), (900, 460));
-    assert!(stderr.starts_with("run: 60 steps, training l1 ") && stderr.contains("validation L1 best") && stderr.contains("flat (within 5 % of best) from step"), "{stderr}");
+    assert!(
+        stderr.starts_with("run: 60 steps, training l1 ")
+            && stderr.contains("validation L1 best")
+            && stderr.contains("flat (within 5 % of best) from step"),
+        "{stderr}"
+    );
 }

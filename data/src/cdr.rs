@@ -89,7 +89,11 @@ impl<'a> CdrReader<'a> {
         self.pos += (n - rel % n) % n;
     }
     fn take(&mut self, n: usize) -> Result<&'a [u8]> {
-        let end = self.pos.checked_add(n).filter(|e| *e <= self.data.len()).ok_or_else(|| bad(format!("truncated: {n} more bytes needed at offset {}", self.pos)))?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|e| *e <= self.data.len())
+            .ok_or_else(|| bad(format!("truncated: {n} more bytes needed at offset {}", self.pos)))?;
         let s = &self.data[self.pos..end];
         self.pos = end;
         Ok(s)

@@ -76,7 +76,12 @@ mod tests {
     fn dataset(episodes: usize, action_dim: usize, fps: f64) -> Arc<dyn EpisodeDataset> {
         let features = vec![Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![action_dim] }];
         let eps = (0..episodes)
-            .map(|e| Episode { frames: 2, task: Some(format!("task {e}")), stages: None, values: vec![("action".into(), FrameValues::F32(vec![e as f32; 2 * action_dim]))] })
+            .map(|e| Episode {
+                frames: 2,
+                task: Some(format!("task {e}")),
+                stages: None,
+                values: vec![("action".into(), FrameValues::F32(vec![e as f32; 2 * action_dim]))],
+            })
             .collect();
         Arc::new(InMemoryDataset::new(features, fps, eps).unwrap())
     }
@@ -85,13 +90,16 @@ mod tests {
     fn episodes_follow_in_order_and_mismatches_are_named() {
         let joint = ConcatDataset::new(vec![("a".into(), dataset(2, 3, 50.0)), ("b".into(), dataset(3, 3, 50.0))]).unwrap();
         assert_eq!(joint.num_episodes(), 5);
-        let firsts: Vec<f32> = (0..5).map(|i| match &joint.episode(i).unwrap().values[0].1 {
-            FrameValues::F32(v) => v[0],
-            FrameValues::U8(_) => unreachable!("f32 actions"),
-        }).collect();
+        let firsts: Vec<f32> = (0..5)
+            .map(|i| match &joint.episode(i).unwrap().values[0].1 {
+                FrameValues::F32(v) => v[0],
+                FrameValues::U8(_) => unreachable!("f32 actions"),
+            })
+            .collect();
         assert_eq!(firsts, [0.0, 1.0, 0.0, 1.0, 2.0]);
         assert!(joint.episode(5).is_err());
-        let e = ConcatDataset::new(vec![("a".into(), dataset(1, 3, 50.0)), ("b.mcap".into(), dataset(1, 4, 50.0))]).err().unwrap().to_string();
+        let e =
+            ConcatDataset::new(vec![("a".into(), dataset(1, 3, 50.0)), ("b.mcap".into(), dataset(1, 4, 50.0))]).err().unwrap().to_string();
         assert!(e.contains("b.mcap") && e.contains("[4]"), "{e}");
         let e = ConcatDataset::new(vec![("a".into(), dataset(1, 3, 50.0)), ("b".into(), dataset(1, 3, 30.0))]).err().unwrap().to_string();
         assert!(e.contains("30 fps"), "{e}");

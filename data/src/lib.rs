@@ -129,9 +129,12 @@ impl InMemoryDataset {
                 }
             }
             for f in &features {
-                let values = ep.values.iter().find(|(n, _)| *n == f.name).map(|(_, v)| v).ok_or_else(|| {
-                    Error::Invalid(format!("episode {i} lacks feature '{}'", f.name))
-                })?;
+                let values = ep
+                    .values
+                    .iter()
+                    .find(|(n, _)| *n == f.name)
+                    .map(|(_, v)| v)
+                    .ok_or_else(|| Error::Invalid(format!("episode {i} lacks feature '{}'", f.name)))?;
                 let per_frame: usize = f.shape.iter().product();
                 if values.len() != ep.frames * per_frame {
                     return Err(Error::Invalid(format!(

@@ -51,7 +51,15 @@ pub fn compute_stats(dataset: &dyn EpisodeDataset) -> Result<HashMap<String, Fea
                 }
             }
         }
-        let mut s = FeatureStats { shape: if is_image { vec![channels, 1, 1] } else { f.shape.clone() }, mean: vec![], std: vec![], min: vec![], max: vec![], q01: vec![], q99: vec![] };
+        let mut s = FeatureStats {
+            shape: if is_image { vec![channels, 1, 1] } else { f.shape.clone() },
+            mean: vec![],
+            std: vec![],
+            min: vec![],
+            max: vec![],
+            q01: vec![],
+            q99: vec![],
+        };
         for mut col in columns {
             let n = col.len().max(1) as f64;
             let mean = col.iter().map(|v| *v as f64).sum::<f64>() / n;

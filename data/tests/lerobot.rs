@@ -5,7 +5,10 @@
 use std::path::{Path, PathBuf};
 
 use maq::{Feature, FeatureKind};
-use maq_data::{read_lerobot, read_mcap, write_lerobot, write_mcap, Episode, EpisodeDataset, FrameValues, InMemoryDataset, LeRobotDataset, LeRobotOptions, ReadOptions};
+use maq_data::{
+    read_lerobot, read_mcap, write_lerobot, write_mcap, Episode, EpisodeDataset, FrameValues, InMemoryDataset, LeRobotDataset,
+    LeRobotOptions, ReadOptions,
+};
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
 
@@ -14,7 +17,8 @@ fn fixture() -> PathBuf {
 }
 
 fn expected() -> serde_json::Value {
-    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/lerobot_v3/expected.json")).expect("expected.json");
+    let text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/lerobot_v3/expected.json")).expect("expected.json");
     serde_json::from_str(&text).expect("expected.json parses")
 }
 
@@ -84,7 +88,9 @@ fn lazy_dataset_matches_the_in_memory_read_and_filters_features() -> TestResult 
     let ds = LeRobotDataset::open(&fixture(), &only)?;
     assert_eq!(ds.features().iter().map(|f| f.name.as_str()).collect::<Vec<_>>(), ["action"]);
     assert_eq!(ds.episode(1)?.values.len(), 1);
-    let err = LeRobotDataset::open(&fixture(), &LeRobotOptions { features: Some(vec!["observation.velocity".into()]) }).err().expect("unknown feature");
+    let err = LeRobotDataset::open(&fixture(), &LeRobotOptions { features: Some(vec!["observation.velocity".into()]) })
+        .err()
+        .expect("unknown feature");
     assert!(err.to_string().contains("no feature 'observation.velocity'"), "{err}");
     Ok(())
 }
@@ -169,7 +175,12 @@ fn mcap_to_lerobot_to_mcap_is_lossless() -> TestResult {
 
 #[test]
 fn features_lerobot_would_misread_are_refused() -> TestResult {
-    let ep = Episode { frames: 1, task: None, stages: None, values: vec![("joints".into(), FrameValues::F32(vec![1.0])), ("action".into(), FrameValues::F32(vec![0.0]))] };
+    let ep = Episode {
+        frames: 1,
+        task: None,
+        stages: None,
+        values: vec![("joints".into(), FrameValues::F32(vec![1.0])), ("action".into(), FrameValues::F32(vec![0.0]))],
+    };
     let features = vec![
         Feature { name: "joints".into(), kind: FeatureKind::State, shape: vec![1] },
         Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![1] },
@@ -242,7 +253,10 @@ fn wrong_shape_names_feature_episode_and_file() -> TestResult {
     edit_info(&root, |i| i["features"]["observation.state"]["shape"] = serde_json::json!([4]))?;
     let err = open_err(&root);
     assert!(
-        err.contains("file-000.parquet") && err.contains("episode 0, frame 0, column 'observation.state'") && err.contains("3 values") && err.contains("[4]"),
+        err.contains("file-000.parquet")
+            && err.contains("episode 0, frame 0, column 'observation.state'")
+            && err.contains("3 values")
+            && err.contains("[4]"),
         "{err}"
     );
     Ok(())
@@ -261,7 +275,9 @@ fn wrong_image_size_is_named() -> TestResult {
 fn missing_column_is_named() -> TestResult {
     let (_dir, root) = copy_fixture()?;
     // info.json promises a feature the data files do not hold.
-    edit_info(&root, |i| i["features"]["observation.environment_state"] = serde_json::json!({"dtype": "float32", "shape": [2], "names": null}))?;
+    edit_info(&root, |i| {
+        i["features"]["observation.environment_state"] = serde_json::json!({"dtype": "float32", "shape": [2], "names": null})
+    })?;
     let err = open_err(&root);
     assert!(err.contains("data/chunk-000/file-000.parquet") && err.contains("no column 'observation.environment_state'"), "{err}");
     Ok(())
@@ -295,7 +311,8 @@ fn write_episodes(root: &Path, episodes: &[(i64, i64)]) -> TestResult {
     let file = std::fs::File::create(root.join("meta/episodes/chunk-000/file-000.parquet"))?;
     let mut writer = SerializedFileWriter::new(file, schema, Default::default())?;
     let mut group = writer.next_row_group()?;
-    let columns: [Vec<i64>; 4] = [episodes.iter().map(|e| e.0).collect(), episodes.iter().map(|e| e.1).collect(), vec![0; episodes.len()], vec![0; episodes.len()]];
+    let columns: [Vec<i64>; 4] =
+        [episodes.iter().map(|e| e.0).collect(), episodes.iter().map(|e| e.1).collect(), vec![0; episodes.len()], vec![0; episodes.len()]];
     for values in columns {
         let mut column = group.next_column()?.expect("four columns");
         column.typed::<Int64Type>().write_batch(&values, None, None)?;
@@ -311,7 +328,10 @@ fn episode_index_gaps_are_refused() -> TestResult {
     let (_dir, root) = copy_fixture()?;
     write_episodes(&root, &[(0, 5), (2, 6)])?;
     let err = open_err(&root);
-    assert!(err.contains("meta/episodes/chunk-000/file-000.parquet") && err.contains("episode index 2 follows a gap: expected episode 1"), "{err}");
+    assert!(
+        err.contains("meta/episodes/chunk-000/file-000.parquet") && err.contains("episode index 2 follows a gap: expected episode 1"),
+        "{err}"
+    );
     // Episodes that are numbered right but disagree with the data rows are caught when read.
     write_episodes(&root, &[(0, 5), (1, 7), (2, 6)])?;
     let err = open_err(&root);

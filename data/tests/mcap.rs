@@ -69,14 +69,21 @@ fn episodes_round_trip_through_mcap() -> Result<(), Box<dyn std::error::Error>> 
 #[test]
 fn a_foreign_recording_is_aligned_at_the_requested_fps() -> Result<(), Box<dyn std::error::Error>> {
     let mut w = mcap::Writer::new(Cursor::new(Vec::new()))?;
-    let schema = w.add_schema("sensor_msgs/msg/JointState", "ros2msg", b"std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n")?;
+    let schema = w.add_schema(
+        "sensor_msgs/msg/JointState",
+        "ros2msg",
+        b"std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n",
+    )?;
     let state = w.add_channel(schema, "/observation/state", "cdr", &BTreeMap::new())?;
     let action = w.add_channel(schema, "/action", "cdr", &BTreeMap::new())?;
     for i in 0..100u64 {
         let t = 5_000_000_000 + i * 10_000_000; // 100 Hz
         for (ch, v) in [(state, i as f64), (action, -(i as f64))] {
             let msg = JointState { header: Header::at_nanos(t), position: vec![v, 2.0 * v], ..Default::default() };
-            w.write_to_known_channel(&mcap::records::MessageHeader { channel_id: ch, sequence: i as u32, log_time: t, publish_time: t }, &msg.encode())?;
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader { channel_id: ch, sequence: i as u32, log_time: t, publish_time: t },
+                &msg.encode(),
+            )?;
         }
     }
     w.finish()?;
@@ -101,7 +108,10 @@ fn a_foreign_recording_is_aligned_at_the_requested_fps() -> Result<(), Box<dyn s
     let e = read_mcap(&path, &ReadOptions { fps: Some(50.0), features: Some(more) }).unwrap_err().to_string();
     assert!(e.contains("/observation/images/top"), "{e}");
     // A JointState whose length does not match the feature.
-    let short = vec![Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![3] }, Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![2] }];
+    let short = vec![
+        Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![3] },
+        Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![2] },
+    ];
     let e = read_mcap(&path, &ReadOptions { fps: Some(50.0), features: Some(short) }).unwrap_err().to_string();
     assert!(e.contains("/observation/state") && e.contains("2 positions"), "{e}");
     Ok(())

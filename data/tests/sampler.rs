@@ -96,7 +96,11 @@ fn prefetched_batches_equal_sampled_ones() -> Result<(), Box<dyn std::error::Err
         let prefetched = source.batch(step)?;
         let direct = source.sample(step)?;
         for key in ["observation.state", "action"] {
-            assert_eq!(prefetched.get(key)?.flatten_all()?.to_vec1::<f32>()?, direct.get(key)?.flatten_all()?.to_vec1::<f32>()?, "step {step}, {key}");
+            assert_eq!(
+                prefetched.get(key)?.flatten_all()?.to_vec1::<f32>()?,
+                direct.get(key)?.flatten_all()?.to_vec1::<f32>()?,
+                "step {step}, {key}"
+            );
         }
     }
     Ok(())

@@ -153,7 +153,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         to_tensors.push(ms);
     }
 
-    println!("{requests} requests to {url}: 14-d state (f8) + one 480×640×3 uint8 image ({:.2} MB per request)\n", (H * W * 3) as f64 / 1e6);
+    println!(
+        "{requests} requests to {url}: 14-d state (f8) + one 480×640×3 uint8 image ({:.2} MB per request)\n",
+        (H * W * 3) as f64 / 1e6
+    );
     println!("| ms per request | median | p90 | max |\n|---|---|---|---|");
     for (name, v) in [
         ("**server overhead** (round trip − infer_ms)", overhead),

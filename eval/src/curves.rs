@@ -63,7 +63,8 @@ impl TrainingCurve {
         let bad = |message: String| CurveError::Metrics { path: path.to_path_buf(), message };
         let text = std::fs::read_to_string(path).map_err(|e| bad(format!("cannot read: {e}")))?;
         let mut lines = text.lines();
-        let header: Vec<&str> = lines.next().ok_or_else(|| bad("empty file: expected a metrics.csv header step,loss,…".into()))?.split(',').collect();
+        let header: Vec<&str> =
+            lines.next().ok_or_else(|| bad("empty file: expected a metrics.csv header step,loss,…".into()))?.split(',').collect();
         if header.first() != Some(&"step") {
             return Err(bad(format!("line 1: expected a metrics.csv header starting with 'step', got {}", header.join(","))));
         }
@@ -71,14 +72,19 @@ impl TrainingCurve {
         let train_column = if column("l1").is_some() { "l1" } else { "loss" };
         let train_at = column(train_column).ok_or_else(|| bad(format!("no '{train_column}' column (header: {})", header.join(","))))?;
         let val_at = column("val_l1");
-        let mut curve = TrainingCurve { label: label.to_string(), train_column: train_column.to_string(), train: Vec::new(), val: Vec::new() };
+        let mut curve =
+            TrainingCurve { label: label.to_string(), train_column: train_column.to_string(), train: Vec::new(), val: Vec::new() };
         for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
             let fields: Vec<&str> = line.split(',').collect();
             let number = |at: usize| -> Result<f64, CurveError> {
                 let field = fields.get(at).copied().unwrap_or("");
                 field.trim().parse::<f64>().map_err(|_| bad(format!("line {}: column {} is '{field}', not a number", i + 2, header[at])))
             };
-            let step = fields[0].trim().parse::<usize>().map_err(|_| bad(format!("line {}: step '{}' is not a whole number", i + 2, fields[0])))? + 1;
+            let step = fields[0]
+                .trim()
+                .parse::<usize>()
+                .map_err(|_| bad(format!("line {}: step '{}' is not a whole number", i + 2, fields[0])))?
+                + 1;
             curve.train.push((step, number(train_at)?));
             if let Some(at) = val_at.filter(|at| fields.get(*at).is_some_and(|f| !f.trim().is_empty())) {
                 curve.val.push((step, number(at)?));
@@ -142,7 +148,8 @@ pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path
     let smoothed: Vec<Vec<(usize, f64)>> = curves.iter().map(|c| c.smoothed_train(window)).collect();
     let x1 = curves.iter().filter_map(|c| c.train.last().map(|(s, _)| *s)).max().unwrap_or(1).max(2) as f64;
     let values = smoothed.iter().flatten().map(|(_, v)| *v).chain(curves.iter().flat_map(|c| c.val.iter().map(|(_, v)| *v)));
-    let (y0, y1) = log_range(values).ok_or_else(|| CurveError::Metrics { path: path.to_path_buf(), message: "no positive value to draw on a log scale".into() })?;
+    let (y0, y1) = log_range(values)
+        .ok_or_else(|| CurveError::Metrics { path: path.to_path_buf(), message: "no positive value to draw on a log scale".into() })?;
     let train_names: Vec<&str> = curves.iter().map(|c| c.train_column.as_str()).collect();
     render_png(path, CURVES_PLOT_SIZE, |root| {
         let (plot, legend) = root.split_horizontally(CURVES_PLOT_SIZE.0 - 200);
@@ -168,13 +175,17 @@ pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path
             .draw()?;
         for (i, (curve, train)) in curves.iter().zip(&smoothed).enumerate() {
             let colour = rgb(query_colour(i));
-            chart.draw_series(LineSeries::new(train.iter().filter(|(_, v)| *v > 0.0).map(|(s, v)| (*s as f64, v.log10())), colour.mix(0.55).stroke_width(1)))?;
+            chart.draw_series(LineSeries::new(
+                train.iter().filter(|(_, v)| *v > 0.0).map(|(s, v)| (*s as f64, v.log10())),
+                colour.mix(0.55).stroke_width(1),
+            ))?;
             let val: Vec<(f64, f64)> = curve.val.iter().filter(|(_, v)| *v > 0.0).map(|(s, v)| (*s as f64, v.log10())).collect();
             chart.draw_series(LineSeries::new(val.iter().copied(), colour.stroke_width(3)))?;
             chart.draw_series(val.iter().map(|p| Circle::new(*p, 3, colour.filled())))?;
         }
         let font = TextStyle::from((FONT, 13).into_font()).color(&BLACK).pos(Pos::new(HPos::Left, VPos::Center));
-        let train_label = if train_names.iter().all(|n| *n == "l1") { "training L1".to_string() } else { format!("training {}", train_names.join("/")) };
+        let train_label =
+            if train_names.iter().all(|n| *n == "l1") { "training L1".to_string() } else { format!("training {}", train_names.join("/")) };
         legend.draw(&Text::new("runs", (10, 44), TextStyle::from((FONT, 14).into_font()).color(&BLACK)))?;
         for (i, curve) in curves.iter().enumerate().take(16) {
             let y = 70 + i as i32 * 20;
@@ -247,7 +258,15 @@ mod tests {
     #[test]
     fn plots_a_png() {
         let dir = tempfile::tempdir().unwrap();
-        let rows: String = (0..300).map(|s| format!("{s},1,{},0.1{}\n", 1.0 / (1.0 + s as f64 / 50.0), if s % 100 == 99 { format!(",{}", 0.5 / (1.0 + s as f64 / 100.0)) } else { ",".into() })).collect();
+        let rows: String = (0..300)
+            .map(|s| {
+                format!(
+                    "{s},1,{},0.1{}\n",
+                    1.0 / (1.0 + s as f64 / 50.0),
+                    if s % 100 == 99 { format!(",{}", 0.5 / (1.0 + s as f64 / 100.0)) } else { ",".into() }
+                )
+            })
+            .collect();
         let c = TrainingCurve::read_csv(&write(dir.path(), &format!("step,loss,l1,seconds,val_l1\n{rows}")), "seed 0").unwrap();
         assert_eq!(c.val.len(), 3);
         let png = dir.path().join("curves.png");

@@ -67,7 +67,11 @@ impl DemoConfig {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(crate::Error::Sim(format!("demo generation: {m}")));
         if self.tasks.is_empty() || !(1..=MAX_EPISODES_PER_TASK).contains(&self.episodes_per_task) {
-            return bad(format!("need at least one task and 1..={MAX_EPISODES_PER_TASK} episodes per task, got {} tasks × {}", self.tasks.len(), self.episodes_per_task));
+            return bad(format!(
+                "need at least one task and 1..={MAX_EPISODES_PER_TASK} episodes per task, got {} tasks × {}",
+                self.tasks.len(),
+                self.episodes_per_task
+            ));
         }
         let Some((h, w)) = self.image_size else { return Ok(()) };
         if !(1..=MAX_IMAGE_SIDE).contains(&h) || !(1..=MAX_IMAGE_SIDE).contains(&w) {

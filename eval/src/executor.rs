@@ -96,7 +96,9 @@ pub struct TemporalEnsembler {
 impl TemporalEnsembler {
     pub fn new(coeff: f64, chunk_size: usize) -> Result<Self, ExecutorError> {
         if !coeff.is_finite() || chunk_size == 0 {
-            return Err(ExecutorError::Config(format!("temporal ensemble needs a finite coefficient and a chunk size > 0 (got {coeff}, {chunk_size})")));
+            return Err(ExecutorError::Config(format!(
+                "temporal ensemble needs a finite coefficient and a chunk size > 0 (got {coeff}, {chunk_size})"
+            )));
         }
         Ok(Self { coeff, chunk_size, chunks: VecDeque::new(), step: 0, action_dim: None })
     }
@@ -185,10 +187,10 @@ mod tests {
             out.push(ex.next_action().unwrap()[0]);
         }
         let expect = [
-            1.0,                                          // step 0: only chunk 0
-            (2.0 + 0.5 * 10.0) / 1.5,                     // step 1: chunks 0, 1
-            (3.0 + 0.5 * 20.0 + 0.25 * 100.0) / 1.75,     // step 2: chunks 0, 1, 2
-            (30.0 + 0.5 * 200.0 + 0.25 * 1000.0) / 1.75,  // step 3: chunk 0 expired
+            1.0,                                         // step 0: only chunk 0
+            (2.0 + 0.5 * 10.0) / 1.5,                    // step 1: chunks 0, 1
+            (3.0 + 0.5 * 20.0 + 0.25 * 100.0) / 1.75,    // step 2: chunks 0, 1, 2
+            (30.0 + 0.5 * 200.0 + 0.25 * 1000.0) / 1.75, // step 3: chunk 0 expired
         ];
         for (a, e) in out.iter().zip(expect) {
             assert!((*a as f64 - e).abs() < 1e-4, "{out:?} vs {expect:?}");

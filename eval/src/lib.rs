@@ -20,11 +20,12 @@ pub mod trace;
 pub use curves::{plot_training_curves, CurveError, CurveSummary, TrainingCurve};
 pub use executor::{ChunkExecutor, ExecutorError, OpenLoopExecutor, TemporalEnsembler};
 pub use plot::{
-    heat_colour, plot_gates_over_time, plot_query_usage, plot_routing, plot_task_gates_over_time, query_colour, query_usage, stage_colour, PlotError, QueryUsage, UsageRow,
+    heat_colour, plot_gates_over_time, plot_query_usage, plot_routing, plot_task_gates_over_time, query_colour, query_usage, stage_colour,
+    PlotError, QueryUsage, UsageRow,
 };
-pub use server::{CameraMap, PolicyServer, ServeStats, ServerConfig, ServerError, ShutdownHandle};
 pub use rollout::{EpisodeOutcome, Execution, RolloutConfig, TaskReport};
 pub use scripted::FnPolicy;
+pub use server::{CameraMap, PolicyServer, ServeStats, ServerConfig, ServerError, ShutdownHandle};
 pub use trace::{RoutingTrace, StageAgreement, TraceRow};
 
 #[derive(Debug, thiserror::Error)]

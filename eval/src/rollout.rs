@@ -58,9 +58,9 @@ pub fn sim_inputs(inputs: &[Feature]) -> Result<Option<(usize, usize)>> {
             _ if f.kind == maq::FeatureKind::Language => {}
             _ => {
                 return Err(Error::Sim(format!(
-                    "the policy reads '{}' {:?}, which the built-in simulator does not provide (it gives {STATE}, {ENV_STATE}, {TOP_CAMERA})",
-                    f.name, f.shape
-                )))
+                "the policy reads '{}' {:?}, which the built-in simulator does not provide (it gives {STATE}, {ENV_STATE}, {TOP_CAMERA})",
+                f.name, f.shape
+            )))
             }
         }
     }
@@ -76,11 +76,14 @@ pub fn observation_batch(inputs: &[Feature], observations: &[&Observation], task
     for f in inputs.iter().filter(|f| f.kind != maq::FeatureKind::Language) {
         let tensor = match f.name.as_str() {
             STATE => Tensor::from_vec(observations.iter().flat_map(|o| o.state).collect::<Vec<f32>>(), (b, f.shape[0]), &Device::Cpu)?,
-            ENV_STATE => Tensor::from_vec(observations.iter().flat_map(|o| o.env_state).collect::<Vec<f32>>(), (b, f.shape[0]), &Device::Cpu)?,
+            ENV_STATE => {
+                Tensor::from_vec(observations.iter().flat_map(|o| o.env_state).collect::<Vec<f32>>(), (b, f.shape[0]), &Device::Cpu)?
+            }
             _ => {
                 let mut pixels = Vec::with_capacity(b * f.shape.iter().product::<usize>());
                 for o in observations {
-                    let image = o.image.as_ref().ok_or_else(|| Error::Sim("the policy reads the top camera but rendering is off".into()))?;
+                    let image =
+                        o.image.as_ref().ok_or_else(|| Error::Sim("the policy reads the top camera but rendering is off".into()))?;
                     pixels.extend(image.iter().map(|p| *p as f32 / 255.0));
                 }
                 Tensor::from_vec(pixels, (b, f.shape[0], f.shape[1], f.shape[2]), &Device::Cpu)?
@@ -117,7 +120,12 @@ pub struct RolloutConfig {
 
 /// Rolls `policy` out for `cfg.episodes` seeded episodes; every chunk's gates go into `trace`;
 /// `progress` gets the number of episodes finished.
-pub fn rollout(cfg: &RolloutConfig, policy: &dyn Policy, trace: &mut RoutingTrace, progress: &mut dyn FnMut(usize)) -> Result<Vec<EpisodeOutcome>> {
+pub fn rollout(
+    cfg: &RolloutConfig,
+    policy: &dyn Policy,
+    trace: &mut RoutingTrace,
+    progress: &mut dyn FnMut(usize),
+) -> Result<Vec<EpisodeOutcome>> {
     let inputs = policy.spec().inputs.clone();
     let image_size = sim_inputs(&inputs)?;
     let mut outcomes = Vec::with_capacity(cfg.episodes);
@@ -139,7 +147,13 @@ pub fn rollout(cfg: &RolloutConfig, policy: &dyn Policy, trace: &mut RoutingTrac
                 for (j, &e) in needing.iter().enumerate() {
                     executors[e].push_chunk(&chunks[j])?;
                     if let Some(gates) = &gates {
-                        trace.push(TraceRow { episode: cfg.first_episode + group[e], step: t, task: cfg.task.name().into(), stage: None, gates: gates[j].clone() });
+                        trace.push(TraceRow {
+                            episode: cfg.first_episode + group[e],
+                            step: t,
+                            task: cfg.task.name().into(),
+                            stage: None,
+                            gates: gates[j].clone(),
+                        });
                     }
                 }
             }
@@ -155,7 +169,14 @@ pub fn rollout(cfg: &RolloutConfig, policy: &dyn Policy, trace: &mut RoutingTrac
             }
         }
         for (e, env) in envs.iter().enumerate() {
-            outcomes.push(EpisodeOutcome { seed: cfg.seed, episode: cfg.first_episode + group[e], env_seed: seeds[e], max_reward: env.max_reward(), success: env.success(), success_step: success_step[e] });
+            outcomes.push(EpisodeOutcome {
+                seed: cfg.seed,
+                episode: cfg.first_episode + group[e],
+                env_seed: seeds[e],
+                max_reward: env.max_reward(),
+                success: env.success(),
+                success_step: success_step[e],
+            });
         }
         first += group.len();
         progress(first);
@@ -295,7 +316,14 @@ mod tests {
     fn a_policy_that_holds_still_fails_and_its_gates_are_traced() {
         let inputs = crate::demos::sim_features(None).into_iter().filter(|f| f.kind != maq::FeatureKind::Action).collect();
         let policy = hold_still(inputs);
-        let cfg = RolloutConfig { task: Task::TransferCube, episodes: 5, seed: 0, execution: Execution::OpenLoop(1), parallel: 2, first_episode: 0 };
+        let cfg = RolloutConfig {
+            task: Task::TransferCube,
+            episodes: 5,
+            seed: 0,
+            execution: Execution::OpenLoop(1),
+            parallel: 2,
+            first_episode: 0,
+        };
         let mut trace = RoutingTrace::default();
         let mut done = Vec::new();
         let outcomes = rollout(&cfg, &policy, &mut trace, &mut |n| done.push(n)).unwrap();

@@ -79,7 +79,13 @@ fn open_loop_rows_connection_limit_and_shutdown() {
     let actions = maq_eval::server::msgpack::ndarray(reply.get("actions").unwrap(), "actions").unwrap().unwrap();
     assert_eq!(actions.shape, vec![3, 2], "the n_action_steps rows");
     assert_eq!((0..6).map(|i| actions.get_f32(i)).collect::<Vec<_>>(), vec![1., 2., 2., 3., 3., 4.]);
-    assert_eq!(reply.get("gates"), Some(&maq_eval::server::msgpack::Value::Array(vec![maq_eval::server::msgpack::Value::Float(0.25), maq_eval::server::msgpack::Value::Float(0.75)])));
+    assert_eq!(
+        reply.get("gates"),
+        Some(&maq_eval::server::msgpack::Value::Array(vec![
+            maq_eval::server::msgpack::Value::Float(0.25),
+            maq_eval::server::msgpack::Value::Float(0.75)
+        ]))
+    );
 
     // max_connections = 1: a second client is refused while the first is connected.
     let mut second = TcpStream::connect(addr).unwrap();

@@ -44,8 +44,8 @@ fn path_matches_name(path: &str, name: &str) -> bool {
 }
 
 fn full_match(pattern: &str, path: &str) -> Result<bool> {
-    let re = Regex::new(&format!("^(?:{pattern})$"))
-        .map_err(|e| Error::Config(format!("target_modules regex '{pattern}' is invalid: {e}")))?;
+    let re =
+        Regex::new(&format!("^(?:{pattern})$")).map_err(|e| Error::Config(format!("target_modules regex '{pattern}' is invalid: {e}")))?;
     Ok(re.is_match(path))
 }
 

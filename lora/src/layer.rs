@@ -73,7 +73,9 @@ impl<'a> LoraBuilder<'a> {
         let vb = self.vb.pp(path);
         let shape_error = |e: candle_core::Error| -> Error {
             match &self.loaded {
-                Some((dir, _)) => Error::Adapter { path: dir.clone(), message: format!("module '{path}' ({in_dim} → {out_dim}, r = {r}): {e}") },
+                Some((dir, _)) => {
+                    Error::Adapter { path: dir.clone(), message: format!("module '{path}' ({in_dim} → {out_dim}, r = {r}): {e}") }
+                }
                 None => Error::Candle(e),
             }
         };
@@ -239,7 +241,11 @@ struct FrozenMatmul {
 impl FrozenMatmul {
     /// `(m, k, n)` and `Wᵀ`'s layout, after checking that `x`'s dtype is the weight's (candle's storage-level
     /// matmul would otherwise fail with a less telling error).
-    fn geometry(&self, x_l: &candle_core::Layout, x_dtype: candle_core::DType) -> candle_core::Result<((usize, usize, usize), candle_core::Layout)> {
+    fn geometry(
+        &self,
+        x_l: &candle_core::Layout,
+        x_dtype: candle_core::DType,
+    ) -> candle_core::Result<((usize, usize, usize), candle_core::Layout)> {
         if x_dtype != self.weight.dtype() {
             candle_core::bail!("frozen-matmul: the input is {x_dtype:?}, the weight {:?}", self.weight.dtype())
         }
@@ -257,7 +263,11 @@ impl candle_core::CustomOp1 for FrozenMatmul {
         "frozen-matmul"
     }
 
-    fn cpu_fwd(&self, x: &candle_core::CpuStorage, x_l: &candle_core::Layout) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+    fn cpu_fwd(
+        &self,
+        x: &candle_core::CpuStorage,
+        x_l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use candle_core::backend::BackendStorage;
         let ((m, k, n), wt_l) = self.geometry(x_l, x.dtype())?;
         let (w, _) = self.weight.storage_and_layout();
@@ -267,11 +277,17 @@ impl candle_core::CustomOp1 for FrozenMatmul {
     }
 
     #[cfg(feature = "cuda")]
-    fn cuda_fwd(&self, x: &candle_core::CudaStorage, x_l: &candle_core::Layout) -> candle_core::Result<(candle_core::CudaStorage, candle_core::Shape)> {
+    fn cuda_fwd(
+        &self,
+        x: &candle_core::CudaStorage,
+        x_l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, candle_core::Shape)> {
         use candle_core::backend::BackendStorage;
         let ((m, k, n), wt_l) = self.geometry(x_l, x.dtype())?;
         let (w, _) = self.weight.storage_and_layout();
-        let candle_core::Storage::Cuda(w) = &*w else { candle_core::bail!("frozen-matmul: the input is on a CUDA device, the weight is not") };
+        let candle_core::Storage::Cuda(w) = &*w else {
+            candle_core::bail!("frozen-matmul: the input is on a CUDA device, the weight is not")
+        };
         let y = x.matmul(w, (1, m, n, k), x_l, &wt_l)?;
         Ok((y, candle_core::Shape::from((m, n))))
     }
@@ -314,15 +330,26 @@ mod tests {
     #[test]
     fn a_bf16_base_with_an_f32_adapter_has_no_weight_gradient() -> candle_core::Result<()> {
         let dev = Device::Cpu;
-        let (w, b) = (Tensor::randn(0f32, 1.0, (5, 7), &dev)?.to_dtype(DType::BF16)?, Tensor::randn(0f32, 1.0, 5, &dev)?.to_dtype(DType::BF16)?);
+        let (w, b) =
+            (Tensor::randn(0f32, 1.0, (5, 7), &dev)?.to_dtype(DType::BF16)?, Tensor::randn(0f32, 1.0, 5, &dev)?.to_dtype(DType::BF16)?);
         let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 3, 7), &dev)?.to_dtype(DType::BF16)?)?;
         let (a_var, b_var) = (Var::randn(0f32, 0.3, (2, 7), &dev)?, Var::randn(0f32, 0.3, (5, 2), &dev)?);
-        let adapter = Adapter { a: Linear::new(a_var.as_tensor().clone(), None), b: Linear::new(b_var.as_tensor().clone(), None), scale: 0.5, dropout: 0.0 };
+        let adapter = Adapter {
+            a: Linear::new(a_var.as_tensor().clone(), None),
+            b: Linear::new(b_var.as_tensor().clone(), None),
+            scale: 0.5,
+            dropout: 0.0,
+        };
         let layer = LoraLinear { base: Linear::new(w.clone(), Some(b.clone())), adapter: Some(adapter), merged: false };
         let y = layer.forward(x.as_tensor())?;
         assert_eq!((y.dtype(), y.dims()), (DType::BF16, &[2usize, 3, 5][..]));
         let y_ref = (Linear::new(w, Some(b)).forward(x.as_tensor())?
-            + (x.as_tensor().to_dtype(DType::F32)?.broadcast_matmul(&a_var.as_tensor().t()?)?.broadcast_matmul(&b_var.as_tensor().t()?)? * 0.5)?.to_dtype(DType::BF16)?)?;
+            + (x.as_tensor()
+                .to_dtype(DType::F32)?
+                .broadcast_matmul(&a_var.as_tensor().t()?)?
+                .broadcast_matmul(&b_var.as_tensor().t()?)?
+                * 0.5)?
+                .to_dtype(DType::BF16)?)?;
         let to32 = |t: &Tensor| t.to_dtype(DType::F32);
         let scale = to32(&y_ref)?.abs()?.max_all()?.to_scalar::<f32>()?;
         // Both sides round to bf16 (8 significant bits) after f32 accumulation: a few bf16 ulps apart.

@@ -106,13 +106,20 @@ fn fresh_adapter_is_identity_trains_and_round_trips() -> Result<()> {
     // Train a few steps: every LoRA matrix must receive a gradient (A only once B is non-zero).
     let vars: Vec<(String, candle_core::Var)> = varmap.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     assert_eq!(vars.len(), 6);
-    let mut opt = AdamW::new(vec![ParamGroup { name: "lora".into(), lr: 1e-2, weight_decay: 0.0, vars: vars.clone() }], AdamWConfig::default())?;
+    let mut opt =
+        AdamW::new(vec![ParamGroup { name: "lora".into(), lr: 1e-2, weight_decay: 0.0, vars: vars.clone() }], AdamWConfig::default())?;
     let target = (io["y_base"].clone() + 1.0)?;
     let mut last = None;
     for _ in 0..3 {
         let loss = (model.forward(&io["x"])? - &target)?.sqr()?.mean_all()?;
         let grads = loss.backward()?;
-        last = Some(vars.iter().map(|(n, v)| (n.clone(), grads.get(v.as_tensor()).map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()))).collect::<Vec<_>>());
+        last = Some(
+            vars.iter()
+                .map(|(n, v)| {
+                    (n.clone(), grads.get(v.as_tensor()).map(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()))
+                })
+                .collect::<Vec<_>>(),
+        );
         opt.step(&grads, 1.0)?;
     }
     for (name, g) in last.unwrap() {

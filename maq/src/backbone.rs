@@ -390,8 +390,12 @@ pub fn preset_name(backbone: &dyn Backbone, preset: Option<&str>) -> Result<&'st
 mod tests {
     use super::*;
 
-    const DEFAULTS: QueryDefaults =
-        QueryDefaults { default: QueryKind::Fixed, accepted: &[QueryKind::Fixed, QueryKind::Maq], num_queries: 8, router: RouterKind::Latent };
+    const DEFAULTS: QueryDefaults = QueryDefaults {
+        default: QueryKind::Fixed,
+        accepted: &[QueryKind::Fixed, QueryKind::Maq],
+        num_queries: 8,
+        router: RouterKind::Latent,
+    };
 
     fn router(kind: RouterKind) -> Result<RouterConfig> {
         Ok(match kind {
@@ -405,7 +409,9 @@ mod tests {
     fn choices_resolve_against_defaults() {
         let resolve = |c: QueryChoice| c.resolve("act", &DEFAULTS, |_| QueryConfig::Fixed, router);
         assert_eq!(resolve(QueryChoice::default()).unwrap(), QueryConfig::Fixed);
-        let QueryConfig::Mixture(m) = resolve(QueryChoice { kind: Some(QueryKind::Maq), ..Default::default() }).unwrap() else { panic!("a mixture") };
+        let QueryConfig::Mixture(m) = resolve(QueryChoice { kind: Some(QueryKind::Maq), ..Default::default() }).unwrap() else {
+            panic!("a mixture")
+        };
         assert_eq!((m.num_queries, m.router.kind()), (8, RouterKind::Latent));
         let QueryConfig::Mixture(m) = resolve(QueryChoice::maq(4, Some(RouterKind::Token))).unwrap() else { panic!("a mixture") };
         assert_eq!((m.num_queries, m.router.kind()), (4, RouterKind::Token));

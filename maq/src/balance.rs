@@ -7,7 +7,7 @@ use candle_core::{Result, Tensor};
 pub fn load_balance_kl(gates: &Tensor) -> Result<Tensor> {
     let (_b, n) = gates.dims2()?;
     let mean = gates.mean(0)?; // (N)
-    // p log p → 0 as p → 0; the clamp keeps log finite for an unused query without changing the value.
+                               // p log p → 0 as p → 0; the clamp keeps log finite for an unused query without changing the value.
     let log_term = (mean.clamp(1e-12, f64::INFINITY)? * n as f64)?.log()?;
     (mean * log_term)?.sum_all()
 }

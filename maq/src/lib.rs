@@ -20,8 +20,8 @@ pub mod device;
 pub mod error;
 pub mod fuzzing;
 pub mod io;
-pub mod normalize;
 pub mod nn;
+pub mod normalize;
 pub mod params;
 pub mod policy;
 pub mod query;
@@ -40,12 +40,12 @@ pub use error::{Error, Result};
 pub use normalize::{NormMode, Normalizer};
 pub use params::{Audit, AuditComponent, FinetuneMemory, ParamCount};
 pub use policy::{
-    check_finite, Batch, BatchSource, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, Prediction, TrainableGroup, TrainingRecipe,
-    ACTION_IS_PAD_KEY, ACTION_KEY,
+    check_finite, Batch, BatchSource, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, Prediction, TrainableGroup,
+    TrainingRecipe, ACTION_IS_PAD_KEY, ACTION_KEY,
 };
 pub use query::{
-    build_query_provider, FixedQueries, MixtureConfig, MixtureOfActionQueries, PlaceholderQueries, QueryConfig,
-    QueryContext, QueryOutput, QueryProvider, Routing,
+    build_query_provider, FixedQueries, MixtureConfig, MixtureOfActionQueries, PlaceholderQueries, QueryConfig, QueryContext, QueryOutput,
+    QueryProvider, Routing,
 };
 pub use router::{LatentPoolingRouter, MeanPoolingRouter, Router, RouterConfig, TokenPreservingRouter};
 pub use schedule::{LrSchedule, TemperatureSchedule};

@@ -67,8 +67,7 @@ impl Normalizer {
                 let t = t.to_dtype(candle_core::DType::F32)?;
                 // Statistics broadcast against the trailing dims of one sample (e.g. (3, 1, 1) for images).
                 let sample = &f.shape;
-                let ok = t.rank() <= sample.len()
-                    && t.dims().iter().rev().zip(sample.iter().rev()).all(|(s, d)| *s == 1 || s == d);
+                let ok = t.rank() <= sample.len() && t.dims().iter().rev().zip(sample.iter().rev()).all(|(s, d)| *s == 1 || s == d);
                 if !ok {
                     return Err(Error::shape(format!("normalization statistic '{key}'"), format!("broadcastable to {sample:?}"), t.dims()));
                 }
@@ -134,10 +133,7 @@ impl Normalizer {
 
     /// Statistics as flat `<feature>.<stat>` tensors, as LeRobot's normalizer state files hold them.
     pub fn flat_stats(&self) -> HashMap<String, Tensor> {
-        self.features
-            .iter()
-            .flat_map(|(name, (_, _, fs))| fs.iter().map(move |(stat, t)| (format!("{name}.{stat}"), t.clone())))
-            .collect()
+        self.features.iter().flat_map(|(name, (_, _, fs))| fs.iter().map(move |(stat, t)| (format!("{name}.{stat}"), t.clone()))).collect()
     }
 }
 

@@ -101,11 +101,7 @@ impl ParamCount {
 
     /// Elements of the tensors at or under module path `prefix` (`prefix` itself or `prefix.*`).
     pub fn under(&self, prefix: &str) -> usize {
-        self.shapes
-            .iter()
-            .filter(|(name, _)| is_under(name, prefix))
-            .map(|(_, s)| s.iter().product::<usize>())
-            .sum()
+        self.shapes.iter().filter(|(name, _)| is_under(name, prefix)).map(|(_, s)| s.iter().product::<usize>()).sum()
     }
 
     /// Keeps only the tensors for which `keep(name)` holds (e.g. to drop non-trainable buffers).
@@ -363,7 +359,12 @@ impl SeededInit {
         let n = shape.elem_count();
         let mut rng = self.rng.lock().expect("init rng lock");
         let normal = |rng: &mut rand::rngs::StdRng, mean: f64, std: f64| -> Vec<f32> {
-            (0..n).map(|_| { let z: f64 = StandardNormal.sample(rng); (mean + std * z) as f32 }).collect()
+            (0..n)
+                .map(|_| {
+                    let z: f64 = StandardNormal.sample(rng);
+                    (mean + std * z) as f32
+                })
+                .collect()
         };
         let uniform =
             |rng: &mut rand::rngs::StdRng, lo: f64, up: f64| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..=up) as f32).collect() };

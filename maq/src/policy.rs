@@ -310,7 +310,9 @@ pub trait Policy: Send + Sync {
         let out = self.forward(batch, Mode::Eval)?;
         let actions = self.unnormalize_actions(&out.actions)?;
         check_finite(&actions, "the predicted action chunk").map_err(|_| {
-            Error::Input("the policy predicted NaN or infinite actions: the observations are finite but beyond the range it can handle".into())
+            Error::Input(
+                "the policy predicted NaN or infinite actions: the observations are finite but beyond the range it can handle".into(),
+            )
         })?;
         Ok(Prediction { actions, routing: out.routing })
     }

@@ -44,9 +44,7 @@ impl QueryContext {
         if let Some((first, t)) = self.groups.first() {
             let (b, _, d) = t.dims3()?;
             if dims[0] != b || dims[2] != d {
-                return Err(Error::Context(format!(
-                    "group '{name}' has shape {dims:?}, but group '{first}' has batch {b} and width {d}"
-                )));
+                return Err(Error::Context(format!("group '{name}' has shape {dims:?}, but group '{first}' has batch {b} and width {d}")));
             }
         }
         if self.groups.iter().any(|(n, _)| *n == name) {
@@ -284,11 +282,7 @@ impl MixtureOfActionQueries {
         if k == 0 || d == 0 {
             return Err(Error::Config(format!("query shape must be non-empty, got K = {k}, D = {d}")));
         }
-        let queries = vb.get_with_hints(
-            (cfg.num_queries, k, d),
-            "queries",
-            Init::Randn { mean: 0.0, stdev: cfg.query_init_std },
-        )?;
+        let queries = vb.get_with_hints((cfg.num_queries, k, d), "queries", Init::Randn { mean: 0.0, stdev: cfg.query_init_std })?;
         let router = build_router(&cfg.router, d, cfg.num_queries, vb.pp("router"))?;
         Ok(Self { queries, router, temperature: cfg.temperature, load_balance_weight: cfg.load_balance_weight })
     }
@@ -324,11 +318,7 @@ impl QueryProvider for MixtureOfActionQueries {
     }
     fn forward(&self, ctx: &QueryContext) -> Result<QueryOutput> {
         if ctx.width()? != self.width() {
-            return Err(Error::Context(format!(
-                "context tokens have width {}, the queries have width {}",
-                ctx.width()?,
-                self.width()
-            )));
+            return Err(Error::Context(format!("context tokens have width {}, the queries have width {}", ctx.width()?, self.width())));
         }
         let logits = self.router.forward(ctx)?; // (B, N)
         let tau = if ctx.is_training() { self.temperature.at(ctx.step()) } else { self.temperature.inference() };
@@ -388,9 +378,7 @@ impl QueryConfig {
 pub fn build_query_provider(cfg: &QueryConfig, k: usize, d: usize, vb: VarBuilder) -> Result<Box<dyn QueryProvider>> {
     Ok(match cfg {
         QueryConfig::Fixed => Box::new(FixedQueries::new(k, d, vb)?),
-        QueryConfig::Placeholder { learned_pad: false } => {
-            Box::new(PlaceholderQueries::zeros(k, d, vb.dtype(), vb.device()))
-        }
+        QueryConfig::Placeholder { learned_pad: false } => Box::new(PlaceholderQueries::zeros(k, d, vb.dtype(), vb.device())),
         QueryConfig::Placeholder { learned_pad: true } => Box::new(PlaceholderQueries::learned_pad(k, d, vb)?),
         QueryConfig::Mixture(m) => Box::new(MixtureOfActionQueries::new(m, k, d, vb)?),
     })

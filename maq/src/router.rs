@@ -102,9 +102,7 @@ pub fn build_router(cfg: &RouterConfig, d: usize, n: usize, vb: VarBuilder) -> R
         RouterConfig::TokenPreserving { num_tokens, hidden_dim } => {
             Box::new(TokenPreservingRouter::new(d, n, *num_tokens, *hidden_dim, vb)?)
         }
-        RouterConfig::MeanPooling { pools, hidden_dim } => {
-            Box::new(MeanPoolingRouter::new(d, n, pools.clone(), *hidden_dim, vb)?)
-        }
+        RouterConfig::MeanPooling { pools, hidden_dim } => Box::new(MeanPoolingRouter::new(d, n, pools.clone(), *hidden_dim, vb)?),
     })
 }
 
@@ -214,10 +212,7 @@ impl Router for TokenPreservingRouter {
         let x = ctx.all_tokens()?;
         let (b, t, d) = x.dims3()?;
         if t != self.num_tokens {
-            return Err(Error::Context(format!(
-                "token preserving router was built for {} context tokens, got {t}",
-                self.num_tokens
-            )));
+            return Err(Error::Context(format!("token preserving router was built for {} context tokens, got {t}", self.num_tokens)));
         }
         self.head.forward(&x.reshape((b, t * d))?)
     }

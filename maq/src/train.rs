@@ -59,7 +59,9 @@ pub struct AdamW {
 impl AdamW {
     pub fn new(groups: Vec<ParamGroup>, cfg: AdamWConfig) -> Result<Self> {
         if groups.iter().all(|g| g.vars.is_empty()) {
-            return Err(Error::Config("nothing to train: the policy has no trainable variables (a checkpoint loaded as constants?)".into()));
+            return Err(Error::Config(
+                "nothing to train: the policy has no trainable variables (a checkpoint loaded as constants?)".into(),
+            ));
         }
         let mut seen = HashSet::new();
         let mut states = Vec::with_capacity(groups.len());
@@ -228,7 +230,15 @@ impl InplaceOp3 for ParamUpdate {
         "adamw-param"
     }
 
-    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> candle_core::Result<()> {
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> candle_core::Result<()> {
         let theta = f32_values_mut(s1, l1, self.name())?;
         let (m, v) = (f32_values(s2, l2, self.name())?, f32_values(s3, l3, self.name())?);
         if m.len() != theta.len() || v.len() != theta.len() {

@@ -21,8 +21,8 @@ use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::policy::{Batch, BatchSource, Mode, Policy};
-use crate::train::AdamWConfig;
 use crate::schedule::LrSchedule;
+use crate::train::AdamWConfig;
 use crate::train::{clip_grad_norm, AdamW, ParamGroup};
 use crate::{Error, Result};
 
@@ -185,7 +185,11 @@ impl Trainer {
         if cfg.grad_clip_norm.is_some_and(|c| !(c > 0.0)) {
             return Err(Error::Config("grad_clip_norm must be positive".into()));
         }
-        if cfg.group_weight_decay.values().any(|wd| !(*wd >= 0.0)) || !(cfg.adam.eps > 0.0) || !(0.0..1.0).contains(&cfg.adam.beta1) || !(0.0..1.0).contains(&cfg.adam.beta2) {
+        if cfg.group_weight_decay.values().any(|wd| !(*wd >= 0.0))
+            || !(cfg.adam.eps > 0.0)
+            || !(0.0..1.0).contains(&cfg.adam.beta1)
+            || !(0.0..1.0).contains(&cfg.adam.beta2)
+        {
             return Err(Error::Config(format!("weight decays must be non-negative, AdamW's betas in [0, 1) and eps positive ({cfg:?})")));
         }
         cfg.lr_schedule.validate()?;
@@ -245,7 +249,14 @@ impl Trainer {
 
     /// One optimizer step at `step`: the micro-batches' gradients summed, clipped and applied. Returns the
     /// loss, its terms and the gradient norm before clipping.
-    fn step(&self, policy: &dyn Policy, opt: &mut AdamW, vars: &[candle_core::Var], data: &mut dyn BatchSource, step: usize) -> Result<StepValues> {
+    fn step(
+        &self,
+        policy: &dyn Policy,
+        opt: &mut AdamW,
+        vars: &[candle_core::Var],
+        data: &mut dyn BatchSource,
+        step: usize,
+    ) -> Result<StepValues> {
         let accum = self.cfg.grad_accum;
         let mut grads: Option<GradStore> = None;
         let mut loss = 0f32;
@@ -371,7 +382,11 @@ impl Trainer {
                 None => metrics.insert(self.metrics_file(start)?),
             };
             if file.metadata().map(|m| m.len() == 0).unwrap_or(false) {
-                let header: Vec<String> = ["step", "loss"].iter().map(|s| s.to_string()).chain(terms.iter().map(|(n, _)| n.clone())).chain(["lr_factor", "grad_norm", "seconds"].iter().map(|s| s.to_string()))
+                let header: Vec<String> = ["step", "loss"]
+                    .iter()
+                    .map(|s| s.to_string())
+                    .chain(terms.iter().map(|(n, _)| n.clone()))
+                    .chain(["lr_factor", "grad_norm", "seconds"].iter().map(|s| s.to_string()))
                     .chain(self.validation.as_ref().map(|_| "val_l1".to_string()))
                     .collect();
                 writeln!(file, "{}", header.join(",")).map_err(|e| Error::io(&metrics_path, e))?;

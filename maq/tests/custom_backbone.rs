@@ -7,7 +7,9 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use maq::train::{AdamW, AdamWConfig, ParamGroup};
-use maq::{Backbone, Batch, DatasetSummary, Feature, FeatureKind, LoadRequest, Mode, QueryChoice, QueryKind, Runtime, TrainRequest, NO_OPTIONS};
+use maq::{
+    Backbone, Batch, DatasetSummary, Feature, FeatureKind, LoadRequest, Mode, QueryChoice, QueryKind, Runtime, TrainRequest, NO_OPTIONS,
+};
 
 #[path = "../../examples/custom_backbone/src/lib.rs"]
 mod custom_backbone;
@@ -23,7 +25,12 @@ fn stats() -> HashMap<String, Tensor> {
     let dev = Device::Cpu;
     [("observation.state", 3), ("action", 2)]
         .into_iter()
-        .flat_map(|(n, d)| [(format!("{n}.mean"), Tensor::zeros(d, DType::F32, &dev).unwrap()), (format!("{n}.std"), Tensor::ones(d, DType::F32, &dev).unwrap())])
+        .flat_map(|(n, d)| {
+            [
+                (format!("{n}.mean"), Tensor::zeros(d, DType::F32, &dev).unwrap()),
+                (format!("{n}.std"), Tensor::ones(d, DType::F32, &dev).unwrap()),
+            ]
+        })
         .collect()
 }
 

@@ -25,12 +25,23 @@ pub fn audit(cfg: &ActConfig) -> crate::Result<Audit> {
         ("CVAE encoder", &["vae_encoder"], true),
         (
             "CVAE embeddings and projections",
-            &["vae_encoder_cls_embed", "vae_encoder_robot_state_input_proj", "vae_encoder_action_input_proj", "vae_encoder_latent_output_proj"],
+            &[
+                "vae_encoder_cls_embed",
+                "vae_encoder_robot_state_input_proj",
+                "vae_encoder_action_input_proj",
+                "vae_encoder_latent_output_proj",
+            ],
             true,
         ),
         (
             "input projections, 1D position embedding, action head",
-            &["encoder_robot_state_input_proj", "encoder_env_state_input_proj", "encoder_latent_input_proj", "encoder_1d_feature_pos_embed", "action_head"],
+            &[
+                "encoder_robot_state_input_proj",
+                "encoder_env_state_input_proj",
+                "encoder_latent_input_proj",
+                "encoder_1d_feature_pos_embed",
+                "action_head",
+            ],
             true,
         ),
         ("action queries", &[qp], true),

@@ -7,8 +7,8 @@ use std::path::Path;
 
 use candle_core::DType;
 use maq::{
-    Backbone, FeatureKind, LoadRequest, ModelRequest, NormMode, Normalizer, Policy, Preset, QueryChoice, QueryConfig, QueryDefaults, QueryKind, RouterConfig,
-    RouterKind, TrainRequest,
+    Backbone, FeatureKind, LoadRequest, ModelRequest, NormMode, Normalizer, Policy, Preset, QueryChoice, QueryConfig, QueryDefaults,
+    QueryKind, RouterConfig, RouterKind, TrainRequest,
 };
 
 use crate::config::ActConfig;
@@ -64,8 +64,9 @@ fn base_config(request: &ModelRequest) -> Result<ActConfig> {
 /// and 8-d actions.
 fn sim_config() -> Result<ActConfig> {
     let mut cfg: ActConfig = serde_json::from_str(SIM_CONFIG).map_err(|e| Error::Config(format!("configs/act_builtin_sim.json: {e}")))?;
-    let features = [("observation.state", FeatureKind::State), ("observation.environment_state", FeatureKind::Env), ("action", FeatureKind::Action)]
-        .map(|(name, kind)| maq::Feature { name: name.into(), kind, shape: vec![8] });
+    let features =
+        [("observation.state", FeatureKind::State), ("observation.environment_state", FeatureKind::Env), ("action", FeatureKind::Action)]
+            .map(|(name, kind)| maq::Feature { name: name.into(), kind, shape: vec![8] });
     cfg.set_features(&features);
     Ok(cfg)
 }
@@ -124,12 +125,20 @@ impl Backbone for Act {
     }
 
     fn queries(&self) -> QueryDefaults {
-        QueryDefaults { default: QueryKind::Fixed, accepted: &[QueryKind::Fixed, QueryKind::Maq], num_queries: 8, router: RouterKind::Latent }
+        QueryDefaults {
+            default: QueryKind::Fixed,
+            accepted: &[QueryKind::Fixed, QueryKind::Maq],
+            num_queries: 8,
+            router: RouterKind::Latent,
+        }
     }
 
     /// LeRobot's ACT default: images, state and actions standardized; environment state as is.
     fn normalization(&self) -> BTreeMap<String, NormMode> {
-        [("VISUAL", NormMode::MeanStd), ("STATE", NormMode::MeanStd), ("ACTION", NormMode::MeanStd)].into_iter().map(|(k, v)| (k.to_string(), v)).collect()
+        [("VISUAL", NormMode::MeanStd), ("STATE", NormMode::MeanStd), ("ACTION", NormMode::MeanStd)]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect()
     }
 
     /// LeRobot policy directories from before processor files carried a `type` (a `config.json` with
@@ -191,10 +200,15 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
         match weights.get(&format!("model.{name}")) {
             Some(t) if t.dims() == var.dims() => maq::params::set_var(var, &t.to_dtype(DType::F32)?.to_device(var.device())?)?,
             Some(t) => {
-                return Err(Error::Checkpoint { path: file, message: format!("'{name}' has shape {:?}, this model's is {:?}", t.dims(), var.dims()) })
+                return Err(Error::Checkpoint {
+                    path: file,
+                    message: format!("'{name}' has shape {:?}, this model's is {:?}", t.dims(), var.dims()),
+                })
             }
             None if maq::params::is_under(name, query_prefix) => {}
-            None => return Err(Error::Checkpoint { path: file, message: format!("has no '{name}' to start from (another architecture?)") }),
+            None => {
+                return Err(Error::Checkpoint { path: file, message: format!("has no '{name}' to start from (another architecture?)") })
+            }
         }
     }
     Ok(())
@@ -215,9 +229,12 @@ mod tests {
         let QueryConfig::Mixture(m) = &maq.queries else { panic!("a mixture") };
         // ALOHA: latent + state + 15 × 20 camera tokens.
         assert_eq!(m.router, RouterConfig::TokenPreserving { num_tokens: 2 + 300, hidden_dim: None });
-        let err = Act::config(&ModelRequest { queries: QueryChoice { kind: Some(QueryKind::Placeholder), ..Default::default() }, ..Default::default() })
-            .unwrap_err()
-            .to_string();
+        let err = Act::config(&ModelRequest {
+            queries: QueryChoice { kind: Some(QueryKind::Placeholder), ..Default::default() },
+            ..Default::default()
+        })
+        .unwrap_err()
+        .to_string();
         assert!(err.contains("fixed or maq"), "{err}");
     }
 }

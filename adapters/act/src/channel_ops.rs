@@ -150,4 +150,3 @@ impl CustomOp2 for GradThroughAffine {
         Ok((CpuStorage::F32(result), l1.shape().clone()))
     }
 }
-

@@ -57,7 +57,8 @@ pub fn read_weights(dir: &Path, device: &Device) -> crate::Result<HashMap<String
     if !path.is_file() {
         return Err(checkpoint_error(&path, "missing"));
     }
-    candle_core::safetensors::load(&path, device).map_err(|e| checkpoint_error(&path, format!("not a readable safetensors file (truncated?): {e}")))
+    candle_core::safetensors::load(&path, device)
+        .map_err(|e| checkpoint_error(&path, format!("not a readable safetensors file (truncated?): {e}")))
 }
 
 /// The features the normalizer covers: the inputs and the action.
@@ -107,10 +108,16 @@ fn processor_step(path: &Path, allowed: &[&str], registry: &str) -> crate::Resul
     for (i, step) in steps.iter().enumerate() {
         let Some(name) = step.get("registry_name").and_then(Value::as_str) else {
             let class = step.get("class").and_then(Value::as_str).unwrap_or("none");
-            return Err(checkpoint_error(path, format!("step {i} has no registry_name (class: {class}); only registered LeRobot steps can be loaded")));
+            return Err(checkpoint_error(
+                path,
+                format!("step {i} has no registry_name (class: {class}); only registered LeRobot steps can be loaded"),
+            ));
         };
         if !allowed.contains(&name) {
-            return Err(checkpoint_error(path, format!("step {i} '{name}' is not a processor step an ACT policy can run (known: {allowed:?})")));
+            return Err(checkpoint_error(
+                path,
+                format!("step {i} '{name}' is not a processor step an ACT policy can run (known: {allowed:?})"),
+            ));
         }
         if name == registry {
             found.push(step.clone());
@@ -123,11 +130,21 @@ fn processor_step(path: &Path, allowed: &[&str], registry: &str) -> crate::Resul
 }
 
 /// A normalizer from a processor step: its eps, norm map and the statistics in its state file.
-fn normalizer_of_step(dir: &Path, path: &Path, step: &Value, default_state: &str, features: &[Feature], device: &Device) -> crate::Result<Normalizer> {
+fn normalizer_of_step(
+    dir: &Path,
+    path: &Path,
+    step: &Value,
+    default_state: &str,
+    features: &[Feature],
+    device: &Device,
+) -> crate::Result<Normalizer> {
     let config = step.get("config").ok_or_else(|| checkpoint_error(path, "the normalizer step has no config"))?;
     let eps = match config.get("eps") {
         None => 1e-8,
-        Some(v) => v.as_f64().filter(|e| e.is_finite() && *e >= 0.0).ok_or_else(|| checkpoint_error(path, format!("eps {v} is not a non-negative number")))?,
+        Some(v) => v
+            .as_f64()
+            .filter(|e| e.is_finite() && *e >= 0.0)
+            .ok_or_else(|| checkpoint_error(path, format!("eps {v} is not a non-negative number")))?,
     };
     let norm_map = parse_norm_map(path, config.get("norm_map"))?;
     let state_file = step.get("state_file").and_then(Value::as_str).unwrap_or(default_state);
@@ -142,7 +159,11 @@ fn normalizer_of_step(dir: &Path, path: &Path, step: &Value, default_state: &str
 }
 
 /// Statistics buffers of the older layout: `<module>.buffer_<feature with dots as underscores>.<stat>`.
-fn buffer_stats(weights: &HashMap<String, Tensor>, features: &[Feature], module: &dyn Fn(&Feature) -> &'static str) -> HashMap<String, Tensor> {
+fn buffer_stats(
+    weights: &HashMap<String, Tensor>,
+    features: &[Feature],
+    module: &dyn Fn(&Feature) -> &'static str,
+) -> HashMap<String, Tensor> {
     let mut stats = HashMap::new();
     for f in features {
         let prefix = format!("{}.buffer_{}.", module(f), f.name.replace('.', "_"));
@@ -182,7 +203,10 @@ pub fn read_unnormalizer(dir: &Path, cfg: &ActConfig, weights: &HashMap<String, 
     let post = dir.join(POSTPROCESSOR_FILE);
     if dir.join(PREPROCESSOR_FILE).is_file() || post.is_file() {
         if !post.is_file() {
-            return Err(checkpoint_error(&post, format!("missing, yet {PREPROCESSOR_FILE} is there: LeRobot ≥ 0.4 un-normalizes actions with the postprocessor")));
+            return Err(checkpoint_error(
+                &post,
+                format!("missing, yet {PREPROCESSOR_FILE} is there: LeRobot ≥ 0.4 un-normalizes actions with the postprocessor"),
+            ));
         }
         let step = processor_step(&post, POSTPROCESSOR_STEPS, "unnormalizer_processor")?;
         return normalizer_of_step(dir, &post, &step, POSTPROCESSOR_STATE, &actions, device);
@@ -231,8 +255,14 @@ pub fn write_processors(dir: &Path, cfg: &ActConfig, normalizer: &Normalizer, un
     let actions: Vec<Feature> = inputs.iter().filter(|f| f.kind == maq::FeatureKind::Action).cloned().collect();
     maq::io::save_safetensors(&normalizer.flat_stats(), &dir.join(PREPROCESSOR_STATE))?;
     maq::io::save_safetensors(&unnormalizer.flat_stats(), &dir.join(POSTPROCESSOR_STATE))?;
-    maq::io::write_json(&processor_json("policy_preprocessor", "normalizer_processor", PREPROCESSOR_STATE, normalizer, &inputs), &dir.join(PREPROCESSOR_FILE))?;
-    maq::io::write_json(&processor_json("policy_postprocessor", "unnormalizer_processor", POSTPROCESSOR_STATE, unnormalizer, &actions), &dir.join(POSTPROCESSOR_FILE))?;
+    maq::io::write_json(
+        &processor_json("policy_preprocessor", "normalizer_processor", PREPROCESSOR_STATE, normalizer, &inputs),
+        &dir.join(PREPROCESSOR_FILE),
+    )?;
+    maq::io::write_json(
+        &processor_json("policy_postprocessor", "unnormalizer_processor", POSTPROCESSOR_STATE, unnormalizer, &actions),
+        &dir.join(POSTPROCESSOR_FILE),
+    )?;
     Ok(())
 }
 

@@ -92,8 +92,7 @@ impl ActConfig {
     pub fn aloha() -> Self {
         let mut cfg = Self::default();
         cfg.input_features.insert("observation.state".into(), FeatureDef { kind: FeatureKind::State, shape: vec![14] });
-        cfg.input_features
-            .insert("observation.images.top".into(), FeatureDef { kind: FeatureKind::Visual, shape: vec![3, 480, 640] });
+        cfg.input_features.insert("observation.images.top".into(), FeatureDef { kind: FeatureKind::Visual, shape: vec![3, 480, 640] });
         cfg.output_features.insert("action".into(), FeatureDef { kind: FeatureKind::Action, shape: vec![14] });
         cfg
     }
@@ -156,7 +155,9 @@ impl ActConfig {
         }
         if self.replace_final_stride_with_dilation {
             // torchvision's BasicBlock raises "Dilation > 1 not supported in BasicBlock" for resnet18 too.
-            return bad("replace_final_stride_with_dilation needs a bottleneck ResNet; resnet18 (BasicBlock) does not support dilation".into());
+            return bad(
+                "replace_final_stride_with_dilation needs a bottleneck ResNet; resnet18 (BasicBlock) does not support dilation".into()
+            );
         }
         self.validate_lerobot_fields()?;
         self.validate_features()?;
@@ -227,8 +228,12 @@ impl ActConfig {
         match (outputs.next(), outputs.next()) {
             (Some((_, f)), None) if f.kind == FeatureKind::Action && f.shape.len() == 1 && f.shape[0] > 0 => Ok(()),
             (None, _) => bad("output_features has no ACTION feature".into()),
-            (Some((name, f)), None) => bad(format!("output feature '{name}' has type {:?} and shape {:?}; ACT predicts one ACTION of shape [A]", f.kind, f.shape)),
-            (Some(_), Some(_)) => bad(format!("output_features has {} entries; ACT predicts exactly one ACTION", self.output_features.len())),
+            (Some((name, f)), None) => {
+                bad(format!("output feature '{name}' has type {:?} and shape {:?}; ACT predicts one ACTION of shape [A]", f.kind, f.shape))
+            }
+            (Some(_), Some(_)) => {
+                bad(format!("output_features has {} entries; ACT predicts exactly one ACTION", self.output_features.len()))
+            }
         }
     }
 
@@ -248,7 +253,8 @@ impl ActConfig {
             sizes.push(("n_vae_encoder_layers".into(), self.n_vae_encoder_layers, limits::LAYERS));
         }
         for (name, f) in self.input_features.iter().chain(&self.output_features) {
-            let (dims, limit) = if f.kind == FeatureKind::Visual { (&f.shape[1..], limits::IMAGE_SIDE) } else { (&f.shape[..], limits::FEATURE_DIM) };
+            let (dims, limit) =
+                if f.kind == FeatureKind::Visual { (&f.shape[1..], limits::IMAGE_SIDE) } else { (&f.shape[..], limits::FEATURE_DIM) };
             sizes.extend(dims.iter().map(|d| (format!("the shape of '{name}'"), *d, limit)));
         }
         for (what, value, limit) in sizes {

@@ -211,7 +211,27 @@ fn matmul_weight_t(lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Re
     // SAFETY: the pointers cover (m, k), (n, k) and (m, n) row-major buffers (checked above, and `dst` has
     // capacity m·n); with `read_dst = false` gemm only writes dst, every entry of it, before `set_len`.
     unsafe {
-        gemm::gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, false, lhs.as_ptr(), 1, k as isize, rhs.as_ptr(), k as isize, 1, 0.0, 1.0, false, false, false, parallelism);
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            k as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
         dst.set_len(m * n);
     }
     Ok(dst)

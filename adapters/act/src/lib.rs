@@ -12,11 +12,11 @@ mod channel_ops;
 pub mod checkpoint;
 pub mod config;
 pub mod im2col;
-pub mod winograd;
 pub mod model;
 pub mod policy;
 mod pool;
 pub mod resnet;
+pub mod winograd;
 
 pub use backbone::Act;
 pub use config::{ActConfig, FeatureDef};

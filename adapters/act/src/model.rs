@@ -7,7 +7,9 @@ use std::sync::Mutex;
 
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
-use maq::nn::{add_rows, dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, Linear, MultiheadAttention, TrainRng};
+use maq::nn::{
+    add_rows, dropout, linear, sine_position_embedding_2d, sinusoid_table_1d, Activation, LayerNorm, Linear, MultiheadAttention, TrainRng,
+};
 use maq::{build_query_provider, QueryContext, QueryOutput, QueryProvider};
 
 use crate::config::ActConfig;
@@ -312,7 +314,9 @@ impl ActModel {
             None
         };
         let decoder = Decoder {
-            layers: (0..cfg.n_decoder_layers).map(|i| DecoderLayer::new(cfg, vb.pp("decoder").pp("layers").pp(i))).collect::<Result<_>>()?,
+            layers: (0..cfg.n_decoder_layers)
+                .map(|i| DecoderLayer::new(cfg, vb.pp("decoder").pp("layers").pp(i)))
+                .collect::<Result<_>>()?,
             norm: LayerNorm::new(d, 1e-5, vb.pp("decoder").pp("norm"))?,
         };
         let queries = build_query_provider(&cfg.queries, cfg.chunk_size, d, vb.pp(query_prefix(cfg)))?;
@@ -357,17 +361,20 @@ impl ActModel {
             return Ok(t.clone());
         }
         // (D, h, w) → (h·w, D), row-major over the feature map like `rearrange("b c h w -> (h w) b c")`.
-        let pos = sine_position_embedding_2d(h, w, self.cfg.dim_model, device)?
-            .to_dtype(dtype)?
-            .flatten_from(1)?
-            .t()?
-            .contiguous()?;
+        let pos = sine_position_embedding_2d(h, w, self.cfg.dim_model, device)?.to_dtype(dtype)?.flatten_from(1)?.t()?.contiguous()?;
         cache.insert((h, w), pos.clone());
         Ok(pos)
     }
 
     /// The CVAE posterior `(mu, log σ²)` over `[cls, state?, actions]`.
-    fn posterior(&self, vae: &VaeEncoder, inputs: &ActInputs, actions: &Tensor, is_pad: &Tensor, rng: Option<&TrainRng>) -> Result<(Tensor, Tensor)> {
+    fn posterior(
+        &self,
+        vae: &VaeEncoder,
+        inputs: &ActInputs,
+        actions: &Tensor,
+        is_pad: &Tensor,
+        rng: Option<&TrainRng>,
+    ) -> Result<(Tensor, Tensor)> {
         let b = actions.dim(0)?;
         let mut tokens = vec![maq::nn::repeat_batch(&vae.cls_embed, b)?];
         if let (Some(proj), Some(state)) = (&vae.robot_state_input_proj, inputs.state) {

@@ -7,13 +7,13 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{
-    Batch, Feature, FeatureKind, Mode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryConfig, QueryProvider, TrainableGroup, TrainingRecipe,
-    ACTION_IS_PAD_KEY, ACTION_KEY,
+    Batch, Feature, FeatureKind, Mode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryConfig, QueryProvider, TrainableGroup,
+    TrainingRecipe, ACTION_IS_PAD_KEY, ACTION_KEY,
 };
 
 use crate::checkpoint::{self, checkpoint_path, is_auxiliary_key};
 use crate::config::ActConfig;
-use crate::model::{kl_divergence, ActModel, ActInputs};
+use crate::model::{kl_divergence, ActInputs, ActModel};
 use crate::Error;
 
 /// LeRobot's ACT training length (steps).
@@ -76,7 +76,8 @@ impl ActPolicy {
         let unnormalizer = checkpoint::read_unnormalizer(&dir, &cfg, &weights, device)?;
         let model_path = dir.join(checkpoint::MODEL_FILE);
         let varmap = VarMap::new();
-        let network = weights.iter().filter(|(k, _)| !is_auxiliary_key(k)).filter_map(|(k, t)| Some((k.strip_prefix("model.")?.to_string(), t)));
+        let network =
+            weights.iter().filter(|(k, _)| !is_auxiliary_key(k)).filter_map(|(k, t)| Some((k.strip_prefix("model.")?.to_string(), t)));
         maq::weights::insert_f32_vars(&varmap, network)?;
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
         let policy = Self::from_varmap(cfg, normalizer, varmap, vb).map_err(|e| checkpoint_path(&model_path, e))?;

@@ -53,7 +53,11 @@ impl FrozenBatchNorm2d {
             return x.contiguous()?.apply_op1(AffineAct { affine: affine.clone(), relu });
         }
         let y = x.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)?;
-        if relu { y.relu() } else { Ok(y) }
+        if relu {
+            y.relu()
+        } else {
+            Ok(y)
+        }
     }
 
     /// `relu(bn(x) + skip)`.
@@ -372,7 +376,8 @@ mod tests {
             let g = (&ours * &target)?.sum_all()?.backward()?;
             let gx = g.get(&x).expect("input gradient");
             let lhs = (&ours * &target)?.sum_all()?.to_scalar::<f32>()?;
-            let conv_of_x = |x: &Tensor| -> Result<f32> { (nchw(&conv.forward(&nhwc(x)?, true)?)? * &target)?.sum_all()?.to_scalar::<f32>() };
+            let conv_of_x =
+                |x: &Tensor| -> Result<f32> { (nchw(&conv.forward(&nhwc(x)?, true)?)? * &target)?.sum_all()?.to_scalar::<f32>() };
             // Linearity in x: the loss equals <x, ∂loss/∂x>.
             let rhs = (x.as_tensor() * gx)?.sum_all()?.to_scalar::<f32>()?;
             assert!((lhs - rhs).abs() <= 1e-3 * lhs.abs().max(1.0), "k{k} s{stride} p{padding}: adjoint {lhs} vs {rhs}");
@@ -420,7 +425,10 @@ mod tests {
             assert!(differs(&after, &reference(&weight)?)? < 1e-4, "{h}×{w}: an inference pass used the weight from before the step");
             // Any other change of the weight goes through maq's one API for in-place updates.
             maq::params::set_var(&weight, &Tensor::randn(0f32, 0.3, (6, 5, 3, 3), &dev)?).map_err(candle_core::Error::wrap)?;
-            assert!(differs(&conv.forward(&x, false)?, &reference(&weight)?)? < 1e-4, "{h}×{w}: an inference pass used a weight from before set_var");
+            assert!(
+                differs(&conv.forward(&x, false)?, &reference(&weight)?)? < 1e-4,
+                "{h}×{w}: an inference pass used a weight from before set_var"
+            );
         }
         Ok(())
     }

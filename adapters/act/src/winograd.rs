@@ -423,7 +423,15 @@ impl Winograd {
 
     /// The gradients `(∂x, ∂weight)` of [`Self::conv`] for the output gradient `dy` (`(b, h, w, cout)`), the
     /// input `x` and the `(cout, cin, 3, 3)` weight; `∂x` only when `input_grad`.
-    pub fn conv_backward(&self, x: &[f32], weight: &[f32], dy: &[f32], (b, h, w, cin): (usize, usize, usize, usize), cout: usize, input_grad: bool) -> (Option<Vec<f32>>, Vec<f32>) {
+    pub fn conv_backward(
+        &self,
+        x: &[f32],
+        weight: &[f32],
+        dy: &[f32],
+        (b, h, w, cin): (usize, usize, usize, usize),
+        cout: usize,
+        input_grad: bool,
+    ) -> (Option<Vec<f32>>, Vec<f32>) {
         let (th, tw) = self.grid(h, w);
         let dx = input_grad.then(|| self.conv(dy, (b, h, w, cout), &self.transform_weight(weight, cout, cin, true), cin));
         let v = self.transform_input(x, (b, h, w, cin));
@@ -497,16 +505,26 @@ mod tests {
                 let t = random(b * h * w * cout, 3);
                 let (dx, dw) = algo.conv_backward(&x, &weight, &t, dims, cout, true);
                 let dx = dx.expect("input gradient");
-                let loss = |x: &[f32], weight: &[f32]| -> f64 { direct(x, dims, weight, cout).iter().zip(&t).map(|(y, &t)| y * t as f64).sum() };
+                let loss =
+                    |x: &[f32], weight: &[f32]| -> f64 { direct(x, dims, weight, cout).iter().zip(&t).map(|(y, &t)| y * t as f64).sum() };
                 let base = loss(&x, &weight);
                 for (name, grad, at, of) in [("input", &dx, 0usize, x.len()), ("weight", &dw, 1, weight.len())] {
                     assert_eq!(grad.len(), of);
                     for idx in (0..of).step_by(of / 17 + 1) {
                         let (mut xp, mut wp) = (x.clone(), weight.clone());
-                        if at == 0 { xp[idx] += 1.0 } else { wp[idx] += 1.0 }
+                        if at == 0 {
+                            xp[idx] += 1.0
+                        } else {
+                            wp[idx] += 1.0
+                        }
                         let exact = loss(&xp, &wp) - base;
                         let d = (grad[idx] as f64 - exact).abs();
-                        assert!(d < 1e-4 * exact.abs().max(1.0), "F({m}×{m}) {dims:?}: {name} gradient [{idx}] {} vs {exact}", grad[idx], m = algo.m);
+                        assert!(
+                            d < 1e-4 * exact.abs().max(1.0),
+                            "F({m}×{m}) {dims:?}: {name} gradient [{idx}] {} vs {exact}",
+                            grad[idx],
+                            m = algo.m
+                        );
                     }
                 }
             }

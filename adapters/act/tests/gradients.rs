@@ -6,7 +6,7 @@ use candle_nn::VarMap;
 use maq::params::seeded_var_builder;
 use maq::train::{masked_l1_loss, AdamW, AdamWConfig, L1Reduction, ParamGroup};
 use maq::FeatureKind;
-use maq_act::{kl_divergence, ActModel, ActConfig, ActInputs, FeatureDef};
+use maq_act::{kl_divergence, ActConfig, ActInputs, ActModel, FeatureDef};
 
 type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
@@ -93,7 +93,8 @@ fn every_trainable_variable_gets_a_gradient() -> Result<()> {
         // self-attention values are exactly zero and its out_proj weight gets no gradient (as in LeRobot).
         // One optimizer step moves the biases; from then on every variable must receive a gradient.
         let trainable: Vec<_> = vars.iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
-        let mut opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-3, weight_decay: 0.0, vars: trainable }], AdamWConfig::default())?;
+        let mut opt =
+            AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-3, weight_decay: 0.0, vars: trainable }], AdamWConfig::default())?;
         opt.step(&loss(&act, &d, 0)?.backward()?, 1.0)?;
         let grads = loss(&act, &d, 1)?.backward()?;
         let mut trained = 0;
@@ -120,7 +121,8 @@ fn a_tiny_batch_overfits() -> Result<()> {
     let varmap = VarMap::new();
     let act = ActModel::new(&cfg, seeded_var_builder(&varmap, 1, DType::F32, &Device::Cpu))?;
     let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
-    let vars: Vec<_> = varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    let vars: Vec<_> =
+        varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
     let mut opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 3e-3, weight_decay: 0.0, vars }], AdamWConfig::default())?;
     let d = data(2)?;
     let first = loss(&act, &d, 0)?.to_scalar::<f32>()?;

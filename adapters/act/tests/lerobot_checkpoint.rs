@@ -27,7 +27,11 @@ fn max_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
 }
 
 fn fixtures() -> Vec<std::path::PathBuf> {
-    let mut dirs: Vec<_> = std::fs::read_dir(support::fixtures_root()).unwrap().map(|e| e.unwrap().path()).filter(|p| p.join("e2e.safetensors").is_file()).collect();
+    let mut dirs: Vec<_> = std::fs::read_dir(support::fixtures_root())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.join("e2e.safetensors").is_file())
+        .collect();
     dirs.sort();
     dirs
 }
@@ -46,7 +50,11 @@ fn lerobot_directories_reproduce_lerobot_chunks() -> Result<()> {
             assert!(routing.is_none());
             let d = max_diff(&chunk, &expected)?;
             let name = fixture.file_name().unwrap().to_string_lossy().to_string();
-            assert!(d <= TOLERANCE, "{name} ({}): un-normalized chunk differs from LeRobot by {d}", if layout == Layout::Buffers { "buffers" } else { "processors" });
+            assert!(
+                d <= TOLERANCE,
+                "{name} ({}): un-normalized chunk differs from LeRobot by {d}",
+                if layout == Layout::Buffers { "buffers" } else { "processors" }
+            );
         }
     }
     Ok(())

@@ -5,12 +5,11 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
-use maq::train::{masked_l1_loss, L1Reduction};
 use maq::nn::TrainRng;
-use maq_act::{kl_divergence, ActModel, ActConfig, ActInputs};
+use maq::train::{masked_l1_loss, L1Reduction};
+use maq_act::{kl_divergence, ActConfig, ActInputs, ActModel};
 
 use support::Result;
 

@@ -18,25 +18,15 @@ use maq_lora::LoraBuilder;
 
 use crate::config::ClipRtConfig;
 use crate::finetune::clip_rt_lora_config;
-use crate::model::{is_clip_rt_addition, ClipRtModel, ClipRtBuilders, HEAD_PREFIX, QUERY_PREFIX};
+use crate::model::{is_clip_rt_addition, ClipRtBuilders, ClipRtModel, HEAD_PREFIX, QUERY_PREFIX};
 
 /// Where an audited model's LoRA tensors are recorded.
 pub(crate) const LORA_PREFIX: &str = "lora";
 /// The text tower's tensors sit at the top level.
-const TEXT_PREFIXES: [&str; 5] = [
-    "token_embedding",
-    "positional_embedding",
-    "transformer",
-    "ln_final",
-    "text_projection",
-];
+const TEXT_PREFIXES: [&str; 5] = ["token_embedding", "positional_embedding", "transformer", "ln_final", "text_projection"];
 
-fn recorded(
-    build: impl FnOnce(candle_nn::VarBuilder) -> crate::Result<ClipRtModel>,
-) -> crate::Result<ParamCount> {
-    let (_, count) = ParamCount::record(DType::F32, |vb| {
-        build(vb).map_err(|e| maq::Error::Config(e.to_string()))
-    })?;
+fn recorded(build: impl FnOnce(candle_nn::VarBuilder) -> crate::Result<ClipRtModel>) -> crate::Result<ParamCount> {
+    let (_, count) = ParamCount::record(DType::F32, |vb| build(vb).map_err(|e| maq::Error::Config(e.to_string())))?;
     Ok(count)
 }
 
@@ -48,10 +38,7 @@ pub fn count(cfg: &ClipRtConfig) -> crate::Result<ParamCount> {
 /// [`count`] with LoRA of rank `rank` on the towers' linear layers, recorded under `lora.`.
 pub fn count_with_lora(cfg: &ClipRtConfig, rank: usize) -> crate::Result<ParamCount> {
     recorded(|vb| {
-        let lora = LoraBuilder::fresh(
-            clip_rt_lora_config(rank, 2.0 * rank as f64),
-            vb.pp(LORA_PREFIX),
-        )?;
+        let lora = LoraBuilder::fresh(clip_rt_lora_config(rank, 2.0 * rank as f64), vb.pp(LORA_PREFIX))?;
         ClipRtModel::new(cfg, ClipRtBuilders::single(vb), Some(&lora))
     })
 }
@@ -68,14 +55,8 @@ pub struct FinetuneCounts {
 pub fn finetune_counts(cfg: &ClipRtConfig, rank: usize) -> crate::Result<FinetuneCounts> {
     let count = count_with_lora(cfg, rank)?;
     let lora_params = count.under(LORA_PREFIX);
-    let trained_in_full_params = count
-        .filter(|n| !is_under(n, LORA_PREFIX) && is_clip_rt_addition(n))
-        .total();
-    Ok(FinetuneCounts {
-        base_params: count.total() - lora_params - trained_in_full_params,
-        lora_params,
-        trained_in_full_params,
-    })
+    let trained_in_full_params = count.filter(|n| !is_under(n, LORA_PREFIX) && is_clip_rt_addition(n)).total();
+    Ok(FinetuneCounts { base_params: count.total() - lora_params - trained_in_full_params, lora_params, trained_in_full_params })
 }
 
 /// The audit of `cfg`, with a LoRA row (and frozen towers) when `lora_rank` is given.
@@ -89,29 +70,14 @@ pub fn audit(cfg: &ClipRtConfig, lora_rank: Option<usize>) -> crate::Result<Audi
     rows.extend(query_and_lora_rows(&count, lora_rank));
     let lora_params = count.under(LORA_PREFIX);
     let total = count.total() - lora_params;
-    let components: Vec<AuditComponent> = rows
-        .into_iter()
-        .filter(|(_, p, _)| *p > 0)
-        .map(|(name, params, trainable)| AuditComponent {
-            name,
-            params,
-            trainable,
-        })
-        .collect();
-    debug_assert_eq!(
-        components.iter().map(|c| c.params).sum::<usize>(),
-        total + lora_params,
-        "every tensor belongs to exactly one row"
-    );
+    let components: Vec<AuditComponent> =
+        rows.into_iter().filter(|(_, p, _)| *p > 0).map(|(name, params, trainable)| AuditComponent { name, params, trainable }).collect();
+    debug_assert_eq!(components.iter().map(|c| c.params).sum::<usize>(), total + lora_params, "every tensor belongs to exactly one row");
     let query_params = count.under(QUERY_PREFIX);
     Ok(Audit {
         backbone: "clip-rt".into(),
         queries: cfg.queries.kind().name().into(),
-        trainable_params: components
-            .iter()
-            .filter(|c| c.trainable)
-            .map(|c| c.params)
-            .sum(),
+        trainable_params: components.iter().filter(|c| c.trainable).map(|c| c.params).sum(),
         components,
         total_params: total,
         query_params,
@@ -129,21 +95,9 @@ type Row = (String, usize, bool);
 fn tower_rows(cfg: &ClipRtConfig, count: &ParamCount, towers_train: bool) -> Vec<Row> {
     let sum = |keep: &dyn Fn(&str) -> bool| -> usize { count.filter(keep).total() };
     vec![
-        (
-            format!("vision tower ({})", cfg.model_name),
-            sum(&|n| is_under(n, "visual")),
-            towers_train,
-        ),
-        (
-            "text tower".into(),
-            sum(&|n| TEXT_PREFIXES.iter().any(|p| is_under(n, p))),
-            towers_train,
-        ),
-        (
-            "logit scale (not on the action path)".into(),
-            sum(&|n| n == "logit_scale" || n == "logit_bias"),
-            false,
-        ),
+        (format!("vision tower ({})", cfg.model_name), sum(&|n| is_under(n, "visual")), towers_train),
+        ("text tower".into(), sum(&|n| TEXT_PREFIXES.iter().any(|p| is_under(n, p))), towers_train),
+        ("logit scale (not on the action path)".into(), sum(&|n| n == "logit_scale" || n == "logit_bias"), false),
     ]
 }
 
@@ -152,65 +106,29 @@ fn tower_rows(cfg: &ClipRtConfig, count: &ParamCount, towers_train: bool) -> Vec
 fn decoder_rows(cfg: &ClipRtConfig, count: &ParamCount) -> Vec<Row> {
     let (vocab, d) = (cfg.text.vocab_size, cfg.text.width);
     let decoder_body = count
-        .filter(|n| {
-            is_clip_rt_addition(n)
-                && !is_under(n, HEAD_PREFIX)
-                && !is_under(n, QUERY_PREFIX)
-                && !is_under(n, "token_embedding2")
-        })
+        .filter(|n| is_clip_rt_addition(n) && !is_under(n, HEAD_PREFIX) && !is_under(n, QUERY_PREFIX) && !is_under(n, "token_embedding2"))
         .total();
-    let mut rows = vec![(
-        "action decoder (text2, non-causal)".to_string(),
-        decoder_body,
-        true,
-    )];
+    let mut rows = vec![("action decoder (text2, non-causal)".to_string(), decoder_body, true)];
     if matches!(cfg.queries, QueryConfig::Placeholder { learned_pad: true }) {
+        rows.push((format!("decoder pad embedding (token_embedding2 row {}: the K action queries)", cfg.pad_id), d, true));
         rows.push((
-            format!(
-                "decoder pad embedding (token_embedding2 row {}: the K action queries)",
-                cfg.pad_id
-            ),
-            d,
-            true,
-        ));
-        rows.push((
-            format!(
-                "decoder token table, rows never read ({} × {d}; row {} is the pad)",
-                vocab - 1,
-                cfg.pad_id
-            ),
+            format!("decoder token table, rows never read ({} × {d}; row {} is the pad)", vocab - 1, cfg.pad_id),
             (vocab - 1) * d,
             false,
         ));
     } else {
-        rows.push((
-            format!("decoder token table, never read ({vocab} × {d})"),
-            vocab * d,
-            false,
-        ));
+        rows.push((format!("decoder token table, never read ({vocab} × {d})"), vocab * d, false));
     }
-    rows.push((
-        "action head (MLPResNet L1)".into(),
-        count.under(HEAD_PREFIX),
-        true,
-    ));
+    rows.push(("action head (MLPResNet L1)".into(), count.under(HEAD_PREFIX), true));
     rows
 }
 
 /// A mixture's queries and router, and LoRA (kept out of the total).
 fn query_and_lora_rows(count: &ParamCount, lora_rank: Option<usize>) -> Vec<Row> {
     let router_prefix = format!("{QUERY_PREFIX}.router");
-    let lora_label = lora_rank
-        .map(|r| format!("LoRA r={r}, towers' out_proj / c_fc / c_proj (not in total)"))
-        .unwrap_or_default();
+    let lora_label = lora_rank.map(|r| format!("LoRA r={r}, towers' out_proj / c_fc / c_proj (not in total)")).unwrap_or_default();
     vec![
-        (
-            "action queries".into(),
-            count
-                .filter(|n| is_under(n, QUERY_PREFIX) && !is_under(n, &router_prefix))
-                .total(),
-            true,
-        ),
+        ("action queries".into(), count.filter(|n| is_under(n, QUERY_PREFIX) && !is_under(n, &router_prefix)).total(), true),
         ("router".into(), count.under(&router_prefix), true),
         (lora_label, count.under(LORA_PREFIX), true),
     ]
@@ -221,11 +139,7 @@ mod tests {
     use super::*;
 
     fn row(a: &Audit, prefix: &str) -> usize {
-        a.components
-            .iter()
-            .find(|c| c.name.starts_with(prefix))
-            .unwrap_or_else(|| panic!("no row {prefix}: {:?}", a.components))
-            .params
+        a.components.iter().find(|c| c.name.starts_with(prefix)).unwrap_or_else(|| panic!("no row {prefix}: {:?}", a.components)).params
     }
 
     #[test]
@@ -235,16 +149,11 @@ mod tests {
         assert_eq!(row(&a, "vision tower"), 632_682_240);
         assert_eq!(row(&a, "text tower"), 354_032_640);
         assert_eq!(row(&a, "logit scale"), 1);
-        let text2 = row(&a, "action decoder")
-            + row(&a, "decoder pad embedding")
-            + row(&a, "decoder token table");
+        let text2 = row(&a, "action decoder") + row(&a, "decoder pad embedding") + row(&a, "decoder token table");
         assert_eq!(text2, 354_013_184);
         assert_eq!(row(&a, "decoder token table"), 49_407 * 1024);
         assert_eq!(row(&a, "action head"), 9_467_911);
-        assert_eq!(
-            (a.query_params, a.router_params, a.queries.as_str()),
-            (0, 0, "placeholder")
-        );
+        assert_eq!((a.query_params, a.router_params, a.queries.as_str()), (0, 0, "placeholder"));
         assert_eq!(a.trainable_params, 1_350_195_976 - 1 - 49_407 * 1024);
         Ok(())
     }
@@ -257,16 +166,8 @@ mod tests {
         assert_eq!((a.query_params, a.router_params), (950_288, 32_784));
         assert_eq!(row(&a, "action queries"), 917_504);
         assert_eq!(a.total_params, 1_350_195_976 + 950_288);
-        assert_eq!(
-            row(&a, "decoder token table"),
-            49_408 * 1024,
-            "no pad row is read with MAQ"
-        );
-        assert!(
-            (a.overhead_percent - 0.0703).abs() < 1e-3,
-            "{}",
-            a.overhead_percent
-        );
+        assert_eq!(row(&a, "decoder token table"), 49_408 * 1024, "no pad row is read with MAQ");
+        assert!((a.overhead_percent - 0.0703).abs() < 1e-3, "{}", a.overhead_percent);
         Ok(())
     }
 
@@ -285,10 +186,7 @@ mod tests {
             .filter(|c| c.name.starts_with("vision tower") || c.name.starts_with("text tower"))
             .all(|c| !c.trainable));
         let f = finetune_counts(&cfg, 8)?;
-        assert_eq!(
-            (f.lora_params, f.base_params),
-            (vision + text, 632_682_240 + 354_032_640 + 1)
-        );
+        assert_eq!((f.lora_params, f.base_params), (vision + text, 632_682_240 + 354_032_640 + 1));
         assert_eq!(f.trained_in_full_params, 354_013_184 + 9_467_911);
         Ok(())
     }

@@ -6,11 +6,13 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use maq::{
-    Backbone, BackboneOption, BackboneOptions, ComputeDtype, LoadRequest, ModelRequest, NormMode, OptionKind, Policy, Preset, QueryDefaults,
-    Runtime, TrainRequest,
+    Backbone, BackboneOption, BackboneOptions, ComputeDtype, LoadRequest, ModelRequest, NormMode, OptionKind, Policy, Preset,
+    QueryDefaults, Runtime, TrainRequest,
 };
 
-use crate::checkpoint::{is_clip_rt_checkpoint, ClipRtCheckpoint, ClipRtLoadOptions, OPEN_CLIP_PICKLE, OPEN_CLIP_SAFETENSORS, TOKENIZER_FILE};
+use crate::checkpoint::{
+    is_clip_rt_checkpoint, ClipRtCheckpoint, ClipRtLoadOptions, OPEN_CLIP_PICKLE, OPEN_CLIP_SAFETENSORS, TOKENIZER_FILE,
+};
 use crate::config::{ClipRtConfig, QUERY_DEFAULTS};
 use crate::finetune::{clip_rt_lora_config, BaseWeights};
 use crate::open_clip_config::{read_open_clip_config, OPEN_CLIP_CONFIG_FILE};
@@ -48,7 +50,9 @@ impl ClipRt {
         let base = ClipRtConfig::preset(maq::preset_name(&ClipRt, request.preset)?)?;
         let mut cfg = match request.config {
             Some(dir) if dir.is_dir() && ClipRtPolicy::is_saved_policy(dir) => ClipRtPolicy::saved_config(dir)?,
-            Some(dir) if dir.is_dir() => ClipRtCheckpoint::open(dir, &ClipRtLoadOptions { preset: Some(base), ..Default::default() })?.config,
+            Some(dir) if dir.is_dir() => {
+                ClipRtCheckpoint::open(dir, &ClipRtLoadOptions { preset: Some(base), ..Default::default() })?.config
+            }
             Some(file) => read_open_clip_config(file, &base)?,
             None => base,
         };
@@ -144,7 +148,9 @@ impl Backbone for ClipRt {
     fn build(&self, request: &TrainRequest) -> maq::Result<Box<dyn Policy>> {
         let (model, device) = (&request.model, &request.runtime.device);
         let base = match (request.init, model.config) {
-            (Some(_), Some(_)) => return Err(Error::Config("give either --checkpoint (the weights to start from) or --config, not both".into()).into()),
+            (Some(_), Some(_)) => {
+                return Err(Error::Config("give either --checkpoint (the weights to start from) or --config, not both".into()).into())
+            }
             (Some(dir), None) => BaseWeights::Checkpoint { dir: dir.to_path_buf(), preset: model.preset.map(str::to_string) },
             (None, _) => BaseWeights::Seeded { seed: request.seed },
         };

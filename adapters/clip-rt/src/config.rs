@@ -18,8 +18,7 @@ pub const OPENAI_CLIP_MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73]
 #[allow(clippy::excessive_precision)]
 pub const OPENAI_CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 /// CLIP-RT+'s LIBERO prompt; `{}` is replaced by the task instruction.
-pub const LIBERO_PROMPT: &str =
-    "what motion should the robot arm perform to complete the instruction '{}'?";
+pub const LIBERO_PROMPT: &str = "what motion should the robot arm perform to complete the instruction '{}'?";
 /// N of MAQ on CLIP-RT+ (paper §4.6).
 pub const DEFAULT_NUM_QUERIES: usize = 16;
 /// CLIP-RT+'s action queries: its decoder's pad tokens by default, or the paper's MAQ (N = 16, the token
@@ -152,12 +151,7 @@ impl ClipRtConfig {
         QueryConfig::Placeholder { learned_pad: true }
     }
 
-    fn with_geometry(
-        model_name: &str,
-        embed_dim: usize,
-        vision: VisionConfig,
-        text: TextConfig,
-    ) -> Self {
+    fn with_geometry(model_name: &str, embed_dim: usize, vision: VisionConfig, text: TextConfig) -> Self {
         Self {
             model_name: model_name.into(),
             embed_dim,
@@ -182,22 +176,8 @@ impl ClipRtConfig {
 
     /// CLIP-RT+ on LIBERO: `ViT-H-14-378-quickgelu` (DFN5B weights) + the action decoder, chunks of 8 × 7.
     pub fn libero() -> Self {
-        let vision = VisionConfig {
-            image_size: 378,
-            patch_size: 14,
-            width: 1280,
-            layers: 32,
-            heads: 16,
-            mlp_width: 5120,
-        };
-        let text = TextConfig {
-            context_length: 77,
-            vocab_size: 49408,
-            width: 1024,
-            heads: 16,
-            layers: 24,
-            mlp_width: 4096,
-        };
+        let vision = VisionConfig { image_size: 378, patch_size: 14, width: 1280, layers: 32, heads: 16, mlp_width: 5120 };
+        let text = TextConfig { context_length: 77, vocab_size: 49408, width: 1024, heads: 16, layers: 24, mlp_width: 4096 };
         Self::with_geometry("ViT-H-14-378-quickgelu", 1024, vision, text)
     }
 
@@ -205,22 +185,8 @@ impl ClipRtConfig {
     /// (scripts/gen_clip_rt_fixtures.py): 28 px images of 2×2 patches, widths 64 / 32, two layers each, and
     /// the real CLIP vocabulary so that the CLIP tokenizer drives it.
     pub fn tiny() -> Self {
-        let vision = VisionConfig {
-            image_size: 28,
-            patch_size: 14,
-            width: 64,
-            layers: 2,
-            heads: 4,
-            mlp_width: 256,
-        };
-        let text = TextConfig {
-            context_length: 77,
-            vocab_size: 49408,
-            width: 32,
-            heads: 4,
-            layers: 2,
-            mlp_width: 128,
-        };
+        let vision = VisionConfig { image_size: 28, patch_size: 14, width: 64, layers: 2, heads: 4, mlp_width: 256 };
+        let text = TextConfig { context_length: 77, vocab_size: 49408, width: 32, heads: 4, layers: 2, mlp_width: 128 };
         Self::with_geometry("tiny (ViT-H-14-378-quickgelu layout)", 32, vision, text)
     }
 
@@ -229,9 +195,7 @@ impl ClipRtConfig {
         match name {
             "libero" => Ok(Self::libero()),
             "tiny" => Ok(Self::tiny()),
-            other => Err(Error::Config(format!(
-                "unknown preset '{other}' (presets: libero, tiny)"
-            ))),
+            other => Err(Error::Config(format!("unknown preset '{other}' (presets: libero, tiny)"))),
         }
     }
 
@@ -248,13 +212,7 @@ impl ClipRtConfig {
     /// The paper's MAQ for CLIP-RT+: N queries routed by one linear layer over the two feature tokens
     /// `[img_feat, inst_feat]` flattened (`2D → N`).
     pub fn mixture_of_action_queries(&self, num_queries: usize) -> QueryConfig {
-        QueryConfig::Mixture(MixtureConfig::new(
-            num_queries,
-            RouterConfig::TokenPreserving {
-                num_tokens: 2,
-                hidden_dim: None,
-            },
-        ))
+        QueryConfig::Mixture(MixtureConfig::new(num_queries, RouterConfig::TokenPreserving { num_tokens: 2, hidden_dim: None }))
     }
 
     /// The query provider for a command-line choice (see [`QUERY_DEFAULTS`]): CLIP-RT+'s pad tokens by
@@ -289,38 +247,22 @@ impl ClipRtConfig {
                 self.chunk_size, self.action_dim
             ));
         }
-        if self.head_hidden_dim == 0
-            || self.head_hidden_dim > MAX_WIDTH
-            || self.head_blocks > MAX_LAYERS
-        {
-            return bad(format!(
-                "head_hidden_dim {} must be in 1..={MAX_WIDTH}, head_blocks ≤ {MAX_LAYERS}",
-                self.head_hidden_dim
-            ));
+        if self.head_hidden_dim == 0 || self.head_hidden_dim > MAX_WIDTH || self.head_blocks > MAX_LAYERS {
+            return bad(format!("head_hidden_dim {} must be in 1..={MAX_WIDTH}, head_blocks ≤ {MAX_LAYERS}", self.head_hidden_dim));
         }
         if self.pad_id as usize >= self.text.vocab_size {
-            return bad(format!(
-                "pad_id {} is outside the decoder's vocabulary of {}",
-                self.pad_id, self.text.vocab_size
-            ));
+            return bad(format!("pad_id {} is outside the decoder's vocabulary of {}", self.pad_id, self.text.vocab_size));
         }
         if !self.prompt_template.contains("{}") {
-            return bad(format!(
-                "prompt_template {:?} has no '{{}}' for the instruction",
-                self.prompt_template
-            ));
+            return bad(format!("prompt_template {:?} has no '{{}}' for the instruction", self.prompt_template));
         }
-        if let Some(c) = self
-            .camera
-            .as_ref()
-            .filter(|c| !c.starts_with("observation.images."))
-        {
-            return bad(format!(
-                "camera '{c}' is not an 'observation.images.<name>' feature"
-            ));
+        if let Some(c) = self.camera.as_ref().filter(|c| !c.starts_with("observation.images.")) {
+            return bad(format!("camera '{c}' is not an 'observation.images.<name>' feature"));
         }
         match &self.queries {
-            QueryConfig::Fixed => return bad("CLIP-RT+'s action queries are its decoder's pad tokens: use placeholder or maq queries".into()),
+            QueryConfig::Fixed => {
+                return bad("CLIP-RT+'s action queries are its decoder's pad tokens: use placeholder or maq queries".into())
+            }
             QueryConfig::Mixture(m) => check_router(&m.router)?,
             QueryConfig::Placeholder { .. } => {}
         }
@@ -331,20 +273,15 @@ impl ClipRtConfig {
     fn validate_towers(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
         let (v, t) = (&self.vision, &self.text);
-        if v.patch_size == 0
-            || v.image_size == 0
-            || v.image_size % v.patch_size != 0
-            || v.image_size > MAX_IMAGE_SIZE
-        {
-            return bad(format!("vision: image size {} must be a positive multiple of the patch size {} (at most {MAX_IMAGE_SIZE})", v.image_size, v.patch_size));
+        if v.patch_size == 0 || v.image_size == 0 || v.image_size % v.patch_size != 0 || v.image_size > MAX_IMAGE_SIZE {
+            return bad(format!(
+                "vision: image size {} must be a positive multiple of the patch size {} (at most {MAX_IMAGE_SIZE})",
+                v.image_size, v.patch_size
+            ));
         }
         check_tower("vision", v.width, v.heads, v.layers, v.mlp_width)?;
         check_tower("text", t.width, t.heads, t.layers, t.mlp_width)?;
-        if t.vocab_size == 0
-            || t.vocab_size > MAX_VOCAB
-            || t.context_length < 2
-            || t.context_length > MAX_CONTEXT
-        {
+        if t.vocab_size == 0 || t.vocab_size > MAX_VOCAB || t.context_length < 2 || t.context_length > MAX_CONTEXT {
             return bad(format!(
                 "text: vocabulary {} must be in 1..={MAX_VOCAB} and the context {} in 2..={MAX_CONTEXT} (start and end tokens)",
                 t.vocab_size, t.context_length
@@ -358,31 +295,18 @@ impl ClipRtConfig {
         }
         let eps_ok = self.norm_eps > 0.0 && self.norm_eps < 1.0;
         if !eps_ok || self.pixel_std.iter().any(|s| !s.is_finite() || *s <= 0.0) {
-            return bad(format!(
-                "norm_eps {} must be in (0, 1) and pixel_std {:?} positive",
-                self.norm_eps, self.pixel_std
-            ));
+            return bad(format!("norm_eps {} must be in (0, 1) and pixel_std {:?} positive", self.norm_eps, self.pixel_std));
         }
         Ok(())
     }
 }
 
-fn check_tower(
-    name: &str,
-    width: usize,
-    heads: usize,
-    layers: usize,
-    mlp_width: usize,
-) -> Result<()> {
+fn check_tower(name: &str, width: usize, heads: usize, layers: usize, mlp_width: usize) -> Result<()> {
     if width == 0 || width > MAX_WIDTH || heads == 0 || width % heads != 0 {
-        return Err(Error::Config(format!(
-            "{name}: width {width} must be in 1..={MAX_WIDTH} and divisible by {heads} heads"
-        )));
+        return Err(Error::Config(format!("{name}: width {width} must be in 1..={MAX_WIDTH} and divisible by {heads} heads")));
     }
     if layers == 0 || layers > MAX_LAYERS || mlp_width == 0 || mlp_width > 8 * MAX_WIDTH {
-        return Err(Error::Config(format!(
-            "{name}: {layers} layers (1..={MAX_LAYERS}) and MLP width {mlp_width} must be positive"
-        )));
+        return Err(Error::Config(format!("{name}: {layers} layers (1..={MAX_LAYERS}) and MLP width {mlp_width} must be positive")));
     }
     Ok(())
 }
@@ -395,7 +319,9 @@ fn check_router(router: &RouterConfig) -> Result<()> {
             "the token preserving router sees the 2 feature tokens [{IMAGE_GROUP}, {INSTRUCTION_GROUP}], not {num_tokens}"
         ))),
         RouterConfig::MeanPooling { pools, .. } => match pools.iter().flatten().find(|g| *g != IMAGE_GROUP && *g != INSTRUCTION_GROUP) {
-            Some(g) => Err(Error::Config(format!("mean pooling router: no context group '{g}' (CLIP-RT+ has '{IMAGE_GROUP}' and '{INSTRUCTION_GROUP}')"))),
+            Some(g) => Err(Error::Config(format!(
+                "mean pooling router: no context group '{g}' (CLIP-RT+ has '{IMAGE_GROUP}' and '{INSTRUCTION_GROUP}')"
+            ))),
             None => Ok(()),
         },
         _ => Ok(()),
@@ -412,16 +338,12 @@ mod tests {
             ClipRtConfig::preset(name)?.validate()?;
         }
         let libero = ClipRtConfig::libero();
-        assert_eq!(
-            (
-                libero.action_tokens(),
-                libero.decoder_context(),
-                libero.vision.num_positions()
-            ),
-            (56, 58, 730)
-        );
+        assert_eq!((libero.action_tokens(), libero.decoder_context(), libero.vision.num_positions()), (56, 58, 730));
         assert!(ClipRtConfig::preset("bridge").is_err());
-        assert_eq!(libero.prompt("open the drawer"), "what motion should the robot arm perform to complete the instruction 'open the drawer'?");
+        assert_eq!(
+            libero.prompt("open the drawer"),
+            "what motion should the robot arm perform to complete the instruction 'open the drawer'?"
+        );
         Ok(())
     }
 
@@ -430,9 +352,7 @@ mod tests {
         let c = ClipRtConfig::libero();
         let choice = |kind, n, router| QueryChoice { kind, num_queries: n, router };
         assert_eq!(c.query_config(&QueryChoice::default())?, QueryConfig::Placeholder { learned_pad: true });
-        let QueryConfig::Mixture(m) = c.query_config(&choice(Some(QueryKind::Maq), None, None))? else {
-            panic!("maq is a mixture")
-        };
+        let QueryConfig::Mixture(m) = c.query_config(&choice(Some(QueryKind::Maq), None, None))? else { panic!("maq is a mixture") };
         assert_eq!((m.num_queries, &m.router), (16, &RouterConfig::TokenPreserving { num_tokens: 2, hidden_dim: None }));
         for router in [RouterKind::Mean, RouterKind::Latent] {
             let mut with = c.clone();
@@ -465,25 +385,14 @@ mod tests {
         reject(&|c| c.camera = Some("top".into()), "observation.images");
         reject(&|c| c.queries = QueryConfig::Fixed, "pad tokens");
         reject(
-            &|c| {
-                c.queries = QueryConfig::Mixture(MixtureConfig::new(
-                    4,
-                    RouterConfig::TokenPreserving {
-                        num_tokens: 3,
-                        hidden_dim: None,
-                    },
-                ))
-            },
+            &|c| c.queries = QueryConfig::Mixture(MixtureConfig::new(4, RouterConfig::TokenPreserving { num_tokens: 3, hidden_dim: None })),
             "2 feature tokens",
         );
         reject(
             &|c| {
                 c.queries = QueryConfig::Mixture(MixtureConfig::new(
                     4,
-                    RouterConfig::MeanPooling {
-                        pools: vec![vec!["vision".into()]],
-                        hidden_dim: None,
-                    },
+                    RouterConfig::MeanPooling { pools: vec![vec!["vision".into()]], hidden_dim: None },
                 ))
             },
             "no context group 'vision'",

@@ -19,8 +19,7 @@ use crate::Result;
 
 /// PEFT's `all-linear` on open_clip's towers: each block's `attn.out_proj`, `mlp.c_fc` and `mlp.c_proj`
 /// (`in_proj` is a bare parameter, not an `nn.Linear`), as a regex that PEFT reads the same way.
-pub const TOWER_LORA_TARGETS: &str =
-    r"(visual\.)?transformer\.resblocks\.\d+\.(attn\.out_proj|mlp\.c_fc|mlp\.c_proj)";
+pub const TOWER_LORA_TARGETS: &str = r"(visual\.)?transformer\.resblocks\.\d+\.(attn\.out_proj|mlp\.c_fc|mlp\.c_proj)";
 
 /// CLIP-RT+'s LIBERO fine-tuning recipe (everything trains): AdamW with these betas and epsilon, this
 /// learning rate and weight decay, cosine decay after a linear warm-up.
@@ -33,10 +32,7 @@ pub const REFERENCE_WARMUP_STEPS: usize = 1000;
 /// Whether CLIP-RT+'s recipe decays tensor `name` of rank `rank`: open_clip's trainer exempts tensors of
 /// rank < 2 (norms, biases, the class embedding), names with `ln` / `bn` / `bias` and `logit_scale`.
 pub fn weight_decay_applies(name: &str, rank: usize) -> bool {
-    rank >= 2
-        && !["ln", "bn", "bias", "logit_scale"]
-            .iter()
-            .any(|s| name.contains(s))
+    rank >= 2 && !["ln", "bn", "bias", "logit_scale"].iter().any(|s| name.contains(s))
 }
 
 /// LoRA of rank `r` on the towers' linear layers.
@@ -71,13 +67,7 @@ impl BaseWeights {
     /// A checkpoint base's directory opened with its preset (by name) for what its files do not say.
     pub fn open_dir(dir: &std::path::Path, preset: &Option<String>) -> Result<ClipRtCheckpoint> {
         let preset = preset.as_deref().map(ClipRtConfig::preset).transpose()?;
-        ClipRtCheckpoint::open(
-            dir,
-            &ClipRtLoadOptions {
-                preset,
-                ..Default::default()
-            },
-        )
+        ClipRtCheckpoint::open(dir, &ClipRtLoadOptions { preset, ..Default::default() })
     }
 
     /// The base's config: a checkpoint's (geometry, chunk, head), or the named preset for seeded weights.
@@ -112,14 +102,7 @@ struct BaseOrSeeded {
 }
 
 impl SimpleBackend for BaseOrSeeded {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        h: Init,
-        dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
         if let Some(base) = self.base.as_ref().filter(|b| b.contains_tensor(name)) {
             let stored = base.get_unchecked_dtype(name, DType::F32)?;
             if stored.dims() == s.dims() {
@@ -137,58 +120,26 @@ impl SimpleBackend for BaseOrSeeded {
         self.seeded.get_with_hints_dtype(s, name, h, dtype)
     }
 
-    fn get_unchecked(
-        &self,
-        name: &str,
-        dtype: DType,
-        _dev: &Device,
-    ) -> candle_core::Result<Tensor> {
+    fn get_unchecked(&self, name: &str, dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
         candle_core::bail!("{name} ({dtype:?}) was requested without a shape; CLIP-RT+ builds every tensor with one")
     }
 
     fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap
-            .as_ref()
-            .is_some_and(|vm| vm.data().lock().expect("varmap lock").contains_key(name))
+        self.varmap.as_ref().is_some_and(|vm| vm.data().lock().expect("varmap lock").contains_key(name))
             || self.base.as_ref().is_some_and(|b| b.contains_tensor(name))
     }
 }
 
 /// f32 variables in `varmap`: from `base` where it has the tensor with the model's shape, else seeded.
-pub(crate) fn trainable_builder(
-    base: Option<VarBuilder<'static>>,
-    varmap: &VarMap,
-    seed: u64,
-    device: &Device,
-) -> VarBuilder<'static> {
+pub(crate) fn trainable_builder(base: Option<VarBuilder<'static>>, varmap: &VarMap, seed: u64, device: &Device) -> VarBuilder<'static> {
     let seeded = maq::params::seeded_var_builder(varmap, seed, DType::F32, device);
-    VarBuilder::from_backend(
-        Box::new(BaseOrSeeded {
-            base,
-            varmap: Some(varmap.clone()),
-            seeded,
-        }),
-        DType::F32,
-        device.clone(),
-    )
+    VarBuilder::from_backend(Box::new(BaseOrSeeded { base, varmap: Some(varmap.clone()), seeded }), DType::F32, device.clone())
 }
 
 /// f32 constants: from `base` where it has the tensor, else drawn from `seed` (a plain OpenCLIP's fresh decoder).
-pub(crate) fn frozen_f32_builder(
-    base: VarBuilder<'static>,
-    seed: u64,
-    device: &Device,
-) -> VarBuilder<'static> {
+pub(crate) fn frozen_f32_builder(base: VarBuilder<'static>, seed: u64, device: &Device) -> VarBuilder<'static> {
     let seeded = seeded_base(seed, DType::F32, device);
-    VarBuilder::from_backend(
-        Box::new(BaseOrSeeded {
-            base: Some(base),
-            varmap: None,
-            seeded,
-        }),
-        DType::F32,
-        device.clone(),
-    )
+    VarBuilder::from_backend(Box::new(BaseOrSeeded { base: Some(base), varmap: None, seeded }), DType::F32, device.clone())
 }
 
 #[cfg(test)]
@@ -197,15 +148,9 @@ mod tests {
 
     #[test]
     fn weight_decay_skips_norms_biases_and_vectors() {
-        assert!(weight_decay_applies(
-            "transformer.resblocks.0.mlp.c_fc.weight",
-            2
-        ));
+        assert!(weight_decay_applies("transformer.resblocks.0.mlp.c_fc.weight", 2));
         assert!(weight_decay_applies("token_embedding2.weight", 2));
-        assert!(weight_decay_applies(
-            "action_head.mlp_resnet_blocks.0.ffn.1.weight",
-            2
-        ));
+        assert!(weight_decay_applies("action_head.mlp_resnet_blocks.0.ffn.1.weight", 2));
         for (name, rank) in [
             ("visual.ln_pre.weight", 1),
             ("visual.class_embedding", 1),

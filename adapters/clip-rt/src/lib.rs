@@ -35,9 +35,7 @@ pub mod transformer;
 
 pub use backbone::ClipRt;
 pub use checkpoint::{is_clip_rt_checkpoint, ClipRtCheckpoint, ClipRtLoadOptions};
-pub use config::{
-    ClipRtConfig, ResizeMode, TextConfig, VisionConfig, DEFAULT_NUM_QUERIES, LIBERO_PROMPT,
-};
+pub use config::{ClipRtConfig, ResizeMode, TextConfig, VisionConfig, DEFAULT_NUM_QUERIES, LIBERO_PROMPT};
 pub use finetune::{clip_rt_lora_config, weight_decay_applies, BaseWeights};
 pub use model::{ClipRtBuilders, ClipRtInputs, ClipRtModel, ClipRtOutput, QUERY_PREFIX};
 pub use open_clip_config::{config_from_open_clip, read_open_clip_config};

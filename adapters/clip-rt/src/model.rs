@@ -16,9 +16,7 @@
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 use maq::nn::{MlpResNet, TrainRng};
-use maq::{
-    build_query_provider, PlaceholderQueries, QueryConfig, QueryContext, QueryOutput, QueryProvider,
-};
+use maq::{build_query_provider, PlaceholderQueries, QueryConfig, QueryContext, QueryOutput, QueryProvider};
 use maq_lora::LoraBuilder;
 
 use crate::config::{ClipRtConfig, IMAGE_GROUP, INSTRUCTION_GROUP};
@@ -29,21 +27,13 @@ use crate::{Error, Result};
 /// Where a Mixture of Action Queries keeps its tensors (`action_queries.queries`, `action_queries.router.*`).
 pub const QUERY_PREFIX: &str = "action_queries";
 /// Module paths of what CLIP-RT+ adds to CLIP (and trains in full in every mode).
-pub const DECODER_PREFIXES: [&str; 5] = [
-    "token_embedding2",
-    "positional_embedding2",
-    "transformer2",
-    "ln_final2",
-    "text_projection2",
-];
+pub const DECODER_PREFIXES: [&str; 5] = ["token_embedding2", "positional_embedding2", "transformer2", "ln_final2", "text_projection2"];
 pub const HEAD_PREFIX: &str = "action_head";
 
 /// Whether tensor `name` belongs to the decoder, the head or the query provider (not to open_clip's CLIP).
 pub fn is_clip_rt_addition(name: &str) -> bool {
     use maq::params::is_under;
-    DECODER_PREFIXES.iter().any(|p| is_under(name, p))
-        || is_under(name, HEAD_PREFIX)
-        || is_under(name, QUERY_PREFIX)
+    DECODER_PREFIXES.iter().any(|p| is_under(name, p)) || is_under(name, HEAD_PREFIX) || is_under(name, QUERY_PREFIX)
 }
 
 /// The two builders the network reads its tensors from (see the module doc).
@@ -56,10 +46,7 @@ pub struct ClipRtBuilders<'a> {
 impl<'a> ClipRtBuilders<'a> {
     /// One builder for everything (full training, audits, a saved policy).
     pub fn single(vb: VarBuilder<'a>) -> Self {
-        Self {
-            towers: vb.clone(),
-            trainable: vb,
-        }
+        Self { towers: vb.clone(), trainable: vb }
     }
 }
 
@@ -92,11 +79,7 @@ pub struct ClipRtModel {
 
 impl ClipRtModel {
     /// Builds the network; the query provider follows `cfg.queries`. `lora` adapts the towers' linear layers.
-    pub fn new(
-        cfg: &ClipRtConfig,
-        vbs: ClipRtBuilders,
-        lora: Option<&LoraBuilder>,
-    ) -> Result<Self> {
+    pub fn new(cfg: &ClipRtConfig, vbs: ClipRtBuilders, lora: Option<&LoraBuilder>) -> Result<Self> {
         Self::with_query_provider(cfg, vbs, lora, None)
     }
 
@@ -111,33 +94,22 @@ impl ClipRtModel {
         cfg.validate()?;
         let towers = &vbs.towers;
         let visual = VisionTower::new(cfg, towers.pp("visual"), lora)?;
-        let text =
-            TextTransformer::new(cfg, cfg.text.context_length, true, "", towers.clone(), lora)?;
+        let text = TextTransformer::new(cfg, cfg.text.context_length, true, "", towers.clone(), lora)?;
         // In every CLIP checkpoint, never on the action path.
         towers.get_with_hints((), "logit_scale", Init::Const((1.0f64 / 0.07).ln()))?;
         if cfg.logit_bias {
             towers.get_with_hints((), "logit_bias", Init::Const(0.0))?;
         }
         let t = &vbs.trainable;
-        let decoder =
-            TextTransformer::new(cfg, cfg.decoder_context(), false, "2", t.clone(), None)?;
+        let decoder = TextTransformer::new(cfg, cfg.decoder_context(), false, "2", t.clone(), None)?;
         let d = cfg.text.width;
         let head_in = cfg.action_dim * cfg.embed_dim;
-        let action_head = MlpResNet::new(
-            cfg.head_blocks,
-            head_in,
-            cfg.head_hidden_dim,
-            cfg.action_dim,
-            t.pp(HEAD_PREFIX),
-        )?;
+        let action_head = MlpResNet::new(cfg.head_blocks, head_in, cfg.head_hidden_dim, cfg.action_dim, t.pp(HEAD_PREFIX))?;
         let k = cfg.action_tokens();
         let queries = match (queries, &cfg.queries) {
             (Some(q), _) => q,
             (None, QueryConfig::Placeholder { learned_pad: true }) => {
-                Box::new(PlaceholderQueries::from_pad(
-                    k,
-                    decoder.token_embedding().get(cfg.pad_id as usize)?,
-                )?)
+                Box::new(PlaceholderQueries::from_pad(k, decoder.token_embedding().get(cfg.pad_id as usize)?)?)
             }
             (None, other) => build_query_provider(other, k, d, t.pp(QUERY_PREFIX))?,
         };
@@ -148,14 +120,7 @@ impl ClipRtModel {
                 queries.width()
             )));
         }
-        Ok(Self {
-            cfg: cfg.clone(),
-            visual,
-            text,
-            decoder,
-            action_head,
-            queries,
-        })
+        Ok(Self { cfg: cfg.clone(), visual, text, decoder, action_head, queries })
     }
 
     pub fn config(&self) -> &ClipRtConfig {
@@ -175,10 +140,7 @@ impl ClipRtModel {
     /// table when no pad token is read from it (MAQ or zero placeholders).
     pub fn unused_prefixes(&self) -> Vec<String> {
         let mut out = vec!["logit_scale".to_string(), "logit_bias".to_string()];
-        if !matches!(
-            self.cfg.queries,
-            QueryConfig::Placeholder { learned_pad: true }
-        ) {
+        if !matches!(self.cfg.queries, QueryConfig::Placeholder { learned_pad: true }) {
             out.push("token_embedding2".into());
         }
         out
@@ -186,12 +148,7 @@ impl ClipRtModel {
 
     /// `encode_image(normalize=True)`: `(B, E)` f32.
     pub fn encode_image(&self, pixel_values: &Tensor, rng: Option<&TrainRng>) -> Result<Tensor> {
-        l2_normalize(
-            &self
-                .visual
-                .forward(pixel_values, rng)?
-                .to_dtype(DType::F32)?,
-        )
+        l2_normalize(&self.visual.forward(pixel_values, rng)?.to_dtype(DType::F32)?)
     }
 
     /// `encode_text(normalize=True)`: `(B, E)` f32.
@@ -202,21 +159,13 @@ impl ClipRtModel {
     fn check_pixels(&self, pixels: &Tensor, b: usize) -> Result<()> {
         let s = self.cfg.vision.image_size;
         if pixels.dims() != [b, 3, s, s] {
-            return Err(Error::Input(format!(
-                "pixel_values has shape {:?}, expected ({b}, 3, {s}, {s})",
-                pixels.dims()
-            )));
+            return Err(Error::Input(format!("pixel_values has shape {:?}, expected ({b}, 3, {s}, {s})", pixels.dims())));
         }
         Ok(())
     }
 
     /// Runs the policy. `train_step` drives the router temperature; `rng` (training passes) enables LoRA dropout.
-    pub fn forward(
-        &self,
-        inputs: &ClipRtInputs,
-        train_step: Option<usize>,
-        rng: Option<&TrainRng>,
-    ) -> Result<ClipRtOutput> {
+    pub fn forward(&self, inputs: &ClipRtInputs, train_step: Option<usize>, rng: Option<&TrainRng>) -> Result<ClipRtOutput> {
         let b = inputs.token_ids.len();
         if b == 0 {
             return Err(Error::Input("empty batch: no prompts".into()));
@@ -229,27 +178,15 @@ impl ClipRtModel {
             Some(step) => QueryContext::training(step),
             None => QueryContext::inference(),
         };
-        let ctx = ctx
-            .with_group(IMAGE_GROUP, img.clone())?
-            .with_group(INSTRUCTION_GROUP, inst.clone())?;
+        let ctx = ctx.with_group(IMAGE_GROUP, img.clone())?.with_group(INSTRUCTION_GROUP, inst.clone())?;
         let query = self.queries.forward(&ctx)?;
         let dtype = self.decoder.dtype();
         let queries = query.queries.to_dtype(dtype)?; // (B, K, D)
-        let x = Tensor::cat(
-            &[&img.to_dtype(dtype)?, &inst.to_dtype(dtype)?, &queries],
-            1,
-        )?; // (B, 2 + K, D)
+        let x = Tensor::cat(&[&img.to_dtype(dtype)?, &inst.to_dtype(dtype)?, &queries], 1)?; // (B, 2 + K, D)
         let out = self.decoder.decode(&x, rng)?; // (B, 2 + K, E)
         let (k, e) = (self.cfg.action_tokens(), self.cfg.embed_dim);
-        let per_step =
-            out.narrow(1, 2, k)?
-                .reshape((b, self.cfg.chunk_size, self.cfg.action_dim * e))?;
+        let per_step = out.narrow(1, 2, k)?.reshape((b, self.cfg.chunk_size, self.cfg.action_dim * e))?;
         let actions = self.action_head.forward(&per_step.to_dtype(DType::F32)?)?; // (B, chunk, A)
-        Ok(ClipRtOutput {
-            actions,
-            query,
-            image_features,
-            text_features,
-        })
+        Ok(ClipRtOutput { actions, query, image_features, text_features })
     }
 }

@@ -20,8 +20,8 @@ use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{
-    Batch, ComputeDtype, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, QueryProvider,
-    TrainableGroup, TrainingRecipe, ACTION_IS_PAD_KEY, ACTION_KEY,
+    Batch, ComputeDtype, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, QueryProvider, TrainableGroup, TrainingRecipe,
+    ACTION_IS_PAD_KEY, ACTION_KEY,
 };
 use maq_lora::{LoraBuilder, LoraConfig, PeftAdapter};
 use serde::{Deserialize, Serialize};
@@ -29,10 +29,10 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{ClipRtCheckpoint, ClipRtLoadOptions, TOKENIZER_FILE};
 use crate::config::ClipRtConfig;
 use crate::finetune::{
-    frozen_f32_builder, seeded_base, trainable_builder, weight_decay_applies, BaseWeights, REFERENCE_BETAS,
-    REFERENCE_EPS, REFERENCE_LR, REFERENCE_WARMUP_STEPS, REFERENCE_WEIGHT_DECAY,
+    frozen_f32_builder, seeded_base, trainable_builder, weight_decay_applies, BaseWeights, REFERENCE_BETAS, REFERENCE_EPS, REFERENCE_LR,
+    REFERENCE_WARMUP_STEPS, REFERENCE_WEIGHT_DECAY,
 };
-use crate::model::{is_clip_rt_addition, ClipRtModel, ClipRtBuilders, ClipRtInputs, QUERY_PREFIX};
+use crate::model::{is_clip_rt_addition, ClipRtBuilders, ClipRtInputs, ClipRtModel, QUERY_PREFIX};
 use crate::preprocess::{normalize_pixels, resize_images};
 use crate::tokenizer::ClipTokenizer;
 use crate::{Error, Result};
@@ -87,56 +87,24 @@ pub struct ClipRtPolicy {
 
 fn spec_of(cfg: &ClipRtConfig) -> PolicySpec {
     let s = cfg.vision.image_size;
-    let camera = cfg
-        .camera
-        .clone()
-        .unwrap_or_else(|| DEFAULT_CAMERA.to_string());
+    let camera = cfg.camera.clone().unwrap_or_else(|| DEFAULT_CAMERA.to_string());
     let inputs = vec![
-        Feature {
-            name: camera,
-            kind: FeatureKind::Visual,
-            shape: vec![3, s, s],
-        },
-        Feature {
-            name: "task".into(),
-            kind: FeatureKind::Language,
-            shape: vec![],
-        },
+        Feature { name: camera, kind: FeatureKind::Visual, shape: vec![3, s, s] },
+        Feature { name: "task".into(), kind: FeatureKind::Language, shape: vec![] },
     ];
-    PolicySpec {
-        backbone: POLICY_TYPE.into(),
-        inputs,
-        action_dim: cfg.action_dim,
-        chunk_size: cfg.chunk_size,
-    }
+    PolicySpec { backbone: POLICY_TYPE.into(), inputs, action_dim: cfg.action_dim, chunk_size: cfg.chunk_size }
 }
 
 /// `cfg` for a dataset's features: its camera (the configured one, or the dataset's only one) and the width
 /// of its `action`; the chunk stays as configured.
 pub fn config_for_dataset(mut cfg: ClipRtConfig, features: &[Feature]) -> Result<ClipRtConfig> {
-    let cameras: Vec<&str> = features
-        .iter()
-        .filter(|f| f.kind == FeatureKind::Visual)
-        .map(|f| f.name.as_str())
-        .collect();
+    let cameras: Vec<&str> = features.iter().filter(|f| f.kind == FeatureKind::Visual).map(|f| f.name.as_str()).collect();
     cfg.camera = Some(match (&cfg.camera, cameras.as_slice()) {
         (Some(c), _) if cameras.contains(&c.as_str()) => c.clone(),
-        (Some(c), _) => {
-            return Err(Error::Config(format!(
-                "camera '{c}' is not among the dataset's cameras {cameras:?}"
-            )))
-        }
+        (Some(c), _) => return Err(Error::Config(format!("camera '{c}' is not among the dataset's cameras {cameras:?}"))),
         (None, [one]) => one.to_string(),
-        (None, []) => {
-            return Err(Error::Config(
-                "CLIP-RT+ reads a camera image, and the dataset has none".into(),
-            ))
-        }
-        (None, many) => {
-            return Err(Error::Config(format!(
-                "CLIP-RT+ reads one camera; the dataset has {many:?}: choose one (camera)"
-            )))
-        }
+        (None, []) => return Err(Error::Config("CLIP-RT+ reads a camera image, and the dataset has none".into())),
+        (None, many) => return Err(Error::Config(format!("CLIP-RT+ reads one camera; the dataset has {many:?}: choose one (camera)"))),
     });
     let action = features
         .iter()
@@ -163,15 +131,7 @@ impl ClipRtPolicy {
                 cfg.text.vocab_size
             )));
         }
-        Ok(Self {
-            spec: spec_of(&cfg),
-            model,
-            device: device.clone(),
-            cfg,
-            tokenizer,
-            varmap,
-            finetune,
-        })
+        Ok(Self { spec: spec_of(&cfg), model, device: device.clone(), cfg, tokenizer, varmap, finetune })
     }
 
     /// A randomly initialized policy (weights from `seed`, every tensor an f32 variable), bundled tokenizer.
@@ -182,12 +142,7 @@ impl ClipRtPolicy {
     /// A policy for full fine-tuning (CLIP-RT+'s recipe: everything trains, f32 variables): from a
     /// checkpoint's tensors where they have the shapes `cfg` builds (a plain OpenCLIP's towers; a CLIP-RT+
     /// checkpoint's decoder and head too), the rest — and everything for a seeded base — drawn from `seed`.
-    pub fn for_training(
-        cfg: ClipRtConfig,
-        base: &BaseWeights,
-        seed: u64,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn for_training(cfg: ClipRtConfig, base: &BaseWeights, seed: u64, device: &Device) -> Result<Self> {
         let ckpt = base.open()?;
         let tokenizer = match &ckpt {
             Some(c) => c.tokenizer.clone(),
@@ -225,10 +180,7 @@ impl ClipRtPolicy {
         if let Some(a) = adapter {
             let unused = policy.adapter_modules_not_built(a);
             if !unused.is_empty() {
-                return Err(Error::Config(format!(
-                    "{}: adapters for modules this model does not build: {unused:?}",
-                    a.dir.display()
-                )));
+                return Err(Error::Config(format!("{}: adapters for modules this model does not build: {unused:?}", a.dir.display())));
             }
         }
         Ok(policy)
@@ -244,48 +196,23 @@ impl ClipRtPolicy {
         device: &Device,
     ) -> Result<Self> {
         let (towers, base_f32, tokenizer) = match &base {
-            BaseWeights::Seeded { seed } => (
-                seeded_base(*seed, base_dtype.dtype(), device),
-                None,
-                ClipTokenizer::bundled()?,
-            ),
+            BaseWeights::Seeded { seed } => (seeded_base(*seed, base_dtype.dtype(), device), None, ClipTokenizer::bundled()?),
             BaseWeights::Checkpoint { dir, preset } => {
                 let c = BaseWeights::open_dir(dir, preset)?;
-                (
-                    c.var_builder(base_dtype.dtype(), device),
-                    Some(c.var_builder(DType::F32, device)),
-                    c.tokenizer,
-                )
+                (c.var_builder(base_dtype.dtype(), device), Some(c.var_builder(DType::F32, device)), c.tokenizer)
             }
         };
         let trainable = trainable_builder(base_f32, &varmap, seed, device);
         let builder = LoraBuilder::fresh(lora.clone(), trainable.clone())?;
         let model = ClipRtModel::new(&cfg, ClipRtBuilders { towers, trainable }, Some(&builder))?;
-        Self::assemble(
-            model,
-            tokenizer,
-            varmap,
-            Some(SavedFinetune {
-                lora,
-                base,
-                base_dtype,
-            }),
-            device,
-        )
+        Self::assemble(model, tokenizer, varmap, Some(SavedFinetune { lora, base, base_dtype }), device)
     }
 
     /// The modules `adapter` has LoRA weights for that this network does not build.
     fn adapter_modules_not_built(&self, adapter: &PeftAdapter) -> Vec<String> {
         let data = self.varmap.data().lock().expect("varmap lock");
-        let adapted: BTreeSet<&str> = data
-            .keys()
-            .filter_map(|k| k.strip_suffix(".lora_A.weight"))
-            .collect();
-        adapter
-            .module_paths()
-            .into_iter()
-            .filter(|m| !adapted.contains(m.as_str()))
-            .collect()
+        let adapted: BTreeSet<&str> = data.keys().filter_map(|k| k.strip_suffix(".lora_A.weight")).collect();
+        adapter.module_paths().into_iter().filter(|m| !adapted.contains(m.as_str())).collect()
     }
 
     /// A CLIP-RT+ / OpenCLIP checkpoint directory (see [`crate::checkpoint`]) for inference on `device`: the
@@ -293,12 +220,7 @@ impl ClipRtPolicy {
     /// stay mapped). A checkpoint without a decoder gets a random one (seed 0): check
     /// [`ClipRtCheckpoint::has_decoder`] first where that matters. Such a policy has no trainable variables
     /// and is not re-saved.
-    pub fn from_checkpoint(
-        dir: &Path,
-        options: &ClipRtLoadOptions,
-        dtype: ComputeDtype,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn from_checkpoint(dir: &Path, options: &ClipRtLoadOptions, dtype: ComputeDtype, device: &Device) -> Result<Self> {
         let ckpt = ClipRtCheckpoint::open(dir, options)?;
         let towers = ckpt.var_builder(dtype.dtype(), device);
         let trainable = frozen_f32_builder(ckpt.var_builder(DType::F32, device), 0, device);
@@ -369,36 +291,16 @@ fn insert_f32_vars(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result
 impl ClipRtPolicy {
     /// The camera image of a batch: the configured camera, or the batch's only camera whatever its name.
     fn camera<'a>(&self, batch: &'a Batch) -> Result<(&'a str, &'a Tensor)> {
-        let mut cameras: Vec<&'a String> = batch
-            .tensors
-            .keys()
-            .filter(|k| k.starts_with(CAMERA_PREFIX))
-            .collect();
+        let mut cameras: Vec<&'a String> = batch.tensors.keys().filter(|k| k.starts_with(CAMERA_PREFIX)).collect();
         cameras.sort();
-        let configured = self
-            .cfg
-            .camera
-            .as_ref()
-            .and_then(|c| batch.tensors.get_key_value(c))
-            .map(|(k, _)| k.as_str());
+        let configured = self.cfg.camera.as_ref().and_then(|c| batch.tensors.get_key_value(c)).map(|(k, _)| k.as_str());
         let name = match (configured, cameras.as_slice()) {
             (_, [one]) => one.as_str(),
             (Some(c), _) => c,
-            (None, []) => {
-                return Err(Error::Input(format!(
-                    "the batch has no camera image ('{CAMERA_PREFIX}<cam>')"
-                )))
-            }
+            (None, []) => return Err(Error::Input(format!("the batch has no camera image ('{CAMERA_PREFIX}<cam>')"))),
             (None, many) => {
-                let want = self
-                    .cfg
-                    .camera
-                    .as_deref()
-                    .map(|c| format!(" and none is '{c}'"))
-                    .unwrap_or_default();
-                return Err(Error::Input(format!(
-                    "CLIP-RT+ reads one camera; the batch has {many:?}{want}"
-                )));
+                let want = self.cfg.camera.as_deref().map(|c| format!(" and none is '{c}'")).unwrap_or_default();
+                return Err(Error::Input(format!("CLIP-RT+ reads one camera; the batch has {many:?}{want}")));
             }
         };
         Ok((name, &batch.tensors[name]))
@@ -418,16 +320,13 @@ impl ClipRtPolicy {
         let mut extra: Vec<&String> = batch
             .tensors
             .keys()
-            .filter(|k| {
-                !k.starts_with(CAMERA_PREFIX)
-                    && !UNREAD_KEYS.contains(&k.as_str())
-                    && *k != ACTION_KEY
-                    && *k != ACTION_IS_PAD_KEY
-            })
+            .filter(|k| !k.starts_with(CAMERA_PREFIX) && !UNREAD_KEYS.contains(&k.as_str()) && *k != ACTION_KEY && *k != ACTION_IS_PAD_KEY)
             .collect();
         extra.sort();
         if !extra.is_empty() {
-            return Err(Error::Input(format!("unexpected keys {extra:?}; CLIP-RT+ reads one '{CAMERA_PREFIX}<cam>' image, '{ACTION_KEY}' and '{ACTION_IS_PAD_KEY}'")));
+            return Err(Error::Input(format!(
+                "unexpected keys {extra:?}; CLIP-RT+ reads one '{CAMERA_PREFIX}<cam>' image, '{ACTION_KEY}' and '{ACTION_IS_PAD_KEY}'"
+            )));
         }
         Ok(())
     }
@@ -436,23 +335,13 @@ impl ClipRtPolicy {
     fn pixels(&self, batch: &Batch) -> Result<Tensor> {
         let (name, image) = self.camera(batch)?;
         if image.rank() != 4 || image.dim(1)? != 3 {
-            return Err(Error::Input(format!(
-                "'{name}' has shape {:?}, expected (B, 3, H, W)",
-                image.dims()
-            )));
+            return Err(Error::Input(format!("'{name}' has shape {:?}, expected (B, 3, H, W)", image.dims())));
         }
         let b = batch.instructions.len();
         if image.dim(0)? != b {
-            return Err(Error::Input(format!(
-                "'{name}' has {} images for {b} task instructions (one per sample)",
-                image.dim(0)?
-            )));
+            return Err(Error::Input(format!("'{name}' has {} images for {b} task instructions (one per sample)", image.dim(0)?)));
         }
-        let image = resize_images(
-            &self.finite(name, image)?,
-            self.cfg.vision.image_size,
-            self.cfg.resize_mode,
-        )?;
+        let image = resize_images(&self.finite(name, image)?, self.cfg.vision.image_size, self.cfg.resize_mode)?;
         normalize_pixels(&image, self.cfg.pixel_mean, self.cfg.pixel_std)
     }
 
@@ -461,22 +350,14 @@ impl ClipRtPolicy {
         let (b, k, a) = actions.dims3()?;
         let target = self.finite(ACTION_KEY, batch.get(ACTION_KEY)?)?;
         if target.dims() != [b, k, a] {
-            return Err(Error::Input(format!(
-                "'{ACTION_KEY}' has shape {:?}, expected ({b}, {k}, {a})",
-                target.dims()
-            )));
+            return Err(Error::Input(format!("'{ACTION_KEY}' has shape {:?}, expected ({b}, {k}, {a})", target.dims())));
         }
         Ok(match batch.tensors.get(ACTION_IS_PAD_KEY) {
             Some(p) if p.dims() == [b, k] => {
                 let valid = (1.0 - p.to_device(&self.device)?.to_dtype(DType::F32)?)?;
                 masked_l1_loss(actions, &target, Some(&valid), L1Reduction::MeanOverValid)?
             }
-            Some(p) => {
-                return Err(Error::Input(format!(
-                    "'{ACTION_IS_PAD_KEY}' has shape {:?}, expected ({b}, {k})",
-                    p.dims()
-                )))
-            }
+            Some(p) => return Err(Error::Input(format!("'{ACTION_IS_PAD_KEY}' has shape {:?}, expected ({b}, {k})", p.dims()))),
             None => masked_l1_loss(actions, &target, None, L1Reduction::MeanOverAll)?,
         })
     }
@@ -484,18 +365,13 @@ impl ClipRtPolicy {
     fn forward_inner(&self, batch: &Batch, mode: Mode) -> Result<PolicyOutput> {
         self.check_keys(batch)?;
         if batch.instructions.is_empty() {
-            return Err(Error::Input(
-                "the batch has no task instructions (one per sample)".into(),
-            ));
+            return Err(Error::Input("the batch has no task instructions (one per sample)".into()));
         }
         let pixel_values = self.pixels(batch)?;
         let token_ids = self.encode_instructions(&batch.instructions)?;
         let rng = mode.rng();
         let out = self.model.forward(
-            &ClipRtInputs {
-                pixel_values: &pixel_values,
-                token_ids: &token_ids,
-            },
+            &ClipRtInputs { pixel_values: &pixel_values, token_ids: &token_ids },
             mode.is_training().then_some(mode.step()),
             rng.as_ref(),
         )?;
@@ -506,11 +382,7 @@ impl ClipRtPolicy {
                 losses.push(("load_balance".to_string(), aux.clone()));
             }
         }
-        Ok(PolicyOutput {
-            actions: out.actions,
-            routing: out.query.routing,
-            losses,
-        })
+        Ok(PolicyOutput { actions: out.actions, routing: out.query.routing, losses })
     }
 
     /// `heads` (decoder and action head), `queries` (a mixture's queries and router), `backbone` (the
@@ -520,23 +392,11 @@ impl ClipRtPolicy {
     fn groups(&self) -> Vec<TrainableGroup> {
         let unused = self.model.unused_prefixes();
         let data = self.varmap.data().lock().expect("varmap lock");
-        let mut names: Vec<&String> = data
-            .keys()
-            .filter(|n| !unused.iter().any(|p| is_under(n, p)))
-            .collect();
+        let mut names: Vec<&String> = data.keys().filter(|n| !unused.iter().any(|p| is_under(n, p))).collect();
         names.sort();
-        let backbone = if self.is_finetuned() {
-            "lora"
-        } else {
-            "backbone"
-        };
-        let mut groups: Vec<TrainableGroup> = [backbone, "heads", "queries", NO_DECAY]
-            .iter()
-            .map(|g| TrainableGroup {
-                name: g.to_string(),
-                vars: Vec::new(),
-            })
-            .collect();
+        let backbone = if self.is_finetuned() { "lora" } else { "backbone" };
+        let mut groups: Vec<TrainableGroup> =
+            [backbone, "heads", "queries", NO_DECAY].iter().map(|g| TrainableGroup { name: g.to_string(), vars: Vec::new() }).collect();
         for name in names {
             let group = if !weight_decay_applies(name, data[name].rank()) {
                 3
@@ -558,7 +418,9 @@ impl ClipRtPolicy {
 impl ClipRtPolicy {
     pub fn save_dir(&self, dir: &Path) -> Result<()> {
         if self.varmap.all_vars().is_empty() {
-            return Err(Error::Config("this policy's weights are a checkpoint's constants (from_checkpoint): keep that directory instead".into()));
+            return Err(Error::Config(
+                "this policy's weights are a checkpoint's constants (from_checkpoint): keep that directory instead".into(),
+            ));
         }
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
         let tensors: HashMap<String, Tensor> = self
@@ -572,12 +434,7 @@ impl ClipRtPolicy {
             .collect();
         maq::io::save_safetensors(&tensors, &dir.join(WEIGHTS_FILE))?;
         if let Some(ft) = &self.finetune {
-            maq_lora::save_adapter(
-                &dir.join(LORA_DIR),
-                &ft.lora,
-                Some(&ft.base.name()),
-                &self.lora_tensors(),
-            )?;
+            maq_lora::save_adapter(&dir.join(LORA_DIR), &ft.lora, Some(&ft.base.name()), &self.lora_tensors())?;
         }
         maq::io::write_atomic(&dir.join(TOKENIZER_FILE), self.tokenizer.json().as_bytes())?;
         let saved = SavedPolicy {
@@ -594,11 +451,7 @@ impl ClipRtPolicy {
     pub fn is_saved_policy(dir: &Path) -> bool {
         maq::io::read_json::<serde_json::Value>(&dir.join(CONFIG_FILE))
             .ok()
-            .and_then(|v| {
-                v.get("type")
-                    .and_then(|t| t.as_str())
-                    .map(|t| t == POLICY_TYPE)
-            })
+            .and_then(|v| v.get("type").and_then(|t| t.as_str()).map(|t| t == POLICY_TYPE))
             .unwrap_or(false)
     }
 
@@ -615,11 +468,7 @@ impl ClipRtPolicy {
     }
 
     /// [`ClipRtPolicy::load_dir`], a fine-tuned policy's towers in `base_dtype` when given.
-    pub fn load_dir_with_base_dtype(
-        dir: &Path,
-        device: &Device,
-        base_dtype: Option<ComputeDtype>,
-    ) -> Result<Self> {
+    pub fn load_dir_with_base_dtype(dir: &Path, device: &Device, base_dtype: Option<ComputeDtype>) -> Result<Self> {
         let saved = read_saved(dir)?;
         let cfg = saved.config;
         let tokenizer = ClipTokenizer::from_file(&dir.join(TOKENIZER_FILE))?;
@@ -633,22 +482,11 @@ impl ClipRtPolicy {
         };
         let adapter = maq_lora::load_adapter(&dir.join(LORA_DIR), device)?;
         if adapter.config.r != ft.lora.r || adapter.config.alpha != ft.lora.alpha {
-            return Err(Error::Config(format!(
-                "{}: the adapter's r / alpha disagree with config.json's",
-                dir.join(LORA_DIR).display()
-            )));
+            return Err(Error::Config(format!("{}: the adapter's r / alpha disagree with config.json's", dir.join(LORA_DIR).display())));
         }
         insert_f32_vars(&varmap, &adapter.tensors)?;
         let loaded = varmap.data().lock().expect("varmap lock").len();
-        let mut policy = Self::build_finetuned(
-            cfg,
-            ft.base,
-            base_dtype.unwrap_or(ft.base_dtype),
-            ft.lora,
-            varmap,
-            0,
-            device,
-        )?;
+        let mut policy = Self::build_finetuned(cfg, ft.base, base_dtype.unwrap_or(ft.base_dtype), ft.lora, varmap, 0, device)?;
         let built = policy.varmap.data().lock().expect("varmap lock").len();
         let unused = policy.adapter_modules_not_built(&adapter);
         if built != loaded || !unused.is_empty() {
@@ -666,49 +504,29 @@ impl ClipRtPolicy {
 fn read_saved(dir: &Path) -> Result<SavedPolicy> {
     let saved: SavedPolicy = maq::io::read_json(&dir.join(CONFIG_FILE))?;
     if saved.kind != POLICY_TYPE {
-        return Err(Error::Config(format!(
-            "{}: policy type '{}' is not {POLICY_TYPE}",
-            dir.display(),
-            saved.kind
-        )));
+        return Err(Error::Config(format!("{}: policy type '{}' is not {POLICY_TYPE}", dir.display(), saved.kind)));
     }
     Ok(saved)
 }
 
 /// `model.safetensors` of a saved policy, checked against what `cfg` builds (only what trains in full for a
 /// fine-tuned policy): missing, unexpected, mis-shaped and non-finite tensors are errors naming the file.
-fn load_checked(
-    dir: &Path,
-    cfg: &ClipRtConfig,
-    finetuned: bool,
-    device: &Device,
-) -> Result<HashMap<String, Tensor>> {
+fn load_checked(dir: &Path, cfg: &ClipRtConfig, finetuned: bool, device: &Device) -> Result<HashMap<String, Tensor>> {
     let path = dir.join(WEIGHTS_FILE);
     let weights = maq::io::load_safetensors(&path, device)?;
     let mut expected = crate::audit::count(cfg)?;
     if finetuned {
         expected = expected.filter(is_clip_rt_addition);
     }
-    let mut problems: Vec<String> = expected
-        .shapes()
-        .iter()
-        .filter(|(n, _)| !weights.contains_key(*n))
-        .map(|(n, s)| format!("missing tensor '{n}' {s:?}"))
-        .collect();
+    let mut problems: Vec<String> =
+        expected.shapes().iter().filter(|(n, _)| !weights.contains_key(*n)).map(|(n, s)| format!("missing tensor '{n}' {s:?}")).collect();
     for (name, t) in &weights {
         match expected.shapes().get(name) {
             None => problems.push(format!("unexpected tensor '{name}'")),
-            Some(s) if s.as_slice() != t.dims() => problems.push(format!(
-                "tensor '{name}' has shape {:?}, the model expects {s:?}",
-                t.dims()
-            )),
-            Some(_)
-                if !t
-                    .to_dtype(DType::F32)?
-                    .sum_all()?
-                    .to_scalar::<f32>()?
-                    .is_finite() =>
-            {
+            Some(s) if s.as_slice() != t.dims() => {
+                problems.push(format!("tensor '{name}' has shape {:?}, the model expects {s:?}", t.dims()))
+            }
+            Some(_) if !t.to_dtype(DType::F32)?.sum_all()?.to_scalar::<f32>()?.is_finite() => {
                 problems.push(format!("tensor '{name}' has NaN or infinite values"))
             }
             Some(_) => {}
@@ -719,12 +537,7 @@ fn load_checked(
     }
     problems.sort();
     let shown = problems.len().min(20);
-    Err(Error::Checkpoint(format!(
-        "{}: {} tensor problem(s): {}",
-        path.display(),
-        problems.len(),
-        problems[..shown].join("; ")
-    )))
+    Err(Error::Checkpoint(format!("{}: {} tensor problem(s): {}", path.display(), problems.len(), problems[..shown].join("; "))))
 }
 
 impl Policy for ClipRtPolicy {
@@ -770,7 +583,11 @@ impl Policy for ClipRtPolicy {
 
     fn describe(&self) -> String {
         let c = &self.cfg;
-        let lora = self.finetune.as_ref().map(|f| format!(", LoRA r = {} α = {} on {} towers", f.lora.r, f.lora.alpha, f.base_dtype)).unwrap_or_default();
+        let lora = self
+            .finetune
+            .as_ref()
+            .map(|f| format!(", LoRA r = {} α = {} on {} towers", f.lora.r, f.lora.alpha, f.base_dtype))
+            .unwrap_or_default();
         format!(
             "CLIP-RT+ ({}): {} px images, vision {} × {} layers, text and decoder {} × {} layers, chunk {} × {} actions, {} queries{lora}",
             c.model_name,

@@ -41,16 +41,10 @@ fn resample_matrix(inp: usize, out: usize, keep: (usize, usize)) -> Vec<f32> {
         // As PIL / torch: truncation toward zero, then clamped to the image.
         let lo = ((center - support + 0.5) as i64).max(0) as usize;
         let hi = ((center + support + 0.5) as i64).min(inp as i64) as usize;
-        let weights: Vec<f64> = (lo..hi)
-            .map(|i| bicubic((i as f64 - center + 0.5) / filter_scale))
-            .collect();
+        let weights: Vec<f64> = (lo..hi).map(|i| bicubic((i as f64 - center + 0.5) / filter_scale)).collect();
         let total: f64 = weights.iter().sum();
         for (i, w) in (lo..hi).zip(weights) {
-            m[row * inp + i] = if total != 0.0 {
-                (w / total) as f32
-            } else {
-                0.0
-            };
+            m[row * inp + i] = if total != 0.0 { (w / total) as f32 } else { 0.0 };
         }
     }
     m
@@ -76,27 +70,16 @@ pub fn resize_images(images: &Tensor, size: usize, mode: ResizeMode) -> Result<T
         return Ok(images.clone());
     }
     if h == 0 || w == 0 {
-        return Err(Error::Input(format!(
-            "cannot resize an empty image of {h} × {w}"
-        )));
+        return Err(Error::Input(format!("cannot resize an empty image of {h} × {w}")));
     }
     let dev: &Device = images.device();
     let (rh, top) = axis_plan(h, w, size, mode);
     let (rw, left) = axis_plan(w, h, size, mode);
     let mh = Tensor::from_vec(resample_matrix(h, rh, (top, size)), (size, h), dev)?; // (S, H)
     let mw = Tensor::from_vec(resample_matrix(w, rw, (left, size)), (size, w), dev)?; // (S, W)
-    let x = images
-        .to_dtype(DType::F32)?
-        .reshape((b * c * h, w))?
-        .matmul(&mw.t()?)?; // (B·3·H, S)
-    let x = x
-        .reshape((b * c, h, size))?
-        .transpose(1, 2)?
-        .reshape((b * c * size, h))?
-        .matmul(&mh.t()?)?; // (B·3·S_w, S_h)
-    Ok(x.reshape((b, c, size, size))?
-        .transpose(2, 3)?
-        .contiguous()?) // (B, 3, S, S)
+    let x = images.to_dtype(DType::F32)?.reshape((b * c * h, w))?.matmul(&mw.t()?)?; // (B·3·H, S)
+    let x = x.reshape((b * c, h, size))?.transpose(1, 2)?.reshape((b * c * size, h))?.matmul(&mh.t()?)?; // (B·3·S_w, S_h)
+    Ok(x.reshape((b, c, size, size))?.transpose(2, 3)?.contiguous()?) // (B, 3, S, S)
 }
 
 /// `(x − mean) / std` per channel of `(B, 3, S, S)`.
@@ -129,11 +112,7 @@ mod tests {
         assert!((r - 0.25)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-5);
         assert_eq!(axis_plan(52, 40, 28, ResizeMode::Shortest), (36, 4));
         assert_eq!(axis_plan(20, 17, 28, ResizeMode::Shortest), (32, 2));
-        assert_eq!(
-            axis_plan(37, 28, 28, ResizeMode::Shortest),
-            (37, 4),
-            "4.5 rounds to even"
-        );
+        assert_eq!(axis_plan(37, 28, 28, ResizeMode::Shortest), (37, 4), "4.5 rounds to even");
         assert_eq!(axis_plan(52, 40, 28, ResizeMode::Squash), (28, 0));
         Ok(())
     }

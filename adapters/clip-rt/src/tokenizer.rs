@@ -36,39 +36,19 @@ impl ClipTokenizer {
     /// A `tokenizer.json` file (open_clip's `<start_of_text>` / `<end_of_text>` or Hugging Face's
     /// `<|startoftext|>` / `<|endoftext|>` as the special tokens).
     pub fn from_file(path: &Path) -> Result<Self> {
-        let json = std::fs::read_to_string(path).map_err(|e| {
-            Error::Checkpoint(format!(
-                "{}: cannot read the tokenizer: {e}",
-                path.display()
-            ))
-        })?;
+        let json =
+            std::fs::read_to_string(path).map_err(|e| Error::Checkpoint(format!("{}: cannot read the tokenizer: {e}", path.display())))?;
         Self::from_json(json, Some(path.to_path_buf()))
     }
 
     fn from_json(json: String, source: Option<PathBuf>) -> Result<Self> {
-        let name = source
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_else(|| "the bundled CLIP tokenizer".into());
-        let inner: tokenizers::Tokenizer = json
-            .parse()
-            .map_err(|e| Error::Checkpoint(format!("{name}: not a tokenizer.json: {e}")))?;
+        let name = source.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "the bundled CLIP tokenizer".into());
+        let inner: tokenizers::Tokenizer = json.parse().map_err(|e| Error::Checkpoint(format!("{name}: not a tokenizer.json: {e}")))?;
         let id = |names: [&str; 2]| names.iter().find_map(|n| inner.token_to_id(n));
-        let (Some(sot), Some(eot)) = (
-            id(["<start_of_text>", "<|startoftext|>"]),
-            id(["<end_of_text>", "<|endoftext|>"]),
-        ) else {
-            return Err(Error::Checkpoint(format!(
-                "{name}: no start-of-text / end-of-text tokens (<start_of_text>, <end_of_text>)"
-            )));
+        let (Some(sot), Some(eot)) = (id(["<start_of_text>", "<|startoftext|>"]), id(["<end_of_text>", "<|endoftext|>"])) else {
+            return Err(Error::Checkpoint(format!("{name}: no start-of-text / end-of-text tokens (<start_of_text>, <end_of_text>)")));
         };
-        Ok(Self {
-            inner,
-            json,
-            source,
-            sot,
-            eot,
-        })
+        Ok(Self { inner, json, source, sot, eot })
     }
 
     /// Where it was read from (`None`: bundled).
@@ -89,14 +69,9 @@ impl ClipTokenizer {
     /// open_clip's `tokenize(text)`: `context` ids, `[sot] + ids[:context − 2] + [eot]`, zero-padded.
     pub fn encode(&self, text: &str, context: usize) -> Result<Vec<u32>> {
         if context < 2 {
-            return Err(Error::Config(format!(
-                "a context of {context} has no room for the start and end tokens"
-            )));
+            return Err(Error::Config(format!("a context of {context} has no room for the start and end tokens")));
         }
-        let encoding = self
-            .inner
-            .encode(text, false)
-            .map_err(|e| Error::Input(format!("cannot tokenize {text:?}: {e}")))?;
+        let encoding = self.inner.encode(text, false).map_err(|e| Error::Input(format!("cannot tokenize {text:?}: {e}")))?;
         let ids = encoding.get_ids();
         let body = &ids[..ids.len().min(context - 2)];
         let mut out = Vec::with_capacity(context);
@@ -120,17 +95,9 @@ mod tests {
         assert_eq!((ids[0], ids.len()), (49406, 77));
         let eot = ids.iter().position(|&i| i == 49407).expect("end of text");
         assert!(ids[eot + 1..].iter().all(|&i| i == 0));
-        assert_eq!(
-            t.encode("A   PHOTO", 77)?,
-            ids,
-            "lowercased, whitespace collapsed"
-        );
+        assert_eq!(t.encode("A   PHOTO", 77)?, ids, "lowercased, whitespace collapsed");
         let long = t.encode(&"word ".repeat(200), 77)?;
-        assert_eq!(
-            (long[0], long[76]),
-            (49406, 49407),
-            "75 ids kept between the special tokens"
-        );
+        assert_eq!((long[0], long[76]), (49406, 49407), "75 ids kept between the special tokens");
         assert!(t.encode("x", 1).is_err());
         Ok(())
     }

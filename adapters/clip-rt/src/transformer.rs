@@ -55,9 +55,7 @@ impl ResidualAttentionBlock {
         let h = self.ln_1.forward(x)?;
         let attended = self.attn.attend(&h, &h, &h, mask, None, rng)?; // (B, T, D), before out_proj
         let x = (x + self.out_proj.forward_t(&attended, rng)?)?;
-        let h = self
-            .act
-            .forward(&self.c_fc.forward_t(&self.ln_2.forward(&x)?, rng)?)?; // (B, T, mlp)
+        let h = self.act.forward(&self.c_fc.forward_t(&self.ln_2.forward(&x)?, rng)?)?; // (B, T, mlp)
         Ok((&x + self.c_proj.forward_t(&h, rng)?)?)
     }
 }
@@ -68,24 +66,14 @@ pub struct Transformer {
 }
 
 impl Transformer {
-    pub fn new(
-        g: &TransformerGeometry,
-        vb: VarBuilder,
-        lora: Option<&LoraBuilder>,
-    ) -> Result<Self> {
-        let resblocks = (0..g.layers)
-            .map(|i| ResidualAttentionBlock::new(g, vb.pp("resblocks").pp(i), lora))
-            .collect::<Result<Vec<_>>>()?;
+    pub fn new(g: &TransformerGeometry, vb: VarBuilder, lora: Option<&LoraBuilder>) -> Result<Self> {
+        let resblocks =
+            (0..g.layers).map(|i| ResidualAttentionBlock::new(g, vb.pp("resblocks").pp(i), lora)).collect::<Result<Vec<_>>>()?;
         Ok(Self { resblocks })
     }
 
     /// `x (B, T, D)` → `(B, T, D)`.
-    pub fn forward(
-        &self,
-        x: &Tensor,
-        mask: Option<&Tensor>,
-        rng: Option<&TrainRng>,
-    ) -> Result<Tensor> {
+    pub fn forward(&self, x: &Tensor, mask: Option<&Tensor>, rng: Option<&TrainRng>) -> Result<Tensor> {
         let mut x = x.clone();
         for block in &self.resblocks {
             x = block.forward(&x, mask, rng)?;

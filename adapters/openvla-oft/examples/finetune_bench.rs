@@ -73,7 +73,10 @@ fn device_bench(args: &[String], flag: impl Fn(&str) -> Option<String>) {
         repeats: parse("--steps", 5),
     };
     let r = bench.run(&device).unwrap_or_else(|e| panic!("bench failed: {e}"));
-    println!("OpenVLA-OFT on {} ({} base, f32 LoRA r = {} and heads), random weights drawn on the device; medians of {} after one warm-up\n", r.device, r.dtype, bench.lora_rank, bench.repeats);
+    println!(
+        "OpenVLA-OFT on {} ({} base, f32 LoRA r = {} and heads), random weights drawn on the device; medians of {} after one warm-up\n",
+        r.device, r.dtype, bench.lora_rank, bench.repeats
+    );
     println!("| preset | queries | batch | frozen params | trainable params | build s | chunk inference ms | LoRA train step ms | L1 first → last |");
     println!("|---|---|---|---|---|---|---|---|---|");
     println!(
@@ -107,7 +110,12 @@ fn batch(cfg: &OftConfig, n: usize) -> Batch {
 /// Peak resident set size of this process, MiB.
 fn peak_rss_mib() -> f64 {
     let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok()).unwrap_or(f64::NAN) / 1024.0
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .unwrap_or(f64::NAN)
+        / 1024.0
 }
 
 /// CPU seconds (user + system, all threads) this process has used: less sensitive than wall time to other
@@ -130,7 +138,18 @@ fn child(name: &str, batch_size: usize, steps: usize) {
     let stats = HashMap::new();
     let normalizer = Normalizer::new(1e-8, BTreeMap::new(), &OftPolicy::features(&cfg), &stats).unwrap();
     let lora = LoraConfig::new(32, 16.0, TargetModules::AllLinear);
-    let policy = OftPolicy::for_finetuning(cfg.clone(), normalizer, tokenizer, base.var_builder(DType::F32, &dev).unwrap(), base, lora, None, 1, &dev).unwrap();
+    let policy = OftPolicy::for_finetuning(
+        cfg.clone(),
+        normalizer,
+        tokenizer,
+        base.var_builder(DType::F32, &dev).unwrap(),
+        base,
+        lora,
+        None,
+        1,
+        &dev,
+    )
+    .unwrap();
     let build_s = t0.elapsed().as_secs_f64();
     let rss_built = peak_rss_mib();
     let groups = policy.trainable_groups();
@@ -153,7 +172,9 @@ fn child(name: &str, batch_size: usize, steps: usize) {
         // What backward left in the GradStore: candle computes a gradient for every input of a tracked op,
         // frozen weights included, so this is far more than the trainable gradients.
         let ids: Vec<_> = grads.get_ids().copied().collect();
-        held_grad_mib = ids.iter().filter_map(|id| grads.get_id(*id)).map(|g| g.elem_count() * g.dtype().size_in_bytes()).sum::<usize>() as f64 / (1 << 20) as f64;
+        held_grad_mib = ids.iter().filter_map(|id| grads.get_id(*id)).map(|g| g.elem_count() * g.dtype().size_in_bytes()).sum::<usize>()
+            as f64
+            / (1 << 20) as f64;
         maq::train::clip_grad_norm(&mut grads, &vars, 1.0).unwrap();
         opt.step(&grads, 1.0).unwrap();
         if step > 0 {
@@ -189,11 +210,17 @@ fn main() {
         runs.push(("mid", 2));
     }
     let exe = std::env::current_exe().unwrap();
-    println!("LoRA fine-tuning step on CPU ({} threads), LoRA r = 32 on all linear layers, seeded random frozen base (f32)\n", rayon_threads());
+    println!(
+        "LoRA fine-tuning step on CPU ({} threads), LoRA r = 32 on all linear layers, seeded random frozen base (f32)\n",
+        rayon_threads()
+    );
     println!("| config | batch | frozen params | trainable params | build s | RSS after build MiB | step s (median of {steps}) | step CPU s (mean) | peak RSS MiB | gradients held after backward MiB (trainable only) |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for (name, b) in runs {
-        let out = std::process::Command::new(&exe).args(["--child", name, "--batch", &b.to_string(), "--steps", &steps.to_string()]).output().unwrap();
+        let out = std::process::Command::new(&exe)
+            .args(["--child", name, "--batch", &b.to_string(), "--steps", &steps.to_string()])
+            .output()
+            .unwrap();
         if !out.status.success() {
             println!("| {name} | {b} | failed: {} |", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
             continue;
@@ -201,9 +228,15 @@ fn main() {
         let v: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&out.stdout).trim()).unwrap();
         println!(
             "| {name} | {b} | {} | {} | {:.2} | {:.0} | {:.3} | {:.3} | {:.0} | {:.1} ({:.1}) |",
-            v["frozen"], v["trainable"], v["build_s"].as_f64().unwrap(), v["rss_built_mib"].as_f64().unwrap(),
-            v["step_s"].as_f64().unwrap(), v["cpu_step_s"].as_f64().unwrap(), v["rss_peak_mib"].as_f64().unwrap(),
-            v["held_grad_mib"].as_f64().unwrap(), v["trainable_grad_mib"].as_f64().unwrap()
+            v["frozen"],
+            v["trainable"],
+            v["build_s"].as_f64().unwrap(),
+            v["rss_built_mib"].as_f64().unwrap(),
+            v["step_s"].as_f64().unwrap(),
+            v["cpu_step_s"].as_f64().unwrap(),
+            v["rss_peak_mib"].as_f64().unwrap(),
+            v["held_grad_mib"].as_f64().unwrap(),
+            v["trainable_grad_mib"].as_f64().unwrap()
         );
     }
     println!("\nProjected memory of LoRA fine-tuning, from the parameter counts (activations not included):\n");

@@ -23,7 +23,10 @@ use crate::{Error, Result};
 pub struct OpenVlaOft;
 
 const PRESETS: &[Preset] = &[
-    Preset { name: "libero", description: "OpenVLA-OFT for LIBERO: 7.7 B parameters, 2 cameras at 224 px, chunk 8 × 7 actions, 8-d proprio" },
+    Preset {
+        name: "libero",
+        description: "OpenVLA-OFT for LIBERO: 7.7 B parameters, 2 cameras at 224 px, chunk 8 × 7 actions, 8-d proprio",
+    },
     Preset { name: "aloha", description: "OpenVLA-OFT for ALOHA: 3 cameras, chunk 25 × 14 actions, 14-d proprio" },
     Preset { name: "tiny", description: "random weights at test size (towers and LLM of width 32–64), for trying the pipeline on a CPU" },
 ];
@@ -125,7 +128,10 @@ fn config_for_dataset(mut cfg: OftConfig, request: &TrainRequest) -> Result<OftC
         return Err(Error::Config(format!("{name}: OpenVLA-OFT takes at most 3 cameras, the dataset has {}: {cameras:?}", cameras.len())));
     }
     let action = features.iter().find(|f| f.name == ACTION_KEY).ok_or_else(|| {
-        Error::Config(format!("{name}: the dataset has no '{ACTION_KEY}' feature (has {:?})", features.iter().map(|f| &f.name).collect::<Vec<_>>()))
+        Error::Config(format!(
+            "{name}: the dataset has no '{ACTION_KEY}' feature (has {:?})",
+            features.iter().map(|f| &f.name).collect::<Vec<_>>()
+        ))
     })?;
     cfg.cameras = cameras;
     cfg.action_dim = action.shape.iter().product();
@@ -159,13 +165,21 @@ impl Backbone for OpenVlaOft {
     }
 
     fn queries(&self) -> QueryDefaults {
-        QueryDefaults { default: QueryKind::Placeholder, accepted: &[QueryKind::Placeholder, QueryKind::Maq], num_queries: 10, router: RouterKind::Mean }
+        QueryDefaults {
+            default: QueryKind::Placeholder,
+            accepted: &[QueryKind::Placeholder, QueryKind::Maq],
+            num_queries: 10,
+            router: RouterKind::Mean,
+        }
     }
 
     /// State and actions to [-1, 1] by their 1st/99th percentiles (BOUNDS_Q99); the towers normalize the
     /// images themselves.
     fn normalization(&self) -> BTreeMap<String, NormMode> {
-        [("STATE", NormMode::Quantiles), ("ACTION", NormMode::Quantiles), ("VISUAL", NormMode::Identity)].into_iter().map(|(k, v)| (k.to_string(), v)).collect()
+        [("STATE", NormMode::Quantiles), ("ACTION", NormMode::Quantiles), ("VISUAL", NormMode::Identity)]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect()
     }
 
     fn options(&self) -> &'static [BackboneOption] {
@@ -213,13 +227,19 @@ impl Backbone for OpenVlaOft {
         let device = &request.runtime.device;
         let preset = request.model.preset.map(|p| maq::preset_name(self, Some(p))).transpose()?;
         let base = match (request.init, request.model.config) {
-            (Some(_), Some(_)) => return Err(Error::Config("give either --checkpoint (the base to fine-tune) or --config, not both".into()).into()),
+            (Some(_), Some(_)) => {
+                return Err(Error::Config("give either --checkpoint (the base to fine-tune) or --config, not both".into()).into())
+            }
             (Some(dir), None) => BaseWeights::Checkpoint { dir: dir.to_path_buf(), preset: preset.map(str::to_string) },
             (None, _) => BaseWeights::Seeded { seed: request.seed },
         };
         let base_cfg = match &base {
-            BaseWeights::Checkpoint { dir, .. } => OpenVlaOft::config(&ModelRequest { config: Some(dir), queries: Default::default(), chunk_size: None, ..request.model })?,
-            BaseWeights::Seeded { .. } => OpenVlaOft::config(&ModelRequest { queries: Default::default(), chunk_size: None, ..request.model })?,
+            BaseWeights::Checkpoint { dir, .. } => {
+                OpenVlaOft::config(&ModelRequest { config: Some(dir), queries: Default::default(), chunk_size: None, ..request.model })?
+            }
+            BaseWeights::Seeded { .. } => {
+                OpenVlaOft::config(&ModelRequest { queries: Default::default(), chunk_size: None, ..request.model })?
+            }
         };
         let cfg = config_for_dataset(base_cfg, request)?;
         let normalizer = Normalizer::new(1e-8, self.normalization(), &OftPolicy::features(&cfg), request.dataset.stats)?;
@@ -232,7 +252,8 @@ impl Backbone for OpenVlaOft {
         let lora = LoraConfig { dropout: lora.dropout, ..LoraConfig::new(lora.rank, lora.alpha, TargetModules::AllLinear) };
         let tokenizer = base.tokenizer(&cfg)?;
         let base_vb = base.var_builder(request.runtime.dtype.unwrap_or_default().dtype(), device)?;
-        let policy = OftPolicy::for_finetuning(cfg, normalizer, tokenizer, base_vb, base, lora, None, request.seed.wrapping_add(1), device)?;
+        let policy =
+            OftPolicy::for_finetuning(cfg, normalizer, tokenizer, base_vb, base, lora, None, request.seed.wrapping_add(1), device)?;
         Ok(Box::new(policy))
     }
 }

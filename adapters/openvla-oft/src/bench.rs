@@ -59,7 +59,8 @@ fn random_batch(cfg: &OftConfig, n: usize) -> Result<Batch> {
         b = b.with(crate::names::STATE_KEY, Tensor::rand(-1f32, 1.0, (n, p), &dev)?);
     }
     b = b.with(crate::names::ACTION_KEY, Tensor::rand(-1f32, 1.0, (n, cfg.chunk_size, cfg.action_dim), &dev)?);
-    b.instructions = (0..n).map(|i| if i % 2 == 0 { "put the bowl on the plate" } else { "open the top drawer of the cabinet" }.to_string()).collect();
+    b.instructions =
+        (0..n).map(|i| if i % 2 == 0 { "put the bowl on the plate" } else { "open the top drawer of the cabinet" }.to_string()).collect();
     Ok(b)
 }
 
@@ -81,7 +82,8 @@ impl DeviceBench {
         let frozen_params = policy.frozen_base_tensors().values().map(|t| t.elem_count()).sum();
         let groups = policy.trainable_groups();
         let trainable_params = groups.iter().flat_map(|g| g.vars.iter().map(|(_, v)| v.elem_count())).sum();
-        let params = groups.into_iter().map(|g| maq::train::ParamGroup { name: g.name, lr: 5e-4, weight_decay: 0.01, vars: g.vars }).collect();
+        let params =
+            groups.into_iter().map(|g| maq::train::ParamGroup { name: g.name, lr: 5e-4, weight_decay: 0.01, vars: g.vars }).collect();
         let mut opt = maq::train::AdamW::new(params, Default::default())?;
         let vars = opt.vars();
         let batch = random_batch(cfg, self.batch_size)?;

@@ -243,7 +243,13 @@ impl OftConfig {
 
     /// OpenVLA-OFT+ on real ALOHA: 3 images, 14-d proprio, chunks of 25 × 14-d actions, FiLM on.
     pub fn aloha() -> Self {
-        Self::seven_b(&["observation.images.cam_high", "observation.images.cam_left_wrist", "observation.images.cam_right_wrist"], 14, 25, 14, true)
+        Self::seven_b(
+            &["observation.images.cam_high", "observation.images.cam_left_wrist", "observation.images.cam_right_wrist"],
+            14,
+            25,
+            14,
+            true,
+        )
     }
 
     /// A random-weight model small enough for unit tests that still runs every code path: two images of
@@ -365,7 +371,12 @@ impl OftConfig {
         }
         let v = self.llm.vocab_size as u32;
         let p = &self.prompt;
-        for (name, id) in [("bos", Some(p.bos_token_id)), ("stop", Some(p.stop_token_id)), ("pad", Some(p.pad_token_id)), ("prompt suffix", p.prompt_suffix_token_id)] {
+        for (name, id) in [
+            ("bos", Some(p.bos_token_id)),
+            ("stop", Some(p.stop_token_id)),
+            ("pad", Some(p.pad_token_id)),
+            ("prompt suffix", p.prompt_suffix_token_id),
+        ] {
             if let Some(id) = id {
                 if id >= v {
                     return bad(format!("{name} token id {id} is outside the vocabulary of {v}"));

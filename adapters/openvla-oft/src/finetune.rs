@@ -58,7 +58,9 @@ impl BaseWeights {
     pub fn var_builder(&self, dtype: DType, device: &Device) -> Result<VarBuilder<'static>> {
         match self {
             BaseWeights::Seeded { seed } => Ok(maq::params::seeded_frozen_builder(*seed, dtype, device)),
-            BaseWeights::Checkpoint { dir, preset } => crate::checkpoint::load_base_weights(dir, &Self::load_options(preset)?, dtype, device),
+            BaseWeights::Checkpoint { dir, preset } => {
+                crate::checkpoint::load_base_weights(dir, &Self::load_options(preset)?, dtype, device)
+            }
         }
     }
 
@@ -67,7 +69,9 @@ impl BaseWeights {
     pub fn tokenizer(&self, cfg: &OftConfig) -> Result<Box<dyn crate::PromptTokenizer>> {
         Ok(match self {
             BaseWeights::Seeded { .. } => Box::new(crate::ByteLevelTokenizer::new(&cfg.prompt, cfg.llm.vocab_size)?),
-            BaseWeights::Checkpoint { dir, .. } => Box::new(crate::tokenizer::HfTokenizer::from_file(&dir.join(crate::checkpoint::TOKENIZER_FILE))?),
+            BaseWeights::Checkpoint { dir, .. } => {
+                Box::new(crate::tokenizer::HfTokenizer::from_file(&dir.join(crate::checkpoint::TOKENIZER_FILE))?)
+            }
         })
     }
 

@@ -27,11 +27,11 @@ pub mod tokenizer;
 pub mod vit;
 
 pub use backbone::OpenVlaOft;
+pub use checkpoint::{is_hf_checkpoint, load_checkpoint, read_config, BoundsNormalization, HfLoadOptions, OftCheckpoint};
 pub use config::{LlamaConfig, OftConfig, PromptTokens, VitConfig};
 pub use finetune::{prepare_cameras, BaseWeights};
-pub use model::{fuse_camera_images, OftInputs, OftOutput, OftModel};
+pub use model::{fuse_camera_images, OftInputs, OftModel, OftOutput};
 pub use policy::OftPolicy;
-pub use checkpoint::{is_hf_checkpoint, load_checkpoint, read_config, BoundsNormalization, HfLoadOptions, OftCheckpoint};
 pub use tokenizer::{prompt_text, ByteLevelTokenizer, HfTokenizer, PromptTokenizer};
 
 #[derive(Debug, thiserror::Error)]

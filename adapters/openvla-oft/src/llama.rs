@@ -92,7 +92,12 @@ impl SelfAttention {
             if group == 1 {
                 return Ok(t);
             }
-            Ok(t.unsqueeze(2)?.broadcast_as((b, self.num_kv_heads, group, s, self.head_dim))?.reshape((b, self.num_heads, s, self.head_dim))?)
+            Ok(t.unsqueeze(2)?.broadcast_as((b, self.num_kv_heads, group, s, self.head_dim))?.reshape((
+                b,
+                self.num_heads,
+                s,
+                self.head_dim,
+            ))?)
         };
         let (k, v) = (repeat(k)?, repeat(v)?);
         let out = scaled_dot_product_attention(&q, &k, &v.contiguous()?, (self.head_dim as f64).powf(-0.5), Some(key_bias))?; // (B, H, S, hd)

@@ -129,7 +129,13 @@ impl OftModel {
                 Some(p) => Some(ProprioProjector::new(p, d, vb.pp("proprio_projector"))?),
                 None => None,
             },
-            action_head: MlpResNet::new(cfg.head_blocks, d * cfg.action_dim, cfg.head_hidden_dim, cfg.action_dim, vb.pp("action_head").pp("model"))?,
+            action_head: MlpResNet::new(
+                cfg.head_blocks,
+                d * cfg.action_dim,
+                cfg.head_hidden_dim,
+                cfg.action_dim,
+                vb.pp("action_head").pp("model"),
+            )?,
             queries: build_query_provider(&cfg.queries, cfg.action_tokens(), d, vb.pp(QUERY_PREFIX))?,
             cfg: cfg.clone(),
         })
@@ -233,7 +239,9 @@ impl OftModel {
                 Some(proj.forward(&p.to_dtype(DType::F32)?)?.unsqueeze(1)?) // (B, 1, D), f32
             }
             (Some(_), None) => return Err(Error::Input("this model has a proprio token: pass the proprioceptive state".into())),
-            (None, Some(_)) => return Err(Error::Input("this model has no proprio projector (proprio_dim is unset), yet proprio was given".into())),
+            (None, Some(_)) => {
+                return Err(Error::Input("this model has no proprio projector (proprio_dim is unset), yet proprio was given".into()))
+            }
             (None, None) => None,
         };
 
@@ -278,10 +286,14 @@ impl OftModel {
         // OpenVLA-OFT reads K hidden states starting at the last prompt token — one position before the
         // placeholders — as its training masks (labels shifted by one) do.
         let action_hidden_states = Tensor::stack(
-            &prompts.iter().enumerate().map(|(i, p)| hidden.get(i)?.narrow(0, nv + p.len() - 1, k)).collect::<candle_core::Result<Vec<_>>>()?,
+            &prompts
+                .iter()
+                .enumerate()
+                .map(|(i, p)| hidden.get(i)?.narrow(0, nv + p.len() - 1, k))
+                .collect::<candle_core::Result<Vec<_>>>()?,
             0,
         )?; // (B, K, D)
-        // The L1 head (f32 weights) regresses in f32, and so does the loss after it.
+            // The L1 head (f32 weights) regresses in f32, and so does the loss after it.
         let per_step = action_hidden_states.reshape((b, cfg.chunk_size, cfg.action_dim * cfg.llm.hidden_size))?.to_dtype(DType::F32)?;
         let actions = self.action_head.forward(&per_step)?; // (B, chunk, A), f32
         Ok(OftOutput { actions, query, action_hidden_states })

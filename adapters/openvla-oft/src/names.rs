@@ -18,7 +18,8 @@ pub(crate) const LORA_PREFIX: &str = "lora";
 
 /// FiLM's per-block `scale` / `shift` projections inside the vision towers.
 pub(crate) fn is_film(name: &str) -> bool {
-    name.starts_with("vision_backbone.") && [".scale.weight", ".scale.bias", ".shift.weight", ".shift.bias"].iter().any(|s| name.ends_with(s))
+    name.starts_with("vision_backbone.")
+        && [".scale.weight", ".scale.bias", ".shift.weight", ".shift.bias"].iter().any(|s| name.ends_with(s))
 }
 
 /// The modules that train in full (not through LoRA): FiLM, the proprio projector, the action head and

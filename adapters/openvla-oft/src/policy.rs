@@ -12,8 +12,8 @@ use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{
-    Batch, ComputeDtype, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, TrainableGroup, TrainingRecipe,
-    ACTION_IS_PAD_KEY,
+    Batch, ComputeDtype, Feature, FeatureKind, Mode, NormMode, Normalizer, Policy, PolicyOutput, PolicySpec, QueryProvider, TrainableGroup,
+    TrainingRecipe, ACTION_IS_PAD_KEY,
 };
 use maq_lora::{LoraBuilder, LoraConfig, PeftAdapter};
 use serde::{Deserialize, Serialize};
@@ -87,7 +87,13 @@ pub struct OftPolicy {
 }
 
 impl OftPolicy {
-    fn from_varmap(cfg: OftConfig, normalizer: Normalizer, tokenizer: Box<dyn PromptTokenizer>, varmap: VarMap, vb: VarBuilder) -> Result<Self> {
+    fn from_varmap(
+        cfg: OftConfig,
+        normalizer: Normalizer,
+        tokenizer: Box<dyn PromptTokenizer>,
+        varmap: VarMap,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let device = vb.device().clone();
         let model = OftModel::new(&cfg, vb, None)?;
         Ok(Self { spec: spec_of(&cfg), model, device, cfg, normalizer, tokenizer, varmap, finetune: None })
@@ -177,7 +183,10 @@ impl OftPolicy {
         let frozen = ft.frozen.lock().expect("frozen lock");
         let mut out = BTreeMap::new();
         for (name, w) in frozen.iter() {
-            let merged = match name.strip_suffix(".weight").map(|m| (lora.get(&format!("{m}.lora_A.weight")), lora.get(&format!("{m}.lora_B.weight")))) {
+            let merged = match name
+                .strip_suffix(".weight")
+                .map(|m| (lora.get(&format!("{m}.lora_A.weight")), lora.get(&format!("{m}.lora_B.weight"))))
+            {
                 Some((Some(a), Some(b))) => (w.to_dtype(DType::F32)? + (b.matmul(a)? * scale)?)?.to_dtype(w.dtype())?,
                 _ => w.clone(),
             };
@@ -304,7 +313,9 @@ impl OftPolicy {
 
     fn save_dir(&self, dir: &Path) -> Result<()> {
         if self.varmap.all_vars().is_empty() {
-            return Err(Error::Config("this policy's weights are a checkpoint's constants (from_hf_checkpoint): keep that directory instead".into()));
+            return Err(Error::Config(
+                "this policy's weights are a checkpoint's constants (from_hf_checkpoint): keep that directory instead".into(),
+            ));
         }
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
         let tensors: HashMap<String, Tensor> = self
@@ -327,7 +338,11 @@ impl OftPolicy {
             tokenizer: self.tokenizer.kind().into(),
             norm_eps: self.normalizer.eps(),
             norm_map: self.normalizer.norm_map().clone(),
-            finetune: self.finetune.as_ref().map(|ft| SavedFinetune { lora: ft.lora.clone(), base: ft.base.clone(), base_dtype: ft.base_dtype }),
+            finetune: self.finetune.as_ref().map(|ft| SavedFinetune {
+                lora: ft.lora.clone(),
+                base: ft.base.clone(),
+                base_dtype: ft.base_dtype,
+            }),
         };
         maq::io::write_json(&saved, &dir.join(CONFIG_FILE))?;
         Ok(())
@@ -433,11 +448,10 @@ impl Policy for OftPolicy {
         let data = self.varmap.data().lock().expect("varmap lock");
         let mut names: Vec<&String> = data.keys().filter(|n| !unused.iter().any(|p| is_under(n, p))).collect();
         names.sort();
-        let mut groups: Vec<TrainableGroup> =
-            [if self.is_finetuned() { "lora" } else { "backbone" }, "heads", "queries"]
-                .iter()
-                .map(|g| TrainableGroup { name: g.to_string(), vars: Vec::new() })
-                .collect();
+        let mut groups: Vec<TrainableGroup> = [if self.is_finetuned() { "lora" } else { "backbone" }, "heads", "queries"]
+            .iter()
+            .map(|g| TrainableGroup { name: g.to_string(), vars: Vec::new() })
+            .collect();
         for name in names {
             let group = if is_under(name, QUERY_PREFIX) {
                 2
@@ -477,7 +491,11 @@ impl Policy for OftPolicy {
 
     fn describe(&self) -> String {
         let c = &self.cfg;
-        let lora = self.finetune.as_ref().map(|f| format!(", LoRA r = {} α = {} over a frozen {} base", f.lora.r, f.lora.alpha, f.base_dtype)).unwrap_or_default();
+        let lora = self
+            .finetune
+            .as_ref()
+            .map(|f| format!(", LoRA r = {} α = {} over a frozen {} base", f.lora.r, f.lora.alpha, f.base_dtype))
+            .unwrap_or_default();
         format!(
             "OpenVLA-OFT: {} camera(s) at {} px, LLM width {} × {} layers, chunk {} × {} actions, {} queries{lora}",
             c.cameras.len(),

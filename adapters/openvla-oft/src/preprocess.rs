@@ -169,7 +169,8 @@ pub fn prepare_image(image: &RgbImage, size: usize, center_crop_enabled: bool, d
 /// uint8 pixels they came from, `round(x · 255)`, since the reference works on uint8 images). Returns
 /// `(B, 3, size, size)` f32 in `[0, 1]` on the input's device.
 pub fn prepare_images(images: &Tensor, size: usize, center_crop_enabled: bool) -> Result<Tensor> {
-    let (_, c, h, w) = images.dims4().map_err(|_| Error::Input(format!("camera images have shape {:?}, expected (B, 3, H, W)", images.dims())))?;
+    let (_, c, h, w) =
+        images.dims4().map_err(|_| Error::Input(format!("camera images have shape {:?}, expected (B, 3, H, W)", images.dims())))?;
     if c != 3 {
         return Err(Error::Input(format!("camera images have {c} channels, expected 3 (RGB)")));
     }

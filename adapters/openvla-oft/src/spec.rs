@@ -10,7 +10,8 @@ use crate::names::{ACTION_KEY, STATE_KEY};
 /// The inputs and output a config implies, in LeRobot's vocabulary.
 pub(crate) fn spec_of(cfg: &OftConfig) -> PolicySpec {
     let s = cfg.dino.image_size;
-    let mut inputs: Vec<Feature> = cfg.cameras.iter().map(|c| Feature { name: c.clone(), kind: FeatureKind::Visual, shape: vec![3, s, s] }).collect();
+    let mut inputs: Vec<Feature> =
+        cfg.cameras.iter().map(|c| Feature { name: c.clone(), kind: FeatureKind::Visual, shape: vec![3, s, s] }).collect();
     if let Some(p) = cfg.proprio_dim {
         inputs.push(Feature { name: STATE_KEY.into(), kind: FeatureKind::State, shape: vec![p] });
     }

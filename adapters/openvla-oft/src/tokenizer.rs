@@ -39,7 +39,10 @@ impl ByteLevelTokenizer {
             .unwrap_or(0)
             + 1;
         if vocab_size < offset as usize + 256 {
-            return Err(Error::Config(format!("a byte-level tokenizer needs {} ids, the vocabulary has {vocab_size}", offset as usize + 256)));
+            return Err(Error::Config(format!(
+                "a byte-level tokenizer needs {} ids, the vocabulary has {vocab_size}",
+                offset as usize + 256
+            )));
         }
         Ok(Self { bos: tokens.bos_token_id, offset, vocab_size })
     }
@@ -71,7 +74,8 @@ impl HfTokenizer {
         if !path.is_file() {
             return Err(Error::Checkpoint(format!("{}: missing (the checkpoint's tokenizer)", path.display())));
         }
-        let inner = tokenizers::Tokenizer::from_file(path).map_err(|e| Error::Checkpoint(format!("{}: cannot read the tokenizer: {e}", path.display())))?;
+        let inner = tokenizers::Tokenizer::from_file(path)
+            .map_err(|e| Error::Checkpoint(format!("{}: cannot read the tokenizer: {e}", path.display())))?;
         Ok(Self { path: path.to_path_buf(), inner })
     }
 

@@ -70,7 +70,10 @@ pub struct Film {
 
 impl Film {
     fn new(llm_dim: usize, vision_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { scale: candle_nn::linear(llm_dim, vision_dim, vb.pp("scale"))?, shift: candle_nn::linear(llm_dim, vision_dim, vb.pp("shift"))? })
+        Ok(Self {
+            scale: candle_nn::linear(llm_dim, vision_dim, vb.pp("scale"))?,
+            shift: candle_nn::linear(llm_dim, vision_dim, vb.pp("shift"))?,
+        })
     }
 
     /// `(γ, β)`, each `(B, 1, D_vision)` in `dtype` (the tower's), for the mean language embedding `(B, D_llm)`;

@@ -124,7 +124,8 @@ fn a_bf16_finetuning_step_reaches_every_trainable_variable_and_no_base_weight() 
         assert_eq!(v.dtype(), DType::F32, "trainable {name} is not an f32 master weight");
     }
     let groups = policy.trainable_groups();
-    let params = groups.iter().map(|g| maq::train::ParamGroup { name: g.name.clone(), lr: 1e-3, weight_decay: 0.0, vars: g.vars.clone() }).collect();
+    let params =
+        groups.iter().map(|g| maq::train::ParamGroup { name: g.name.clone(), lr: 1e-3, weight_decay: 0.0, vars: g.vars.clone() }).collect();
     let mut opt = maq::train::AdamW::new(params, Default::default()).unwrap();
     let b = batch(&cfg, 2);
     // The first step moves LoRA's B off zero; the second step's gradients then reach every A as well.
@@ -219,4 +220,3 @@ fn the_fixture_checkpoint_in_bf16_keeps_its_stored_base_and_acts_like_f32() {
     let stored_head = stored.weights.get(head.dims(), "action_head.model.fc2.weight").unwrap();
     assert_eq!(max_abs(&(head.as_tensor() - stored_head).unwrap()), 0.0, "the released head is the starting point");
 }
-

@@ -72,7 +72,8 @@ fn tiny_hf_checkpoint_reproduces_the_reference_actions_and_tokens() {
     assert_eq!((cfg.chunk_size, cfg.action_dim, cfg.proprio_dim, cfg.llm.vocab_size, cfg.use_film), (3, 4, Some(5), 128, false));
     for (i, instruction) in instructions.iter().enumerate() {
         let want: Vec<u32> = reference[&format!("prompt_ids.{i}")].to_vec1::<i64>().unwrap().into_iter().map(|x| x as u32).collect();
-        let ids = maq_openvla_oft::HfTokenizer::from_file(&checkpoint_dir().join("tokenizer.json")).unwrap().encode_prompt(instruction).unwrap();
+        let ids =
+            maq_openvla_oft::HfTokenizer::from_file(&checkpoint_dir().join("tokenizer.json")).unwrap().encode_prompt(instruction).unwrap();
         assert_eq!(ids, want, "token ids of {instruction:?}");
     }
     // Both samples in one padded batch; the reference ran them one at a time (batch 1, as OFT's eval does).
@@ -99,8 +100,11 @@ fn weights_load_in_the_requested_dtype() {
         assert_eq!(ckpt.statistics.action.mask, vec![true, true, true, false]);
     }
     // 4-d actions: q01/q99 by default (BOUNDS_Q99); min/max (ALOHA's BOUNDS) when asked for.
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(checkpoint_dir().join("dataset_statistics.json")).unwrap()).unwrap();
-    let values = |stat: &str| -> Vec<f32> { json[UNNORM_KEY]["action"][stat].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect() };
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(checkpoint_dir().join("dataset_statistics.json")).unwrap()).unwrap();
+    let values = |stat: &str| -> Vec<f32> {
+        json[UNNORM_KEY]["action"][stat].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect()
+    };
     let ckpt = load_checkpoint(&checkpoint_dir(), &options(false), DType::F32, &Device::Cpu).unwrap();
     assert_eq!((ckpt.statistics.normalization, &ckpt.statistics.action.low), (BoundsNormalization::Quantiles, &values("q01")));
     let min_max = HfLoadOptions { normalization: Some(BoundsNormalization::MinMax), ..options(false) };
@@ -324,9 +328,17 @@ fn film_checkpoints_with_bad_keys_are_rejected_with_the_file_and_key() {
         // A LoRA tensor of another kind than PEFT's lora_A / lora_B.
         ("fused_featurizer.blocks.0.block.attn.qkv.lora_B", "fused_featurizer.blocks.0.block.attn.qkv.lora_C", "qkv.lora_C.default.weight"),
         // A vision tensor of the shards that the file lacks (the reference loads the backbone whole from it).
-        ("vision_backbone.fused_featurizer.pos_embed", "vision_backbone.fused_featurizer.pos_embeX", "'vision_backbone.fused_featurizer.pos_embed'"),
+        (
+            "vision_backbone.fused_featurizer.pos_embed",
+            "vision_backbone.fused_featurizer.pos_embeX",
+            "'vision_backbone.fused_featurizer.pos_embed'",
+        ),
         // FiLM's shift bias missing (renamed away).
-        ("vision_backbone.featurizer.blocks.2.shift.bias", "vision_backbone.featurizer.blocks.2.shift.bia2", "missing tensor 'vision_backbone.featurizer.blocks.2.shift.bias'"),
+        (
+            "vision_backbone.featurizer.blocks.2.shift.bias",
+            "vision_backbone.featurizer.blocks.2.shift.bia2",
+            "missing tensor 'vision_backbone.featurizer.blocks.2.shift.bias'",
+        ),
     ] {
         std::fs::write(&pt, &original).unwrap();
         rename_in_pickle(&pt, from, to);

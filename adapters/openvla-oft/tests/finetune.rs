@@ -9,7 +9,7 @@ use maq::trainer::{Trainer, TrainerConfig};
 use maq::{Batch, BatchSource, Mode, Policy};
 use maq_lora::{LoraConfig, TargetModules};
 use maq_openvla_oft::finetune::{is_lora, is_trained_in_full};
-use maq_openvla_oft::{fuse_camera_images, BaseWeights, ByteLevelTokenizer, OftConfig, OftInputs, OftPolicy, OftModel};
+use maq_openvla_oft::{fuse_camera_images, BaseWeights, ByteLevelTokenizer, OftConfig, OftInputs, OftModel, OftPolicy};
 
 mod support;
 use support::identity;
@@ -26,7 +26,9 @@ fn finetunable(cfg: &OftConfig, seed: u64) -> OftPolicy {
 fn batch(cfg: &OftConfig, n: usize, seed: u64) -> Batch {
     let dev = Device::Cpu;
     let s = cfg.dino.image_size;
-    let vals = |len: usize, k: u64| -> Vec<f32> { (0..len).map(|i| (((i as u64 * 7919 + seed * 104729 + k * 31) % 1000) as f32) / 1000.0).collect() };
+    let vals = |len: usize, k: u64| -> Vec<f32> {
+        (0..len).map(|i| (((i as u64 * 7919 + seed * 104729 + k * 31) % 1000) as f32) / 1000.0).collect()
+    };
     let mut b = Batch::new();
     for (k, camera) in cfg.cameras.iter().enumerate() {
         b = b.with(camera.clone(), Tensor::from_vec(vals(n * 3 * s * s, k as u64), (n, 3, s, s), &dev).unwrap());
@@ -35,7 +37,8 @@ fn batch(cfg: &OftConfig, n: usize, seed: u64) -> Batch {
     b = b.with("observation.state", Tensor::from_vec(vals(n * p, 10), (n, p), &dev).unwrap());
     let (k, a) = (cfg.chunk_size, cfg.action_dim);
     b = b.with("action", Tensor::from_vec(vals(n * k * a, 11), (n, k, a), &dev).unwrap().affine(2.0, -1.0).unwrap());
-    b.instructions = (0..n).map(|i| if (i as u64 + seed) % 2 == 0 { "put the bowl on the plate".into() } else { "open the drawer".into() }).collect();
+    b.instructions =
+        (0..n).map(|i| if (i as u64 + seed) % 2 == 0 { "put the bowl on the plate".into() } else { "open the drawer".into() }).collect();
     b
 }
 
@@ -189,9 +192,11 @@ fn merged_weights_reproduce_the_adapted_model_and_a_saved_policy_reloads() {
         }
     }
     let dir = tempfile::tempdir().unwrap();
-    let files = maq_openvla_oft::finetune::write_shards(&dir.path().join("merged"), &tensors.clone().into_iter().collect(), 20_000).unwrap();
+    let files =
+        maq_openvla_oft::finetune::write_shards(&dir.path().join("merged"), &tensors.clone().into_iter().collect(), 20_000).unwrap();
     assert!(files.len() > 2, "small shards: several files plus the index ({files:?})");
-    let index: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("merged/model.safetensors.index.json")).unwrap()).unwrap();
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("merged/model.safetensors.index.json")).unwrap()).unwrap();
     assert_eq!(index["weight_map"].as_object().unwrap().len(), tensors.len());
     let mut reread = HashMap::new();
     for f in files.iter().filter(|f| f.extension().is_some_and(|e| e == "safetensors")) {
@@ -212,7 +217,8 @@ fn merged_weights_reproduce_the_adapted_model_and_a_saved_policy_reloads() {
     // Save: PEFT adapter + trained modules only; reload to the same chunk.
     let saved = dir.path().join("policy");
     policy.save(&saved).unwrap();
-    let adapter: HashMap<String, Tensor> = candle_core::safetensors::load(saved.join("lora_adapter/adapter_model.safetensors"), &Device::Cpu).unwrap();
+    let adapter: HashMap<String, Tensor> =
+        candle_core::safetensors::load(saved.join("lora_adapter/adapter_model.safetensors"), &Device::Cpu).unwrap();
     assert!(adapter.keys().all(|k| k.starts_with("base_model.model.") && is_lora(k)));
     assert!(adapter.contains_key("base_model.model.language_model.model.layers.0.self_attn.q_proj.lora_A.weight"));
     let heads = candle_core::safetensors::load(saved.join("model.safetensors"), &Device::Cpu).unwrap();

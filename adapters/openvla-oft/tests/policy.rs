@@ -6,7 +6,7 @@ use candle_nn::VarMap;
 use maq::{Batch, Mode, Policy};
 use maq_lora::LoraBuilder;
 use maq_openvla_oft::audit::oft_lora_config;
-use maq_openvla_oft::{fuse_camera_images, OftConfig, OftInputs, OftPolicy, OftModel};
+use maq_openvla_oft::{fuse_camera_images, OftConfig, OftInputs, OftModel, OftPolicy};
 
 mod support;
 use support::{identity, maq_tiny};
@@ -56,7 +56,8 @@ fn every_trainable_tensor_gets_a_gradient_and_only_unused_ones_do_not() {
     assert!(!left_out.is_empty());
     for name in left_out {
         assert!(grads.get(data[name].as_tensor()).is_none_or(|g| !nonzero(g)), "{name} is listed unused but gets a gradient");
-        let expected_unused = name.contains(".blocks.2.") || name.contains(".norm.") || name.contains("attn_pool") || name.contains("lm_head");
+        let expected_unused =
+            name.contains(".blocks.2.") || name.contains(".norm.") || name.contains("attn_pool") || name.contains("lm_head");
         assert!(expected_unused, "{name} is left out of training but is not one of the unused tensors");
     }
     let heads: Vec<&String> = groups[1].vars.iter().map(|(n, _)| n).collect();
@@ -191,7 +192,12 @@ fn a_saved_policy_with_bad_weights_is_refused_with_the_tensor_named() {
     edited.insert("extra.weight".into(), Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap());
     edited.insert("action_head.model.fc1.bias".into(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap());
     let e = load_error(&edited);
-    for part in ["model.safetensors", "missing tensor 'action_head.model.fc1.weight'", "unexpected tensor 'extra.weight'", "tensor 'action_head.model.fc1.bias' has shape [3]"] {
+    for part in [
+        "model.safetensors",
+        "missing tensor 'action_head.model.fc1.weight'",
+        "unexpected tensor 'extra.weight'",
+        "tensor 'action_head.model.fc1.bias' has shape [3]",
+    ] {
         assert!(e.contains(part), "'{part}' not in: {e}");
     }
 }

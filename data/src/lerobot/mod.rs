@@ -100,7 +100,11 @@ mod tests {
 
     #[test]
     fn path_templates_fill_as_python_formats_them() {
-        let path = fill_template("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4", &[("chunk_index", 2), ("file_index", 17)], &[("video_key", "observation.images.top")]);
+        let path = fill_template(
+            "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            &[("chunk_index", 2), ("file_index", 17)],
+            &[("video_key", "observation.images.top")],
+        );
         assert_eq!(path.unwrap(), "videos/observation.images.top/chunk-002/file-017.mp4");
         assert_eq!(fill_template("data/{episode_index}.parquet", &[("episode_index", 1234)], &[]).unwrap(), "data/1234.parquet");
         let err = fill_template("data/{episode_chunk:03d}/x.parquet", &[("chunk_index", 0)], &[]).unwrap_err();

@@ -177,8 +177,10 @@ fn chw_shape(name: &str, f: &InfoFeature) -> Result<Vec<usize>> {
 impl LeRobotDataset {
     /// Opens the dataset at `root`, reading its metadata (the frames are read when an episode is asked for).
     pub fn open(root: &Path, options: &LeRobotOptions) -> Result<Self> {
-        let text = std::fs::read_to_string(root.join(INFO)).map_err(|e| invalid(format!("{}: cannot read: {e}", root.join(INFO).display())))?;
-        let info: Info = serde_json::from_str(&text).map_err(|e| invalid(format!("{}: not a LeRobot info.json: {e}", root.join(INFO).display())))?;
+        let text =
+            std::fs::read_to_string(root.join(INFO)).map_err(|e| invalid(format!("{}: cannot read: {e}", root.join(INFO).display())))?;
+        let info: Info =
+            serde_json::from_str(&text).map_err(|e| invalid(format!("{}: not a LeRobot info.json: {e}", root.join(INFO).display())))?;
         if info.codebase_version != "v3.0" {
             return Err(invalid(format!(
                 "{}: codebase_version is '{}'; maq reads LeRobot v3.0 datasets (convert older ones with LeRobot's convert_dataset_v21_to_v30)",
@@ -191,13 +193,20 @@ impl LeRobotDataset {
         }
         if let Some(wanted) = &options.features {
             if let Some(missing) = wanted.iter().find(|w| !info.features.contains_key(*w)) {
-                return Err(invalid(format!("{}: no feature '{missing}' (features: {:?})", root.join(INFO).display(), info.features.keys().collect::<Vec<_>>())));
+                return Err(invalid(format!(
+                    "{}: no feature '{missing}' (features: {:?})",
+                    root.join(INFO).display(),
+                    info.features.keys().collect::<Vec<_>>()
+                )));
             }
         }
         let mut features = Vec::new();
         let mut storage = Vec::new();
         for (name, f) in &info.features {
-            if !matches!(f.dtype.as_str(), "float32" | "float64" | "int64" | "int32" | "int16" | "int8" | "uint8" | "bool" | "string" | "image" | "video") {
+            if !matches!(
+                f.dtype.as_str(),
+                "float32" | "float64" | "int64" | "int32" | "int16" | "int8" | "uint8" | "bool" | "string" | "image" | "video"
+            ) {
                 return Err(invalid(format!("{INFO}: feature '{name}' has unknown dtype '{}'", f.dtype)));
             }
             if FRAME_COLUMNS.contains(&name.as_str()) || options.features.as_ref().is_some_and(|w| !w.contains(name)) {
@@ -208,7 +217,9 @@ impl LeRobotDataset {
                 "image" => (chw_shape(name, f)?, Storage::Image),
                 "video" => (chw_shape(name, f)?, Storage::Video),
                 "string" => return Err(invalid(format!("{INFO}: feature '{name}' is a string; maq reads numbers and images"))),
-                _ if kind == FeatureKind::Visual => return Err(invalid(format!("{INFO}: camera '{name}' has dtype {}, expected image or video", f.dtype))),
+                _ if kind == FeatureKind::Visual => {
+                    return Err(invalid(format!("{INFO}: camera '{name}' has dtype {}, expected image or video", f.dtype)))
+                }
                 _ => (f.shape.clone(), Storage::Vector),
             };
             if matches!(store, Storage::Video) && !cfg!(feature = "video") {
@@ -226,7 +237,8 @@ impl LeRobotDataset {
 
         let tasks_path = root.join(TASKS);
         let tasks = read_tasks(&tasks_path)?;
-        let video_keys: Vec<String> = features.iter().zip(&storage).filter(|(_, s)| matches!(s, Storage::Video)).map(|(f, _)| f.name.clone()).collect();
+        let video_keys: Vec<String> =
+            features.iter().zip(&storage).filter(|(_, s)| matches!(s, Storage::Video)).map(|(f, _)| f.name.clone()).collect();
         let episodes = read_episodes(root, &info, &video_keys)?;
         Ok(Self { root: root.to_path_buf(), features, storage, fps: info.fps, tasks, episodes, cache: Mutex::new(VecDeque::new()) })
     }
@@ -264,7 +276,11 @@ impl LeRobotDataset {
                 }
                 let at = |col: &str| format!("{}: episode {e}, frame {frames}, column '{col}'", path.display());
                 if as_i64(&row[1]) != Some(frames as i64) {
-                    return Err(invalid(format!("{}: frame_index is {}, expected {frames} (frames out of order or missing)", at("frame_index"), row[1])));
+                    return Err(invalid(format!(
+                        "{}: frame_index is {}, expected {frames} (frames out of order or missing)",
+                        at("frame_index"),
+                        row[1]
+                    )));
                 }
                 if frames == 0 {
                     task_index = Some(as_i64(&row[2]).ok_or_else(|| invalid(format!("{}: not an integer: {}", at("task_index"), row[2])))?);
@@ -275,7 +291,8 @@ impl LeRobotDataset {
                     match self.storage[i] {
                         Storage::Vector => {
                             let want: usize = f.shape.iter().product();
-                            let n = push_vector(field, &mut values[i]).ok_or_else(|| invalid(format!("{}: not numbers: {field}", at(&f.name))))?;
+                            let n = push_vector(field, &mut values[i])
+                                .ok_or_else(|| invalid(format!("{}: not numbers: {field}", at(&f.name))))?;
                             if n != want {
                                 return Err(invalid(format!("{}: {n} values, info.json shape {:?} says {want}", at(&f.name), f.shape)));
                             }
@@ -300,7 +317,10 @@ impl LeRobotDataset {
             out.push((f.name.clone(), v));
         }
         let task_index = task_index.expect("an episode with frames has a first frame");
-        let task = self.tasks.get(&task_index).ok_or_else(|| invalid(format!("{}: episode {e}: task_index {task_index} is not in {TASKS}", path.display())))?;
+        let task = self
+            .tasks
+            .get(&task_index)
+            .ok_or_else(|| invalid(format!("{}: episode {e}: task_index {task_index} is not in {TASKS}", path.display())))?;
         // maq writes episodes without a task under the empty task string.
         let task = (!task.is_empty()).then(|| task.clone());
         Ok(Episode { frames, task, stages: None, values: out })
@@ -309,7 +329,8 @@ impl LeRobotDataset {
     #[cfg(feature = "video")]
     fn load_video(&self, e: usize, f: &Feature) -> Result<Vec<u8>> {
         let (path, from) = &self.episodes[e].videos[&f.name];
-        crate::video::decode(path, *from, self.episodes[e].length, self.fps, f.shape[1], f.shape[2]).map_err(|m| invalid(format!("episode {e}, feature '{}': {m}", f.name)))
+        crate::video::decode(path, *from, self.episodes[e].length, self.fps, f.shape[1], f.shape[2])
+            .map_err(|m| invalid(format!("episode {e}, feature '{}': {m}", f.name)))
     }
 
     #[cfg(not(feature = "video"))]
@@ -357,18 +378,31 @@ fn read_episodes(root: &Path, info: &Info, video_keys: &[String]) -> Result<Vec<
     let mut found: Vec<(i64, PathBuf, EpisodeMeta)> = Vec::new();
     for file in &files {
         for (r, row) in read_rows(file, &names)?.into_iter().enumerate() {
-            let int = |c: usize| as_i64(&row[c]).ok_or_else(|| invalid(format!("{}: row {r}, column '{}': not an integer: {}", file.display(), names[c], row[c])));
+            let int = |c: usize| {
+                as_i64(&row[c])
+                    .ok_or_else(|| invalid(format!("{}: row {r}, column '{}': not an integer: {}", file.display(), names[c], row[c])))
+            };
             let (index, length) = (int(0)?, int(1)?);
             if length <= 0 {
                 return Err(invalid(format!("{}: episode {index} has length {length}", file.display())));
             }
-            let data_file = root.join(fill_template(&info.data_path, &[("chunk_index", int(2)?), ("file_index", int(3)?), ("episode_index", index)], &[])?);
+            let data_file = root.join(fill_template(
+                &info.data_path,
+                &[("chunk_index", int(2)?), ("file_index", int(3)?), ("episode_index", index)],
+                &[],
+            )?);
             let mut videos = HashMap::new();
             for (k, key) in video_keys.iter().enumerate() {
                 let c = 4 + 3 * k;
-                let template = info.video_path.as_deref().ok_or_else(|| invalid(format!("{INFO}: video feature '{key}' but no video_path")))?;
-                let path = root.join(fill_template(template, &[("chunk_index", int(c)?), ("file_index", int(c + 1)?), ("episode_index", index)], &[("video_key", key)])?);
-                let from = as_f64(&row[c + 2]).ok_or_else(|| invalid(format!("{}: row {r}, column '{}': not a number", file.display(), names[c + 2])))?;
+                let template =
+                    info.video_path.as_deref().ok_or_else(|| invalid(format!("{INFO}: video feature '{key}' but no video_path")))?;
+                let path = root.join(fill_template(
+                    template,
+                    &[("chunk_index", int(c)?), ("file_index", int(c + 1)?), ("episode_index", index)],
+                    &[("video_key", key)],
+                )?);
+                let from = as_f64(&row[c + 2])
+                    .ok_or_else(|| invalid(format!("{}: row {r}, column '{}': not a number", file.display(), names[c + 2])))?;
                 videos.insert(key.clone(), (path, from));
             }
             found.push((index, file.clone(), EpisodeMeta { length: length as usize, data_file, videos }));
@@ -378,7 +412,11 @@ fn read_episodes(root: &Path, info: &Info, video_keys: &[String]) -> Result<Vec<
     for (expected, (index, file, _)) in found.iter().enumerate() {
         if *index != expected as i64 {
             let what = if *index < expected as i64 { "appears twice" } else { "follows a gap" };
-            return Err(invalid(format!("{}: episode index {index} {what}: expected episode {expected} (episodes must be numbered 0..{})", file.display(), found.len())));
+            return Err(invalid(format!(
+                "{}: episode index {index} {what}: expected episode {expected} (episodes must be numbered 0..{})",
+                file.display(),
+                found.len()
+            )));
         }
     }
     Ok(found.into_iter().map(|(_, _, m)| m).collect())

@@ -31,13 +31,27 @@ enum Column {
 }
 
 fn leaf(name: &str, physical: Physical, logical: Option<LogicalType>) -> Arc<Type> {
-    Arc::new(Type::primitive_type_builder(name, physical).with_repetition(Repetition::OPTIONAL).with_logical_type(logical).build().expect("valid leaf"))
+    Arc::new(
+        Type::primitive_type_builder(name, physical)
+            .with_repetition(Repetition::OPTIONAL)
+            .with_logical_type(logical)
+            .build()
+            .expect("valid leaf"),
+    )
 }
 
 /// The three-level LIST layout pyarrow writes: `optional group name (LIST) { repeated group list { element } }`.
 fn list(name: &str, element: Arc<Type>) -> Arc<Type> {
-    let items = Type::group_type_builder("list").with_repetition(Repetition::REPEATED).with_fields(vec![element]).build().expect("valid list");
-    Arc::new(Type::group_type_builder(name).with_repetition(Repetition::OPTIONAL).with_logical_type(Some(LogicalType::List)).with_fields(vec![Arc::new(items)]).build().expect("valid list"))
+    let items =
+        Type::group_type_builder("list").with_repetition(Repetition::REPEATED).with_fields(vec![element]).build().expect("valid list");
+    Arc::new(
+        Type::group_type_builder(name)
+            .with_repetition(Repetition::OPTIONAL)
+            .with_logical_type(Some(LogicalType::List))
+            .with_fields(vec![Arc::new(items)])
+            .build()
+            .expect("valid list"),
+    )
 }
 
 impl Column {
@@ -49,7 +63,10 @@ impl Column {
             Column::Image(_) => Arc::new(
                 Type::group_type_builder(name)
                     .with_repetition(Repetition::OPTIONAL)
-                    .with_fields(vec![leaf("bytes", Physical::BYTE_ARRAY, None), leaf("path", Physical::BYTE_ARRAY, Some(LogicalType::String))])
+                    .with_fields(vec![
+                        leaf("bytes", Physical::BYTE_ARRAY, None),
+                        leaf("path", Physical::BYTE_ARRAY, Some(LogicalType::String)),
+                    ])
                     .build()
                     .expect("valid struct"),
             ),
@@ -180,7 +197,8 @@ pub fn write_lerobot(dir: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
     let name = dir.file_name().ok_or_else(|| invalid(format!("{}: not a directory name", dir.display())))?;
     let tmp = dir.with_file_name(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
-    let result = write_into(&tmp, dataset).and_then(|()| std::fs::rename(&tmp, dir).map_err(|e| invalid(format!("{}: cannot move into place: {e}", dir.display()))));
+    let result = write_into(&tmp, dataset)
+        .and_then(|()| std::fs::rename(&tmp, dir).map_err(|e| invalid(format!("{}: cannot move into place: {e}", dir.display()))));
     if result.is_err() {
         let _ = std::fs::remove_dir_all(&tmp);
     }
@@ -224,7 +242,12 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
         let n = ep.frames;
         let mut columns = Vec::new();
         for f in &features {
-            let values = &ep.values.iter().find(|(name, _)| *name == f.name).ok_or_else(|| invalid(format!("episode {e} lacks feature '{}'", f.name)))?.1;
+            let values = &ep
+                .values
+                .iter()
+                .find(|(name, _)| *name == f.name)
+                .ok_or_else(|| invalid(format!("episode {e} lacks feature '{}'", f.name)))?
+                .1;
             columns.push(if f.kind == FeatureKind::Visual {
                 Column::Image((0..n).map(|k| frame_png(values, k, &f.shape)).collect::<Result<_>>()?)
             } else {
@@ -233,7 +256,11 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
                     FrameValues::U8(v) => v.iter().map(|x| *x as f32).collect(),
                 };
                 // LeRobot stores shape-[1] features as plain numbers (datasets.Value), longer ones as lists.
-                if f.shape == [1] { Column::F32(v) } else { Column::F32List(v, f.shape[0]) }
+                if f.shape == [1] {
+                    Column::F32(v)
+                } else {
+                    Column::F32List(v, f.shape[0])
+                }
             });
         }
         let task = tasks[&ep.task.clone().unwrap_or_default()];
@@ -260,9 +287,19 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
         to_index.push(from);
     }
     let count = lengths.len();
-    let episode_names: Vec<String> = ["episode_index", "tasks", "length", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index", "meta/episodes/chunk_index", "meta/episodes/file_index"]
-        .map(String::from)
-        .to_vec();
+    let episode_names: Vec<String> = [
+        "episode_index",
+        "tasks",
+        "length",
+        "data/chunk_index",
+        "data/file_index",
+        "dataset_from_index",
+        "dataset_to_index",
+        "meta/episodes/chunk_index",
+        "meta/episodes/file_index",
+    ]
+    .map(String::from)
+    .to_vec();
     let columns = vec![
         Column::I64(index),
         Column::StrList(ep_tasks),

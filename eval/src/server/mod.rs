@@ -194,7 +194,9 @@ impl PolicyServer {
         }
         let timeouts = [config.handshake_timeout, config.frame_timeout].into_iter().chain(config.idle_timeout);
         if timeouts.chain(config.evict_idle_after).any(|t| t.is_zero()) {
-            return Err(ServerError::Config("the handshake, frame, idle and eviction timeouts must be positive (None turns the last two off)".into()));
+            return Err(ServerError::Config(
+                "the handshake, frame, idle and eviction timeouts must be positive (None turns the last two off)".into(),
+            ));
         }
         let (execution, rows) = match config.execution {
             None => ("chunk".to_string(), chunk_size),
@@ -217,7 +219,8 @@ impl PolicyServer {
         entries.push(("max_message_size".into(), (config.max_message_size as u64).into()));
         let metadata = rmpv::Value::Map(entries);
         let mut metadata_frame = Vec::new();
-        rmpv::encode::write_value(&mut metadata_frame, &metadata).map_err(|e| ServerError::Config(format!("cannot encode the metadata: {e}")))?;
+        rmpv::encode::write_value(&mut metadata_frame, &metadata)
+            .map_err(|e| ServerError::Config(format!("cannot encode the metadata: {e}")))?;
         // (host, port) rather than "host:port", so that IPv6 literals such as ::1 work too.
         let listener = TcpListener::bind((config.host.as_str(), config.port))
             .map_err(|source| ServerError::Bind { addr: format!("{}:{}", config.host, config.port), source })?;
@@ -271,7 +274,10 @@ impl PolicyServer {
                     };
                     if evicted {
                         stats.evicted += 1;
-                        self.shared.log(&format!("{peer}: all {} slots taken: closing the connection idle longest", self.shared.config.max_connections));
+                        self.shared.log(&format!(
+                            "{peer}: all {} slots taken: closing the connection idle longest",
+                            self.shared.config.max_connections
+                        ));
                     }
                     let shared = self.shared.clone();
                     let slot = state.clone();
@@ -314,7 +320,12 @@ fn new_executor(e: Execution, chunk_size: usize) -> Result<Box<dyn ChunkExecutor
 
 /// Reads an HTTP request head (through the blank line) within `timeout`; returns it and any bytes read
 /// past it. Gives up when the server shuts down or the connection's slot is given away.
-fn read_http_head(stream: &mut TcpStream, shutdown: &ShutdownHandle, timeout: Duration, slot: Option<&ConnState>) -> std::io::Result<(Vec<u8>, Vec<u8>)> {
+fn read_http_head(
+    stream: &mut TcpStream,
+    shutdown: &ShutdownHandle,
+    timeout: Duration,
+    slot: Option<&ConnState>,
+) -> std::io::Result<(Vec<u8>, Vec<u8>)> {
     let started = Instant::now();
     let mut buf = Vec::with_capacity(1024);
     let mut chunk = [0u8; 4096];
@@ -327,7 +338,10 @@ fn read_http_head(stream: &mut TcpStream, shutdown: &ShutdownHandle, timeout: Du
             return Err(std::io::Error::new(ErrorKind::InvalidData, format!("HTTP request head over {MAX_HTTP_HEAD} bytes")));
         }
         if started.elapsed() > timeout || shutdown.is_shutdown() || slot.is_some_and(|s| s.evicted()) {
-            return Err(std::io::Error::new(ErrorKind::TimedOut, format!("no complete HTTP request within {:.1} s", started.elapsed().as_secs_f64())));
+            return Err(std::io::Error::new(
+                ErrorKind::TimedOut,
+                format!("no complete HTTP request within {:.1} s", started.elapsed().as_secs_f64()),
+            ));
         }
         match stream.read(&mut chunk) {
             Ok(0) => return Err(std::io::Error::new(ErrorKind::UnexpectedEof, "closed before the HTTP request ended")),
@@ -339,7 +353,8 @@ fn read_http_head(stream: &mut TcpStream, shutdown: &ShutdownHandle, timeout: Du
 }
 
 fn http_response(stream: &mut TcpStream, status: &str, body: &str) {
-    let response = format!("HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
+    let response =
+        format!("HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
     let _ = stream.write_all(response.as_bytes());
     let _ = stream.flush();
 }
@@ -418,7 +433,11 @@ impl Shared {
     /// it returns the socket and the bytes read past the request.
     fn handshake(&self, mut stream: TcpStream, peer: SocketAddr, slot: &ConnState) -> Option<(TcpStream, Vec<u8>)> {
         // Accepted sockets may inherit the listener's non-blocking mode on some platforms.
-        let setup = stream.set_nonblocking(false).and_then(|_| stream.set_nodelay(true)).and_then(|_| stream.set_read_timeout(Some(POLL))).and_then(|_| stream.set_write_timeout(Some(WRITE_TIMEOUT)));
+        let setup = stream
+            .set_nonblocking(false)
+            .and_then(|_| stream.set_nodelay(true))
+            .and_then(|_| stream.set_read_timeout(Some(POLL)))
+            .and_then(|_| stream.set_write_timeout(Some(WRITE_TIMEOUT)));
         if let Err(e) = setup {
             self.log(&format!("{peer}: socket setup failed: {e}"));
             return None;
@@ -436,14 +455,20 @@ impl Shared {
             http_response(&mut stream, "400 Bad Request", "not an HTTP request\n");
             return None;
         }
-        let header = |name: &str| request.headers.iter().find(|h| h.name.eq_ignore_ascii_case(name)).map(|h| String::from_utf8_lossy(h.value).to_string());
+        let header = |name: &str| {
+            request.headers.iter().find(|h| h.name.eq_ignore_ascii_case(name)).map(|h| String::from_utf8_lossy(h.value).to_string())
+        };
         if request.method == Some("GET") && request.path == Some("/healthz") {
             http_response(&mut stream, "200 OK", "OK\n");
             return None;
         }
         let upgrade = header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket"));
         let Some(key) = header("sec-websocket-key").filter(|_| upgrade && request.method == Some("GET")) else {
-            http_response(&mut stream, "426 Upgrade Required", "this is an openpi websocket policy server: connect with a websocket client, or GET /healthz\n");
+            http_response(
+                &mut stream,
+                "426 Upgrade Required",
+                "this is an openpi websocket policy server: connect with a websocket client, or GET /healthz\n",
+            );
             return None;
         };
         if header("sec-websocket-version").as_deref() != Some("13") {
@@ -451,7 +476,9 @@ impl Shared {
             return None;
         }
         let accept = tungstenite::handshake::derive_accept_key(key.trim().as_bytes());
-        let response = format!("HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n\r\n");
+        let response = format!(
+            "HTTP/1.1 101 Switching Protocols\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Accept: {accept}\r\n\r\n"
+        );
         stream.write_all(response.as_bytes()).ok()?;
         Some((stream, rest))
     }
@@ -466,7 +493,8 @@ impl Shared {
 
     fn connection(&self, stream: TcpStream, peer: SocketAddr, slot: &ConnState) {
         let Some((stream, rest)) = self.handshake(stream, peer, slot) else { return };
-        let stream = FrameStream::new(stream, rest, self.budget.clone()).with_message_deadline(self.config.frame_timeout * WHOLE_REQUEST_TIMEOUTS);
+        let stream =
+            FrameStream::new(stream, rest, self.budget.clone()).with_message_deadline(self.config.frame_timeout * WHOLE_REQUEST_TIMEOUTS);
         let ws = self.websocket(stream);
         self.log(&format!("{peer}: connected"));
         let (mut ws, end) = self.requests(ws, slot);
@@ -540,7 +568,9 @@ impl Shared {
         loop {
             let frame = match ws.read() {
                 Ok(Message::Binary(bytes)) => bytes,
-                Ok(Message::Text(_)) => return (ws, End::Error("requests are msgpack in binary frames, not text".into(), CloseCode::Error)),
+                Ok(Message::Text(_)) => {
+                    return (ws, End::Error("requests are msgpack in binary frames, not text".into(), CloseCode::Error))
+                }
                 Ok(Message::Close(_)) => {
                     // Reading on sends tungstenite's close reply and ends with ConnectionClosed.
                     while ws.read().is_ok() {}
@@ -559,10 +589,15 @@ impl Shared {
                     continue;
                 }
                 Err(tungstenite::Error::Capacity(e)) => {
-                    let message = format!("request too large ({e}); the server accepts up to {} bytes (--max-message-size)", self.config.max_message_size);
+                    let message = format!(
+                        "request too large ({e}); the server accepts up to {} bytes (--max-message-size)",
+                        self.config.max_message_size
+                    );
                     return (ws, End::Error(message, CloseCode::Size));
                 }
-                Err(tungstenite::Error::Protocol(e)) => return (ws, End::Error(format!("websocket protocol error: {e}"), CloseCode::Protocol)),
+                Err(tungstenite::Error::Protocol(e)) => {
+                    return (ws, End::Error(format!("websocket protocol error: {e}"), CloseCode::Protocol))
+                }
                 Err(_) => return (ws, End::Gone),
             };
             slot.set_busy(true);
@@ -595,7 +630,12 @@ impl Shared {
     }
 
     /// Decodes one request, runs the policy and encodes the reply.
-    fn reply(&self, frame: &[u8], executor: &mut Option<Box<dyn ChunkExecutor + Send>>, prev_total_ms: Option<f64>) -> Result<Vec<u8>, String> {
+    fn reply(
+        &self,
+        frame: &[u8],
+        executor: &mut Option<Box<dyn ChunkExecutor + Send>>,
+        prev_total_ms: Option<f64>,
+    ) -> Result<Vec<u8>, String> {
         let started = Instant::now();
         let value = msgpack::decode(frame).map_err(|e| format!("the request is not msgpack: {e}"))?;
         let request = parse_request(&value, &self.inputs, &self.config.cameras)?;

@@ -315,7 +315,12 @@ pub fn ndarray<'a>(value: &Value<'a>, key: &str) -> Result<Option<NdArray<'a>>, 
     };
     let expected = shape.iter().try_fold(dtype.size(), |acc, d| acc.checked_mul(*d));
     if expected != Some(data.len()) {
-        return Err(format!("'{key}': shape {shape:?} of {} needs {} bytes of data, got {}", dtype.numpy(), expected.map_or("too many".into(), |n| n.to_string()), data.len()));
+        return Err(format!(
+            "'{key}': shape {shape:?} of {} needs {} bytes of data, got {}",
+            dtype.numpy(),
+            expected.map_or("too many".into(), |n| n.to_string()),
+            data.len()
+        ));
     }
     Ok(Some(NdArray { dtype, shape, data }))
 }
@@ -346,7 +351,8 @@ mod tests {
     use super::*;
 
     /// REFERENCE §4: `msgpack_numpy.packb({"state": np.zeros(2, np.float32)})`.
-    const OPENPI_STATE: &str = "81a5737461746584c40b5f5f6e6461727261795f5fc3c40464617461c4080000000000000000c4056474797065a33c6634c40573686170659102";
+    const OPENPI_STATE: &str =
+        "81a5737461746584c40b5f5f6e6461727261795f5fc3c40464617461c4080000000000000000c4056474797065a33c6634c40573686170659102";
 
     fn hex(s: &str) -> Vec<u8> {
         (0..s.len()).step_by(2).map(|i| u8::from_str_radix(&s[i..i + 2], 16).unwrap()).collect()

@@ -34,7 +34,8 @@ pub struct CameraMap(pub Vec<(String, String)>);
 impl CameraMap {
     /// Parses `cam_high=observation.images.top` (repeatable on the command line).
     pub fn parse_entry(s: &str) -> Result<(String, String), String> {
-        let (cam, feature) = s.split_once('=').ok_or_else(|| format!("camera mapping '{s}' is not CAM=FEATURE (e.g. cam_high=observation.images.top)"))?;
+        let (cam, feature) =
+            s.split_once('=').ok_or_else(|| format!("camera mapping '{s}' is not CAM=FEATURE (e.g. cam_high=observation.images.top)"))?;
         if cam.is_empty() || feature.is_empty() {
             return Err(format!("camera mapping '{s}' has an empty side"));
         }
@@ -52,7 +53,8 @@ impl CameraMap {
             }
         }
         if !self.0.iter().any(|(c, _)| c == "cam_high") {
-            let top = cameras.iter().find(|f| f.name == "observation.images.top").or(if cameras.len() == 1 { cameras.first() } else { None });
+            let top =
+                cameras.iter().find(|f| f.name == "observation.images.top").or(if cameras.len() == 1 { cameras.first() } else { None });
             if let Some(top) = top {
                 self.0.push(("cam_high".into(), top.name.clone()));
             }
@@ -209,17 +211,22 @@ pub fn parse_request(request: &Value, inputs: &[Feature], cameras: &CameraMap) -
                 instructions.push(s.to_string());
                 continue;
             }
-            ("reset" | "prompt", other) => return Err(format!("'{key}' is {}, expected {}", other.kind(), if key == "reset" { "a bool" } else { "a string" })),
+            ("reset" | "prompt", other) => {
+                return Err(format!("'{key}' is {}, expected {}", other.kind(), if key == "reset" { "a bool" } else { "a string" }))
+            }
             _ => {}
         }
-        let feature = resolve(&key, inputs, cameras).ok_or_else(|| format!("unknown observation key '{key}'; this policy reads {}", describe_inputs(inputs, cameras)))?;
+        let feature = resolve(&key, inputs, cameras)
+            .ok_or_else(|| format!("unknown observation key '{key}'; this policy reads {}", describe_inputs(inputs, cameras)))?;
         if let Some((other, _)) = found.get(feature.name.as_str()) {
             return Err(format!("'{key}' and '{other}' both name {}; send it once", feature.name));
         }
         let tensor = match feature.kind {
             FeatureKind::Visual => {
-                let a = ndarray(value, &key)?.ok_or_else(|| format!("'{key}' is {}, expected an image array (msgpack-numpy ndarray)", value.kind()))?;
-                Tensor::from_vec(image_chw(&a, &key, feature)?, (1, feature.shape[0], feature.shape[1], feature.shape[2]), &Device::Cpu).map_err(|e| e.to_string())?
+                let a = ndarray(value, &key)?
+                    .ok_or_else(|| format!("'{key}' is {}, expected an image array (msgpack-numpy ndarray)", value.kind()))?;
+                Tensor::from_vec(image_chw(&a, &key, feature)?, (1, feature.shape[0], feature.shape[1], feature.shape[2]), &Device::Cpu)
+                    .map_err(|e| e.to_string())?
             }
             _ => {
                 let dim: usize = feature.shape.iter().product();
@@ -231,14 +238,20 @@ pub fn parse_request(request: &Value, inputs: &[Feature], cameras: &CameraMap) -
                         ((0..a.len()).map(|i| a.get_f32(i)).collect::<Vec<f32>>(), a.shape.clone())
                     }
                     None => {
-                        let v = number_list(value, &key)?.ok_or_else(|| format!("'{key}' is {}, expected an array of {dim} numbers", value.kind()))?;
+                        let v = number_list(value, &key)?
+                            .ok_or_else(|| format!("'{key}' is {}, expected an array of {dim} numbers", value.kind()))?;
                         let n = v.len();
                         (v, vec![n])
                     }
                 };
                 let squeezed: &[usize] = if shape.len() == feature.shape.len() + 1 && shape[0] == 1 { &shape[1..] } else { &shape };
                 if squeezed != feature.shape.as_slice() {
-                    return Err(format!("'{key}' has shape {}; the policy's {} needs {}", shape_str(&shape), feature.name, shape_str(&feature.shape)));
+                    return Err(format!(
+                        "'{key}' has shape {}; the policy's {} needs {}",
+                        shape_str(&shape),
+                        feature.name,
+                        shape_str(&feature.shape)
+                    ));
                 }
                 if let Some(i) = values.iter().position(|v| !v.is_finite()) {
                     return Err(format!("'{key}' holds a non-finite value at index {i}"));
@@ -250,7 +263,8 @@ pub fn parse_request(request: &Value, inputs: &[Feature], cameras: &CameraMap) -
         };
         found.insert(feature.name.as_str(), (key.clone(), tensor));
     }
-    let missing: Vec<&Feature> = inputs.iter().filter(|f| f.kind != FeatureKind::Language && !found.contains_key(f.name.as_str())).collect();
+    let missing: Vec<&Feature> =
+        inputs.iter().filter(|f| f.kind != FeatureKind::Language && !found.contains_key(f.name.as_str())).collect();
     if !missing.is_empty() {
         let names: Vec<&str> = missing.iter().map(|f| f.name.as_str()).collect();
         return Err(format!("the observation lacks {names:?}; this policy reads {}", describe_inputs(inputs, cameras)));
@@ -320,11 +334,15 @@ mod tests {
         let cams = CameraMap::default().with_defaults(&inputs).unwrap();
         let state: Vec<u8> = [0f32; 3].iter().flat_map(|v| v.to_le_bytes()).collect();
         let img = vec![0u8; 3 * 5 * 5];
-        let req = Value::Map(vec![(Value::Str("state"), arr("<f4", &[3], &state)), (Value::Str("images.cam_high"), arr("|u1", &[5, 5, 3], &img))]);
+        let req = Value::Map(vec![
+            (Value::Str("state"), arr("<f4", &[3], &state)),
+            (Value::Str("images.cam_high"), arr("|u1", &[5, 5, 3], &img)),
+        ]);
         let e = parse_request(&req, &inputs, &cams).unwrap_err();
         assert!(e.contains("'images.cam_high'") && e.contains("(5, 5, 3)") && e.contains("(3, 2, 4)") && e.contains("(2, 4, 3)"), "{e}");
 
-        let req = Value::Map(vec![(Value::Str("state"), arr("<f4", &[3], &state)), (Value::Str("images.cam_low"), arr("|u1", &[5, 5, 3], &img))]);
+        let req =
+            Value::Map(vec![(Value::Str("state"), arr("<f4", &[3], &state)), (Value::Str("images.cam_low"), arr("|u1", &[5, 5, 3], &img))]);
         let e = parse_request(&req, &inputs, &cams).unwrap_err();
         assert!(e.contains("unknown observation key 'images.cam_low'") && e.contains("images.cam_high"), "{e}");
 
@@ -337,7 +355,8 @@ mod tests {
         let e = parse_request(&req, &inputs, &cams).unwrap_err();
         assert!(e.contains("'observation.state' has shape (2)") && e.contains("needs (3)"), "{e}");
 
-        let req = Value::Map(vec![(Value::Str("state"), arr("<f4", &[3], &state)), (Value::Str("observation.state"), arr("<f4", &[3], &state))]);
+        let req =
+            Value::Map(vec![(Value::Str("state"), arr("<f4", &[3], &state)), (Value::Str("observation.state"), arr("<f4", &[3], &state))]);
         assert!(parse_request(&req, &inputs, &cams).unwrap_err().contains("both name observation.state"));
         assert!(parse_request(&Value::Int(3), &inputs, &cams).unwrap_err().contains("expected a map"));
     }
@@ -345,7 +364,10 @@ mod tests {
     #[test]
     fn camera_maps_are_checked_against_the_policy() {
         let inputs = features();
-        assert_eq!(CameraMap::parse_entry("images.cam_left=observation.images.top").unwrap(), ("cam_left".into(), "observation.images.top".into()));
+        assert_eq!(
+            CameraMap::parse_entry("images.cam_left=observation.images.top").unwrap(),
+            ("cam_left".into(), "observation.images.top".into())
+        );
         assert!(CameraMap::parse_entry("cam_left").is_err());
         let e = CameraMap(vec![("cam_high".into(), "observation.images.wrist".into())]).with_defaults(&inputs).unwrap_err();
         assert!(e.contains("no camera 'observation.images.wrist'"), "{e}");

@@ -57,53 +57,89 @@ fn above(env: &Env, b: usize, jitter: [f64; 2]) -> [f64; 3] {
 }
 
 const TRANSFER: &[Segment] = &[
-    Segment { stage: "approach", steps: 30, goal: |env, cmd, p| {
-        let mut c = *cmd;
-        set_arm(&mut c, RIGHT, above(env, 0, p.approach_jitter[RIGHT]), 1.0);
-        set_arm(&mut c, LEFT, add(p.meet, [-0.12, 0.0, 0.0]), 1.0);
-        c
-    } },
-    Segment { stage: "grasp", steps: 15, goal: |env, cmd, p| {
-        let mut c = *cmd;
-        set_arm(&mut c, RIGHT, add(env.bodies[0].pos, p.grasp_jitter[RIGHT]), 1.0);
-        c
-    } },
-    Segment { stage: "grasp", steps: 8, goal: |_, cmd, _| {
-        let mut c = *cmd;
-        c[RIGHT * ARM_DIM + 3] = 0.0;
-        c
-    } },
-    Segment { stage: "lift", steps: 15, goal: |_, cmd, p| {
-        let mut c = *cmd;
-        c[RIGHT * ARM_DIM + 2] = p.meet[2];
-        c
-    } },
-    Segment { stage: "hand-over", steps: 30, goal: |env, cmd, p| {
-        let mut c = *cmd;
-        set_arm(&mut c, RIGHT, effector_for(env, RIGHT, 0, p.meet), 0.0);
-        c
-    } },
-    Segment { stage: "hand-over", steps: 15, goal: |env, cmd, p| {
-        let mut c = *cmd;
-        set_arm(&mut c, LEFT, add(env.bodies[0].pos, add([-0.01, 0.0, 0.0], p.grasp_jitter[LEFT])), 1.0);
-        c
-    } },
-    Segment { stage: "transfer", steps: 8, goal: |_, cmd, _| {
-        let mut c = *cmd;
-        c[LEFT * ARM_DIM + 3] = 0.0;
-        c
-    } },
-    Segment { stage: "release", steps: 8, goal: |_, cmd, _| {
-        let mut c = *cmd;
-        c[RIGHT * ARM_DIM + 3] = 1.0;
-        c
-    } },
-    Segment { stage: "retreat", steps: 20, goal: |_, cmd, _| {
-        let mut c = *cmd;
-        set_arm(&mut c, RIGHT, HOME[RIGHT], 1.0);
-        c[LEFT * ARM_DIM] -= 0.05;
-        c
-    } },
+    Segment {
+        stage: "approach",
+        steps: 30,
+        goal: |env, cmd, p| {
+            let mut c = *cmd;
+            set_arm(&mut c, RIGHT, above(env, 0, p.approach_jitter[RIGHT]), 1.0);
+            set_arm(&mut c, LEFT, add(p.meet, [-0.12, 0.0, 0.0]), 1.0);
+            c
+        },
+    },
+    Segment {
+        stage: "grasp",
+        steps: 15,
+        goal: |env, cmd, p| {
+            let mut c = *cmd;
+            set_arm(&mut c, RIGHT, add(env.bodies[0].pos, p.grasp_jitter[RIGHT]), 1.0);
+            c
+        },
+    },
+    Segment {
+        stage: "grasp",
+        steps: 8,
+        goal: |_, cmd, _| {
+            let mut c = *cmd;
+            c[RIGHT * ARM_DIM + 3] = 0.0;
+            c
+        },
+    },
+    Segment {
+        stage: "lift",
+        steps: 15,
+        goal: |_, cmd, p| {
+            let mut c = *cmd;
+            c[RIGHT * ARM_DIM + 2] = p.meet[2];
+            c
+        },
+    },
+    Segment {
+        stage: "hand-over",
+        steps: 30,
+        goal: |env, cmd, p| {
+            let mut c = *cmd;
+            set_arm(&mut c, RIGHT, effector_for(env, RIGHT, 0, p.meet), 0.0);
+            c
+        },
+    },
+    Segment {
+        stage: "hand-over",
+        steps: 15,
+        goal: |env, cmd, p| {
+            let mut c = *cmd;
+            set_arm(&mut c, LEFT, add(env.bodies[0].pos, add([-0.01, 0.0, 0.0], p.grasp_jitter[LEFT])), 1.0);
+            c
+        },
+    },
+    Segment {
+        stage: "transfer",
+        steps: 8,
+        goal: |_, cmd, _| {
+            let mut c = *cmd;
+            c[LEFT * ARM_DIM + 3] = 0.0;
+            c
+        },
+    },
+    Segment {
+        stage: "release",
+        steps: 8,
+        goal: |_, cmd, _| {
+            let mut c = *cmd;
+            c[RIGHT * ARM_DIM + 3] = 1.0;
+            c
+        },
+    },
+    Segment {
+        stage: "retreat",
+        steps: 20,
+        goal: |_, cmd, _| {
+            let mut c = *cmd;
+            set_arm(&mut c, RIGHT, HOME[RIGHT], 1.0);
+            c[LEFT * ARM_DIM] -= 0.05;
+            c
+        },
+    },
 ];
 
 /// The peg's centre when its tip is `gap` in front of the socket's opening (negative: inside).
@@ -112,41 +148,65 @@ fn peg_before_socket(socket: [f64; 3], gap: f64) -> [f64; 3] {
 }
 
 const INSERTION: &[Segment] = &[
-    Segment { stage: "approach", steps: 30, goal: |env, cmd, p| {
-        let mut c = *cmd;
-        set_arm(&mut c, RIGHT, above(env, 0, p.approach_jitter[RIGHT]), 1.0);
-        set_arm(&mut c, LEFT, above(env, 1, p.approach_jitter[LEFT]), 1.0);
-        c
-    } },
-    Segment { stage: "grasp", steps: 15, goal: |env, cmd, p| {
-        let mut c = *cmd;
-        set_arm(&mut c, RIGHT, add(env.bodies[0].pos, p.grasp_jitter[RIGHT]), 1.0);
-        set_arm(&mut c, LEFT, add(env.bodies[1].pos, p.grasp_jitter[LEFT]), 1.0);
-        c
-    } },
-    Segment { stage: "grasp", steps: 8, goal: |_, cmd, _| {
-        let mut c = *cmd;
-        c[RIGHT * ARM_DIM + 3] = 0.0;
-        c[LEFT * ARM_DIM + 3] = 0.0;
-        c
-    } },
-    Segment { stage: "lift", steps: 15, goal: |_, cmd, p| {
-        let mut c = *cmd;
-        c[RIGHT * ARM_DIM + 2] = p.meet[2];
-        c[LEFT * ARM_DIM + 2] = p.meet[2];
-        c
-    } },
-    Segment { stage: "align", steps: 35, goal: |env, cmd, p| {
-        let mut c = *cmd;
-        set_arm(&mut c, LEFT, effector_for(env, LEFT, 1, p.meet), 0.0);
-        set_arm(&mut c, RIGHT, effector_for(env, RIGHT, 0, peg_before_socket(p.meet, 0.03)), 0.0);
-        c
-    } },
-    Segment { stage: "insert", steps: 25, goal: |env, cmd, _| {
-        let mut c = *cmd;
-        set_arm(&mut c, RIGHT, effector_for(env, RIGHT, 0, peg_before_socket(env.bodies[1].pos, -0.035)), 0.0);
-        c
-    } },
+    Segment {
+        stage: "approach",
+        steps: 30,
+        goal: |env, cmd, p| {
+            let mut c = *cmd;
+            set_arm(&mut c, RIGHT, above(env, 0, p.approach_jitter[RIGHT]), 1.0);
+            set_arm(&mut c, LEFT, above(env, 1, p.approach_jitter[LEFT]), 1.0);
+            c
+        },
+    },
+    Segment {
+        stage: "grasp",
+        steps: 15,
+        goal: |env, cmd, p| {
+            let mut c = *cmd;
+            set_arm(&mut c, RIGHT, add(env.bodies[0].pos, p.grasp_jitter[RIGHT]), 1.0);
+            set_arm(&mut c, LEFT, add(env.bodies[1].pos, p.grasp_jitter[LEFT]), 1.0);
+            c
+        },
+    },
+    Segment {
+        stage: "grasp",
+        steps: 8,
+        goal: |_, cmd, _| {
+            let mut c = *cmd;
+            c[RIGHT * ARM_DIM + 3] = 0.0;
+            c[LEFT * ARM_DIM + 3] = 0.0;
+            c
+        },
+    },
+    Segment {
+        stage: "lift",
+        steps: 15,
+        goal: |_, cmd, p| {
+            let mut c = *cmd;
+            c[RIGHT * ARM_DIM + 2] = p.meet[2];
+            c[LEFT * ARM_DIM + 2] = p.meet[2];
+            c
+        },
+    },
+    Segment {
+        stage: "align",
+        steps: 35,
+        goal: |env, cmd, p| {
+            let mut c = *cmd;
+            set_arm(&mut c, LEFT, effector_for(env, LEFT, 1, p.meet), 0.0);
+            set_arm(&mut c, RIGHT, effector_for(env, RIGHT, 0, peg_before_socket(p.meet, 0.03)), 0.0);
+            c
+        },
+    },
+    Segment {
+        stage: "insert",
+        steps: 25,
+        goal: |env, cmd, _| {
+            let mut c = *cmd;
+            set_arm(&mut c, RIGHT, effector_for(env, RIGHT, 0, peg_before_socket(env.bodies[1].pos, -0.035)), 0.0);
+            c
+        },
+    },
     Segment { stage: "insert", steps: 1, goal: keep },
 ];
 

@@ -99,17 +99,16 @@ impl Task {
     /// Tasks named by an environment spec: `builtin:transfer-cube`, `builtin:insertion`, `builtin:all`
     /// or a comma-separated list (`builtin:transfer-cube,insertion`).
     pub fn parse_env(spec: &str) -> Result<Vec<Task>, String> {
-        let names = spec.strip_prefix("builtin:").ok_or_else(|| {
-            format!("environment '{spec}' is not built in: use builtin:transfer-cube, builtin:insertion or builtin:all")
-        })?;
+        let names = spec
+            .strip_prefix("builtin:")
+            .ok_or_else(|| format!("environment '{spec}' is not built in: use builtin:transfer-cube, builtin:insertion or builtin:all"))?;
         if names == "all" {
             return Ok(Task::ALL.to_vec());
         }
         let mut tasks = Vec::new();
         for name in names.split(',') {
-            let task = Task::from_name(name.trim()).ok_or_else(|| {
-                format!("unknown built-in task '{name}' (have: {})", Task::ALL.map(|t| t.name()).join(", "))
-            })?;
+            let task = Task::from_name(name.trim())
+                .ok_or_else(|| format!("unknown built-in task '{name}' (have: {})", Task::ALL.map(|t| t.name()).join(", ")))?;
             if !tasks.contains(&task) {
                 tasks.push(task);
             }
@@ -338,7 +337,11 @@ impl Env {
         let aligned = dy <= play && dz <= play;
         let facing = dy < SOCKET_HALF[1] + PEG_HALF[1] && dz < SOCKET_HALF[2] + PEG_HALF[2];
         let blocked_penetration = if facing && depth > 0.0 {
-            if aligned { (depth - HOLE_DEPTH).max(0.0) } else { depth }
+            if aligned {
+                (depth - HOLE_DEPTH).max(0.0)
+            } else {
+                depth
+            }
         } else {
             0.0
         };

@@ -97,8 +97,7 @@ mod tests {
         let image = env.observation().image.expect("rendered");
         assert_eq!(image.len(), 3 * 64 * 80);
         let plane = 64 * 80;
-        let colors: std::collections::HashSet<[u8; 3]> =
-            (0..plane).map(|p| [image[p], image[plane + p], image[2 * plane + p]]).collect();
+        let colors: std::collections::HashSet<[u8; 3]> = (0..plane).map(|p| [image[p], image[plane + p], image[2 * plane + p]]).collect();
         assert!(colors.len() >= 5, "table, peg, socket and two grippers: {colors:?}");
         // The socket (blue) is drawn where it lies.
         let s = env.bodies[1].pos;

@@ -14,9 +14,9 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use maq::train::{masked_l1_loss, L1Reduction};
 use maq::{
-    Backbone, Batch, Feature, FeatureKind, LoadRequest, Mode, ModelRequest, NormMode, Normalizer, ParamCount, Policy, PolicyOutput, PolicySpec,
-    Preset, QueryConfig, QueryContext, QueryDefaults, QueryKind, QueryProvider, RouterConfig, RouterKind, TrainRequest, TrainableGroup,
-    ACTION_IS_PAD_KEY, ACTION_KEY,
+    Backbone, Batch, Feature, FeatureKind, LoadRequest, Mode, ModelRequest, NormMode, Normalizer, ParamCount, Policy, PolicyOutput,
+    PolicySpec, Preset, QueryConfig, QueryContext, QueryDefaults, QueryKind, QueryProvider, RouterConfig, RouterKind, TrainRequest,
+    TrainableGroup, ACTION_IS_PAD_KEY, ACTION_KEY,
 };
 use serde::{Deserialize, Serialize};
 
@@ -139,7 +139,12 @@ impl Policy for TinyMlpPolicy {
 
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
         self.spec.check_batch(batch)?;
-        let inputs = self.spec.inputs.iter().map(|f| self.normalizer.normalize(&f.name, &batch.input(f, &self.device)?)).collect::<maq::Result<Vec<_>>>()?;
+        let inputs = self
+            .spec
+            .inputs
+            .iter()
+            .map(|f| self.normalizer.normalize(&f.name, &batch.input(f, &self.device)?))
+            .collect::<maq::Result<Vec<_>>>()?;
         let token = self.encoder.forward(&Tensor::cat(&inputs, 1)?)?.tanh()?.unsqueeze(1)?; // (B, 1, D)
         let ctx = match mode {
             Mode::Train { step, .. } => QueryContext::training(step),
@@ -149,7 +154,8 @@ impl Policy for TinyMlpPolicy {
         let actions = self.head.forward(&q.queries.broadcast_add(&token)?.tanh()?)?; // (B, K, A)
         let mut losses = Vec::new();
         if batch.tensors.contains_key(ACTION_KEY) {
-            let target = Feature { name: ACTION_KEY.into(), kind: FeatureKind::Action, shape: vec![self.cfg.chunk_size, self.cfg.action_dim] };
+            let target =
+                Feature { name: ACTION_KEY.into(), kind: FeatureKind::Action, shape: vec![self.cfg.chunk_size, self.cfg.action_dim] };
             let target = self.normalizer.normalize(ACTION_KEY, &batch.input(&target, &self.device)?)?;
             let valid = match batch.tensors.get(ACTION_IS_PAD_KEY) {
                 Some(pad) => Some((1.0 - pad.to_device(&self.device)?.to_dtype(DType::F32)?)?),
@@ -227,7 +233,12 @@ impl Backbone for TinyMlp {
     }
 
     fn queries(&self) -> QueryDefaults {
-        QueryDefaults { default: QueryKind::Fixed, accepted: &[QueryKind::Fixed, QueryKind::Maq], num_queries: 4, router: RouterKind::Token }
+        QueryDefaults {
+            default: QueryKind::Fixed,
+            accepted: &[QueryKind::Fixed, QueryKind::Maq],
+            num_queries: 4,
+            router: RouterKind::Token,
+        }
     }
 
     fn normalization(&self) -> BTreeMap<String, NormMode> {
@@ -246,8 +257,12 @@ impl Backbone for TinyMlp {
 
     /// The built-in simulator's inputs (8-d state, 8-d object state, 8-d actions) sized the preset's way.
     fn audit(&self, request: &ModelRequest) -> maq::Result<maq::Audit> {
-        let features = [("observation.state", FeatureKind::State), ("observation.environment_state", FeatureKind::Env), (ACTION_KEY, FeatureKind::Action)]
-            .map(|(name, kind)| Feature { name: name.into(), kind, shape: vec![8] });
+        let features = [
+            ("observation.state", FeatureKind::State),
+            ("observation.environment_state", FeatureKind::Env),
+            (ACTION_KEY, FeatureKind::Action),
+        ]
+        .map(|(name, kind)| Feature { name: name.into(), kind, shape: vec![8] });
         let cfg = TinyMlp::config(request, &features)?;
         let (_, count) = ParamCount::record(DType::F32, |vb| {
             let varmap = VarMap::new();
@@ -255,7 +270,8 @@ impl Backbone for TinyMlp {
             TinyMlpPolicy::build(cfg.clone(), normalizer, varmap, vb)
         })?;
         let default_queries = cfg.chunk_size * cfg.width;
-        let components: [(&str, &[&str], bool); 3] = [("encoder", &["encoder"], true), ("action queries", &["queries"], true), ("head", &["head"], true)];
+        let components: [(&str, &[&str], bool); 3] =
+            [("encoder", &["encoder"], true), ("action queries", &["queries"], true), ("head", &["head"], true)];
         Ok(maq::Audit::from_count(NAME, cfg.queries.kind().name(), &count, &components, "queries", "queries.router", default_queries))
     }
 

@@ -43,7 +43,12 @@ fn serve_one_request(checkpoint: &Path) -> (Value, Value) {
     let mut stdout = BufReader::new(child.stdout.take().unwrap());
     let mut line = String::new();
     stdout.read_line(&mut line).unwrap();
-    let port: u16 = line.split("ws://127.0.0.1:").nth(1).and_then(|r| r.split_whitespace().next()).and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("no address in {line:?}"));
+    let port: u16 = line
+        .split("ws://127.0.0.1:")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("no address in {line:?}"));
     let stream = TcpStream::connect(("127.0.0.1", port)).unwrap();
     stream.set_read_timeout(Some(Duration::from_secs(60))).unwrap();
     let (mut ws, _) = tungstenite::client(format!("ws://127.0.0.1:{port}"), stream).expect("websocket handshake");
@@ -71,14 +76,26 @@ fn an_out_of_tree_backbone_gets_the_whole_command() {
 
     for queries in ["fixed", "maq"] {
         let run = dir.path().join(queries);
-        let args = ["train", "--backbone", "tiny-mlp", "--queries", queries, "--dataset", demos.to_str().unwrap(), "--out", run.to_str().unwrap()];
+        let args =
+            ["train", "--backbone", "tiny-mlp", "--queries", queries, "--dataset", demos.to_str().unwrap(), "--out", run.to_str().unwrap()];
         custom_maq(&[&args[..], &["--steps", "80", "--batch-size", "32", "--checkpoint-every", "40"]].concat());
         let (first, last) = loss_fell(&run);
         assert!(last < 0.8 * first, "{queries}: L1 fell only from {first} to {last}");
     }
     let maq_run = dir.path().join("maq");
 
-    let eval = custom_maq(&["eval", "--checkpoint", maq_run.to_str().unwrap(), "--env", "builtin:transfer-cube", "--episodes", "2", "--stage-episodes", "1", "--json"]);
+    let eval = custom_maq(&[
+        "eval",
+        "--checkpoint",
+        maq_run.to_str().unwrap(),
+        "--env",
+        "builtin:transfer-cube",
+        "--episodes",
+        "2",
+        "--stage-episodes",
+        "1",
+        "--json",
+    ]);
     let eval: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
     assert_eq!(eval["tasks"][0]["episodes"], 2);
     assert!(eval["tasks"][0]["stage_agreement"]["nmi"].as_f64().is_some(), "the MAQ policy's gates are traced against the stages");
@@ -92,9 +109,21 @@ fn an_out_of_tree_backbone_gets_the_whole_command() {
 
     let observation = dir.path().join("obs.safetensors");
     let state = Tensor::ones((3, 8), candle_core::DType::F32, &Device::Cpu).unwrap();
-    candle_core::safetensors::save(&[("observation.state", state.clone()), ("observation.environment_state", state)].into_iter().collect(), &observation).unwrap();
+    candle_core::safetensors::save(
+        &[("observation.state", state.clone()), ("observation.environment_state", state)].into_iter().collect(),
+        &observation,
+    )
+    .unwrap();
     let chunk = dir.path().join("chunk.safetensors");
-    custom_maq(&["infer", "--checkpoint", maq_run.to_str().unwrap(), "--observation", observation.to_str().unwrap(), "--out", chunk.to_str().unwrap()]);
+    custom_maq(&[
+        "infer",
+        "--checkpoint",
+        maq_run.to_str().unwrap(),
+        "--observation",
+        observation.to_str().unwrap(),
+        "--out",
+        chunk.to_str().unwrap(),
+    ]);
     let out = candle_core::safetensors::load(&chunk, &Device::Cpu).unwrap();
     assert_eq!(out["action"].dims(), [3, 10, 8]);
     assert_eq!(out["gates"].dims(), [3, 4]);

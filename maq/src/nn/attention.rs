@@ -127,9 +127,8 @@ impl MultiheadAttention {
     /// `softmax(q kᵀ / √hd) v` per head, before the output projection: `(B, T, D)`.
     fn attend_plain(&self, query: &Tensor, key: &Tensor, value: &Tensor, masks: &Masks, rng: Option<&TrainRng>) -> Result<Tensor> {
         let ((b, t, d), s) = (query.dims3()?, key.dim(1)?);
-        let heads = |x: Tensor, len: usize| -> Result<Tensor> {
-            x.reshape((b, len, self.num_heads, self.head_dim))?.transpose(1, 2)?.contiguous()
-        };
+        let heads =
+            |x: Tensor, len: usize| -> Result<Tensor> { x.reshape((b, len, self.num_heads, self.head_dim))?.transpose(1, 2)?.contiguous() };
         let q = heads(self.q_proj.forward(query)?, t)?; // (B, H, T, hd)
         let k = heads(self.k_proj.forward(key)?, s)?; // (B, H, S, hd)
         let v = heads(self.v_proj.forward(value)?, s)?; // (B, H, S, hd)
@@ -162,7 +161,7 @@ impl MultiheadAttention {
         }
         let scores = (scores * (1.0 / (hd as f64).sqrt()))?.reshape((b, h, t, s))?;
         let weights = self.weights(scores, masks, rng)?; // (B, H, T, S)
-        // Σ_j w_j x_j, then W_v,h and (Σ_j w_j) b_v,h.
+                                                         // Σ_j w_j x_j, then W_v,h and (Σ_j w_j) b_v,h.
         let pooled = weights.reshape((b, h * t, s))?.matmul(x)?; // (B, H·T, D)
         let pooled = pooled.reshape((b, h, t, d))?.transpose(0, 1)?.reshape((h, b * t, d))?;
         let mut out = pooled.matmul(&per_head(self.v_proj.weight())?.transpose(1, 2)?)?; // (H, B·T, hd)
@@ -242,8 +241,14 @@ mod tests {
             assert!(d < 1e-5, "outputs differ by {d}");
             let (gf, gp) = ((&fast * &target)?.sum_all()?.backward()?, (&plain * &target)?.sum_all()?.backward()?);
             // The output projection comes after both (in `forward`).
-            let mut vars: Vec<(String, Var)> =
-                varmap.data().lock().unwrap().iter().filter(|(n, _)| !n.starts_with("out_proj")).map(|(n, v)| (n.clone(), v.clone())).collect();
+            let mut vars: Vec<(String, Var)> = varmap
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .filter(|(n, _)| !n.starts_with("out_proj"))
+                .map(|(n, v)| (n.clone(), v.clone()))
+                .collect();
             vars.extend([("query".to_string(), q.clone()), ("keys".to_string(), x.clone())]);
             for (name, v) in vars {
                 let (a, r) = (gf.get(v.as_tensor()), gp.get(v.as_tensor()).expect("plain gradient"));
@@ -295,7 +300,14 @@ mod tests {
         assert!(inner.forward(&q, &keys, &keys, None, None).is_err(), "no output projection, no forward");
         let out_w = varmap.data().lock().unwrap()["out_proj.weight"].as_tensor().clone();
         let out_b = varmap.data().lock().unwrap()["out_proj.bias"].as_tensor().clone();
-        let outside = Linear::new(out_w, Some(out_b)).forward(&inner.attend(x.as_tensor(), x.as_tensor(), x.as_tensor(), Some(&mask), None, None)?)?;
+        let outside = Linear::new(out_w, Some(out_b)).forward(&inner.attend(
+            x.as_tensor(),
+            x.as_tensor(),
+            x.as_tensor(),
+            Some(&mask),
+            None,
+            None,
+        )?)?;
         assert!((outside - &masked)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-6);
         let bad = Tensor::zeros((t, t + 1), DType::F32, &dev)?;
         assert!(attn.forward_masked(x.as_tensor(), x.as_tensor(), x.as_tensor(), Some(&bad), None, None).is_err());

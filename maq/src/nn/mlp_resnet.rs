@@ -60,7 +60,14 @@ mod tests {
         let y = head.forward(&x)?;
         assert_eq!(y.dims(), [4, 2, 3]);
         let vars = varmap.data().lock().unwrap().clone();
-        for key in ["layer_norm1.weight", "fc1.weight", "mlp_resnet_blocks.1.ffn.0.bias", "mlp_resnet_blocks.1.ffn.1.weight", "layer_norm2.bias", "fc2.bias"] {
+        for key in [
+            "layer_norm1.weight",
+            "fc1.weight",
+            "mlp_resnet_blocks.1.ffn.0.bias",
+            "mlp_resnet_blocks.1.ffn.1.weight",
+            "layer_norm2.bias",
+            "fc2.bias",
+        ] {
             assert!(vars.contains_key(key), "missing OpenVLA-OFT key {key}");
         }
         assert_eq!(vars.len(), 4 + 2 * 4 + 4);

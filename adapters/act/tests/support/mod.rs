@@ -7,12 +7,16 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 use maq::ParamCount;
-use maq_act::{ActModel, ActConfig};
+use maq_act::{ActConfig, ActModel};
 
 pub type Result<T> = std::result::Result<T, Box<dyn std::error::Error>>;
 
 pub fn fixtures_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(if env!("CARGO_MANIFEST_DIR").ends_with("act") { "../../fixtures/act" } else { "fixtures/act" })
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(if env!("CARGO_MANIFEST_DIR").ends_with("act") {
+        "../../fixtures/act"
+    } else {
+        "fixtures/act"
+    })
 }
 
 /// The generator's closed-form ResNet18 weights (`synth` in scripts/gen_act_fixtures.py).

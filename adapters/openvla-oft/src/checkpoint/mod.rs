@@ -24,8 +24,8 @@
 //! OpenVLA-OFT's `constants.py` does (7 → LIBERO, 14 → ALOHA). Every missing, unexpected or mis-shaped tensor
 //! is an error naming its file.
 
-mod film;
 mod files;
+mod film;
 mod pickle;
 mod shapes;
 mod statistics;
@@ -38,12 +38,12 @@ use candle_nn::VarBuilder;
 use maq_lora::PeftAdapter;
 use serde_json::Value;
 
-pub use self::files::{CONFIG_FILE, INDEX_FILE, LORA_DIR, SINGLE_WEIGHTS_FILE, STATISTICS_FILE, TOKENIZER_FILE};
-pub use self::statistics::{BoundsNormalization, BoundsStats, DatasetStatistics};
 use self::files::{file_error, read_json};
+pub use self::files::{CONFIG_FILE, INDEX_FILE, LORA_DIR, SINGLE_WEIGHTS_FILE, STATISTICS_FILE, TOKENIZER_FILE};
 use self::pickle::find_pickle;
 use self::shapes::derive_config;
 use self::statistics::read_statistics;
+pub use self::statistics::{BoundsNormalization, BoundsStats, DatasetStatistics};
 use self::tensors::{check_tensors, open_tensors, CheckpointTensors};
 use crate::config::OftConfig;
 use crate::tokenizer::HfTokenizer;
@@ -99,7 +99,10 @@ pub const CHECKPOINT_FILES: [&str; 10] = [
 /// `model_type: "openvla"`), as opposed to a policy `maq` saved.
 pub fn is_hf_checkpoint(dir: &Path) -> bool {
     let Ok(text) = std::fs::read_to_string(dir.join(CONFIG_FILE)) else { return false };
-    serde_json::from_str::<Value>(&text).ok().and_then(|v| v.get("model_type").and_then(Value::as_str).map(|t| t == "openvla")).unwrap_or(false)
+    serde_json::from_str::<Value>(&text)
+        .ok()
+        .and_then(|v| v.get("model_type").and_then(Value::as_str).map(|t| t == "openvla"))
+        .unwrap_or(false)
 }
 
 /// A checkpoint directory whose config has been derived and whose tensors have been checked against it.
@@ -151,28 +154,43 @@ pub fn load_checkpoint(dir: &Path, options: &HfLoadOptions, dtype: DType, device
     let normalization = options.normalization.unwrap_or_else(|| BoundsNormalization::for_action_dim(action_dim));
     let statistics = read_statistics(dir, &hf, options.unnorm_key.as_deref(), normalization)?;
     if statistics.action.low.len() != action_dim {
-        return Err(file_error(&dir.join(STATISTICS_FILE), format!("'{}' action statistics have {} dims, the head predicts {action_dim}", statistics.unnorm_key, statistics.action.low.len())));
+        return Err(file_error(
+            &dir.join(STATISTICS_FILE),
+            format!(
+                "'{}' action statistics have {} dims, the head predicts {action_dim}",
+                statistics.unnorm_key,
+                statistics.action.low.len()
+            ),
+        ));
     }
     if let (Some(p), Some(s)) = (proprio_dim, &statistics.proprio) {
         if s.low.len() != p {
-            return Err(file_error(&dir.join(STATISTICS_FILE), format!("'{}' proprio statistics have {} dims, the projector reads {p}", statistics.unnorm_key, s.low.len())));
+            return Err(file_error(
+                &dir.join(STATISTICS_FILE),
+                format!("'{}' proprio statistics have {} dims, the projector reads {p}", statistics.unnorm_key, s.low.len()),
+            ));
         }
     }
     if proprio_dim.is_some() && statistics.proprio.is_none() {
-        return Err(file_error(&dir.join(STATISTICS_FILE), format!("'{}' has no proprio statistics, yet the checkpoint has a proprio projector", statistics.unnorm_key)));
+        return Err(file_error(
+            &dir.join(STATISTICS_FILE),
+            format!("'{}' has no proprio statistics, yet the checkpoint has a proprio projector", statistics.unnorm_key),
+        ));
     }
     // The merged shards need nothing from the adapter, so it is read only when it is to be applied.
     let lora_dir = dir.join(LORA_DIR);
-    let lora_adapter = match (options.apply_lora_adapter, lora_dir.is_dir()) {
-        (false, _) => None,
-        // finetune.py saved that adapter from the FiLM-wrapped model: its vision keys name no module of the
-        // unwrapped one, and the vision LoRA is already in the vision_backbone pickle.
-        (true, true) if config.use_film => {
-            return Err(file_error(&lora_dir, "cannot be applied to a FiLM checkpoint: its vision LoRA comes from the vision_backbone pickle, and the shards are merged"))
-        }
-        (true, true) => Some(maq_lora::load_adapter(&lora_dir, device)?),
-        (true, false) => return Err(file_error(&lora_dir, "missing, yet applying the LoRA adapter was asked for")),
-    };
+    let lora_adapter =
+        match (options.apply_lora_adapter, lora_dir.is_dir()) {
+            (false, _) => None,
+            // finetune.py saved that adapter from the FiLM-wrapped model: its vision keys name no module of the
+            // unwrapped one, and the vision LoRA is already in the vision_backbone pickle.
+            (true, true) if config.use_film => return Err(file_error(
+                &lora_dir,
+                "cannot be applied to a FiLM checkpoint: its vision LoRA comes from the vision_backbone pickle, and the shards are merged",
+            )),
+            (true, true) => Some(maq_lora::load_adapter(&lora_dir, device)?),
+            (true, false) => return Err(file_error(&lora_dir, "missing, yet applying the LoRA adapter was asked for")),
+        };
     let weights = VarBuilder::from_backend(Box::new(tensors), dtype, device.clone());
     Ok(OftCheckpoint { dir: dir.to_path_buf(), config, weights, lora_adapter, statistics, tokenizer })
 }

@@ -16,7 +16,12 @@ use crate::{Error, Result};
 /// The [`OftConfig`] a checkpoint implies: the sizes from its tensors' shapes and `config.json` (`hf`), the rest
 /// from `preset` (else from the platform the action width names), the prompt tokens from its tokenizer, which
 /// comes back with it. Checked for consistency here; against the tensors one by one by `check_tensors`.
-pub(super) fn derive_config(dir: &Path, hf: &Value, tensors: &CheckpointTensors, preset: Option<&OftConfig>) -> Result<(OftConfig, HfTokenizer)> {
+pub(super) fn derive_config(
+    dir: &Path,
+    hf: &Value,
+    tensors: &CheckpointTensors,
+    preset: Option<&OftConfig>,
+) -> Result<(OftConfig, HfTokenizer)> {
     let config_path = dir.join(CONFIG_FILE);
     let shapes = ShapeReader { tensors };
     let head_out = shapes.dims("action_head.model.fc2.weight", 2)?;
@@ -70,11 +75,17 @@ pub(super) fn derive_config(dir: &Path, hf: &Value, tensors: &CheckpointTensors,
     config.validate().map_err(|e| file_error(&config_path, e))?;
     if let Some(sizes) = hf.get("image_sizes").and_then(Value::as_array) {
         if sizes.iter().any(|s| s.as_u64() != Some(config.dino.image_size as u64)) {
-            return Err(file_error(&config_path, format!("image_sizes {sizes:?} disagree with the {} px the position embeddings imply", config.dino.image_size)));
+            return Err(file_error(
+                &config_path,
+                format!("image_sizes {sizes:?} disagree with the {} px the position embeddings imply", config.dino.image_size),
+            ));
         }
     }
     if tokenizer.vocab_size() > config.llm.vocab_size {
-        return Err(file_error(&tokenizer_path, format!("{} tokens, more than the model's vocabulary of {}", tokenizer.vocab_size(), config.llm.vocab_size)));
+        return Err(file_error(
+            &tokenizer_path,
+            format!("{} tokens, more than the model's vocabulary of {}", tokenizer.vocab_size(), config.llm.vocab_size),
+        ));
     }
     Ok((config, tokenizer))
 }
@@ -96,7 +107,9 @@ impl ShapeReader<'_> {
     fn dims(&self, name: &str, rank: usize) -> Result<Vec<usize>> {
         match self.tensors.shape(name) {
             Some(d) if d.len() == rank => Ok(d),
-            Some(d) => Err(Error::Checkpoint(format!("{}: tensor '{name}' has shape {d:?}, expected rank {rank}", self.tensors.file(name)))),
+            Some(d) => {
+                Err(Error::Checkpoint(format!("{}: tensor '{name}' has shape {d:?}, expected rank {rank}", self.tensors.file(name))))
+            }
             None => Err(Error::Checkpoint(format!("the checkpoint has no tensor '{name}' (looked in the shards and the .pt modules)"))),
         }
     }
@@ -109,7 +122,9 @@ impl ShapeReader<'_> {
         let (width, num_patches, patch_size) = (pos[2], pos[1], patch[2]);
         let grid = (num_patches as f64).sqrt().round() as usize;
         if grid * grid != num_patches || patch[1] != 3 {
-            return Err(Error::Checkpoint(format!("{prefix}: {num_patches} position embeddings are not a square grid of 3-channel patches")));
+            return Err(Error::Checkpoint(format!(
+                "{prefix}: {num_patches} position embeddings are not a square grid of 3-channel patches"
+            )));
         }
         let reg_tokens = match self.tensors.shape(&format!("{prefix}.reg_token")) {
             Some(d) => d.get(1).copied().unwrap_or(0),

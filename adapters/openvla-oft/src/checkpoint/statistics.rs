@@ -71,7 +71,8 @@ impl DatasetStatistics {
     pub fn normalizer(&self, cfg: &OftConfig, device: &Device) -> Result<maq::Normalizer> {
         let mut stats = HashMap::new();
         let mut insert = |feature: &str, s: &BoundsStats| -> Result<()> {
-            let pick = |v: &[f32], identity: f32| -> Vec<f32> { v.iter().zip(&s.mask).map(|(x, m)| if *m { *x } else { identity }).collect() };
+            let pick =
+                |v: &[f32], identity: f32| -> Vec<f32> { v.iter().zip(&s.mask).map(|(x, m)| if *m { *x } else { identity }).collect() };
             let (lo, hi) = self.normalization.stat_names();
             stats.insert(format!("{feature}.{lo}"), Tensor::new(pick(&s.low, -1.0), device)?);
             stats.insert(format!("{feature}.{hi}"), Tensor::new(pick(&s.high, 1.0), device)?);
@@ -98,11 +99,17 @@ fn bounds_stats(path: &Path, key: &str, v: &Value, normalization: BoundsNormaliz
     let (lo, hi) = normalization.stat_names();
     let (low, high) = (floats(lo)?, floats(hi)?);
     let mask = match v.get("mask").and_then(Value::as_array) {
-        Some(m) => m.iter().map(|x| x.as_bool().ok_or_else(|| file_error(path, format!("'{key}.mask' holds a non-boolean {x}")))).collect::<Result<Vec<_>>>()?,
+        Some(m) => m
+            .iter()
+            .map(|x| x.as_bool().ok_or_else(|| file_error(path, format!("'{key}.mask' holds a non-boolean {x}"))))
+            .collect::<Result<Vec<_>>>()?,
         None => vec![true; low.len()],
     };
     if high.len() != low.len() || mask.len() != low.len() {
-        return Err(file_error(path, format!("'{key}': {lo}, {hi} and mask have {}, {} and {} entries", low.len(), high.len(), mask.len())));
+        return Err(file_error(
+            path,
+            format!("'{key}': {lo}, {hi} and mask have {}, {} and {} entries", low.len(), high.len(), mask.len()),
+        ));
     }
     if low.iter().chain(&high).any(|x| !x.is_finite()) {
         return Err(file_error(path, format!("'{key}' has a non-finite {lo}/{hi}")));
@@ -112,7 +119,12 @@ fn bounds_stats(path: &Path, key: &str, v: &Value, normalization: BoundsNormaliz
 
 /// `dataset_statistics.json` (or `config.json`'s `norm_stats`), the dataset chosen as OpenVLA's
 /// `_check_unnorm_key` does.
-pub(super) fn read_statistics(dir: &Path, config: &Value, unnorm_key: Option<&str>, normalization: BoundsNormalization) -> Result<DatasetStatistics> {
+pub(super) fn read_statistics(
+    dir: &Path,
+    config: &Value,
+    unnorm_key: Option<&str>,
+    normalization: BoundsNormalization,
+) -> Result<DatasetStatistics> {
     let path = dir.join(STATISTICS_FILE);
     let (path, all) = if path.is_file() {
         let v = read_json(&path)?;

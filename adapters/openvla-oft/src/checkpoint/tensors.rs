@@ -9,8 +9,8 @@ use candle_core::{DType, Device, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use serde_json::Value;
 
-use super::film::{read_film_backbone, FILM_PICKLE};
 use super::files::{file_error, read_json, INDEX_FILE, SINGLE_WEIGHTS_FILE};
+use super::film::{read_film_backbone, FILM_PICKLE};
 use super::pickle::{find_pickle, read_pickle};
 use crate::config::OftConfig;
 use crate::names::is_trained_in_full;
@@ -128,7 +128,8 @@ fn open_shards(dir: &Path) -> Result<(MmapedSafetensors, HashMap<String, PathBuf
 pub(super) fn open_tensors(dir: &Path) -> Result<CheckpointTensors> {
     let (shards, mut file_of) = open_shards(dir)?;
     let mut pickled = HashMap::new();
-    let head_path = find_pickle(dir, "action_head")?.ok_or_else(|| file_error(dir, "no action_head--*_checkpoint.pt (the L1 regression head)"))?;
+    let head_path =
+        find_pickle(dir, "action_head")?.ok_or_else(|| file_error(dir, "no action_head--*_checkpoint.pt (the L1 regression head)"))?;
     for (path, prefix) in [(Some(head_path), "action_head"), (find_pickle(dir, "proprio_projector")?, "proprio_projector")] {
         let Some(path) = path else { continue };
         for (name, t) in read_pickle(&path, prefix)? {
@@ -148,9 +149,14 @@ pub(super) fn open_tensors(dir: &Path) -> Result<CheckpointTensors> {
         for name in shard_vision {
             let stored = shards.get(name).map_err(|e| file_error(&file_of[name], e))?.shape().to_vec();
             match vision.get(name) {
-                None => return Err(file_error(path, format!("no tensor for '{name}' (the vision backbone is loaded whole from this file)"))),
+                None => {
+                    return Err(file_error(path, format!("no tensor for '{name}' (the vision backbone is loaded whole from this file)")))
+                }
                 Some(t) if t.dims() != stored => {
-                    return Err(file_error(path, format!("'{name}' has shape {:?}, {} holds {stored:?}", t.dims(), file_of[name].display())))
+                    return Err(file_error(
+                        path,
+                        format!("'{name}' has shape {:?}, {} holds {stored:?}", t.dims(), file_of[name].display()),
+                    ))
                 }
                 Some(_) => {}
             }
@@ -173,7 +179,9 @@ pub(super) fn check_tensors(config: &OftConfig, tensors: &CheckpointTensors) -> 
                 Some(film) => problems.push(format!("{}: missing tensor '{name}' {shape:?}", film.display())),
                 None => problems.push(format!("missing tensor '{name}' {shape:?}")),
             },
-            Some(have) if &have != shape => problems.push(format!("{}: tensor '{name}' has shape {have:?}, expected {shape:?}", tensors.file(name))),
+            Some(have) if &have != shape => {
+                problems.push(format!("{}: tensor '{name}' has shape {have:?}, expected {shape:?}", tensors.file(name)))
+            }
             Some(_) => {}
         }
     }
@@ -186,5 +194,10 @@ pub(super) fn check_tensors(config: &OftConfig, tensors: &CheckpointTensors) -> 
         return Ok(());
     }
     let shown = problems.len().min(20);
-    Err(Error::Checkpoint(format!("{} tensor problem(s): {}{}", problems.len(), problems[..shown].join("; "), if shown < problems.len() { "; …" } else { "" })))
+    Err(Error::Checkpoint(format!(
+        "{} tensor problem(s): {}{}",
+        problems.len(),
+        problems[..shown].join("; "),
+        if shown < problems.len() { "; …" } else { "" }
+    )))
 }
