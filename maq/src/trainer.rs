@@ -393,8 +393,6 @@ impl Trainer {
             }
             let seconds = t0.elapsed().as_secs_f64();
             let done = step + 1;
-            // `%`, not `is_multiple_of` (Rust 1.87): the workspace declares Rust 1.85.
-            #[allow(clippy::manual_is_multiple_of)]
             let val_l1 = match &self.validation {
                 Some(v) if done % v.every == 0 || done == self.cfg.steps => Some(v.l1(policy.as_ref())?),
                 _ => None,

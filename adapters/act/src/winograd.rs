@@ -131,6 +131,9 @@ impl PointProducts {
         let (lhs, ls) = lhs;
         let (rhs, rs) = rhs;
         (0..self.points).into_par_iter().for_each(|xi| {
+            // Rebinding moves the whole `SharedPtr` (which is `Sync`) into the closure; without it the
+            // closure would capture only its raw-pointer field, which is not.
+            #[allow(clippy::redundant_locals)]
             let base = base;
             // SAFETY: the callers' strides address, for each ξ, the disjoint set of `m·n` entries of point ξ
             // inside `out[..len]` (and inside `lhs` / `rhs` for the reads: their lengths are checked by the

@@ -186,7 +186,7 @@ fn uniform(rng: &mut StdRng, lo: f64, hi: f64) -> f64 {
 impl Env {
     /// A fresh episode with object poses drawn from `seed`; renders `(height, width)` images when given.
     pub fn new(task: Task, seed: u64, image_size: Option<(usize, usize)>) -> Self {
-        let mut rng = StdRng::seed_from_u64(seed ^ 0x5eed_0f_e417);
+        let mut rng = StdRng::seed_from_u64(seed ^ 0x5e_ed0f_e417);
         let bodies = match task {
             Task::TransferCube => {
                 let pos = [uniform(&mut rng, 0.05, 0.25), uniform(&mut rng, -0.15, 0.15), CUBE_HALF[2]];
@@ -254,14 +254,11 @@ impl Env {
 
     fn move_arm(&mut self, a: usize, target: &[f64; ARM_DIM]) {
         let arm = &mut self.arms[a];
-        let mut delta = [0.0; 3];
-        for i in 0..3 {
-            delta[i] = target[i].clamp(WORKSPACE_MIN[i], WORKSPACE_MAX[i]) - arm.pos[i];
-        }
+        let delta: [f64; 3] = std::array::from_fn(|i| target[i].clamp(WORKSPACE_MIN[i], WORKSPACE_MAX[i]) - arm.pos[i]);
         let norm = delta.iter().map(|d| d * d).sum::<f64>().sqrt();
         let scale = if norm > MAX_SPEED { MAX_SPEED / norm } else { 1.0 };
-        for i in 0..3 {
-            arm.pos[i] += delta[i] * scale;
+        for (p, d) in arm.pos.iter_mut().zip(delta) {
+            *p += d * scale;
         }
         // A held object cannot go through the table: the arm stops where the object's bottom touches it.
         for body in &self.bodies {
