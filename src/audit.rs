@@ -8,7 +8,7 @@ use clap::Args;
 use maq::{Audit, FinetuneMemory, ModelRequest};
 
 use crate::args::QueryArgs;
-use crate::Context as Cli;
+use crate::Invocation;
 
 #[derive(Args)]
 pub struct AuditArgs {
@@ -36,7 +36,7 @@ pub struct AuditArgs {
     lora_rank: usize,
 }
 
-pub fn run(args: AuditArgs, cli: &Cli) -> anyhow::Result<()> {
+pub fn run(args: AuditArgs, cli: &Invocation) -> anyhow::Result<()> {
     let backbone = cli.registry.get(&args.backbone)?;
     cli.registry.check_options(backbone, &cli.options)?;
     let request = ModelRequest {

@@ -18,7 +18,7 @@ use maq_eval::Execution;
 use crate::data::{parse_image_size, ImageSize};
 use crate::eval::{evaluate, table, write_outputs, EvalReport, EvalSettings};
 use crate::train::{train, RecipeOverrides, TrainJob};
-use crate::Context as Cli;
+use crate::Invocation;
 
 #[derive(Args)]
 pub struct DemoArgs {
@@ -82,7 +82,7 @@ fn variants(backbone: &dyn Backbone, num_queries: Option<usize>) -> [(String, Qu
     [(backbone.name().to_string(), own), (format!("maq-{}", backbone.name()), maq)]
 }
 
-pub fn run(args: DemoArgs, cli: &Cli) -> anyhow::Result<()> {
+pub fn run(args: DemoArgs, cli: &Invocation) -> anyhow::Result<()> {
     let started = Instant::now();
     let load_at_start = load_average();
     let backbone = cli.registry.get(args.backbone.as_deref().unwrap_or(cli.registry.names()[0]))?;

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use crate::args::RuntimeArgs;
 use crate::progress::Progress;
-use crate::Context as Cli;
+use crate::Invocation;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -185,7 +185,7 @@ pub fn execution(temporal_ensemble: Option<f64>, n_action_steps: Option<usize>) 
     }
 }
 
-pub fn run(args: EvalArgs, cli: &Cli) -> anyhow::Result<()> {
+pub fn run(args: EvalArgs, cli: &Invocation) -> anyhow::Result<()> {
     if let Some(task) = args.env.strip_prefix("aloha:") {
         return run_aloha(&args, task);
     }

@@ -9,7 +9,7 @@ use clap::Args;
 use maq::Batch;
 
 use crate::args::RuntimeArgs;
-use crate::Context as Cli;
+use crate::Invocation;
 
 #[derive(Args)]
 pub struct InferArgs {
@@ -32,7 +32,7 @@ pub struct InferArgs {
     out: PathBuf,
 }
 
-pub fn run(args: InferArgs, cli: &Cli) -> anyhow::Result<()> {
+pub fn run(args: InferArgs, cli: &Invocation) -> anyhow::Result<()> {
     let (policy, _) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
     // Read on the host; the policy moves its inputs to its device.
     let observation = maq::io::load_safetensors(&args.observation, &Device::Cpu)?;

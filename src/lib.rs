@@ -109,7 +109,7 @@ enum Command {
 const POLICY_COMMANDS: [&str; 7] = ["train", "finetune", "eval", "serve", "infer", "audit", "demo"];
 
 /// What every subcommand gets besides its own arguments.
-pub(crate) struct Context<'a> {
+pub(crate) struct Invocation<'a> {
     pub registry: Registry<'a>,
     /// The backbone options given on the command line.
     pub options: BackboneOptions,
@@ -137,7 +137,7 @@ pub fn run(backbones: &[&dyn Backbone], args: impl IntoIterator<Item = impl Into
         Command::Serve(_) => process::return_freed_memory(),
         _ => process::exit_quietly_on_closed_stdout(),
     }
-    let ctx = Context { registry, options };
+    let ctx = Invocation { registry, options };
     match cli.command {
         Command::Train(args) => train::run(args, &ctx, false),
         Command::Finetune(args) => train::run(args, &ctx, true),

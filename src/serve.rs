@@ -10,7 +10,7 @@ use maq_eval::server::{CameraMap, PolicyServer, ServerConfig};
 use maq_eval::Execution;
 
 use crate::args::RuntimeArgs;
-use crate::Context as Cli;
+use crate::Invocation;
 
 #[derive(Args)]
 #[command(after_help = "Reply to each request (msgpack map):
@@ -92,7 +92,7 @@ fn parse_seconds(text: &str) -> Result<f64, String> {
     }
 }
 
-pub fn run(args: ServeArgs, cli: &Cli) -> anyhow::Result<()> {
+pub fn run(args: ServeArgs, cli: &Invocation) -> anyhow::Result<()> {
     let (policy, dir) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
     let spec = policy.spec().clone();
     let queries = policy.query_provider();

@@ -15,7 +15,7 @@ use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
 
 use crate::args::{ModelArgs, RuntimeArgs};
 use crate::progress::Progress;
-use crate::Context as Cli;
+use crate::Invocation;
 
 #[derive(Args)]
 pub struct TrainArgs {
@@ -334,14 +334,27 @@ fn move_run_aside(out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The backbone of the run in `out` (its newest checkpoint's), which `given` (`--backbone`) must name if set.
+fn run_backbone<'a>(cli: &Invocation<'a>, out: &Path, given: Option<&str>) -> anyhow::Result<&'a dyn Backbone> {
+    let (_, dir) = latest_checkpoint(out)?.with_context(|| format!("--resume: {} holds no checkpoint", out.display()))?;
+    let (backbone, _) = cli.registry.backbone_of(&dir)?;
+    match given {
+        Some(name) if name != backbone.name() => {
+            bail!("--resume: {} holds a run of backbone {}, not {name}", out.display(), backbone.name())
+        }
+        _ => Ok(backbone),
+    }
+}
+
 /// `maq train` (`lora_required`: `maq finetune`).
-pub fn run(args: TrainArgs, cli: &Cli, lora_required: bool) -> anyhow::Result<()> {
-    let name = match (&args.backbone, lora_required) {
-        (Some(name), _) => name.as_str(),
-        (None, false) => cli.registry.names()[0],
-        (None, true) => bail!("pass --backbone NAME: `maq finetune` fine-tunes a backbone that declares LoRA targets"),
+pub fn run(args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow::Result<()> {
+    let backbone = match (args.resume, &args.backbone, lora_required) {
+        // A resumed run is of the backbone its checkpoints are.
+        (true, given, _) => run_backbone(cli, &args.out, given.as_deref())?,
+        (false, Some(name), _) => cli.registry.get(name)?,
+        (false, None, false) => cli.registry.get(cli.registry.names()[0])?,
+        (false, None, true) => bail!("pass --backbone NAME: `maq finetune` fine-tunes a backbone that declares LoRA targets"),
     };
-    let backbone = cli.registry.get(name)?;
     cli.registry.check_options(backbone, &cli.options)?;
     if lora_required && !args.lora {
         bail!("pass --lora: `maq finetune` trains LoRA adapters on a frozen base (use `maq train` to train every weight)");

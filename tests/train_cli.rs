@@ -178,6 +178,8 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     assert!(e.contains("batch_size was 4, now 2"), "{e}");
     let e = err(train(&run1, &["--resume", "--steps", "4", "--queries", "maq"]));
     assert!(e.contains("fixed queries"), "{e}");
+    let e = err(train(&run1, &["--resume", "--steps", "4", "--backbone", "openvla-oft"]));
+    assert!(e.contains("holds a run of backbone act, not openvla-oft"), "{e}");
 
     // Fine-tuning into MAQ-ACT with a learning rate too small to move a weight: the start is the checkpoint.
     let run2 = dir.path().join("run2");
