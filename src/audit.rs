@@ -49,8 +49,7 @@ pub fn run(args: AuditArgs, cli: &Invocation) -> anyhow::Result<()> {
     let audit = backbone.audit(&request)?;
     let memory = match args.memory {
         true if backbone.lora_targets().is_none() => {
-            let with_lora: Vec<&str> =
-                cli.registry.names().into_iter().filter(|n| cli.registry.get(n).is_ok_and(|b| b.lora_targets().is_some())).collect();
+            let with_lora: Vec<&str> = cli.registry.iter().filter(|b| b.lora_targets().is_some()).map(|b| b.name()).collect();
             bail!(
                 "--memory projects LoRA fine-tuning, which {} does not offer (backbones with LoRA targets: {})",
                 backbone.name(),

@@ -85,7 +85,10 @@ fn variants(backbone: &dyn Backbone, num_queries: Option<usize>) -> [(String, Qu
 pub fn run(args: DemoArgs, cli: &Invocation) -> anyhow::Result<()> {
     let started = Instant::now();
     let load_at_start = load_average();
-    let backbone = cli.registry.get(args.backbone.as_deref().unwrap_or(cli.registry.names()[0]))?;
+    let backbone = match &args.backbone {
+        Some(name) => cli.registry.get(name)?,
+        None => cli.registry.first(),
+    };
     cli.registry.check_options(backbone, &cli.options)?;
     let preset = args.preset.clone().unwrap_or_else(|| backbone.sim_preset().to_string());
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;

@@ -130,7 +130,7 @@ pub fn main(backbones: &[&dyn Backbone]) -> ExitCode {
 /// Runs the command for `backbones` on `args` (the program name first), as [`main`] does.
 pub fn run(backbones: &[&dyn Backbone], args: impl IntoIterator<Item = impl Into<OsString> + Clone>) -> anyhow::Result<()> {
     let registry = Registry::new(backbones)?;
-    let matches = command(&registry).try_get_matches_from(args).unwrap_or_else(|e| e.exit());
+    let matches = command(&registry)?.try_get_matches_from(args).unwrap_or_else(|e| e.exit());
     let options = backbone_options(&registry, &matches);
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     match cli.command {
@@ -153,10 +153,9 @@ pub fn run(backbones: &[&dyn Backbone], args: impl IntoIterator<Item = impl Into
 
 /// The clap command with what the registry contributes: `--backbone`'s names and each backbone option
 /// on the subcommands that build or load policies.
-fn command(registry: &Registry) -> clap::Command {
+fn command(registry: &Registry) -> anyhow::Result<clap::Command> {
     let names = registry.names();
-    let listing: Vec<String> =
-        names.iter().map(|n| registry.get(n).map(|b| format!("  {n:<14} {}", b.description())).unwrap_or_default()).collect();
+    let listing: Vec<String> = registry.iter().map(|b| format!("  {:<14} {}", b.name(), b.description())).collect();
     let mut cmd = Cli::command().after_help(format!(
         "Backbones:\n{}\n\nStart with `maq audit --backbone {} --queries maq` to see what MAQ adds to a backbone.",
         listing.join("\n"),
@@ -164,6 +163,10 @@ fn command(registry: &Registry) -> clap::Command {
     ));
     let helps = registry_helps(registry);
     for sub in POLICY_COMMANDS {
+        let own = cmd.find_subcommand(sub).map(|c| c.get_arguments().filter_map(|a| a.get_long()).map(str::to_string).collect::<Vec<_>>());
+        if let Some(clash) = registry.options().iter().find(|(o, _)| own.iter().flatten().any(|l| l == o.name)) {
+            anyhow::bail!("backbone {} declares the option --{}, which `maq {sub}` already has", clash.1.join(", "), clash.0.name);
+        }
         cmd = cmd.mut_subcommand(sub, |mut c| {
             if c.get_arguments().any(|a| a.get_id() == "backbone") {
                 c = c.mut_arg("backbone", |a| a.value_parser(clap::builder::PossibleValuesParser::new(names.clone())));
@@ -179,19 +182,13 @@ fn command(registry: &Registry) -> clap::Command {
             c
         });
     }
-    cmd
+    Ok(cmd)
 }
 
 /// Help texts whose defaults are the registered backbones' own, so that `--help` says what each does.
 fn registry_helps(registry: &Registry) -> Vec<(&'static str, String)> {
     let per_backbone = |f: &dyn Fn(&dyn Backbone) -> String| -> String {
-        registry
-            .names()
-            .iter()
-            .filter_map(|n| registry.get(n).ok())
-            .map(|b| format!("{}: {}", b.name(), f(b)))
-            .collect::<Vec<_>>()
-            .join("; ")
+        registry.iter().map(|b| format!("{}: {}", b.name(), f(b))).collect::<Vec<_>>().join("; ")
     };
     vec![
         ("queries", format!("Action queries [default: the backbone's own ({})]", per_backbone(&|b| b.queries().default.to_string()))),

@@ -41,6 +41,16 @@ impl<'a> Registry<'a> {
         self.backbones.iter().map(|b| b.name()).collect()
     }
 
+    /// The first registered backbone: the default of `maq train` and `maq demo`.
+    pub fn first(&self) -> &'a dyn Backbone {
+        self.backbones[0]
+    }
+
+    /// The backbones in registry order.
+    pub fn iter(&self) -> impl Iterator<Item = &'a dyn Backbone> + '_ {
+        self.backbones.iter().copied()
+    }
+
     pub fn get(&self, name: &str) -> anyhow::Result<&'a dyn Backbone> {
         self.backbones
             .iter()

@@ -352,7 +352,7 @@ pub fn run(args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow::Re
         // A resumed run is of the backbone its checkpoints are.
         (true, given, _) => run_backbone(cli, &args.out, given.as_deref())?,
         (false, Some(name), _) => cli.registry.get(name)?,
-        (false, None, false) => cli.registry.get(cli.registry.names()[0])?,
+        (false, None, false) => cli.registry.first(),
         (false, None, true) => bail!("pass --backbone NAME: `maq finetune` fine-tunes a backbone that declares LoRA targets"),
     };
     cli.registry.check_options(backbone, &cli.options)?;
