@@ -379,6 +379,8 @@ def replay_routing(maq, checkpoint, task, episodes, trace=None):
         "stage_note": "stage of a request = the scripted expert's waypoint phase at that step: " + ", ".join(aloha_sim.PHASE_NAMES),
         "stage_dominant_share": stage_shares([(st, ph, g) for _, st, ph, g in rows], n, aloha_sim.PHASE_NAMES),
         "dominant_vs_stage": dominant_vs_stage(rows),
+        # How peaked the mixture is: 1/N for uniform gates, 1 for one query alone.
+        "mean_max_gate": float(np.mean([max(g) for _, _, _, g in rows])),
         "wall_s": round(time.time() - started, 1),
     }
 

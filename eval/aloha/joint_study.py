@@ -177,7 +177,8 @@ def evaluate_run(args, policy, seed, checkpoint, results, results_path):
             benchmark.write_json(results_path, results)
             print(benchmark.markdown_row(summary), file=sys.stderr, flush=True)
         key = f"{task}/replay"
-        if POLICIES[policy][0] == "maq" and key not in entry["evals"]:
+        # (Replays recorded before mean_max_gate was measured are redone: 10 s each.)
+        if POLICIES[policy][0] == "maq" and "mean_max_gate" not in entry["evals"].get(key, {}):
             print(f"[{time.strftime('%H:%M:%S')}] replay-routing {name} {task}", file=sys.stderr, flush=True)
             trace = os.path.join(args.out, name, f"replay-routing-{task}.csv")
             entry["evals"][key] = benchmark.replay_routing(args.maq, checkpoint, task, args.val_demos, trace)
@@ -316,10 +317,20 @@ def routing_rows(results, policies, source):
     return lines
 
 
+def overall_shares(evaluation):
+    """A replay's share of requests each query dominated, over all phases."""
+    per_stage = evaluation["stage_dominant_share"].values()
+    total = sum(v["requests"] for v in per_stage)
+    return np.sum([np.array(v["dominant_share"]) * v["requests"] for v in per_stage], axis=0) / total
+
+
 def agreement_rows(results, policies):
-    """Per MAQ variant and task: how well the dominant query tracks the expert's phase along the replayed
-    demonstrations (NMI and purity, as `maq inspect routing` defines them), mean ± std over seeds."""
-    head = ["policy", "seeds"] + [f"{t}: NMI / purity" for t in TASKS]
+    """Per MAQ variant along the replayed demonstrations, mean ± std over seeds: per task how well the dominant
+    query tracks the expert's phase (NMI and purity, as `maq inspect routing` defines them) and how many
+    queries are in use (exp of the entropy of the dominant-query shares: 1 = one query does everything, N =
+    all alike) and the mean of the largest gate (1/N: uniform mixtures, 1: one query alone); and the cross-task overlap of the dominant-query shares over all phases, the reference for
+    the per-phase overlaps above (phase-specific sharing shows as per-phase overlaps above it)."""
+    head = ["policy", "seeds"] + [f"{t}: NMI / purity / queries in use / mean top gate" for t in TASKS] + ["cross-task overlap, all phases"]
     lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for policy in policies:
         runs = [r for r in results["runs"].values() if r["policy"] == policy and all(f"{t}/replay" in r["evals"] for t in TASKS)]
@@ -329,7 +340,11 @@ def agreement_rows(results, policies):
         for t in TASKS:
             agree = [r["evals"][f"{t}/replay"]["dominant_vs_stage"] for r in runs]
             (nm, ns), (pm, ps) = mean_std(a["nmi"] for a in agree), mean_std(a["purity"] for a in agree)
-            cells.append(f"{nm:.2f} ± {ns:.2f} / {pm:.2f} ± {ps:.2f}")
+            used = mean_std(float(np.exp(-sum(p * np.log(p) for p in overall_shares(r["evals"][f"{t}/replay"]) if p > 0))) for r in runs)
+            top = mean_std(r["evals"][f"{t}/replay"].get("mean_max_gate", float("nan")) for r in runs)
+            cells.append(f"{nm:.2f} ± {ns:.2f} / {pm:.2f} ± {ps:.2f} / {used[0]:.1f} ± {used[1]:.1f} / {top[0]:.2f} ± {top[1]:.2f}")
+        overlap = mean_std(float(np.minimum(*(overall_shares(r["evals"][f"{t}/replay"]) for t in TASKS)).sum()) for r in runs)
+        cells.append(f"{overlap[0]:.2f} ± {overlap[1]:.2f}")
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
