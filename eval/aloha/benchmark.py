@@ -496,9 +496,11 @@ def training_cost(run_dir, steps_wanted):
     return steps, seconds
 
 
-def train_command(args, task, policy, train_seed, run_dir):
+def train_command(args, policy, train_seed, run_dir, data_flags, checkpoint_every=1000):
+    """The `maq train` command of one run (`data_flags`: its --dataset / --val-* flags); resumes a started run."""
     queries, n = POLICIES[policy]
-    cmd = [args.maq, "train", "--queries", queries, "--dataset", os.path.join(args.out, f"demos-{task}.mcap"), "--config", args.config, "--out", run_dir, "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--seed", str(train_seed), "--checkpoint-every", "1000"]
+    cmd = [args.maq, "train", "--queries", queries, "--config", args.config, "--out", run_dir, "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--seed", str(train_seed), "--checkpoint-every", str(checkpoint_every)]
+    cmd += data_flags
     if n:
         cmd += ["--num-queries", str(n)]
     if os.path.exists(os.path.join(run_dir, "checkpoints", "LATEST")):
@@ -526,7 +528,7 @@ def cmd_table(args):
     for task, policy, s in runs:
         run_dir = os.path.join(args.out, run_name(task, policy, s))
         if not os.path.isdir(os.path.join(run_dir, "checkpoints", f"step_{args.steps:08d}")):
-            todo.append((run_dir, train_command(args, task, policy, s, run_dir)))
+            todo.append((run_dir, train_command(args, policy, s, run_dir, ["--dataset", os.path.join(args.out, f"demos-{task}.mcap")])))
     env = {**os.environ, "RAYON_NUM_THREADS": os.environ.get("RAYON_NUM_THREADS", "1")}
     running = []
     while todo or running:

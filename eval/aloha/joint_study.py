@@ -30,8 +30,7 @@ import numpy as np
 import aloha_sim
 import benchmark
 
-POLICIES = {"act": ("fixed", None), "maq4": ("maq", 4), "maq8": ("maq", 8), "maq16": ("maq", 16)}
-LABELS = {"act": "ACT (fixed query)", "maq4": "MAQ-ACT (N = 4)", "maq8": "MAQ-ACT (N = 8)", "maq16": "MAQ-ACT (N = 16)"}
+POLICIES, LABELS = benchmark.POLICIES, benchmark.LABELS  # the variants of both studies
 # MAQ paper, Table 1 (temporal ensemble, models trained jointly on both tasks): (success, reward), mean ± deviation.
 PAPER_TABLE1 = {
     "act": {"insertion": ("0.50 ± 0.02", "392.35 ± 1.54"), "transfer-cube": ("1.00 ± 0.00", "632.40 ± 3.79")},
@@ -92,18 +91,10 @@ def run_name(policy, seed):
 
 
 def train_command(args, policy, seed, run_dir):
-    queries, n = POLICIES[policy]
-    cmd = [args.maq, "train", "--queries", queries, "--config", args.config, "--out", run_dir, "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--seed", str(seed), "--checkpoint-every", str(args.checkpoint_every)]
-    for task in TASKS:
-        cmd += ["--dataset", os.path.join(args.out, f"demos-{task}.mcap")]
-    for task in TASKS:
-        cmd += ["--val-dataset", os.path.join(args.out, f"val-{task}.mcap")]
-    cmd += ["--val-every", str(args.val_every), "--val-stride", str(args.val_stride)]
-    if n:
-        cmd += ["--num-queries", str(n)]
-    if os.path.exists(os.path.join(run_dir, "checkpoints", "LATEST")):
-        cmd.append("--resume")
-    return cmd
+    data = [flag for task in TASKS for flag in ("--dataset", os.path.join(args.out, f"demos-{task}.mcap"))]
+    data += [flag for task in TASKS for flag in ("--val-dataset", os.path.join(args.out, f"val-{task}.mcap"))]
+    data += ["--val-every", str(args.val_every), "--val-stride", str(args.val_stride)]
+    return benchmark.train_command(args, policy, seed, run_dir, data, args.checkpoint_every)
 
 
 def read_metrics(run_dir):
