@@ -1,6 +1,8 @@
 //! The policy server in-process, around a small deterministic policy: settings are validated, a
 //! connection over the limit is refused with 503, and the shutdown handle stops `serve` with its counts.
 
+mod support;
+
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::Duration;
@@ -28,17 +30,6 @@ impl Offsets {
 
 fn config() -> ServerConfig {
     ServerConfig { port: 0, log: false, max_connections: 1, ..ServerConfig::default() }
-}
-
-/// `{"state": [1.0, 2.0]}` as a plain msgpack list (clients without numpy).
-fn request() -> Vec<u8> {
-    let mut out = Vec::new();
-    rmp::encode::write_map_len(&mut out, 1).unwrap();
-    rmp::encode::write_str(&mut out, "state").unwrap();
-    rmp::encode::write_array_len(&mut out, 2).unwrap();
-    rmp::encode::write_f32(&mut out, 1.0).unwrap();
-    rmp::encode::write_f32(&mut out, 2.0).unwrap();
-    out
 }
 
 #[test]
@@ -70,7 +61,7 @@ fn open_loop_rows_connection_limit_and_shutdown() {
     assert_eq!(meta("policy").and_then(|v| v.as_str().map(String::from)).as_deref(), Some("offsets"));
     assert_eq!(meta("action_rows").and_then(|v| v.as_u64()), Some(3));
 
-    ws.send(Message::binary(request())).unwrap();
+    ws.send(Message::binary(support::state_request())).unwrap();
     let reply = match ws.read().unwrap() {
         Message::Binary(b) => b,
         other => panic!("{other:?}"),

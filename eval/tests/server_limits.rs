@@ -2,6 +2,8 @@
 //! their handshake or mid-frame, or hold every slot, must not lock other clients out, and a client refused
 //! under load reads a 503 with a body rather than a reset.
 
+mod support;
+
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::thread::JoinHandle;
@@ -51,19 +53,8 @@ impl Running {
     }
 }
 
-/// `{"state": [1.0, 2.0]}`.
-fn request() -> Vec<u8> {
-    let mut out = Vec::new();
-    rmp::encode::write_map_len(&mut out, 1).unwrap();
-    rmp::encode::write_str(&mut out, "state").unwrap();
-    rmp::encode::write_array_len(&mut out, 2).unwrap();
-    rmp::encode::write_f32(&mut out, 1.0).unwrap();
-    rmp::encode::write_f32(&mut out, 2.0).unwrap();
-    out
-}
-
 fn served(ws: &mut tungstenite::WebSocket<TcpStream>) {
-    ws.send(Message::binary(request())).unwrap();
+    ws.send(Message::binary(support::state_request())).unwrap();
     assert!(matches!(ws.read().unwrap(), Message::Binary(_)), "a reply");
 }
 
