@@ -14,7 +14,10 @@ mod peft;
 
 pub use config::{LoraConfig, LoraInit, TargetModules};
 pub use layer::{LoraBuilder, LoraLinear};
-pub use peft::{adapter_tensors, load_adapter, save_adapter, PeftAdapter, ADAPTER_CONFIG, ADAPTER_DIR, ADAPTER_WEIGHTS, PEFT_PREFIX};
+pub use peft::{
+    adapter_tensors, is_lora, load_adapter, non_adapter_tensors, save_adapter, PeftAdapter, ADAPTER_CONFIG, ADAPTER_DIR, ADAPTER_WEIGHTS,
+    PEFT_PREFIX,
+};
 
 use std::path::PathBuf;
 

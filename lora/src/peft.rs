@@ -119,7 +119,7 @@ pub fn load_adapter(dir: &Path, device: &Device) -> Result<PeftAdapter> {
             .ok_or_else(|| adapter_error(&weights_path, format!("key '{key}' does not start with '{PEFT_PREFIX}'")))?;
         // Some writers keep the adapter name ("default") in the key.
         let path = path.replace(".lora_A.default.weight", ".lora_A.weight").replace(".lora_B.default.weight", ".lora_B.weight");
-        if !(path.ends_with(".lora_A.weight") || path.ends_with(".lora_B.weight")) {
+        if !is_lora(&path) {
             return Err(adapter_error(&weights_path, format!("key '{key}' is not a LoRA A/B weight (unsupported adapter content)")));
         }
         tensors.insert(path, t);
@@ -203,11 +203,22 @@ pub fn save_adapter(
     Ok(())
 }
 
+/// Whether `name` is a LoRA matrix (`<module>.lora_{A,B}.weight`), saved in the PEFT adapter, not the weights.
+pub fn is_lora(name: &str) -> bool {
+    name.ends_with(".lora_A.weight") || name.ends_with(".lora_B.weight")
+}
+
 /// The LoRA matrices held in a `VarMap`, keyed as [`save_adapter`] expects.
 pub fn adapter_tensors(varmap: &VarMap) -> HashMap<String, Tensor> {
+    varmap_tensors(varmap, is_lora)
+}
+
+/// Everything else a `VarMap` holds (the modules trained in full): a fine-tuned policy's weights file.
+pub fn non_adapter_tensors(varmap: &VarMap) -> HashMap<String, Tensor> {
+    varmap_tensors(varmap, |name| !is_lora(name))
+}
+
+fn varmap_tensors(varmap: &VarMap, keep: impl Fn(&str) -> bool) -> HashMap<String, Tensor> {
     let data = varmap.data().lock().expect("varmap lock");
-    data.iter()
-        .filter(|(k, _)| k.ends_with(".lora_A.weight") || k.ends_with(".lora_B.weight"))
-        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-        .collect()
+    data.iter().filter(|(k, _)| keep(k)).map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()
 }

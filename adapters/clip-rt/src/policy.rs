@@ -15,7 +15,7 @@
 use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use maq::params::is_under;
 use maq::train::{masked_l1_loss, L1Reduction};
@@ -171,7 +171,7 @@ impl ClipRtPolicy {
         let varmap = VarMap::new();
         let lora = match adapter {
             Some(a) => {
-                insert_f32_vars(&varmap, &a.tensors)?;
+                maq::weights::insert_f32_vars(&varmap, &a.tensors)?;
                 a.config.clone()
             }
             None => lora,
@@ -271,20 +271,6 @@ impl ClipRtPolicy {
             })
             .collect()
     }
-}
-
-/// Whether `name` is a LoRA matrix (`<module>.lora_{A,B}.weight`), saved in the PEFT adapter, not the weights.
-fn is_lora(name: &str) -> bool {
-    name.ends_with(".lora_A.weight") || name.ends_with(".lora_B.weight")
-}
-
-/// Adds `tensors` to `varmap` as f32 variables (saved trained modules, a LoRA adapter).
-fn insert_f32_vars(varmap: &VarMap, tensors: &HashMap<String, Tensor>) -> Result<()> {
-    let mut data = varmap.data().lock().expect("varmap lock");
-    for (name, t) in tensors {
-        data.insert(name.clone(), Var::from_tensor(&t.to_dtype(DType::F32)?)?);
-    }
-    Ok(())
 }
 
 /// Batch reading: the camera, finite inputs, the loss.
@@ -423,16 +409,7 @@ impl ClipRtPolicy {
             ));
         }
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
-        let tensors: HashMap<String, Tensor> = self
-            .varmap
-            .data()
-            .lock()
-            .expect("varmap lock")
-            .iter()
-            .filter(|(k, _)| !is_lora(k))
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
-        maq::io::save_safetensors(&tensors, &dir.join(WEIGHTS_FILE))?;
+        maq::io::save_safetensors(&maq_lora::non_adapter_tensors(&self.varmap), &dir.join(WEIGHTS_FILE))?;
         if let Some(ft) = &self.finetune {
             maq_lora::save_adapter(&dir.join(LORA_DIR), &ft.lora, Some(&ft.base.name()), &self.lora_tensors())?;
         }
@@ -474,7 +451,7 @@ impl ClipRtPolicy {
         let tokenizer = ClipTokenizer::from_file(&dir.join(TOKENIZER_FILE))?;
         let weights = load_checked(dir, &cfg, saved.finetune.is_some(), device)?;
         let varmap = VarMap::new();
-        insert_f32_vars(&varmap, &weights)?;
+        maq::weights::insert_f32_vars(&varmap, &weights)?;
         let Some(ft) = saved.finetune else {
             let vb = VarBuilder::from_varmap(&varmap, DType::F32, device);
             let model = ClipRtModel::new(&cfg, ClipRtBuilders::single(vb), None)?;
@@ -484,7 +461,7 @@ impl ClipRtPolicy {
         if adapter.config.r != ft.lora.r || adapter.config.alpha != ft.lora.alpha {
             return Err(Error::Config(format!("{}: the adapter's r / alpha disagree with config.json's", dir.join(LORA_DIR).display())));
         }
-        insert_f32_vars(&varmap, &adapter.tensors)?;
+        maq::weights::insert_f32_vars(&varmap, &adapter.tensors)?;
         let loaded = varmap.data().lock().expect("varmap lock").len();
         let mut policy = Self::build_finetuned(cfg, ft.base, base_dtype.unwrap_or(ft.base_dtype), ft.lora, varmap, 0, device)?;
         let built = policy.varmap.data().lock().expect("varmap lock").len();

@@ -28,7 +28,4 @@ pub fn is_trained_in_full(name: &str) -> bool {
     is_film(name) || is_under(name, "proprio_projector") || is_under(name, "action_head") || is_under(name, QUERY_PREFIX)
 }
 
-/// Whether `name` is a LoRA matrix (`<module>.lora_{A,B}.weight`).
-pub fn is_lora(name: &str) -> bool {
-    name.ends_with(".lora_A.weight") || name.ends_with(".lora_B.weight")
-}
+pub use maq_lora::is_lora;

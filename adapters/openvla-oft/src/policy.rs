@@ -22,7 +22,7 @@ use crate::checkpoint::{load_checkpoint, HfLoadOptions};
 use crate::config::OftConfig;
 use crate::finetune::{finetune_var_builder, prepare_cameras, BaseWeights, FrozenTensors};
 use crate::model::{fuse_camera_images, OftInputs, OftModel};
-use crate::names::{is_film, is_lora, is_trained_in_full, QUERY_PREFIX};
+use crate::names::{is_film, is_trained_in_full, QUERY_PREFIX};
 use crate::spec::spec_of;
 use crate::tokenizer::{ByteLevelTokenizer, PromptTokenizer};
 use crate::{Error, Result};
@@ -318,16 +318,7 @@ impl OftPolicy {
             ));
         }
         std::fs::create_dir_all(dir).map_err(|e| maq::Error::io(dir, e))?;
-        let tensors: HashMap<String, Tensor> = self
-            .varmap
-            .data()
-            .lock()
-            .expect("varmap lock")
-            .iter()
-            .filter(|(k, _)| !is_lora(k))
-            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
-            .collect();
-        maq::io::save_safetensors(&tensors, &dir.join(WEIGHTS_FILE))?;
+        maq::io::save_safetensors(&maq_lora::non_adapter_tensors(&self.varmap), &dir.join(WEIGHTS_FILE))?;
         if let Some(ft) = &self.finetune {
             maq_lora::save_adapter(&dir.join(LORA_DIR), &ft.lora, Some(&ft.base.name()), &self.lora_tensors())?;
         }
