@@ -15,8 +15,8 @@ mod peft;
 pub use config::{LoraConfig, LoraInit, TargetModules};
 pub use layer::{LoraBuilder, LoraLinear};
 pub use peft::{
-    adapter_tensors, is_lora, load_adapter, non_adapter_tensors, save_adapter, PeftAdapter, ADAPTER_CONFIG, ADAPTER_DIR, ADAPTER_WEIGHTS,
-    PEFT_PREFIX,
+    adapter_modules_not_built, adapter_tensors, is_lora, load_adapter, non_adapter_tensors, save_adapter, PeftAdapter, ADAPTER_CONFIG,
+    ADAPTER_DIR, ADAPTER_WEIGHTS, PEFT_PREFIX,
 };
 
 use std::path::PathBuf;

@@ -218,6 +218,14 @@ pub fn non_adapter_tensors(varmap: &VarMap) -> HashMap<String, Tensor> {
     varmap_tensors(varmap, |name| !is_lora(name))
 }
 
+/// The modules `adapter` has LoRA weights for that a network built on `varmap` did not create (a LoRA
+/// builder puts `<module>.lora_A.weight` there for every module it adapts).
+pub fn adapter_modules_not_built(varmap: &VarMap, adapter: &PeftAdapter) -> Vec<String> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let adapted: std::collections::BTreeSet<&str> = data.keys().filter_map(|k| k.strip_suffix(".lora_A.weight")).collect();
+    adapter.module_paths().into_iter().filter(|m| !adapted.contains(m.as_str())).collect()
+}
+
 fn varmap_tensors(varmap: &VarMap, keep: impl Fn(&str) -> bool) -> HashMap<String, Tensor> {
     let data = varmap.data().lock().expect("varmap lock");
     data.iter().filter(|(k, _)| keep(k)).map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect()

@@ -12,7 +12,7 @@
 //! `model.safetensors` (open_clip's tensor names; MAQ under `action_queries.*`), `tokenizer.json`, and for a
 //! LoRA fine-tuned policy `lora_adapter/` (PEFT), its weights file then holding only what trains in full.
 
-use std::collections::{BTreeSet, HashMap};
+use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
@@ -178,7 +178,7 @@ impl ClipRtPolicy {
         };
         let policy = Self::build_finetuned(cfg, base, base_dtype, lora, varmap, seed, device)?;
         if let Some(a) = adapter {
-            let unused = policy.adapter_modules_not_built(a);
+            let unused = maq_lora::adapter_modules_not_built(&policy.varmap, a);
             if !unused.is_empty() {
                 return Err(Error::Config(format!("{}: adapters for modules this model does not build: {unused:?}", a.dir.display())));
             }
@@ -206,13 +206,6 @@ impl ClipRtPolicy {
         let builder = LoraBuilder::fresh(lora.clone(), trainable.clone())?;
         let model = ClipRtModel::new(&cfg, ClipRtBuilders { towers, trainable }, Some(&builder))?;
         Self::assemble(model, tokenizer, varmap, Some(SavedFinetune { lora, base, base_dtype }), device)
-    }
-
-    /// The modules `adapter` has LoRA weights for that this network does not build.
-    fn adapter_modules_not_built(&self, adapter: &PeftAdapter) -> Vec<String> {
-        let data = self.varmap.data().lock().expect("varmap lock");
-        let adapted: BTreeSet<&str> = data.keys().filter_map(|k| k.strip_suffix(".lora_A.weight")).collect();
-        adapter.module_paths().into_iter().filter(|m| !adapted.contains(m.as_str())).collect()
     }
 
     /// A CLIP-RT+ / OpenCLIP checkpoint directory (see [`crate::checkpoint`]) for inference on `device`: the
@@ -465,7 +458,7 @@ impl ClipRtPolicy {
         let loaded = varmap.data().lock().expect("varmap lock").len();
         let mut policy = Self::build_finetuned(cfg, ft.base, base_dtype.unwrap_or(ft.base_dtype), ft.lora, varmap, 0, device)?;
         let built = policy.varmap.data().lock().expect("varmap lock").len();
-        let unused = policy.adapter_modules_not_built(&adapter);
+        let unused = maq_lora::adapter_modules_not_built(&policy.varmap, &adapter);
         if built != loaded || !unused.is_empty() {
             return Err(Error::Config(format!(
                 "{}: the adapter does not match the model: {} LoRA matrices missing, adapters for unknown modules {unused:?}",

@@ -127,19 +127,12 @@ impl OftPolicy {
         };
         let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, base, lora, varmap, seed, device)?;
         if let Some(a) = adapter {
-            let unused = policy.adapter_modules_not_built(a);
+            let unused = maq_lora::adapter_modules_not_built(&policy.varmap, a);
             if !unused.is_empty() {
                 return Err(Error::Config(format!("{}: adapters for modules this model does not build: {unused:?}", a.dir.display())));
             }
         }
         Ok(policy)
-    }
-
-    /// The modules `adapter` has LoRA weights for that this network does not build.
-    fn adapter_modules_not_built(&self, adapter: &PeftAdapter) -> Vec<String> {
-        let data = self.varmap.data().lock().expect("varmap lock");
-        let adapted: std::collections::BTreeSet<&str> = data.keys().filter_map(|k| k.strip_suffix(".lora_A.weight")).collect();
-        adapter.module_paths().into_iter().filter(|m| !adapted.contains(m.as_str())).collect()
     }
 
     /// Builds a fine-tuned network over `base_vb`; variables already in `varmap` are used as they are.
@@ -402,7 +395,7 @@ impl OftPolicy {
         let policy = Self::build_finetuned(cfg, normalizer, tokenizer, base_vb, ft.base, ft.lora, varmap, 0, device)?;
         // Building must have found every LoRA matrix in the file and created nothing new.
         let built = policy.varmap.data().lock().expect("varmap lock").len();
-        let unused = policy.adapter_modules_not_built(&adapter);
+        let unused = maq_lora::adapter_modules_not_built(&policy.varmap, &adapter);
         if built != loaded || !unused.is_empty() {
             return Err(Error::Config(format!(
                 "{}: the adapter does not match the model: {} LoRA matrices missing, adapters for unknown modules {unused:?}",
