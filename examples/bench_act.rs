@@ -1,17 +1,19 @@
-//! Times ACT / MAQ-ACT on CPU: chunk inference (batch 1) or one training step (forward with the CVAE,
-//! backward, AdamW). Prints one JSON line of timings per model; `scripts/bench_act.sh` runs it next to LeRobot on
-//! PyTorch and prints the comparison table.
+//! Times ACT / MAQ-ACT: chunk inference (batch 1) or one training step (forward with the CVAE, backward,
+//! AdamW). Prints one JSON line per model: the median time, the process's peak RSS and, for MAQ-ACT, the
+//! query provider's own time (the router and the mixture, forward and in training backward, timed apart
+//! on an encoder memory of the same shape). `scripts/bench_act.sh` runs it next to LeRobot on PyTorch and
+//! prints the comparison table; `scripts/gpu_check.sh` runs it on a GPU.
 //!
-//! `cargo run --release --example bench_act -- <default|small> <infer|train> <fixed|maq|both> <iters> <batch>`
-//! (`both`: ACT and MAQ-ACT alternately in one process, one line each).
+//! `cargo run --release --example bench_act -- <default|small> <infer|train> <fixed|maq|both> <iters> <batch> [cpu|cuda] [f32|bf16]`
+//! (`both`: ACT and MAQ-ACT alternately in one process, one line each; `bf16`: the ResNet18 in bf16, GPU only).
 
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor, D};
 use candle_nn::VarMap;
 use maq::params::seeded_var_builder;
 use maq::train::{masked_l1_loss, AdamW, AdamWConfig, L1Reduction, ParamGroup};
-use maq::FeatureKind;
+use maq::{FeatureKind, QueryContext};
 use maq_act::{kl_divergence, ActConfig, ActInputs, ActModel, FeatureDef};
 
 fn config(name: &str, queries: &str) -> ActConfig {
@@ -44,18 +46,21 @@ struct Subject {
     act: ActModel,
     opt: AdamW,
     times: Vec<f64>,
+    /// The query provider's time per iteration (MAQ-ACT only).
+    provider_times: Vec<f64>,
 }
 
 impl Subject {
-    fn new(name: &str, queries: &str, dev: &Device) -> Result<Self, Box<dyn std::error::Error>> {
+    fn new(name: &str, queries: &str, dev: &Device, backbone_dtype: DType) -> Result<Self, Box<dyn std::error::Error>> {
         let cfg = config(name, queries);
         let varmap = VarMap::new();
-        let act = ActModel::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, dev))?;
+        let mut act = ActModel::new(&cfg, seeded_var_builder(&varmap, 0, DType::F32, dev))?;
+        act.set_backbone_dtype(backbone_dtype);
         let frozen: std::collections::HashSet<String> = act.frozen_tensors().iter().cloned().collect();
         let vars =
             varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
         let opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-5, weight_decay: 1e-4, vars }], AdamWConfig::default())?;
-        Ok(Self { queries: queries.into(), cfg, act, opt, times: Vec::new() })
+        Ok(Self { queries: queries.into(), cfg, act, opt, times: Vec::new(), provider_times: Vec::new() })
     }
 
     /// One timed iteration: chunk inference, or a training step (forward with the CVAE, backward, clip, AdamW).
@@ -72,10 +77,24 @@ impl Subject {
             let mut grads = loss.backward()?;
             maq::train::clip_grad_norm(&mut grads, &self.opt.vars(), 10.0)?;
             self.opt.step(&grads, 1.0)?;
+            actions.device().synchronize()?;
         } else {
             let out = self.act.forward(inputs, None, 0)?;
             out.actions.to_vec3::<f32>()?;
         }
+        Ok(t0.elapsed().as_secs_f64() * 1e3)
+    }
+
+    /// The query provider alone on an encoder memory of ACT's shape `(B, S, D)`: forward, and in training
+    /// backward from the queries' sum too. A fixed query is a lookup; MAQ-ACT's is the router and mixture.
+    fn provider_iteration(&self, memory: &Tensor, train: bool, i: usize) -> Result<f64, Box<dyn std::error::Error>> {
+        let t0 = Instant::now();
+        let ctx = if train { QueryContext::training(i) } else { QueryContext::inference() };
+        let out = self.act.query_provider().forward(&ctx.with_group("encoder", memory.clone())?)?;
+        if train {
+            out.queries.sum_all()?.backward()?;
+        }
+        out.queries.sum(D::Minus1)?.to_vec2::<f32>()?;
         Ok(t0.elapsed().as_secs_f64() * 1e3)
     }
 }
@@ -88,11 +107,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let (name, mode, queries) = (arg(0, "small"), arg(1, "infer"), arg(2, "fixed"));
     let iters: usize = arg(3, "10").parse()?;
     let batch: usize = arg(4, "1").parse()?;
-    let dev = Device::Cpu;
+    let dev = maq::device_from_name(&arg(5, "cpu"))?;
+    let dtype: maq::ComputeDtype = arg(6, "f32").parse()?;
     // `both` alternates ACT and MAQ-ACT iteration by iteration in one process, so that the machine's drift
     // hits both alike and the overhead compares like with like.
     let kinds: Vec<&str> = if queries == "both" { vec!["fixed", "maq"] } else { vec![queries.as_str()] };
-    let mut subjects = kinds.iter().map(|q| Subject::new(&name, q, &dev)).collect::<Result<Vec<_>, _>>()?;
+    let mut subjects = kinds.iter().map(|q| Subject::new(&name, q, &dev, dtype.dtype())).collect::<Result<Vec<_>, _>>()?;
     let cfg = subjects[0].cfg.clone();
     let (_, img) = cfg.image_features()[0];
     let state = Tensor::randn(0f32, 1.0, (batch, 14), &dev)?;
@@ -108,6 +128,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         action_is_pad: train.then_some(&is_pad),
         latent_noise: None,
     };
+    // The encoder memory the query provider reads: latent and state tokens, then the camera's.
+    let tokens = cfg.n_1d_tokens() + img.shape[1].div_ceil(32) * img.shape[2].div_ceil(32);
+    let memory = Tensor::randn(0f32, 1.0, (batch, tokens, cfg.dim_model), &dev)?;
     for i in 0..iters + 2 {
         // The order flips every iteration: whichever model runs second in an iteration was measured ~2 %
         // slower (the first one's working set has just left the caches), which would bias the ratio.
@@ -115,8 +138,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         for k in 0..n {
             let subject = &mut subjects[if i % 2 == 0 { k } else { n - 1 - k }];
             let ms = subject.iteration(&inputs, &actions, train, i)?;
+            let provider_ms = if subject.queries == "maq" { Some(subject.provider_iteration(&memory, train, i)?) } else { None };
             if i >= 2 {
                 subject.times.push(ms); // the first two are warm-up
+                subject.provider_times.extend(provider_ms);
             }
         }
     }
@@ -126,14 +151,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let pair_sums = |t: &[f64]| t.chunks_exact(2).map(|p| p[0] + p[1]).collect::<Vec<f64>>();
         median(pair_sums(&subjects[1].times).iter().zip(pair_sums(&subjects[0].times)).map(|(m, f)| m / f).collect())
     });
+    let peak_rss = maq::io::process_memory_mib("VmHWM").unwrap_or(f64::NAN);
+    let n_models = subjects.len();
     for (k, subject) in subjects.into_iter().enumerate() {
-        let ratio = match paired {
+        let mut extra = match paired {
             Some(r) if k == 1 => format!(", \"paired_ratio\": {r:.4}"),
             _ => String::new(),
         };
+        if !subject.provider_times.is_empty() {
+            extra += &format!(", \"provider_ms\": {:.3}", median(subject.provider_times));
+        }
         println!(
-            "{{\"impl\": \"maq\", \"config\": \"{name}\", \"mode\": \"{mode}\", \"queries\": \"{}\", \"batch\": {batch}, \"median_ms\": {:.3}{ratio}}}",
+            "{{\"impl\": \"maq\", \"config\": \"{name}\", \"mode\": \"{mode}\", \"queries\": \"{}\", \"batch\": {batch}, \"device\": \"{}\", \"dtype\": \"{dtype}\", \"median_ms\": {:.3}, \"peak_rss_mib\": {peak_rss:.0}, \"models_in_process\": {n_models}{extra}}}",
             subject.queries,
+            arg(5, "cpu"),
             median(subject.times)
         );
     }

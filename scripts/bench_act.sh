@@ -3,8 +3,10 @@
 # implementations run interleaved for several rounds and the table reports the median over rounds of
 # each run's median, and their ratios. Needs the reference venv (.venv-ref with lerobot, see README).
 #   scripts/bench_act.sh [rounds] [iteration scale]
-# Each run times N iterations after 2 warm-up ones: N = 5 (default config), 40 (small inference), 8 (small
-# training step), times the scale.
+# Each run times N iterations after 2 warm-up ones: N = 5 (default inference), 3 (default training step at
+# batch 8, the paper's), 40 (small inference), 8 (small training step), times the scale. Then one ACT
+# training run per implementation at the default geometry, batch 8, alone in its process, for the peak RSS.
+# Prints the CPU, its vector features and both sides' thread counts beside the tables.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 rounds=${1:-3}
@@ -17,7 +19,7 @@ py=.venv-ref/bin/python
 rows=()
 run() { while read -r line; do rows+=("$line"); done < <("$@" 2>/dev/null | grep '^{'); }
 for _ in $(seq "$rounds"); do
-  for spec in "default infer 1 5" "small infer 1 40" "small train 8 8"; do
+  for spec in "default infer 1 5" "default train 8 3" "small infer 1 40" "small train 8 8"; do
     set -- $spec
     iters=$(( $4 * scale ))
     run $py scripts/bench_act_torch.py "$1" "$2" "$iters" "$3"
@@ -25,19 +27,41 @@ for _ in $(seq "$rounds"); do
     run $bin "$1" "$2" both "$iters" "$3"
   done
 done
-echo "threads: $threads, $rounds interleaved rounds, iteration scale $scale, $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)"
-mkdir -p target && printf '%s\n' "${rows[@]}" > target/bench_act.jsonl  # the raw rows, for a closer look
+# Peak RSS of a default-geometry training run at batch 8: one model per process, 2 timed steps.
+memory=()
+while read -r line; do memory+=("$line"); done < <(
+  $py scripts/bench_act_torch.py default train 2 8 2>/dev/null | grep '^{'
+  $bin default train fixed 2 8 2>/dev/null | grep '^{')
+features=$(grep -m1 '^flags' /proc/cpuinfo | tr ' ' '\n' | grep -xE 'avx2|avx512f|avx512_bf16|amx_tile|amx_bf16' | xargs)
+echo "CPU: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores; features: ${features:-none of avx2/avx512f/amx}"
+echo "maq threads (RAYON_NUM_THREADS): $threads; $rounds interleaved rounds, iteration scale $scale"
+mkdir -p target && printf '%s\n' "${rows[@]}" "${memory[@]}" > target/bench_act.jsonl  # the raw rows, for a closer look
+printf '%s\n' "${memory[@]}" | python3 -c '
+import json, sys
+rows = {r["impl"]: r for r in map(json.loads, filter(str.strip, sys.stdin))}
+pt, mq = rows["pytorch"], rows["maq"]
+threads, rss_pt, rss_mq = pt["threads"], pt["peak_rss_mib"], mq["peak_rss_mib"]
+print(f"PyTorch threads (torch.get_num_threads): {threads}")
+print()
+print("| default geometry, training step, batch 8 | PyTorch | maq ACT | maq / PyTorch |")
+print("| --- | --- | --- | --- |")
+print(f"| peak RSS (MiB) | {rss_pt:.0f} | {rss_mq:.0f} | {rss_mq / rss_pt:.2f}x |")
+print()
+'
 printf '%s\n' "${rows[@]}" | python3 -c '
 import json, statistics, sys
 rows = [json.loads(l) for l in sys.stdin if l.strip()]
 key = lambda r: (r["config"], r["mode"], r["batch"])
-print("| config | mode | batch | PyTorch ms | maq ACT ms | maq / PyTorch | maq MAQ-ACT ms | MAQ overhead |")
-print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+print("| config | mode | batch | PyTorch ms | maq ACT ms | maq / PyTorch | maq MAQ-ACT ms | MAQ overhead | of which the query provider |")
+print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
 for k in dict.fromkeys(key(r) for r in rows):
     med = lambda impl, q: statistics.median(r["median_ms"] for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == q)
     pt, fx, mq = med("pytorch", "fixed"), med("maq", "fixed"), med("maq", "maq")
     # MAQ overhead: the median over rounds of the median per-iteration ratio of each run (MAQ-ACT and ACT
     # alternate in one process, so each ratio compares neighbouring iterations).
     paired = statistics.median(r["paired_ratio"] for r in rows if key(r) == k and "paired_ratio" in r)
-    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (paired - 1):+.1f}% |")
+    # The router and mixture timed alone (forward, and backward in training) on the encoder memory, as a
+    # share of ACT'"'"'s time: the part of the overhead the mixture itself costs.
+    provider = statistics.median(r["provider_ms"] for r in rows if key(r) == k and "provider_ms" in r)
+    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (paired - 1):+.1f}% | {100 * provider / fx:.1f}% |")
 '

@@ -4,6 +4,7 @@
     bench_act_torch.py <default|small> <infer|train> <iters> <batch>   (prints one JSON line)
 """
 import json
+import resource
 import statistics
 import sys
 import time
@@ -57,7 +58,8 @@ def main():
                 if i >= 2:
                     times.append((time.perf_counter() - t0) * 1e3)
     print(json.dumps({"impl": "pytorch", "config": name, "mode": mode, "queries": "fixed", "batch": batch,
-                      "median_ms": round(statistics.median(times), 3)}))
+                      "median_ms": round(statistics.median(times), 3), "threads": torch.get_num_threads(),
+                      "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}))
 
 
 if __name__ == "__main__":

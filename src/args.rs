@@ -83,13 +83,13 @@ impl ModelArgs {
 /// Where and in which precision a policy runs.
 #[derive(Args, Clone, Debug)]
 pub struct RuntimeArgs {
-    /// Device: cpu, cuda (GPU 0) or cuda:N. CUDA needs a build with `--features cuda` and a backbone that
-    /// runs there (openvla-oft)
+    /// Device: cpu, cuda (GPU 0) or cuda:N. CUDA needs a build with `--features cuda` (every built-in
+    /// backbone runs there)
     #[arg(long, default_value = "cpu")]
     pub device: String,
     /// Dtype of frozen base weights and the activations through them: f32, bf16 (keeps a bf16 checkpoint as
-    /// stored, half the memory) or f16. Trainable modules stay f32. Default: f32, or the dtype a fine-tuned
-    /// policy was trained in
+    /// stored, half the memory) or f16. Trainable modules stay f32. ACT: the ResNet18 computes in it (GPU
+    /// only), the transformer in f32. Default: f32, or the dtype a fine-tuned policy was trained in
     #[arg(long, value_parser = parse_compute_dtype)]
     pub dtype: Option<ComputeDtype>,
 }

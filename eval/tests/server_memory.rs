@@ -27,9 +27,7 @@ const MIB: u64 = 1 << 20;
 
 /// A `/proc/self/status` field in MiB (VmRSS: resident now, VmHWM: the peak since the last reset).
 fn status_mib(field: &str) -> u64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap();
-    let line = status.lines().find(|l| l.starts_with(field)).unwrap();
-    line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() / 1024
+    maq::io::process_memory_mib(field).expect("a /proc/self/status memory field") as u64
 }
 
 /// One masked binary frame (mask key 0) of `{"state": [1, 2], "prompt": <60 MiB of 'a'>}`, built once
@@ -102,7 +100,7 @@ fn sixteen_concurrent_60_mib_requests_leave_the_server_near_its_baseline() {
     let serving = std::thread::spawn(move || server.serve());
     let frame = Arc::new(request_frame());
     std::fs::write("/proc/self/clear_refs", "5").unwrap(); // resets VmHWM
-    let baseline = status_mib("VmRSS:");
+    let baseline = status_mib("VmRSS");
 
     let clients: Vec<_> = (0..CLIENTS)
         .map(|_| {
@@ -112,7 +110,7 @@ fn sixteen_concurrent_60_mib_requests_leave_the_server_near_its_baseline() {
         .collect();
     let sockets: Vec<TcpStream> = clients.into_iter().map(|c| c.join().unwrap()).collect();
     std::thread::sleep(Duration::from_millis(300));
-    let (idle, peak) = (status_mib("VmRSS:"), status_mib("VmHWM:"));
+    let (idle, peak) = (status_mib("VmRSS"), status_mib("VmHWM"));
     eprintln!(
         "server memory with {CLIENTS} × 60 MiB requests: baseline {baseline} MiB, peak {peak} MiB, idle after {idle} MiB (budget {} MiB)",
         budget >> 20

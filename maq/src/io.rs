@@ -1,4 +1,5 @@
-//! Atomic file writes: a crash mid-write leaves the previous file intact, never a truncated one.
+//! Atomic file writes: a crash mid-write leaves the previous file intact, never a truncated one; and the
+//! process's own memory figures, for benchmarks.
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -55,6 +56,14 @@ pub fn write_json<T: serde::Serialize>(value: &T, path: &Path) -> Result<()> {
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     serde_json::from_str(&text).map_err(|e| Error::file(path, format!("invalid JSON: {e}")))
+}
+
+/// A memory field of `/proc/self/status` in MiB: `VmRSS` (resident now) or `VmHWM` (the peak resident set
+/// since start, or since the last write of 5 to `/proc/self/clear_refs`). `None` where there is no procfs.
+pub fn process_memory_mib(field: &str) -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let value = status.lines().find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))?;
+    Some(value.trim().trim_end_matches("kB").trim().parse::<f64>().ok()? / 1024.0)
 }
 
 #[cfg(test)]

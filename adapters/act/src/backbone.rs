@@ -1,14 +1,14 @@
 //! ACT as a [`maq::Backbone`]: LeRobot's configs and presets, its fixed query or a Mixture of Action Queries
 //! (MAQ-ACT: N = 8, latent pooling router), LeRobot policy directories (and `maq`'s own, which keep that
-//! layout), on the CPU in f32.
+//! layout), on the CPU in f32 or on a GPU (`--features cuda`) in f32 or with a bf16/f16 ResNet18.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::DType;
 use maq::{
-    Backbone, FeatureKind, LoadRequest, ModelRequest, NormMode, Normalizer, Policy, Preset, QueryChoice, QueryConfig, QueryDefaults,
-    QueryKind, RouterConfig, RouterKind, TrainRequest,
+    Backbone, ComputeDtype, FeatureKind, LoadRequest, ModelRequest, NormMode, Normalizer, Policy, Preset, QueryChoice, QueryConfig,
+    QueryDefaults, QueryKind, RouterConfig, RouterKind, Runtime, TrainRequest,
 };
 
 use crate::config::ActConfig;
@@ -149,9 +149,21 @@ impl Backbone for Act {
         serde_json::from_str::<serde_json::Value>(&text).ok().is_some_and(|v| v.get("dim_model").is_some() && v.get("chunk_size").is_some())
     }
 
+    /// Any device in f32; on a GPU also bf16 or f16 for the ResNet18. The CPU is f32 only: its fast kernels
+    /// are f32, and candle's CPU convolution has no bf16.
+    fn check_runtime(&self, runtime: &Runtime) -> maq::Result<()> {
+        match runtime.dtype.unwrap_or_default() {
+            ComputeDtype::F32 => Ok(()),
+            _ if !runtime.device.is_cpu() => Ok(()),
+            dtype => Err(maq::Error::Config(format!(
+                "ACT computes in f32 on the CPU (drop --dtype {dtype}); a bf16 or f16 backbone needs --device cuda"
+            ))),
+        }
+    }
+
     fn load(&self, dir: &Path, request: &LoadRequest) -> maq::Result<Box<dyn Policy>> {
         self.check_runtime(request.runtime)?;
-        Ok(Box::new(ActPolicy::load_dir(dir, &request.runtime.device)?))
+        Ok(Box::new(ActPolicy::load_dir(dir, &request.runtime.device)?.with_backbone_dtype(backbone_dtype(request.runtime))))
     }
 
     fn audit(&self, request: &ModelRequest) -> maq::Result<maq::Audit> {
@@ -179,12 +191,18 @@ impl Backbone for Act {
             None => self.normalization(),
         };
         let normalizer = Normalizer::new(1e-8, norm_map, &checkpoint::normalized_features(&cfg), request.dataset.stats)?;
-        let policy = ActPolicy::new(cfg, normalizer, request.seed, &request.runtime.device)?;
+        let policy =
+            ActPolicy::new(cfg, normalizer, request.seed, &request.runtime.device)?.with_backbone_dtype(backbone_dtype(request.runtime));
         if let Some(init) = request.init {
             start_from(&policy, init)?;
         }
         Ok(Box::new(policy))
     }
+}
+
+/// The ResNet18's compute dtype `--dtype` asks for (f32 by default).
+fn backbone_dtype(runtime: &Runtime) -> DType {
+    runtime.dtype.unwrap_or_default().dtype()
 }
 
 /// Fine-tuning: every tensor of `policy` takes the value the checkpoint at `dir` holds under its name,
@@ -218,6 +236,14 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
 mod tests {
     use super::*;
     use maq::RouterKind;
+
+    #[test]
+    fn the_cpu_runs_f32_only() {
+        assert!(Act.check_runtime(&Runtime::cpu()).is_ok());
+        assert!(Act.check_runtime(&Runtime { dtype: Some(ComputeDtype::F32), ..Runtime::cpu() }).is_ok());
+        let err = Act.check_runtime(&Runtime { dtype: Some(ComputeDtype::Bf16), ..Runtime::cpu() }).unwrap_err().to_string();
+        assert!(err.contains("--dtype bf16") && err.contains("--device cuda"), "{err}");
+    }
 
     #[test]
     fn presets_and_query_choices() {

@@ -269,6 +269,9 @@ pub struct ActModel {
     frozen: Vec<String>,
     /// 2D sine embeddings by feature-map size: they depend only on (h, w).
     camera_pos_cache: Mutex<HashMap<(usize, usize), Tensor>>,
+    /// The precision the ResNet18 computes in (f32, or bf16/f16 on a GPU): its maps are most of ACT's
+    /// activation memory. Its weights stay f32 (cast on use), and the transformer computes in f32.
+    backbone_dtype: DType,
 }
 
 /// Where the injected query provider's weights live: ACT's own `decoder_pos_embed`, or `maq.*` for a mixture.
@@ -280,6 +283,11 @@ pub fn query_prefix(cfg: &ActConfig) -> &'static str {
 }
 
 impl ActModel {
+    /// Runs the ResNet18 in `dtype` (see [`ActModel`]'s field); f32 by default.
+    pub fn set_backbone_dtype(&mut self, dtype: DType) {
+        self.backbone_dtype = dtype;
+    }
+
     /// Builds the network under `vb` (LeRobot's keys, without the `model.` prefix).
     pub fn new(cfg: &ActConfig, vb: VarBuilder) -> crate::Result<Self> {
         cfg.validate()?;
@@ -338,6 +346,7 @@ impl ActModel {
             action_head: linear(d, cfg.action_dim(), vb.pp("action_head"))?,
             frozen,
             camera_pos_cache: Mutex::new(HashMap::new()),
+            backbone_dtype: DType::F32,
             cfg: cfg.clone(),
         })
     }
@@ -430,7 +439,8 @@ impl ActModel {
         if let (Some(backbone), Some(proj)) = (&self.backbone, &self.encoder_img_feat_input_proj) {
             for img in &inputs.images {
                 // The backbone runs channels-last, so its map is already token-major.
-                let feat = backbone.forward(&img.permute((0, 2, 3, 1))?.contiguous()?, train)?; // (B, h, w, 512)
+                let img = img.permute((0, 2, 3, 1))?.to_dtype(self.backbone_dtype)?.contiguous()?;
+                let feat = backbone.forward(&img, train)?.to_dtype(dtype)?; // (B, h, w, 512)
                 let (_, h, w, _) = feat.dims4()?;
                 pos.push(self.camera_pos(h, w, dtype, &device)?);
                 tokens.push(proj.forward(&feat.flatten(1, 2)?)?); // (B, h·w, D)

@@ -84,6 +84,13 @@ impl ActPolicy {
         Ok(Self { unnormalizer, ..policy })
     }
 
+    /// The policy with its ResNet18 computing in `dtype` (f32 master weights either way): `--dtype bf16`
+    /// on a GPU.
+    pub fn with_backbone_dtype(mut self, dtype: DType) -> Self {
+        self.act.set_backbone_dtype(dtype);
+        self
+    }
+
     pub fn config(&self) -> &ActConfig {
         &self.cfg
     }

@@ -5,7 +5,7 @@
 
 use std::sync::{Arc, Mutex};
 
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::channel_ops::{AffineAct, AffineAddRelu, ChannelAffine};
@@ -52,7 +52,7 @@ impl FrozenBatchNorm2d {
         if let Some(affine) = self.fused_for(x) {
             return x.contiguous()?.apply_op1(AffineAct { affine: affine.clone(), relu });
         }
-        let y = x.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)?;
+        let y = x.broadcast_mul(&self.scale.to_dtype(x.dtype())?)?.broadcast_add(&self.shift.to_dtype(x.dtype())?)?;
         if relu {
             y.relu()
         } else {
@@ -65,7 +65,7 @@ impl FrozenBatchNorm2d {
         if let Some(affine) = self.fused_for(x) {
             return x.contiguous()?.apply_op2(&skip.contiguous()?, AffineAddRelu { affine: affine.clone() });
         }
-        (x.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)? + skip)?.relu()
+        (x.broadcast_mul(&self.scale.to_dtype(x.dtype())?)?.broadcast_add(&self.shift.to_dtype(x.dtype())?)? + skip)?.relu()
     }
 }
 
@@ -146,9 +146,10 @@ impl Conv {
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let geometry = Im2Col { k: self.k, stride: self.stride, padding: self.padding };
         if !x.device().is_cpu() || x.dtype() != DType::F32 {
-            // The channels-last op is CPU/f32 only: elsewhere use candle's conv2d on channels-first maps.
-            let cfg = candle_nn::Conv2dConfig { padding: self.padding, stride: self.stride, dilation: 1, groups: 1, cudnn_fwd_algo: None };
-            let y = candle_nn::Conv2d::new(self.weight.clone(), None, cfg).forward(&x.permute((0, 3, 1, 2))?.contiguous()?)?;
+            // The channels-last op is CPU/f32 only: elsewhere candle's conv2d on channels-first maps, in the
+            // map's dtype (the f32 master weight cast on the way, so its gradient comes back in f32).
+            let weight = self.weight.to_dtype(x.dtype())?;
+            let y = conv2d_channels_first(&x.permute((0, 3, 1, 2))?.contiguous()?, &weight, self.stride, self.padding)?;
             return y.permute((0, 2, 3, 1))?.contiguous();
         }
         let (b, h, w, _) = x.dims4()?;
@@ -175,6 +176,26 @@ impl Conv {
         cache.push(WinogradWeight { tile: winograd.tile(), epoch, values: values.clone() });
         Ok(values)
     }
+}
+
+/// candle's conv2d of a channels-first map `(B, C, H, W)`, with a backward pass right for every size.
+///
+/// candle's backward builds the input gradient with one `conv_transpose2d` whose output padding is the
+/// height's remainder `(H + 2·padding − k) mod stride`, used for the width too: a map whose sides leave
+/// different remainders (9×10 at stride 2, say) fails there. Zero rows (or columns) added at the far edge of
+/// the side with the smaller remainder make the two equal without changing the output — they lie past the
+/// last window — and their gradient is dropped by the padding's own backward.
+fn conv2d_channels_first(x: &Tensor, weight: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let k = weight.dim(2)?;
+    let remainder = |side: usize| (side + 2 * padding).saturating_sub(k) % stride;
+    let (rh, rw) = (remainder(h), remainder(w));
+    let x = match rh.cmp(&rw) {
+        std::cmp::Ordering::Less => x.pad_with_zeros(2, 0, rw - rh)?,
+        std::cmp::Ordering::Greater => x.pad_with_zeros(3, 0, rh - rw)?,
+        std::cmp::Ordering::Equal => x.clone(),
+    };
+    x.conv2d(weight, padding, stride, 1, 1)
 }
 
 #[derive(Debug, Clone)]
@@ -287,7 +308,7 @@ impl ResNet18 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use candle_core::{Device, Module, Var};
 
     /// NCHW → NHWC and back.
     fn nhwc(x: &Tensor) -> Result<Tensor> {
@@ -393,6 +414,58 @@ mod tests {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// The path other devices and dtypes take (candle's conv2d on channels-first maps) equals the CPU op,
+    /// forward and both gradients, also where the two sides leave different stride remainders (9×10 and
+    /// 17×22 at stride 2), which candle's own backward cannot size.
+    #[test]
+    fn device_path_conv_matches_the_cpu_op() -> Result<()> {
+        let dev = Device::Cpu;
+        for (k, stride, padding, h, w) in [(7, 2, 3, 17, 22), (3, 2, 1, 9, 10), (3, 2, 1, 10, 9), (1, 2, 0, 9, 8), (3, 1, 1, 5, 6)] {
+            let case = format!("k{k} s{stride} p{padding} {h}×{w}");
+            let x = Var::randn(0f32, 1.0, (2, h, w, 5), &dev)?;
+            let weight = Var::randn(0f32, 0.3, (6, 5, k, k), &dev)?;
+            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding, winograd_weights: Arc::default() };
+            let cpu_op = conv.forward(x.as_tensor(), true)?;
+            let device_path = nhwc(&conv2d_channels_first(&nchw(x.as_tensor())?, weight.as_tensor(), stride, padding)?)?;
+            assert_eq!(cpu_op.dims(), device_path.dims(), "{case}");
+            let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+            assert!(max_diff(&cpu_op, &device_path)? < 1e-4, "{case}: forward");
+            let target = Tensor::randn(0f32, 1.0, cpu_op.dims(), &dev)?;
+            let a = (&cpu_op * &target)?.sum_all()?.backward()?;
+            let b = (&device_path * &target)?.sum_all()?.backward()?;
+            for (name, v) in [("input", &x), ("weight", &weight)] {
+                let (ga, gb) = (a.get(v).expect("gradient"), b.get(v).expect("device-path gradient"));
+                assert_eq!(ga.dims(), gb.dims(), "{case}: {name} gradient shape");
+                assert!(max_diff(ga, gb)? < 1e-3, "{case}: {name} gradient differs by {}", max_diff(ga, gb)?);
+            }
+        }
+        Ok(())
+    }
+
+    /// The backbone in half precision (cast master weights, half-precision maps: what `--dtype bf16` runs
+    /// on a GPU) follows the f32 one, and its gradients reach the f32 weights. f16 here: candle's CPU
+    /// convolution has no bf16, and both take the same path.
+    #[test]
+    fn half_precision_backbone_follows_f32() -> Result<()> {
+        let dev = Device::Cpu;
+        let varmap = candle_nn::VarMap::new();
+        let net = ResNet18::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &mut Vec::new())?;
+        let x = Tensor::randn(0f32, 1.0, (1, 64, 64, 3), &dev)?;
+        let f32_map = net.forward(&x, true)?;
+        let half_map = net.forward(&x.to_dtype(DType::F16)?, true)?;
+        assert_eq!(half_map.dtype(), DType::F16);
+        let half_map = half_map.to_dtype(DType::F32)?;
+        let rel = ((&f32_map - &half_map)?.sqr()?.sum_all()?.sqrt()? / f32_map.sqr()?.sum_all()?.sqrt()?)?.to_scalar::<f32>()?;
+        assert!(rel < 0.01, "the f16 layer4 map is {rel} (relative L2) from f32's");
+        let grads = half_map.sqr()?.sum_all()?.backward()?;
+        let data = varmap.data().lock().expect("varmap");
+        let conv1 = data.get("conv1.weight").expect("stem weight");
+        let g = grads.get(conv1).expect("the stem's f32 weight gets a gradient through the f16 pass");
+        assert_eq!(g.dtype(), DType::F32);
+        assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
         Ok(())
     }
 

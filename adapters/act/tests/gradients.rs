@@ -1,8 +1,8 @@
 //! ACT and MAQ-ACT train: every trainable variable receives a non-zero gradient, batch norm stays frozen,
 //! and a tiny batch can be overfit.
 
-use candle_core::{DType, Device, Tensor};
-use candle_nn::VarMap;
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
 use maq::params::seeded_var_builder;
 use maq::train::{masked_l1_loss, AdamW, AdamWConfig, L1Reduction, ParamGroup};
 use maq::FeatureKind;
@@ -55,6 +55,18 @@ fn data(b: usize) -> Result<Data> {
         actions: rng.normal(&[b, 6, 4], &dev)?,
         is_pad: Tensor::from_vec(pad, (b, 6), &dev)?,
     })
+}
+
+impl Data {
+    fn to_device(&self, dev: &Device) -> Result<Data> {
+        Ok(Data {
+            state: self.state.to_device(dev)?,
+            env: self.env.to_device(dev)?,
+            image: self.image.to_device(dev)?,
+            actions: self.actions.to_device(dev)?,
+            is_pad: self.is_pad.to_device(dev)?,
+        })
+    }
 }
 
 fn inputs(d: &Data) -> ActInputs<'_> {
@@ -132,5 +144,68 @@ fn a_tiny_batch_overfits() -> Result<()> {
     }
     let last = loss(&act, &d, 25)?.to_scalar::<f32>()?;
     assert!(last < first * 0.5, "loss fell only from {first} to {last}");
+    Ok(())
+}
+
+/// GPU 0, or `None` with the reason printed (a build without `--features cuda`, or no device).
+fn cuda_device() -> Option<Device> {
+    if !candle_core::utils::cuda_is_available() {
+        eprintln!("skipped: this build has no CUDA support (run with --features cuda on a machine with a GPU)");
+        return None;
+    }
+    match Device::new_cuda(0) {
+        Ok(dev) => Some(dev),
+        Err(e) => {
+            eprintln!("skipped: no CUDA device: {e}");
+            None
+        }
+    }
+}
+
+/// ACT's GPU path (candle's convolutions with the size fix, the tensor-op pool and batch norm: none of
+/// the CPU custom ops) computes the CPU path's loss and gradients, for ACT and MAQ-ACT; a bf16 ResNet18
+/// stays close and still trains every variable. Skipped, with the reason printed, without a GPU.
+#[test]
+fn the_gpu_path_matches_the_cpu_path() -> Result<()> {
+    let Some(gpu) = cuda_device() else { return Ok(()) };
+    for maq in [false, true] {
+        let cfg = tiny_config(maq);
+        let cpu_vars = VarMap::new();
+        let cpu = ActModel::new(&cfg, seeded_var_builder(&cpu_vars, 0, DType::F32, &Device::Cpu))?;
+        let gpu_vars = VarMap::new();
+        for (name, var) in cpu_vars.data().lock().unwrap().iter() {
+            gpu_vars.data().lock().unwrap().insert(name.clone(), Var::from_tensor(&var.to_device(&gpu)?)?);
+        }
+        let mut on_gpu = ActModel::new(&cfg, VarBuilder::from_varmap(&gpu_vars, DType::F32, &gpu))?;
+        let frozen: std::collections::HashSet<String> = cpu.frozen_tensors().iter().cloned().collect();
+        let (d_cpu, d_gpu) = (data(2)?, data(2)?.to_device(&gpu)?);
+        let (l_cpu, l_gpu) = (loss(&cpu, &d_cpu, 1)?, loss(&on_gpu, &d_gpu, 1)?);
+        let (a, b) = (l_cpu.to_scalar::<f32>()?, l_gpu.to_device(&Device::Cpu)?.to_scalar::<f32>()?);
+        assert!((a - b).abs() <= 1e-4 * a.abs().max(1.0), "maq={maq}: loss {a} on the CPU, {b} on the GPU");
+        let (g_cpu, g_gpu) = (l_cpu.backward()?, l_gpu.backward()?);
+        let gpu_data = gpu_vars.data().lock().unwrap().clone();
+        for (name, var) in cpu_vars.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)) {
+            let (Some(gc), Some(gg)) = (g_cpu.get(var), g_gpu.get(&gpu_data[name])) else {
+                assert!(
+                    g_cpu.get(var).is_none() && g_gpu.get(&gpu_data[name]).is_none(),
+                    "maq={maq}: {name} has a gradient on one device only"
+                );
+                continue;
+            };
+            let gg = gg.to_device(&Device::Cpu)?;
+            let scale = gc.abs()?.max_all()?.to_scalar::<f32>()?.max(1e-3);
+            let diff = (gc - &gg)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(diff <= 2e-3 * scale, "maq={maq}: {name}'s gradient differs by {diff} (largest entry {scale})");
+        }
+        on_gpu.set_backbone_dtype(DType::BF16);
+        let l_bf16 = loss(&on_gpu, &d_gpu, 1)?;
+        let c = l_bf16.to_device(&Device::Cpu)?.to_scalar::<f32>()?;
+        assert!((a - c).abs() <= 0.05 * a.abs(), "maq={maq}: loss {a} in f32, {c} with a bf16 ResNet18");
+        let g_bf16 = l_bf16.backward()?;
+        let conv1 = &gpu_data["backbone.conv1.weight"];
+        let g = g_bf16.get(conv1).expect("the stem's f32 weight gets a gradient through the bf16 backbone");
+        assert_eq!(g.dtype(), DType::F32);
+        assert!(g.abs()?.sum_all()?.to_device(&Device::Cpu)?.to_scalar::<f32>()? > 0.0, "maq={maq}: zero stem gradient in bf16");
+    }
     Ok(())
 }

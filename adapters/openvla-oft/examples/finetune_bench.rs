@@ -109,13 +109,7 @@ fn batch(cfg: &OftConfig, n: usize) -> Batch {
 
 /// Peak resident set size of this process, MiB.
 fn peak_rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .unwrap_or(f64::NAN)
-        / 1024.0
+    maq::io::process_memory_mib("VmHWM").unwrap_or(f64::NAN)
 }
 
 /// CPU seconds (user + system, all threads) this process has used: less sensitive than wall time to other

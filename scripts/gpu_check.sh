@@ -1,0 +1,109 @@
+#!/usr/bin/env bash
+# The one-shot GPU check, in two halves: the `cuda` build here (the GPU machine has no crates registry),
+# the measurements there (≤ 10 minutes on an H100).
+#
+#   scripts/gpu_check.sh build   # on this machine: the cuda binaries, stripped, packed into
+#                                # runs/gpu/bundle.tar.xz (the device tool's carry limit is 64 MiB)
+#   scripts/gpu_check.sh run     # on the GPU machine (carry runs/gpu): writes $OUT (or runs/gpu/out):
+#                                # gpu_check.log, rows.jsonl (bench_act / finetune_bench lines), nvidia-smi.txt
+#
+# What `run` does, each step under its own timeout so one hang cannot eat the budget:
+#   1. GPU-vs-CPU agreement: ACT and MAQ-ACT loss and every gradient on cuda vs the CPU path; bf16 ResNet18.
+#   2. ACT / MAQ-ACT at LeRobot's default geometry (480×640, width 512, chunk 100): chunk latency (batch 1)
+#      and a training step at batch 8, in f32 and with a bf16 ResNet18; the same machine's CPU beside it.
+#   3. The command on the GPU: scripted demos with a 64×80 camera → `maq train --device cuda --dtype bf16`
+#      (LeRobot's image config) → `maq eval --device cuda` → `maq serve --device cuda` and one request.
+#   4. OpenVLA-OFT: the tiny, mid and 7B LIBERO geometries, chunk inference and a LoRA step in bf16.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bundle=runs/gpu/bundle.tar.xz
+
+build() {
+  # shellcheck source=scripts/cuda_env.sh
+  source scripts/cuda_env.sh
+  cargo build --release --features cuda --bin maq --example bench_act
+  cargo build --release --features cuda -p maq-openvla-oft --example finetune_bench
+  local test_bin
+  test_bin=$(cargo test --release --features cuda -p maq-act --test gradients --no-run --message-format=json |
+    python3 -c 'import json, sys; print([j["executable"] for j in map(json.loads, sys.stdin) if j.get("executable")][-1])')
+  local stage
+  stage=$(mktemp -d)
+  strip -o "$stage/maq" target/release/maq
+  strip -o "$stage/bench_act" target/release/examples/bench_act
+  strip -o "$stage/finetune_bench" target/release/examples/finetune_bench
+  strip -o "$stage/act_gradients" "$test_bin"
+  mkdir -p runs/gpu
+  tar -cJf "$bundle" -C "$stage" .
+  rm -rf "$stage"
+  local mib=$(( $(stat -c %s "$bundle") / 1048576 ))
+  echo "$bundle: $mib MiB"
+  if [ "$mib" -ge 64 ]; then
+    echo "over the 64 MiB carry limit" >&2
+    exit 1
+  fi
+}
+
+run() {
+  local out=${OUT:-runs/gpu/out}
+  mkdir -p "$out"
+  local bin
+  bin=$(mktemp -d)
+  tar -xJf "$bundle" -C "$bin"
+  local log="$out/gpu_check.log" rows="$out/rows.jsonl"
+  : > "$rows"
+  step() { echo "== $(date +%T) $*" | tee -a "$log"; }
+  # Runs a command under a timeout, its output to the log; a failure is logged, and the check goes on.
+  check() {
+    local limit=$1
+    shift
+    timeout "$limit" "$@" 2>&1 | tee -a "$log" || echo "FAILED ($?): $*" | tee -a "$log"
+  }
+  nvidia-smi > "$out/nvidia-smi.txt" 2>&1 || true
+  step "GPU: $(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || echo unknown)"
+  step "CPU: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores"
+
+  step "1. GPU vs CPU agreement (loss and every gradient; bf16 backbone)"
+  check 180 "$bin/act_gradients" the_gpu_path_matches_the_cpu_path --nocapture --test-threads 1
+
+  step "2. ACT / MAQ-ACT at the default geometry"
+  for dtype in f32 bf16; do
+    check 120 "$bin/bench_act" default infer both 20 1 cuda "$dtype"
+    check 180 "$bin/bench_act" default train both 10 8 cuda "$dtype"
+  done
+  RAYON_NUM_THREADS=$(nproc) check 120 "$bin/bench_act" default infer both 5 1 cpu f32
+  grep -h '^{' "$log" >> "$rows" || true
+
+  step "3. maq train / eval / serve on the GPU"
+  local work
+  work=$(mktemp -d)
+  check 120 "$bin/maq" data generate --out "$work/demos.mcap" --episodes 10 --image 64x80
+  check 240 "$bin/maq" train --backbone act --config configs/act_aloha_images.json --dataset "$work/demos.mcap" \
+    --steps 300 --batch-size 8 --checkpoint-every 300 --device cuda --dtype bf16 --out "$work/act"
+  check 180 "$bin/maq" eval --checkpoint "$work/act" --episodes 4 --device cuda --dtype bf16 --out "$work/eval"
+  "$bin/maq" serve --checkpoint "$work/act" --port 8731 --device cuda >> "$log" 2>&1 &
+  local server=$!
+  sleep 15
+  if command -v python3 > /dev/null; then
+    check 60 python3 scripts/serve_smoke.py 8731 state=8 environment_state=8
+  else
+    step "no python3 here: serve started, request not sent"
+  fi
+  kill "$server" 2> /dev/null || true
+  wait "$server" 2> /dev/null || true
+
+  step "4. OpenVLA-OFT: tiny, mid and the 7B LIBERO geometry, bf16"
+  for preset in tiny mid libero; do
+    check 150 "$bin/finetune_bench" --device cuda --dtype bf16 --preset "$preset" --batch 1 --steps 3
+  done
+  grep -h '^{' "$log" | grep -v -F -x -f "$rows" >> "$rows" || true
+  step "done"
+}
+
+case "${1:-}" in
+  build) build ;;
+  run) run ;;
+  *)
+    echo "usage: scripts/gpu_check.sh build|run" >&2
+    exit 2
+    ;;
+esac
