@@ -18,20 +18,56 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bundle=runs/gpu/bundle.tar.xz
 
+# candle links cudarc's libraries at build time (`dynamic-linking`): cuBLAS, cuRAND and NVRTC from PyPI's
+# CUDA 13.0 wheels, and a stub of the driver's libcuda.so.1 (every function cudarc declares, returning an
+# error: it is never shipped; the GPU machine's driver provides the real one). Run time then needs a
+# driver for CUDA 13 and the CUDA 13 libraries on the GPU machine (`run` checks with ldd first).
+link_libraries() {
+  local site="$CUDA_ROOT/lib"
+  if [ ! -e "$site/libcublas.so.13" ]; then
+    .venv-cuda/bin/pip install -q "nvidia-cublas==13.0.*" "nvidia-cuda-nvrtc==13.0.*" "nvidia-curand==10.4.*"
+  fi
+  local dir="$CUDA_ROOT/link"
+  mkdir -p "$dir"
+  for lib in cublas.so.13 cublasLt.so.13 curand.so.10 nvrtc.so.13 cudart.so.13; do
+    ln -sf "$site/lib$lib" "$dir/lib${lib%%.so*}.so"
+  done
+  if [ ! -e "$dir/libcuda.so" ]; then
+    local cudarc
+    cudarc=$(cargo metadata --format-version 1 --features cuda | python3 -c 'import json, sys; print(next(p["manifest_path"] for p in json.load(sys.stdin)["packages"] if p["name"] == "cudarc"))')
+    grep -oE 'fn cu[A-Za-z0-9_]+\(' "$(dirname "$cudarc")/src/driver/sys/mod.rs" | sort -u |
+      sed -E 's/fn (cu[A-Za-z0-9_]+)\(/int \1(void) { return 999; }/' > "$dir/libcuda_stub.c"
+    cc -shared -fPIC -Wl,-soname,libcuda.so.1 -o "$dir/libcuda.so" "$dir/libcuda_stub.c"
+  fi
+  # cc searches LIBRARY_PATH for -l: the link step finds them without a RUSTFLAGS change (which would
+  # rebuild every crate).
+  export LIBRARY_PATH="$dir${LIBRARY_PATH:+:$LIBRARY_PATH}"
+}
+
 build() {
   # shellcheck source=scripts/cuda_env.sh
   source scripts/cuda_env.sh
-  cargo build --release --features cuda --bin maq --example bench_act
-  cargo build --release --features cuda -p maq-openvla-oft --example finetune_bench
-  local test_bin
-  test_bin=$(cargo test --release --features cuda -p maq-act --test gradients --no-run --message-format=json |
-    python3 -c 'import json, sys; print([j["executable"] for j in map(json.loads, sys.stdin) if j.get("executable")][-1])')
+  link_libraries
+  # The same package and feature selection for both commands: another one (`-p maq-openvla-oft` alone,
+  # say) would rebuild every dependency.
+  local packages=(-p maq-cli -p maq-openvla-oft -p maq-act --features cuda)
+  local built
+  built=$({
+    cargo build --release "${packages[@]}" --bin maq --example bench_act --example finetune_bench --message-format=json
+    cargo test --release --no-run "${packages[@]}" --test gradients --message-format=json
+  } | python3 -c 'import json, sys
+for j in map(json.loads, sys.stdin):
+    if j.get("executable"):
+        print(j["target"]["name"], j["executable"])')
+  echo "$built"
+  exe() { echo "$built" | awk -v n="$1" '$1 == n { print $2 }' | tail -1; }
   local stage
   stage=$(mktemp -d)
-  strip -o "$stage/maq" target/release/maq
-  strip -o "$stage/bench_act" target/release/examples/bench_act
-  strip -o "$stage/finetune_bench" target/release/examples/finetune_bench
-  strip -o "$stage/act_gradients" "$test_bin"
+  strip -o "$stage/maq" "$(exe maq)"
+  strip -o "$stage/bench_act" "$(exe bench_act)"
+  strip -o "$stage/finetune_bench" "$(exe finetune_bench)"
+  strip -o "$stage/act_gradients" "$(exe gradients)"
+  cp "$CUDA_ROOT/lib/libcudart.so.13" "$stage/" # 0.7 MB; cuBLAS (0.6 GB with cuBLASLt) and cuRAND must be there
   mkdir -p runs/gpu
   tar -cJf "$bundle" -C "$stage" .
   rm -rf "$stage"
@@ -59,6 +95,17 @@ run() {
     timeout "$limit" "$@" 2>&1 | tee -a "$log" || echo "FAILED ($?): $*" | tee -a "$log"
   }
   nvidia-smi > "$out/nvidia-smi.txt" 2>&1 || true
+  # CUDA 13's libraries where toolkits and PyPI wheels put them.
+  local dirs
+  dirs=$(ls -d /usr/local/cuda*/lib64 /usr/local/cuda*/targets/x86_64-linux/lib /usr/local/lib/python3*/*-packages/nvidia/cu13/lib \
+    /usr/lib/python3*/*-packages/nvidia/cu13/lib 2> /dev/null | tr '\n' ':' || true)
+  export LD_LIBRARY_PATH="$bin:${dirs}${LD_LIBRARY_PATH:-}"
+  if ldd "$bin/maq" | grep -q "not found"; then
+    step "the cuda binaries cannot load here (built for CUDA 13.0; the driver must support CUDA 13):"
+    ldd "$bin/maq" | grep "not found" | tee -a "$log"
+    head -12 "$out/nvidia-smi.txt" | tee -a "$log"
+    exit 1
+  fi
   step "GPU: $(nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null || echo unknown)"
   step "CPU: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs), $(nproc) cores"
 
