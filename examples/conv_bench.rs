@@ -60,7 +60,7 @@ fn main() -> candle_core::Result<()> {
                 }
                 ConvAlgorithm::Im2Col => None,
             };
-            let op = |transformed_weight| Conv2dNhwc { geometry, algorithm, transformed_weight };
+            let op = |transformed_weight| Conv2dNhwc::new(geometry, algorithm, transformed_weight);
             let fwd_const = median_ms(iters, || x.as_tensor().apply_op2_no_bwd(weight.as_tensor(), &op(constant.clone())).map(drop))?;
             let fwd = median_ms(iters, || x.as_tensor().apply_op2_no_bwd(weight.as_tensor(), &op(None)).map(drop))?;
             let fwd_bwd = median_ms(iters, || x.as_tensor().apply_op2(weight.as_tensor(), op(None))?.sum_all()?.backward().map(drop))?;

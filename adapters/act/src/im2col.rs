@@ -22,6 +22,10 @@ use rayon::prelude::*;
 
 use crate::winograd::{Winograd, F2X2_3X3, F4X4_3X3};
 
+/// The largest im2col buffer a convolution builds at once (see [`Im2Col::images_per_chunk`]): past it, the
+/// batch is taken in chunks of whole images. Large enough that each chunk's product stays efficient.
+pub const COLUMN_BUDGET: usize = 64 << 20;
+
 #[derive(Debug, Clone, Copy)]
 pub struct Im2Col {
     pub k: usize,
@@ -32,6 +36,15 @@ pub struct Im2Col {
 impl Im2Col {
     pub fn out_size(&self, h: usize, w: usize) -> (usize, usize) {
         ((h + 2 * self.padding - self.k) / self.stride + 1, (w + 2 * self.padding - self.k) / self.stride + 1)
+    }
+
+    /// Images per im2col chunk: a convolution builds its column matrix for this many images at a time, so
+    /// that the buffer stays within `budget` bytes ([`COLUMN_BUDGET`]; the stem's columns for 8 images at 480×640 would be
+    /// 361 MB, in the forward pass and again in backward, on top of everything the step keeps alive).
+    pub fn images_per_chunk(&self, (h, w, c): (usize, usize, usize), budget: usize) -> usize {
+        let (ho, wo) = self.out_size(h, w);
+        let bytes_per_image = ho * wo * self.k * self.k * c * std::mem::size_of::<f32>();
+        (budget / bytes_per_image.max(1)).max(1)
     }
 
     /// Input pixel of output `(oy, ox)` and kernel offset `(ky, kx)`, if inside the map.
@@ -197,25 +210,35 @@ pub struct Conv2dNhwc {
     pub algorithm: ConvAlgorithm,
     /// The weight already in Winograd form (a constant weight's, transformed once and kept by its layer).
     pub transformed_weight: Option<Arc<Vec<f32>>>,
+    /// The largest im2col buffer built at once, bytes ([`COLUMN_BUDGET`]).
+    pub column_budget: usize,
 }
 
-/// `dst (m, n) = lhs (m, k) · rhsᵀ` where `rhs` is `(n, k)` row-major: the convolution's product with the
-/// weight as stored. `dst` is fully written (gemm with `read_dst = false`).
-fn matmul_weight_t(lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Result<Vec<f32>> {
+impl Conv2dNhwc {
+    pub fn new(geometry: Im2Col, algorithm: ConvAlgorithm, transformed_weight: Option<Arc<Vec<f32>>>) -> Self {
+        Self { geometry, algorithm, transformed_weight, column_budget: COLUMN_BUDGET }
+    }
+}
+
+/// Appends `(m, n) = lhs (m, k) · rhsᵀ` to `dst`, where `rhs` is `(n, k)` row-major: the convolution's
+/// product with the weight as stored. The appended rows are fully written (gemm with `read_dst = false`).
+fn matmul_weight_t(dst: &mut Vec<f32>, lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Result<()> {
     if lhs.len() != m * k || rhs.len() != n * k {
         candle_core::bail!("conv2d-nhwc: {} and {} values for ({m}, {k})·({n}, {k})ᵀ", lhs.len(), rhs.len())
     }
-    let mut dst: Vec<f32> = Vec::with_capacity(m * n);
+    dst.reserve(m * n);
+    let start = dst.len();
     let threads = rayon::current_num_threads();
     let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: the pointers cover (m, k), (n, k) and (m, n) row-major buffers (checked above, and `dst` has
-    // capacity m·n); with `read_dst = false` gemm only writes dst, every entry of it, before `set_len`.
+    // room for m·n more); with `read_dst = false` gemm only writes those m·n entries, every one of them,
+    // before `set_len`.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            dst.as_mut_ptr(),
+            dst.as_mut_ptr().add(start),
             1,
             n as isize,
             false,
@@ -232,9 +255,9 @@ fn matmul_weight_t(lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Re
             false,
             parallelism,
         );
-        dst.set_len(m * n);
+        dst.set_len(start + m * n);
     }
-    Ok(dst)
+    Ok(())
 }
 
 impl CustomOp2 for Conv2dNhwc {
@@ -267,14 +290,16 @@ impl CustomOp2 for Conv2dNhwc {
             return Ok((CpuStorage::F32(winograd.conv(x, (b, h, w, c), u, cout)), Shape::from((b, ho, wo, cout))));
         }
         let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
-        let owned;
-        let cols: &[f32] = if pointwise {
-            x
+        let mut out = Vec::with_capacity(b * ho * wo * cout);
+        if pointwise {
+            matmul_weight_t(&mut out, x, weight, b * ho * wo, cout, c)?;
         } else {
-            owned = self.geometry.columns(x, (b, h, w, c));
-            &owned
-        };
-        let out = matmul_weight_t(cols, weight, b * ho * wo, cout, k * k * c)?;
+            let chunk = self.geometry.images_per_chunk((h, w, c), self.column_budget);
+            for (images, x) in x.chunks(chunk * h * w * c).enumerate().map(|(i, x)| (chunk.min(b - i * chunk), x)) {
+                let cols = self.geometry.columns(x, (images, h, w, c));
+                matmul_weight_t(&mut out, &cols, weight, images * ho * wo, cout, k * k * c)?;
+            }
+        }
         Ok((CpuStorage::F32(out), Shape::from((b, ho, wo, cout))))
     }
 
@@ -294,22 +319,75 @@ impl CustomOp2 for Conv2dNhwc {
             return Ok((grad_x, Some(Tensor::from_vec(grad_weight, weight.dims(), weight.device())?)));
         }
         let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
-        let grad = grad.contiguous()?.reshape((b * ho * wo, cout))?;
-        // The columns are recomputed rather than kept from the forward pass: one im2col is cheaper than
-        // holding k² copies of every input map for the whole step.
-        let x = x.contiguous()?;
-        let cols = if pointwise { x.reshape((b * h * w, c))? } else { x.apply_op1_no_bwd(&self.geometry)? };
-        let grad_weight = grad.t()?.matmul(&cols)?.reshape(weight.dims())?;
-        let grad_x = if needs_input_grad {
-            let grad_cols = grad.matmul(&weight.reshape((cout, k * k * c))?)?;
-            Some(if pointwise {
-                grad_cols.reshape((b, h, w, c))?
-            } else {
-                grad_cols.apply_op1_no_bwd(&Col2Im { op: self.geometry, b, h, w, c })?
-            })
-        } else {
-            None
+        let (x, grad) = (x.contiguous()?, grad.contiguous()?);
+        let weight_2d = weight.reshape((cout, k * k * c))?;
+        // The columns are recomputed rather than kept from the forward pass (one im2col is cheaper than
+        // holding k² copies of every input map for the whole step), in the forward pass's chunks of images.
+        let chunk = if pointwise { b.max(1) } else { self.geometry.images_per_chunk((h, w, c), self.column_budget) };
+        let mut grad_weight: Option<Tensor> = None;
+        let mut grad_x_parts = Vec::new();
+        for start in (0..b).step_by(chunk) {
+            let images = chunk.min(b - start);
+            let (x, grad) = (x.narrow(0, start, images)?, grad.narrow(0, start, images)?.reshape((images * ho * wo, cout))?);
+            let cols = if pointwise { x.reshape((images * h * w, c))? } else { x.apply_op1_no_bwd(&self.geometry)? };
+            let part = grad.t()?.matmul(&cols)?;
+            grad_weight = Some(match grad_weight {
+                Some(sum) => (sum + part)?,
+                None => part,
+            });
+            if needs_input_grad {
+                let grad_cols = grad.matmul(&weight_2d)?;
+                grad_x_parts.push(if pointwise {
+                    grad_cols.reshape((images, h, w, c))?
+                } else {
+                    grad_cols.apply_op1_no_bwd(&Col2Im { op: self.geometry, b: images, h, w, c })?
+                });
+            }
+        }
+        let grad_weight = match grad_weight {
+            Some(g) => g.reshape(weight.dims())?,
+            None => weight.zeros_like()?, // an empty batch
+        };
+        let grad_x = match grad_x_parts.len() {
+            0 => None,
+            1 => grad_x_parts.pop(),
+            _ => Some(Tensor::cat(&grad_x_parts, 0)?),
         };
         Ok((grad_x, Some(grad_weight)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Taking the batch in chunks of images (as large maps do) gives the whole-batch result, forward and
+    /// both gradients, also with an uneven last chunk.
+    #[test]
+    fn chunked_columns_match_the_whole_batch() -> Result<()> {
+        let dev = Device::Cpu;
+        for (k, stride, padding) in [(7, 2, 3), (3, 2, 1), (3, 1, 1), (1, 2, 0)] {
+            let geometry = Im2Col { k, stride, padding };
+            let x = Var::randn(0f32, 1.0, (5, 11, 9, 4), &dev)?;
+            let weight = Var::randn(0f32, 0.3, (6, 4, k, k), &dev)?;
+            let whole = Conv2dNhwc::new(geometry, ConvAlgorithm::Im2Col, None);
+            // Two images' columns per chunk: chunks of 2, 2 and 1.
+            let (ho, wo) = geometry.out_size(11, 9);
+            let per_image = ho * wo * k * k * 4 * std::mem::size_of::<f32>();
+            let chunked = Conv2dNhwc { column_budget: 2 * per_image, ..whole.clone() };
+            assert_eq!(geometry.images_per_chunk((11, 9, 4), chunked.column_budget), 2);
+            let (a, b) = (x.as_tensor().apply_op2(&weight, whole)?, x.as_tensor().apply_op2(&weight, chunked)?);
+            let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+            // The same sums; gemm may block a shorter product differently, so not always bit for bit.
+            assert!(max_diff(&a, &b)? < 1e-5, "k{k} s{stride}: forward differs by {}", max_diff(&a, &b)?);
+            let target = Tensor::randn(0f32, 1.0, a.dims(), &dev)?;
+            let (ga, gb) = ((&a * &target)?.sum_all()?.backward()?, (&b * &target)?.sum_all()?.backward()?);
+            for (name, v) in [("input", &x), ("weight", &weight)] {
+                let d = max_diff(ga.get(v).expect("gradient"), gb.get(v).expect("chunked gradient"))?;
+                assert!(d < 1e-4, "k{k} s{stride}: {name} gradient differs by {d}");
+            }
+        }
+        Ok(())
     }
 }

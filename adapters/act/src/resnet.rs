@@ -161,7 +161,7 @@ impl Conv {
             ConvAlgorithm::Winograd(winograd) if !train => Some(self.winograd_weight(winograd, &weight)?),
             _ => None,
         };
-        x.contiguous()?.apply_op2(&weight, Conv2dNhwc { geometry, algorithm, transformed_weight })
+        x.contiguous()?.apply_op2(&weight, Conv2dNhwc::new(geometry, algorithm, transformed_weight))
     }
 
     fn winograd_weight(&self, winograd: &'static Winograd, weight: &Tensor) -> Result<Arc<Vec<f32>>> {
