@@ -133,6 +133,7 @@ pub fn run(args: DemoArgs, cli: &Invocation) -> anyhow::Result<()> {
             overrides: RecipeOverrides::default(),
             out: args.out.join(&name),
             validation: None,
+            rank: None,
         };
         if maq::trainer::holds_run(&job.out) {
             // The demo owns its output directory: a rerun replaces its own earlier runs.

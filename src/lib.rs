@@ -19,6 +19,7 @@ mod demo;
 mod eval;
 mod infer;
 mod inspect;
+mod launch;
 mod process;
 mod progress;
 mod registry;

@@ -14,6 +14,7 @@ use maq::{Backbone, DatasetSummary, LoraRequest, LrSchedule, Policy, Runtime, Tr
 use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
 
 use crate::args::{ModelArgs, RuntimeArgs};
+use crate::launch::Rank;
 use crate::progress::Progress;
 use crate::Invocation;
 
@@ -57,9 +58,23 @@ pub struct TrainArgs {
     /// Samples per micro-batch
     #[arg(long, default_value_t = 8, value_parser = at_least_one)]
     batch_size: usize,
-    /// Micro-batches whose gradients add up to one optimizer step
+    /// Micro-batches whose gradients add up to one optimizer step (per process with --world-size)
     #[arg(long, default_value_t = 1, value_parser = at_least_one)]
     grad_accum: usize,
+    /// Train data-parallel in N processes that this command starts, their gradients summed every step:
+    /// with --device cuda one per GPU from the one --device names (cuda: GPUs 0 … N−1), through NCCL (a
+    /// build with `--features nccl`); on the CPU, N processes sharing the cores, summing over local TCP.
+    /// Each takes --batch-size samples per micro-batch, so a step sees N × grad-accum × batch-size samples
+    /// and is the step of one process with --grad-accum N × grad-accum (either resumes the other). Rank 0
+    /// reports and writes the run
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = at_least_one)]
+    world_size: usize,
+    /// This process's rank in a --world-size run (the launcher sets it)
+    #[arg(long, hide = true, requires = "rendezvous")]
+    rank: Option<usize>,
+    /// The directory the ranks of a --world-size run meet in (the launcher sets it)
+    #[arg(long, hide = true, requires = "rank")]
+    rendezvous: Option<PathBuf>,
     /// Learning rate [default: the backbone's reference recipe (ACT: the config's optimizer_lr)]
     #[arg(long)]
     lr: Option<f64>,
@@ -162,6 +177,8 @@ pub struct TrainJob<'a> {
     pub out: PathBuf,
     /// A held-out set to measure during the run.
     pub validation: Option<ValidationJob>,
+    /// This process's rank in a data-parallel run (`--world-size`).
+    pub rank: Option<Rank>,
 }
 
 /// A held-out dataset, measured every `every` steps on the chunks starting at every `stride`-th frame.
@@ -185,10 +202,13 @@ pub struct Trained {
 
 /// The run's settings a resumed run must share (the policy's own config is in its checkpoint).
 fn run_settings(job: &TrainJob) -> BTreeMap<String, String> {
+    // A step of N ranks is the step of one process accumulating N times as many micro-batches, so what a
+    // resumed run must share is their product: either layout resumes the other.
+    let world_size = job.rank.as_ref().map_or(1, |r| r.world_size);
     let mut settings = BTreeMap::from([
         ("backbone".to_string(), job.backbone.name().to_string()),
         ("batch_size".to_string(), job.batch_size.to_string()),
-        ("grad_accum".to_string(), job.grad_accum.to_string()),
+        ("grad_accum".to_string(), (job.grad_accum * world_size).to_string()),
     ]);
     settings.insert(
         "lora".into(),
@@ -290,17 +310,24 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     let chunk_size = policy.spec().chunk_size;
     let mut sampler = ChunkSampler::new(job.dataset.clone(), chunk_size, job.batch_size, job.seed)?;
     let mut trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
+    let reports = job.rank.as_ref().is_none_or(|r| r.rank == 0);
+    if let Some(rank) = &job.rank {
+        trainer = trainer.with_group(crate::launch::join(rank, &job.runtime.device)?);
+    }
     if let Some(v) = &job.validation {
         check_dataset_fits(policy.as_ref(), &DatasetSummary { name: &v.name, features: v.dataset.features(), stats: &stats })?;
         let batches = ChunkSampler::new(v.dataset.clone(), chunk_size, job.batch_size, 0)?.every_chunk(v.stride)?;
         trainer = trainer.with_validation(Validation { batches, every: v.every })?;
     }
     let start_step = if resumed { latest_checkpoint(&job.out)?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
-    let progress = Progress::new(label, steps as u64, start_step as u64, "steps");
+    // Ranks after the first train silently: rank 0's progress is the run's.
+    let progress = reports.then(|| Progress::new(label, steps as u64, start_step as u64, "steps"));
     let started = Instant::now();
     let mut last = None;
     let start = if resumed { Start::Resume(policy) } else { Start::Fresh(policy) };
     let policy = trainer.run(start, &mut sampler, &mut |r| {
+        last = Some((r.step + 1, r.loss as f64));
+        let Some(progress) = &progress else { return };
         let terms: Vec<String> = r.terms.iter().map(|(n, v)| format!("{n} {v:.4}")).collect();
         progress.set_message(format!("loss {:.4} ({})", r.loss, terms.join(", ")));
         progress.inc(1);
@@ -310,9 +337,10 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
         if let Some(dir) = &r.checkpoint {
             progress.println(format!("{label} step {}: checkpoint {}", r.step + 1, dir.display()));
         }
-        last = Some((r.step + 1, r.loss as f64));
     })?;
-    progress.finish();
+    if let Some(progress) = progress {
+        progress.finish();
+    }
     let (_, checkpoint) = trainer.latest_checkpoint()?.context("training wrote no checkpoint")?;
     Ok(Trained { policy, checkpoint, last, seconds: started.elapsed().as_secs_f64(), trainer: trainer_cfg })
 }
@@ -347,7 +375,7 @@ fn run_backbone<'a>(cli: &Invocation<'a>, out: &Path, given: Option<&str>) -> an
 }
 
 /// `maq train` (`lora_required`: `maq finetune`).
-pub fn run(args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow::Result<()> {
+pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow::Result<()> {
     let backbone = match (args.resume, &args.backbone, lora_required) {
         // A resumed run is of the backbone its checkpoints are.
         (true, given, _) => run_backbone(cli, &args.out, given.as_deref())?,
@@ -362,10 +390,25 @@ pub fn run(args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow::Re
     if args.lora && backbone.lora_targets().is_none() {
         bail!("{} declares no LoRA targets: train it in full with `maq train` (without --lora)", backbone.name());
     }
+    let rank = match (args.world_size, args.rank, &args.rendezvous) {
+        (_, Some(rank), Some(dir)) if rank < args.world_size => {
+            args.runtime.device = crate::launch::rank_device(&args.runtime.device, rank)?;
+            Some(Rank { rank, world_size: args.world_size, rendezvous: dir.clone() })
+        }
+        (world, Some(rank), _) => bail!("--rank {rank} is not below --world-size {world}"),
+        (1, None, _) => None,
+        (world, None, _) => {
+            // The launcher: the ranks do the work; a run to move aside is moved once, here.
+            if args.overwrite && maq::trainer::holds_run(&args.out) {
+                move_run_aside(&args.out)?;
+            }
+            return crate::launch::launch(world, &args.runtime.device);
+        }
+    };
     // Before any work: a device this build or backbone cannot use is the first error.
     let runtime = args.runtime.runtime()?;
     backbone.check_runtime(&runtime)?;
-    if args.overwrite && maq::trainer::holds_run(&args.out) {
+    if args.overwrite && rank.is_none() && maq::trainer::holds_run(&args.out) {
         move_run_aside(&args.out)?;
     }
     let dataset = crate::data::open_datasets(&args.dataset, args.fps)?;
@@ -401,9 +444,13 @@ pub fn run(args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow::Re
         },
         out: args.out.clone(),
         validation,
+        rank,
     };
     let label = if lora_required { "finetune" } else { "train" };
     let trained = train(&job, label)?;
+    if job.rank.as_ref().is_some_and(|r| r.rank > 0) {
+        return Ok(());
+    }
     match trained.last {
         Some((steps, loss)) => eprintln!(
             "trained to step {steps} (loss {loss:.4}) in {:.0} s; policy in {}; metrics in {}",

@@ -362,3 +362,96 @@ fn validation_l1_is_measured_resumed_alike_and_plotted() {
         "{stderr}"
     );
 }
+
+/// `--world-size 2` on the CPU: two processes, each with half of every step's micro-batches, their
+/// gradients summed over TCP, train the policy one process trains accumulating all of them; rank 0 alone
+/// writes the run, and either layout resumes the other.
+#[test]
+fn data_parallel_ranks_train_what_one_process_accumulating_trains() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("demos.mcap");
+    write_mcap(&data, &dataset()).unwrap();
+    let config = dir.path().join("act.json");
+    std::fs::write(
+        &config,
+        r#"{"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "n_decoder_layers": 1,
+            "n_vae_encoder_layers": 1, "latent_dim": 4, "chunk_size": 4, "n_action_steps": 4, "optimizer_lr": 0.001}"#,
+    )
+    .unwrap();
+    let train = |out: &std::path::Path, steps: &str, extra: &[&str]| {
+        let base = [
+            "train",
+            "--queries",
+            "maq",
+            "--num-queries",
+            "3",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            steps,
+            "--batch-size",
+            "2",
+        ];
+        let res = maq(&[&base[..], extra].concat());
+        assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+        String::from_utf8_lossy(&res.stderr).into_owned()
+    };
+    let (one, two) = (dir.path().join("one"), dir.path().join("two"));
+    train(&one, "3", &["--grad-accum", "2"]);
+    let log = train(&two, "3", &["--world-size", "2"]);
+    assert!(log.contains("data parallel: 2 ranks on the CPU"), "{log}");
+    assert_eq!(log.matches("train: 0/3 steps").count(), 1, "only rank 0 reports: {log}");
+    let load = |d: &std::path::Path| candle_core::safetensors::load(d.join("model.safetensors"), &candle_core::Device::Cpu).unwrap();
+    // Rank 0 adds rank 1's gradients to its own as one process adds its second micro-batch's: the same
+    // floating-point sums, so the same weights bit for bit (AdamW would turn any rounding difference in a
+    // gradient that is pure noise, as the attention key bias's, into a full-size step).
+    let compare = |a: &std::path::Path, b: &std::path::Path| {
+        let (a, b) = (load(a), load(b));
+        assert_eq!(a.len(), b.len());
+        for (name, t) in &a {
+            let d = (t - &b[name]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert_eq!(d, 0.0, "{name}: the data-parallel weights differ");
+        }
+    };
+    compare(&one.join("checkpoints/step_00000003"), &two.join("checkpoints/step_00000003"));
+    let losses = |d: &std::path::Path| -> Vec<f64> {
+        let csv = std::fs::read_to_string(d.join("metrics.csv")).unwrap();
+        csv.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect()
+    };
+    assert_eq!(losses(&two).len(), 3, "one row per step, from rank 0 alone");
+    assert_eq!(losses(&one), losses(&two));
+
+    // One process resumes the two-rank run (and the other way round) to the same weights.
+    train(&two, "5", &["--grad-accum", "2", "--resume"]);
+    train(&one, "5", &["--world-size", "2", "--resume"]);
+    compare(&one.join("checkpoints/step_00000005"), &two.join("checkpoints/step_00000005"));
+
+    // With micro-batches of its own each rank takes every second one: the first step's loss (before any
+    // update) is the one of a process accumulating all four.
+    let (four, two_by_two) = (dir.path().join("four"), dir.path().join("two-by-two"));
+    train(&four, "1", &["--grad-accum", "4"]);
+    train(&two_by_two, "1", &["--grad-accum", "2", "--world-size", "2"]);
+    let (a, b) = (losses(&four)[0], losses(&two_by_two)[0]);
+    assert!((a - b).abs() < 1e-6 * a.abs(), "first losses {a} vs {b}");
+
+    // A GPU run needs NCCL: a build without it says so before starting anything.
+    if !cfg!(feature = "nccl") {
+        let res = maq(&[
+            "train",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--out",
+            dir.path().join("gpu").to_str().unwrap(),
+            "--world-size",
+            "2",
+            "--device",
+            "cuda",
+        ]);
+        let e = String::from_utf8_lossy(&res.stderr);
+        assert!(!res.status.success() && e.contains("--features nccl"), "{e}");
+    }
+}

@@ -32,6 +32,10 @@ pub enum Error {
     #[error(transparent)]
     Backbone(Box<dyn std::error::Error + Send + Sync>),
 
+    /// A data-parallel group could not form or lost a rank ([`crate::parallel`]).
+    #[error("data-parallel group: {0}")]
+    Group(String),
+
     /// A file was read but its content is not what was expected.
     #[error("{}: {message}", path.display())]
     File { path: PathBuf, message: String },

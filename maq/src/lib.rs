@@ -22,6 +22,7 @@ pub mod fuzzing;
 pub mod io;
 pub mod nn;
 pub mod normalize;
+pub mod parallel;
 pub mod params;
 pub mod policy;
 pub mod query;

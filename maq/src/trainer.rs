@@ -8,7 +8,9 @@
 //!   `trainer_state.json`; `checkpoints/LATEST` names the newest one.
 //!
 //! A resumed run reproduces an uninterrupted one exactly: batches and every random draw are functions of
-//! (seed, step), and the optimizer state is saved with the weights. A fresh run never writes into a
+//! (seed, step), and the optimizer state is saved with the weights. With a data-parallel group
+//! ([`Trainer::with_group`]) the ranks share each step's micro-batches and sum their gradients; rank 0
+//! alone writes metrics and checkpoints and measures the validation set. A fresh run never writes into a
 //! directory that holds another run, and a resumed one refuses settings that differ from the run's.
 
 use std::collections::BTreeMap;
@@ -20,6 +22,7 @@ use candle_core::backprop::GradStore;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
+use crate::parallel::{broadcast_vars, mean_scalars, sum_gradients, ProcessGroup};
 use crate::policy::{Batch, BatchSource, Mode, Policy};
 use crate::schedule::LrSchedule;
 use crate::train::AdamWConfig;
@@ -47,9 +50,11 @@ pub struct TrainerConfig {
     pub lr_schedule: LrSchedule,
     /// Save a checkpoint every this many steps (and always after the last step); 0 = only at the end.
     pub checkpoint_every: usize,
-    /// Micro-batches per optimizer step: their gradients add up (each loss scaled by 1/grad_accum), so one
-    /// step sees `grad_accum × batch` samples at the memory of one batch. Micro-batch `m` of step `s` is the
-    /// source's batch `s · grad_accum + m`.
+    /// Micro-batches per optimizer step and process: their gradients add up (each loss scaled by 1/(grad_accum ×
+    /// world size)), so one step sees `grad_accum × world size × batch` samples at the memory of one batch.
+    /// Micro-batch `m` of step `s` on rank `r` of `w` is the source's batch `(s · grad_accum + m) · w + r`,
+    /// its random draws seeded by `m · w + r`: a step of `w` ranks is the step of one process with
+    /// `grad_accum × w` micro-batches.
     #[serde(default = "one")]
     pub grad_accum: usize,
     /// What defines the run besides the policy's own config (batch size, dataset, query choice, ...):
@@ -140,6 +145,7 @@ pub struct Trainer {
     out: PathBuf,
     device: Device,
     validation: Option<Validation>,
+    group: Option<Box<dyn ProcessGroup>>,
 }
 
 const OPTIMIZER_FILE: &str = "optimizer.safetensors";
@@ -193,7 +199,24 @@ impl Trainer {
             return Err(Error::Config(format!("weight decays must be non-negative, AdamW's betas in [0, 1) and eps positive ({cfg:?})")));
         }
         cfg.lr_schedule.validate()?;
-        Ok(Self { cfg, out: out.to_path_buf(), device: device.clone(), validation: None })
+        Ok(Self { cfg, out: out.to_path_buf(), device: device.clone(), validation: None, group: None })
+    }
+
+    /// Trains as one rank of a data-parallel `group`: every rank runs the same trainer on the same data
+    /// source, takes its share of each step's micro-batches ([`TrainerConfig::grad_accum`]), and starts from
+    /// rank 0's weights. Only rank 0 writes into the output directory and validates.
+    pub fn with_group(mut self, group: Box<dyn ProcessGroup>) -> Self {
+        self.group = Some(group);
+        self
+    }
+
+    /// (rank, world size); (0, 1) without a group.
+    fn rank_and_world(&self) -> (usize, usize) {
+        self.group.as_ref().map_or((0, 1), |g| (g.rank(), g.world_size()))
+    }
+
+    fn writes(&self) -> bool {
+        self.rank_and_world().0 == 0
     }
 
     /// Measures `validation` during the run (a `val_l1` column in metrics.csv and in the step reports).
@@ -258,16 +281,19 @@ impl Trainer {
         step: usize,
     ) -> Result<StepValues> {
         let accum = self.cfg.grad_accum;
+        let (rank, world) = self.rank_and_world();
+        let share = (accum * world) as f64;
         let mut grads: Option<GradStore> = None;
         let mut loss = 0f32;
         let mut terms: Vec<(String, f32)> = Vec::new();
         for micro in 0..accum {
-            let batch = policy.spec().select(data.batch(step * accum + micro)?);
+            let slot = micro * world + rank;
+            let batch = policy.spec().select(data.batch(step * accum * world + slot)?);
             // Micro-batches after the first draw their dropout from a seed of their own.
-            let seed = self.cfg.seed.wrapping_add(micro as u64 * 0x9E37_79B9_7F4A_7C15);
+            let seed = self.cfg.seed.wrapping_add((slot as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
             let out = policy.forward(&batch, Mode::Train { step, seed })?;
             let total = out.total_loss()?;
-            let scaled = if accum == 1 { total.clone() } else { (&total / accum as f64)? };
+            let scaled = if share == 1.0 { total.clone() } else { (&total / share)? };
             let g = scaled.backward()?;
             grads = Some(match grads {
                 None => g,
@@ -294,6 +320,14 @@ impl Trainer {
             }
         }
         let mut grads = grads.expect("grad_accum ≥ 1");
+        if let Some(group) = &self.group {
+            sum_gradients(group.as_ref(), &mut grads, vars)?;
+            // Every rank reports (and checks) the step's mean loss over all its micro-batches.
+            let local: Vec<f32> = std::iter::once(loss).chain(terms.iter().map(|(_, v)| *v)).collect();
+            let mean = mean_scalars(group.as_ref(), &local)?;
+            loss = mean[0];
+            terms.iter_mut().zip(&mean[1..]).for_each(|((_, v), m)| *v = *m);
+        }
         let grad_norm = clip_grad_norm(&mut grads, vars, self.cfg.grad_clip_norm.unwrap_or(f64::INFINITY))?;
         opt.step(&grads, self.cfg.lr_schedule.factor(step))?;
         if !loss.is_finite() {
@@ -348,7 +382,9 @@ impl Trainer {
     /// Each batch is first reduced to what the policy reads ([`crate::PolicySpec::select`]).
     pub fn run(&self, start: Start, data: &mut dyn BatchSource, on_step: &mut dyn FnMut(&StepReport)) -> Result<Box<dyn Policy>> {
         let (policy, start, resumed_from) = self.start(start)?;
-        std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
+        if self.writes() {
+            std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
+        }
         let groups = policy.trainable_groups();
         for name in self.cfg.group_lr.keys().chain(self.cfg.group_weight_decay.keys()) {
             if !groups.iter().any(|g| &g.name == name) {
@@ -370,6 +406,11 @@ impl Trainer {
             opt.load_state_tensors(&crate::io::load_safetensors(&dir.join(OPTIMIZER_FILE), &self.device)?)?;
         }
         let vars = opt.vars();
+        if let Some(group) = &self.group {
+            // Ranks built or loaded the same weights; the broadcast makes sure of it (a fresh build on
+            // another device could round differently).
+            broadcast_vars(group.as_ref(), &vars)?;
+        }
         // Opened once the first step has succeeded, so that a run that fails at once leaves no run behind.
         let mut metrics: Option<std::fs::File> = None;
         let metrics_path = self.out.join(METRICS_FILE);
@@ -377,6 +418,12 @@ impl Trainer {
             let t0 = Instant::now();
             let (loss, terms, grad_norm) = self.step(policy.as_ref(), &mut opt, &vars, data, step)?;
             let lr_factor = self.cfg.lr_schedule.factor(step);
+            let done = step + 1;
+            if !self.writes() {
+                let seconds = t0.elapsed().as_secs_f64();
+                on_step(&StepReport { step, loss, terms, lr_factor, grad_norm, seconds, checkpoint: None, val_l1: None });
+                continue;
+            }
             let file = match &mut metrics {
                 Some(file) => file,
                 None => metrics.insert(self.metrics_file(start)?),
@@ -392,7 +439,6 @@ impl Trainer {
                 writeln!(file, "{}", header.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
             }
             let seconds = t0.elapsed().as_secs_f64();
-            let done = step + 1;
             let val_l1 = match &self.validation {
                 Some(v) if done % v.every == 0 || done == self.cfg.steps => Some(v.l1(policy.as_ref())?),
                 _ => None,
@@ -411,6 +457,10 @@ impl Trainer {
                 None
             };
             on_step(&StepReport { step, loss, terms, lr_factor, grad_norm, seconds, checkpoint, val_l1 });
+        }
+        if let Some(group) = &self.group {
+            // No rank returns before rank 0 has written the last checkpoint.
+            group.all_reduce_sum(&candle_core::Tensor::zeros(1, candle_core::DType::F32, &Device::Cpu)?)?;
         }
         Ok(policy)
     }
