@@ -54,8 +54,9 @@ enum Command {
         --checkpoint (fine-tuning), every weight or with --lora: AdamW with the backbone's parameter groups and \
         reference recipe (the flags override it), gradient clipping and accumulation, the backbone's losses plus \
         load balancing for MAQ, the router temperature annealed over the run, a metrics CSV, atomic checkpoints in \
-        the backbone's layout (ACT: LeRobot's, which LeRobot loads as is) and --resume to the same result as an \
-        uninterrupted run.")]
+        the backbone's layout (ACT: LeRobot's, which LeRobot loads as is), --resume to the same result as an \
+        uninterrupted run, and --world-size N for data parallelism (one process per GPU through NCCL, or CPU \
+        processes).")]
     Train(train::TrainArgs),
     /// Fine-tune a policy with LoRA on a frozen base (`maq train --lora`), e.g. OpenVLA-OFT
     #[command(
@@ -63,8 +64,8 @@ enum Command {
         towers, projector and LLM) while its base weights stay frozen; the modules the backbone trains in full \
         (OpenVLA-OFT: the proprio projector, the L1 head, FiLM) and the action queries (placeholders, or a Mixture \
         of Action Queries with --queries maq) train with them. This is `maq train --lora`: the same trainer, \
-        progress, metrics, atomic checkpoints (with a PEFT-format lora_adapter/) and --resume; --merge also writes \
-        the base with LoRA folded in as safetensors shards.",
+        progress, metrics, atomic checkpoints (with a PEFT-format lora_adapter/), --resume and --world-size; --merge \
+        also writes the base with LoRA folded in as safetensors shards.",
         after_help = "Example:\n  maq data generate --env builtin:all --episodes 20 --image 64x80 --out demos.mcap\n  \
         maq finetune --backbone openvla-oft --lora --preset tiny --dataset demos.mcap --out runs/oft --steps 200 --batch-size 4"
     )]

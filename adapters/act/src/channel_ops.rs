@@ -1,26 +1,30 @@
-//! Frozen batch norm fused with what follows it in a ResNet block, as candle custom ops for channels-last
-//! f32 maps on the CPU: `relu?(x·scale + shift)` and `relu(x·scale + shift + skip)`, one pass each.
+//! A convolution with the frozen batch norm and what follows it in a ResNet block as its epilogue, as candle
+//! custom ops for channels-last f32 maps on the CPU: `relu?(conv(x)·scale + shift)` and
+//! `relu(conv(x)·scale + shift + skip)`.
 //!
 //! Written with tensor ops, a batch norm + ReLU is three nodes (broadcast mul, broadcast add, relu); in
 //! training candle's backward then makes about a dozen full-size passes for them, among them a gradient for
-//! the constant scale that nobody reads and a zero-filled accumulator per node. These ops make one pass
-//! forward and one backward, which only produces the gradients that flow into the network.
+//! the constant scale that nobody reads and a zero-filled accumulator per node. These ops apply the affine
+//! map in place on the convolution's output, so the map before the batch norm is never a graph node that
+//! candle keeps until the backward pass ends (≈ 0.5 GB at batch 8 and 480×640), and their backward makes one
+//! pass through the affine map before the convolution's own: the ReLU's mask comes from the output.
 
 use std::sync::Arc;
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use maq::nn::cpu::f32_values;
 
+use crate::im2col::Conv2dNhwc;
+
 /// Below this many elements one thread does the pass: splitting costs more than it saves.
 const PARALLEL_MIN: usize = 1 << 15;
 
-/// Builds `out` pixel by pixel: `f(out_pixel, [input_pixel; N])` gets one pixel's `channels` values of the
+/// Rewrites `out` pixel by pixel: `f(out_pixel, [input_pixel; N])` gets one pixel's `channels` values of the
 /// output and of each input (so that its loops over channels vectorize), in parallel for large maps.
-fn map_pixels<const N: usize>(channels: usize, inputs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) -> Vec<f32> {
-    let len = inputs[0].len();
-    let mut out = vec![0f32; len];
+fn for_each_pixel<const N: usize>(channels: usize, out: &mut [f32], inputs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) {
+    let len = out.len();
     let share = if len < PARALLEL_MIN { len } else { len.div_ceil(rayon::current_num_threads() * 4) };
     let chunk = share.div_ceil(channels).max(1) * channels;
     out.par_chunks_mut(chunk).enumerate().for_each(|(i, dst)| {
@@ -30,6 +34,12 @@ fn map_pixels<const N: usize>(channels: usize, inputs: [&[f32]; N], f: impl Fn(&
             f(out_pixel, inputs.map(|x| &x[at..at + channels]));
         }
     });
+}
+
+/// A new map built pixel by pixel from `inputs` ([`for_each_pixel`]).
+fn map_pixels<const N: usize>(channels: usize, inputs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) -> Vec<f32> {
+    let mut out = vec![0f32; inputs[0].len()];
+    for_each_pixel(channels, &mut out, inputs, f);
     out
 }
 
@@ -50,72 +60,106 @@ impl ChannelAffine {
     }
 }
 
-/// `relu?(x·scale + shift)` over the last axis of a channels-last map.
+/// The convolution's output as f32 values with its shape, checked against the batch norm's channels.
+fn convolve(
+    conv: &Conv2dNhwc,
+    affine: &ChannelAffine,
+    x: (&CpuStorage, &Layout),
+    weight: (&CpuStorage, &Layout),
+) -> Result<(Vec<f32>, Shape, usize)> {
+    let (storage, shape) = conv.cpu_fwd(x.0, x.1, weight.0, weight.1)?;
+    let CpuStorage::F32(out) = storage else { candle_core::bail!("conv2d-nhwc: a non-f32 output") };
+    let c = affine.check(&Layout::contiguous(&shape), "conv2d-nhwc-batch-norm")?;
+    Ok((out, shape, c))
+}
+
+/// `relu?(conv(x, weight)·scale + shift)`: a convolution ([`Conv2dNhwc`]) with its frozen batch norm (and the
+/// ReLU after it) applied in place.
 #[derive(Debug, Clone)]
-pub struct AffineAct {
+pub struct ConvBatchNorm {
+    pub conv: Conv2dNhwc,
     pub affine: ChannelAffine,
     pub relu: bool,
 }
 
-impl CustomOp1 for AffineAct {
+impl CustomOp2 for ConvBatchNorm {
     fn name(&self) -> &'static str {
-        "batch-norm-act"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_values(storage, layout, self.name())?;
-        let c = self.affine.check(layout, self.name())?;
-        let (scale, shift, relu) = (&self.affine.scale, &self.affine.shift, self.relu);
-        let out = map_pixels(c, [x], |out, [x]| {
-            for (((o, &x), &s), &b) in out.iter_mut().zip(x).zip(scale.iter()).zip(shift.iter()) {
-                let y = x * s + b;
-                *o = if relu { y.max(0.0) } else { y };
-            }
-        });
-        Ok((CpuStorage::F32(out), layout.shape().clone()))
-    }
-
-    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        let op = GradThroughAffine { scale: Some(self.affine.scale.clone()), relu: self.relu };
-        Ok(Some(grad_res.contiguous()?.apply_op2_no_bwd(&res.contiguous()?, &op)?))
-    }
-}
-
-/// `relu(x·scale + shift + skip)`: the end of a residual block.
-#[derive(Debug, Clone)]
-pub struct AffineAddRelu {
-    pub affine: ChannelAffine,
-}
-
-impl CustomOp2 for AffineAddRelu {
-    fn name(&self) -> &'static str {
-        "batch-norm-add-relu"
+        "conv2d-nhwc-batch-norm"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, skip) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
-        if l1.shape() != l2.shape() {
-            candle_core::bail!("{}: map {:?} and skip {:?} differ", self.name(), l1.shape(), l2.shape())
-        }
-        let c = self.affine.check(l1, self.name())?;
-        let (scale, shift) = (&self.affine.scale, &self.affine.shift);
-        let out = map_pixels(c, [x, skip], |out, [x, skip]| {
-            for ((((o, &x), &k), &s), &b) in out.iter_mut().zip(x).zip(skip).zip(scale.iter()).zip(shift.iter()) {
-                *o = (x * s + b + k).max(0.0);
+        let (mut out, shape, c) = convolve(&self.conv, &self.affine, (s1, l1), (s2, l2))?;
+        let (scale, shift, relu) = (&self.affine.scale, &self.affine.shift, self.relu);
+        for_each_pixel(c, &mut out, [], |out, []| {
+            for ((o, &s), &b) in out.iter_mut().zip(scale.iter()).zip(shift.iter()) {
+                let y = *o * s + b;
+                *o = if relu { y.max(0.0) } else { y };
             }
         });
-        Ok((CpuStorage::F32(out), l1.shape().clone()))
+        Ok((CpuStorage::F32(out), shape))
     }
 
-    fn bwd(&self, _x: &Tensor, _skip: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (grad, res) = (grad_res.contiguous()?, res.contiguous()?);
-        let through_relu = grad.apply_op2_no_bwd(&res, &GradThroughAffine { scale: None, relu: true })?;
-        let to_x = grad.apply_op2_no_bwd(&res, &GradThroughAffine { scale: Some(self.affine.scale.clone()), relu: true })?;
-        Ok((Some(to_x), Some(through_relu)))
+    fn bwd(&self, x: &Tensor, weight: &Tensor, res: &Tensor, grad_res: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let op = GradThroughAffine { scale: Some(self.affine.scale.clone()), relu: self.relu };
+        let grad_conv = grad_res.contiguous()?.apply_op2_no_bwd(&res.contiguous()?, &op)?;
+        // The convolution's backward reads its input, weight and output gradient, never its output.
+        self.conv.bwd(x, weight, res, &grad_conv)
     }
 }
 
-/// The backward of both ops: `grad · [out > 0 if relu] · scale` (scale 1 when `None`), given the forward
+/// `relu(conv(x, weight)·scale + shift + skip)`: the end of a residual block, in place on the convolution's
+/// output.
+#[derive(Debug, Clone)]
+pub struct ConvBatchNormAddRelu {
+    pub conv: Conv2dNhwc,
+    pub affine: ChannelAffine,
+}
+
+impl CustomOp3 for ConvBatchNormAddRelu {
+    fn name(&self) -> &'static str {
+        "conv2d-nhwc-batch-norm-add-relu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (mut out, shape, c) = convolve(&self.conv, &self.affine, (s1, l1), (s2, l2))?;
+        if l3.shape() != &shape {
+            candle_core::bail!("{}: the convolution gives {:?}, the skip is {:?}", self.name(), shape, l3.shape())
+        }
+        let skip = f32_values(s3, l3, self.name())?;
+        let (scale, shift) = (&self.affine.scale, &self.affine.shift);
+        for_each_pixel(c, &mut out, [skip], |out, [skip]| {
+            for (((o, &k), &s), &b) in out.iter_mut().zip(skip).zip(scale.iter()).zip(shift.iter()) {
+                *o = (*o * s + b + k).max(0.0);
+            }
+        });
+        Ok((CpuStorage::F32(out), shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        weight: &Tensor,
+        _skip: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (grad, res) = (grad_res.contiguous()?, res.contiguous()?);
+        let to_skip = grad.apply_op2_no_bwd(&res, &GradThroughAffine { scale: None, relu: true })?;
+        let to_conv = grad.apply_op2_no_bwd(&res, &GradThroughAffine { scale: Some(self.affine.scale.clone()), relu: true })?;
+        let (grad_x, grad_weight) = self.conv.bwd(x, weight, &res, &to_conv)?;
+        Ok((grad_x, grad_weight, Some(to_skip)))
+    }
+}
+
+/// The backward of the batch norm in both ops: `grad · [out > 0 if relu] · scale` (scale 1 when `None`), given the forward
 /// output `out`.
 struct GradThroughAffine {
     scale: Option<Arc<Vec<f32>>>,

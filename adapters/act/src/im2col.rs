@@ -17,7 +17,7 @@
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use maq::nn::cpu::{f32_values, storage_f32_values};
+use maq::nn::cpu::{f32_values, matmul_weight_t, storage_f32_values};
 use rayon::prelude::*;
 
 use crate::winograd::{Winograd, F2X2_3X3, F4X4_3X3};
@@ -218,46 +218,6 @@ impl Conv2dNhwc {
     pub fn new(geometry: Im2Col, algorithm: ConvAlgorithm, transformed_weight: Option<Arc<Vec<f32>>>) -> Self {
         Self { geometry, algorithm, transformed_weight, column_budget: COLUMN_BUDGET }
     }
-}
-
-/// Appends `(m, n) = lhs (m, k) · rhsᵀ` to `dst`, where `rhs` is `(n, k)` row-major: the convolution's
-/// product with the weight as stored. The appended rows are fully written (gemm with `read_dst = false`).
-fn matmul_weight_t(dst: &mut Vec<f32>, lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Result<()> {
-    if lhs.len() != m * k || rhs.len() != n * k {
-        candle_core::bail!("conv2d-nhwc: {} and {} values for ({m}, {k})·({n}, {k})ᵀ", lhs.len(), rhs.len())
-    }
-    dst.reserve(m * n);
-    let start = dst.len();
-    let threads = rayon::current_num_threads();
-    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: the pointers cover (m, k), (n, k) and (m, n) row-major buffers (checked above, and `dst` has
-    // room for m·n more); with `read_dst = false` gemm only writes those m·n entries, every one of them,
-    // before `set_len`.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().add(start),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            1,
-            k as isize,
-            rhs.as_ptr(),
-            k as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-        dst.set_len(start + m * n);
-    }
-    Ok(())
 }
 
 impl CustomOp2 for Conv2dNhwc {

@@ -8,15 +8,16 @@ use std::sync::{Arc, Mutex};
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::channel_ops::{AffineAct, AffineAddRelu, ChannelAffine};
+use crate::channel_ops::{ChannelAffine, ConvBatchNorm, ConvBatchNormAddRelu};
 use crate::im2col::{Conv2dNhwc, ConvAlgorithm, Im2Col};
 use crate::pool::{pooled_size, MaxPool3x3S2};
 use crate::winograd::Winograd;
 
 /// torchvision's `FrozenBatchNorm2d`: `x · w/√(var + eps) + (b − mean · w/√(var + eps))` with all four
 /// tensors as buffers (never trained). The affine map is folded once at construction and applied over the
-/// channel (last) axis of channels-last maps, fused with the ReLU (and residual add) that follows it: one
-/// custom op on the CPU (see [`crate::channel_ops`]), tensor ops elsewhere.
+/// channel (last) axis of channels-last maps: on the CPU as the epilogue of the convolution before it, with
+/// the ReLU (and residual add) that follows ([`Conv::forward_bn`], [`crate::channel_ops`]), tensor ops
+/// elsewhere.
 #[derive(Debug, Clone)]
 struct FrozenBatchNorm2d {
     scale: Tensor,
@@ -42,16 +43,8 @@ impl FrozenBatchNorm2d {
         Ok(Self { scale, shift, cpu })
     }
 
-    /// The fused CPU op applies to `x` (f32 on the CPU).
-    fn fused_for(&self, x: &Tensor) -> Option<&ChannelAffine> {
-        self.cpu.as_ref().filter(|_| x.device().is_cpu() && x.dtype() == DType::F32)
-    }
-
-    /// `relu?(bn(x))`.
+    /// `relu?(bn(x))` with tensor ops.
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        if let Some(affine) = self.fused_for(x) {
-            return x.contiguous()?.apply_op1(AffineAct { affine: affine.clone(), relu });
-        }
         let y = x.broadcast_mul(&self.scale.to_dtype(x.dtype())?)?.broadcast_add(&self.shift.to_dtype(x.dtype())?)?;
         if relu {
             y.relu()
@@ -60,12 +53,9 @@ impl FrozenBatchNorm2d {
         }
     }
 
-    /// `relu(bn(x) + skip)`.
+    /// `relu(bn(x) + skip)` with tensor ops.
     fn forward_add_relu(&self, x: &Tensor, skip: &Tensor) -> Result<Tensor> {
-        if let Some(affine) = self.fused_for(x) {
-            return x.contiguous()?.apply_op2(&skip.contiguous()?, AffineAddRelu { affine: affine.clone() });
-        }
-        (x.broadcast_mul(&self.scale.to_dtype(x.dtype())?)?.broadcast_add(&self.shift.to_dtype(x.dtype())?)? + skip)?.relu()
+        (self.forward(x, false)? + skip)?.relu()
     }
 }
 
@@ -144,24 +134,57 @@ impl Conv {
     /// The convolution of a channels-last map; `train` for a training pass (whose weight may have changed
     /// since the last one, so a transformed weight is not kept).
     fn forward(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let geometry = Im2Col { k: self.k, stride: self.stride, padding: self.padding };
-        if !x.device().is_cpu() || x.dtype() != DType::F32 {
-            // The channels-last op is CPU/f32 only: elsewhere candle's conv2d on channels-first maps, in the
-            // map's dtype (the f32 master weight cast on the way, so its gradient comes back in f32).
-            let weight = self.weight.to_dtype(x.dtype())?;
-            let y = conv2d_channels_first(&x.permute((0, 3, 1, 2))?.contiguous()?, &weight, self.stride, self.padding)?;
-            return y.permute((0, 2, 3, 1))?.contiguous();
+        match self.cpu_op(x, train)? {
+            Some(op) => x.contiguous()?.apply_op2(&self.weight.contiguous()?, op),
+            None => self.forward_channels_first(x),
         }
+    }
+
+    /// `relu?(bn(conv(x)))`: on the CPU one op, the batch norm the convolution's epilogue.
+    fn forward_bn(&self, x: &Tensor, bn: &FrozenBatchNorm2d, relu: bool, train: bool) -> Result<Tensor> {
+        match (self.cpu_op(x, train)?, &bn.cpu) {
+            (Some(conv), Some(affine)) => {
+                x.contiguous()?.apply_op2(&self.weight.contiguous()?, ConvBatchNorm { conv, affine: affine.clone(), relu })
+            }
+            _ => bn.forward(&self.forward(x, train)?, relu),
+        }
+    }
+
+    /// `relu(bn(conv(x)) + skip)`: on the CPU one op.
+    fn forward_bn_add_relu(&self, x: &Tensor, bn: &FrozenBatchNorm2d, skip: &Tensor, train: bool) -> Result<Tensor> {
+        match (self.cpu_op(x, train)?, &bn.cpu) {
+            (Some(conv), Some(affine)) => x.contiguous()?.apply_op3(
+                &self.weight.contiguous()?,
+                &skip.contiguous()?,
+                ConvBatchNormAddRelu { conv, affine: affine.clone() },
+            ),
+            _ => bn.forward_add_relu(&self.forward(x, train)?, skip),
+        }
+    }
+
+    /// The channels-last CPU op for `x` (f32 on the CPU), with its algorithm chosen; `None` elsewhere.
+    fn cpu_op(&self, x: &Tensor, train: bool) -> Result<Option<Conv2dNhwc>> {
+        if !x.device().is_cpu() || x.dtype() != DType::F32 {
+            return Ok(None);
+        }
+        let geometry = Im2Col { k: self.k, stride: self.stride, padding: self.padding };
         let (b, h, w, _) = x.dims4()?;
         let (ho, wo) = geometry.out_size(h, w);
-        let weight = self.weight.contiguous()?;
-        let (cout, cin, _, _) = weight.dims4()?;
+        let (cout, cin, _, _) = self.weight.dims4()?;
         let algorithm = ConvAlgorithm::choose(geometry, (cin, cout), (b, ho, wo), train);
         let transformed_weight = match algorithm {
-            ConvAlgorithm::Winograd(winograd) if !train => Some(self.winograd_weight(winograd, &weight)?),
+            ConvAlgorithm::Winograd(winograd) if !train => Some(self.winograd_weight(winograd, &self.weight.contiguous()?)?),
             _ => None,
         };
-        x.contiguous()?.apply_op2(&weight, Conv2dNhwc::new(geometry, algorithm, transformed_weight))
+        Ok(Some(Conv2dNhwc::new(geometry, algorithm, transformed_weight)))
+    }
+
+    /// Off the CPU (or not f32): candle's conv2d on channels-first maps, in the map's dtype (the f32 master
+    /// weight cast on the way, so its gradient comes back in f32).
+    fn forward_channels_first(&self, x: &Tensor) -> Result<Tensor> {
+        let weight = self.weight.to_dtype(x.dtype())?;
+        let y = conv2d_channels_first(&x.permute((0, 3, 1, 2))?.contiguous()?, &weight, self.stride, self.padding)?;
+        y.permute((0, 2, 3, 1))?.contiguous()
     }
 
     fn winograd_weight(&self, winograd: &'static Winograd, weight: &Tensor) -> Result<Arc<Vec<f32>>> {
@@ -227,12 +250,12 @@ impl BasicBlock {
 
 impl BasicBlock {
     fn forward(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.bn1.forward(&self.conv1.forward(xs, train)?, true)?;
+        let y = self.conv1.forward_bn(xs, &self.bn1, true, train)?;
         let skip = match &self.downsample {
-            Some((c, bn)) => bn.forward(&c.forward(xs, train)?, false)?,
+            Some((c, bn)) => c.forward_bn(xs, bn, false, train)?,
             None => xs.clone(),
         };
-        self.bn2.forward_add_relu(&self.conv2.forward(&y, train)?, &skip)
+        self.conv2.forward_bn_add_relu(&y, &self.bn2, &skip, train)
     }
 }
 
@@ -294,7 +317,7 @@ impl ResNet18 {
 impl ResNet18 {
     /// The layer4 map of channels-last images; `train` for a training pass.
     pub fn forward(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
-        let mut x = self.bn1.forward(&self.conv1.forward(xs, train)?, true)?;
+        let mut x = self.conv1.forward_bn(xs, &self.bn1, true, train)?;
         x = max_pool_3x3_s2(&x)?;
         for layer in &self.layers {
             for block in layer {
@@ -318,11 +341,13 @@ mod tests {
         x.permute((0, 3, 1, 2))?.contiguous()
     }
 
-    /// The fused CPU batch-norm ops equal the tensor-op version, forward and backward.
+    /// The convolutions with their batch norm as the epilogue equal the convolution followed by tensor-op
+    /// batch norm, forward and backward (input, weight and skip gradients), for im2col, pointwise and
+    /// Winograd convolutions.
     #[test]
-    fn fused_batch_norm_matches_tensor_ops() -> Result<()> {
+    fn conv_with_batch_norm_epilogue_matches_tensor_ops() -> Result<()> {
         let dev = Device::Cpu;
-        let c = 5;
+        let c = 6;
         let stats = std::collections::HashMap::from([
             ("weight".to_string(), Tensor::randn(1f32, 0.3, c, &dev)?),
             ("bias".to_string(), Tensor::randn(0f32, 0.3, c, &dev)?),
@@ -332,24 +357,42 @@ mod tests {
         let fused = FrozenBatchNorm2d::new(c, VarBuilder::from_tensors(stats, DType::F32, &dev), &mut Vec::new())?;
         assert!(fused.cpu.is_some());
         let plain = FrozenBatchNorm2d { cpu: None, ..fused.clone() };
-        // Larger than one thread's share, so the parallel split is exercised too.
-        let x = Var::randn(0f32, 1.0, (2, 70, 50, c), &dev)?;
-        let skip = Var::randn(0f32, 1.0, (2, 70, 50, c), &dev)?;
-        let target = Tensor::randn(0f32, 1.0, (2, 70, 50, c), &dev)?;
         let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
-        for relu in [false, true] {
-            let (a, b) = (fused.forward(x.as_tensor(), relu)?, plain.forward(x.as_tensor(), relu)?);
-            assert!(max_diff(&a, &b)? < 1e-6, "relu {relu}: forward");
-            let (ga, gb) = ((&a * &target)?.sum_all()?.backward()?, (&b * &target)?.sum_all()?.backward()?);
-            assert!(max_diff(ga.get(&x).unwrap(), gb.get(&x).unwrap())? < 1e-6, "relu {relu}: gradient");
-        }
-        let (a, b) = (fused.forward_add_relu(x.as_tensor(), skip.as_tensor())?, plain.forward_add_relu(x.as_tensor(), skip.as_tensor())?);
-        assert!(max_diff(&a, &b)? < 1e-6, "add-relu forward");
-        let (ga, gb) = ((&a * &target)?.sum_all()?.backward()?, (&b * &target)?.sum_all()?.backward()?);
-        for v in [&x, &skip] {
-            let (da, db) = (ga.get(v).unwrap(), gb.get(v).unwrap());
-            assert!(max_diff(da, db)? < 1e-6, "add-relu gradient");
-            assert!(da.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        // (kernel, stride, padding, input side): im2col at stride 2, pointwise, and 3×3 stride 1 on a map
+        // large enough that a training pass takes Winograd; larger than one thread's share, so the parallel
+        // split runs too.
+        for (k, stride, padding, side) in [(3, 2, 1, 31), (1, 1, 0, 40), (3, 1, 1, 48)] {
+            let varmap = candle_nn::VarMap::new();
+            let conv = Conv::new(5, c, k, stride, padding, VarBuilder::from_varmap(&varmap, DType::F32, &dev))?;
+            let weight = varmap.all_vars().pop().expect("the conv's weight");
+            let x = Var::randn(0f32, 1.0, (2, side, side + 3, 5), &dev)?;
+            let out = conv.forward(x.as_tensor(), true)?;
+            let skip = Var::randn(0f32, 1.0, out.dims(), &dev)?;
+            let target = Tensor::randn(0f32, 1.0, out.dims(), &dev)?;
+            let case = format!("{k}×{k} stride {stride} on {side}");
+            let grads = |y: Tensor| -> Result<(Tensor, candle_core::backprop::GradStore)> {
+                let g = (&y * &target)?.sum_all()?.backward()?;
+                Ok((y, g))
+            };
+            for relu in [false, true] {
+                let (a, ga) = grads(conv.forward_bn(x.as_tensor(), &fused, relu, true)?)?;
+                let (b, gb) = grads(conv.forward_bn(x.as_tensor(), &plain, relu, true)?)?;
+                assert!(max_diff(&a, &b)? < 1e-5, "{case}, relu {relu}: forward");
+                for v in [&x, &weight] {
+                    assert!(max_diff(ga.get(v).unwrap(), gb.get(v).unwrap())? < 1e-4, "{case}, relu {relu}: gradient");
+                }
+            }
+            let (a, ga) = grads(conv.forward_bn_add_relu(x.as_tensor(), &fused, skip.as_tensor(), true)?)?;
+            let (b, gb) = grads(conv.forward_bn_add_relu(x.as_tensor(), &plain, skip.as_tensor(), true)?)?;
+            assert!(max_diff(&a, &b)? < 1e-5, "{case}, add-relu: forward");
+            for v in [&x, &weight, &skip] {
+                let (da, db) = (ga.get(v).unwrap(), gb.get(v).unwrap());
+                assert!(max_diff(da, db)? < 1e-4, "{case}, add-relu: gradient");
+                assert!(da.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+            }
+            // Inference passes (the Winograd weight kept by the layer) give the same.
+            let (a, b) = (conv.forward_bn(x.as_tensor(), &fused, true, false)?, conv.forward_bn(x.as_tensor(), &plain, true, false)?);
+            assert!(max_diff(&a, &b)? < 1e-5, "{case}: inference forward");
         }
         Ok(())
     }

@@ -129,11 +129,13 @@ impl MultiheadAttention {
         let ((b, t, d), s) = (query.dims3()?, key.dim(1)?);
         let heads =
             |x: Tensor, len: usize| -> Result<Tensor> { x.reshape((b, len, self.num_heads, self.head_dim))?.transpose(1, 2)?.contiguous() };
-        let q = heads(self.q_proj.forward(query)?, t)?; // (B, H, T, hd)
+        // The scale goes on q, as in PyTorch's attention: the graph then keeps a (T, hd) map per head
+        // instead of a second (T, S) one.
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let q = heads((self.q_proj.forward(query)? * scale)?, t)?; // (B, H, T, hd)
         let k = heads(self.k_proj.forward(key)?, s)?; // (B, H, S, hd)
         let v = heads(self.v_proj.forward(value)?, s)?; // (B, H, S, hd)
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let scores = (q.matmul(&k.t()?)? * scale)?; // (B, H, T, S)
+        let scores = q.matmul(&k.t()?)?; // (B, H, T, S)
         let weights = self.weights(scores, masks, rng)?;
         weights.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d)) // (B, T, D)
     }

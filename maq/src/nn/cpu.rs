@@ -1,5 +1,5 @@
-//! Access to the values of contiguous f32 CPU storage, for the custom ops (candle's `CustomOp*` /
-//! `InplaceOp*` CPU kernels) of `maq` and its adapters.
+//! Access to the values of contiguous f32 CPU storage, and the matrix product with a weight as stored, for
+//! the custom ops (candle's `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters.
 
 use candle_core::{CpuStorage, Layout, Result, Storage};
 
@@ -28,4 +28,45 @@ pub fn f32_values_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str
         (CpuStorage::F32(_), None) => candle_core::bail!("{op}: the input must be contiguous"),
         _ => candle_core::bail!("{op}: only f32 is supported"),
     }
+}
+
+/// Appends `(m, n) = lhs (m, k) · rhsᵀ` to `dst`, where `rhs` is `(n, k)` row-major: a convolution's or a
+/// linear layer's product with the weight as stored (PyTorch's `(out, in)`). The appended rows are fully
+/// written (gemm with `read_dst = false`).
+pub fn matmul_weight_t(dst: &mut Vec<f32>, lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Result<()> {
+    if lhs.len() != m * k || rhs.len() != n * k {
+        candle_core::bail!("matmul: {} and {} values for ({m}, {k})·({n}, {k})ᵀ", lhs.len(), rhs.len())
+    }
+    dst.reserve(m * n);
+    let start = dst.len();
+    let threads = rayon::current_num_threads();
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // SAFETY: the pointers cover (m, k), (n, k) and (m, n) row-major buffers (checked above, and `dst` has
+    // room for m·n more); with `read_dst = false` gemm only writes those m·n entries, every one of them,
+    // before `set_len`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr().add(start),
+            1,
+            n as isize,
+            false,
+            lhs.as_ptr(),
+            1,
+            k as isize,
+            rhs.as_ptr(),
+            k as isize,
+            1,
+            0.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+        dst.set_len(start + m * n);
+    }
+    Ok(())
 }

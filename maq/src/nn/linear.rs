@@ -1,16 +1,20 @@
 //! `nn.Linear`, and adding / scaling by a vector repeated over rows, with backward passes that sum over
 //! rows in one pass.
 //!
+//! On the CPU a linear layer with a bias is one op ([`LinearWithBias`]): candle's product followed by a bias
+//! add would keep the product before the bias in the graph until the backward pass ends, a full-size map
+//! per layer that nothing reads.
+//!
 //! Why not candle-nn's `Linear` and `broadcast_add`: a broadcast's backward sums the gradient over the
 //! broadcast (leading) dimensions with candle's generic reduction, which does two divisions per element;
 //! bias, layer-norm and embedding gradients and the batch-broadcast weight of candle's 3-D `Linear` spent
 //! ~17 % of an ACT training step there. Here the leading dimensions are flattened into one matrix product,
 //! and the row sums of the other gradients are a plain accumulation over contiguous rows.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, DType, Layout, Module, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::cpu::f32_values;
+use super::cpu::{f32_values, matmul_weight_t};
 
 /// Sums a contiguous f32 `(n, m)` buffer over its rows into `(m)`.
 struct RowSum {
@@ -109,6 +113,53 @@ pub fn repeat_batch(x: &Tensor, batch: usize) -> Result<Tensor> {
     add_rows(&Tensor::zeros(shape, x.dtype(), x.device())?, x)
 }
 
+/// `x Wᵀ + b` for contiguous f32 `x (rows, in)`, `W (out, in)` and `b (out)`: the bias added in place on the
+/// product; the backward reads `x` and `W`.
+struct LinearWithBias;
+
+impl CustomOp3 for LinearWithBias {
+    fn name(&self) -> &'static str {
+        "linear-with-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?, f32_values(s3, l3, self.name())?);
+        let ((rows, inputs), (outputs, weight_inputs)) = (l1.shape().dims2()?, l2.shape().dims2()?);
+        if weight_inputs != inputs || b.len() != outputs {
+            candle_core::bail!("{}: input {:?}, weight {:?}, bias {:?}", self.name(), l1.shape(), l2.shape(), l3.shape())
+        }
+        let mut y = Vec::new();
+        matmul_weight_t(&mut y, x, w, rows, outputs, inputs)?;
+        for row in y.chunks_exact_mut(outputs) {
+            row.iter_mut().zip(b).for_each(|(y, b)| *y += b);
+        }
+        Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        // The input's gradient only where something upstream needs it (not for a layer reading raw inputs).
+        let grad_x = if x.track_op() { Some(grad.matmul(w)?) } else { None };
+        let grad_w = if w.track_op() { Some(grad.t()?.matmul(x)?) } else { None };
+        let grad_b = if b.track_op() { Some(sum_rows_like(grad, b)?) } else { None };
+        Ok((grad_x, grad_w, grad_b))
+    }
+}
+
 /// `nn.Linear`: `x Wᵀ + b` over the last dimension of an input of any rank.
 #[derive(Debug, Clone)]
 pub struct Linear {
@@ -141,10 +192,14 @@ impl Module for Linear {
         }
         // All leading dimensions as rows of one matrix: the weight gradient is one gemm.
         let rows: usize = lead.iter().product();
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let x = x.reshape((rows, in_dim))?;
+        let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
         let y = match &self.bias {
-            Some(b) => add_rows(&y, b)?,
-            None => y,
+            Some(b) if cpu_f32(&x) && cpu_f32(&self.weight) && cpu_f32(b) => {
+                x.contiguous()?.apply_op3(&self.weight.contiguous()?, &b.contiguous()?, LinearWithBias)?
+            }
+            Some(b) => add_rows(&x.matmul(&self.weight.t()?)?, b)?,
+            None => x.matmul(&self.weight.t()?)?,
         };
         let mut shape = lead.to_vec();
         shape.push(out_dim);

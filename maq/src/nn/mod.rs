@@ -2,7 +2,8 @@
 //!
 //! candle-nn's fused `softmax_last_dim`, `layer_norm`, `rms_norm` and rope kernels have no backward pass:
 //! `backward()` succeeds but nothing upstream of them receives a gradient. Everything here is composed of
-//! differentiable primitives instead, so it is safe to train.
+//! differentiable primitives, or is a custom op with its own backward (tested against the composed
+//! version), so it is safe to train.
 
 mod attention;
 pub mod cpu;
@@ -34,13 +35,99 @@ fn upcast_half(xs: &Tensor) -> Result<Tensor> {
 /// and the backward graph stays small. A bf16/f16 input is exponentiated and normalized in f32 and the
 /// probabilities cast back, as PyTorch's Llama attention does (`softmax(..., dtype=float32).to(q.dtype)`):
 /// a bf16 sum over a few hundred keys keeps only 8 bits of mantissa.
+///
+/// On the CPU, over the last dimension, it is one op whose backward reads only its output
+/// (`∂x = y ⊙ (∂y − Σ ∂y ⊙ y)`), so that of an attention's `(B, H, T, S)` scores the graph keeps the
+/// probabilities alone, not the shifted scores and their exponentials as well.
 pub fn softmax<Dim: candle_core::shape::Dim>(xs: &Tensor, dim: Dim) -> Result<Tensor> {
     let dim = dim.to_index(xs.shape(), "softmax")?;
     let x = upcast_half(xs)?;
+    if dim + 1 == x.rank() && x.device().is_cpu() && x.dtype() == DType::F32 {
+        return x.contiguous()?.apply_op1(SoftmaxLastDim)?.to_dtype(xs.dtype());
+    }
     let max = x.max_keepdim(dim)?.detach();
     let exp = x.broadcast_sub(&max)?.exp()?;
     let sum = exp.sum_keepdim(dim)?;
     exp.broadcast_div(&sum)?.to_dtype(xs.dtype())
+}
+
+/// Softmax over the last dimension of a contiguous f32 CPU tensor, rows in parallel.
+struct SoftmaxLastDim;
+
+/// Rows of `n` values per parallel task at least this many values.
+const SOFTMAX_ROWS_PER_TASK: usize = 1 << 14;
+
+impl candle_core::CustomOp1 for SoftmaxLastDim {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let x = cpu::f32_values(storage, layout, self.name())?;
+        let n = layout.shape().dims().last().copied().unwrap_or(1).max(1);
+        let mut out = x.to_vec();
+        let rows = SOFTMAX_ROWS_PER_TASK.div_ceil(n).max(1);
+        out.par_chunks_mut(rows * n).for_each(|block| {
+            for row in block.chunks_exact_mut(n) {
+                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0f32;
+                for v in row.iter_mut() {
+                    *v = (*v - max).exp();
+                    sum += *v;
+                }
+                let inv = 1.0 / sum;
+                row.iter_mut().for_each(|v| *v *= inv);
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op2_no_bwd(&res.contiguous()?, &SoftmaxGrad)?))
+    }
+}
+
+/// The backward of [`SoftmaxLastDim`] from the gradient and the output: `y ⊙ (g − Σ g ⊙ y)` per row.
+struct SoftmaxGrad;
+
+impl candle_core::CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "softmax-last-dim-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (g, y) = (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?);
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("{}: gradient {:?} and output {:?} differ", self.name(), l1.shape(), l2.shape())
+        }
+        let n = l1.shape().dims().last().copied().unwrap_or(1).max(1);
+        let mut out = vec![0f32; g.len()];
+        let rows = SOFTMAX_ROWS_PER_TASK.div_ceil(n).max(1);
+        out.par_chunks_mut(rows * n).enumerate().for_each(|(i, block)| {
+            let start = i * rows * n;
+            for (r, dst) in block.chunks_exact_mut(n).enumerate() {
+                let at = start + r * n;
+                let (g, y) = (&g[at..at + n], &y[at..at + n]);
+                let dot: f32 = g.iter().zip(y).map(|(g, y)| g * y).sum();
+                for ((d, &g), &y) in dst.iter_mut().zip(g).zip(y) {
+                    *d = y * (g - dot);
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
 }
 
 /// Scaled dot-product attention `softmax(q kᵀ · scale + bias) v` over the last two dimensions
@@ -153,6 +240,13 @@ impl TrainRng {
         Tensor::from_vec(v, shape, device)
     }
 
+    /// A seed drawn from the pass's stream, for randomness regenerated where it is needed (dropout's mask in
+    /// its backward).
+    pub fn next_seed(&self) -> u64 {
+        use rand::Rng;
+        self.0.lock().expect("train rng lock").random::<u64>()
+    }
+
     /// Inverted-dropout mask of `shape`: 0 with probability `p`, else `1/(1−p)`.
     pub fn dropout_mask(&self, shape: &[usize], p: f32, device: &candle_core::Device) -> Result<Tensor> {
         use rand::Rng;
@@ -165,10 +259,116 @@ impl TrainRng {
 }
 
 /// Dropout, active only in training passes (`rng` given); candle has no global train/eval mode.
+///
+/// On the CPU (f32) the mask is never stored: element `i` is dropped when a hash of (a seed drawn from
+/// `rng`, `i`) falls below `p`, and the backward regenerates it from the seed. PyTorch keeps a byte mask per
+/// dropout; a kept f32 mask would be a full-size map per call (≈ 350 MB in an ACT training step at batch 8).
+/// Elsewhere the mask is a tensor, multiplied with [`mul_by_constant`].
 pub fn dropout(xs: &Tensor, p: f32, rng: Option<&TrainRng>) -> Result<Tensor> {
     match rng {
-        Some(rng) if p > 0.0 => xs * rng.dropout_mask(xs.dims(), p, xs.device())?.to_dtype(xs.dtype())?,
+        Some(rng) if p > 0.0 && xs.device().is_cpu() && xs.dtype() == DType::F32 => {
+            xs.contiguous()?.apply_op1(HashedDropout { seed: rng.next_seed(), p })
+        }
+        Some(rng) if p > 0.0 => mul_by_constant(xs, &rng.dropout_mask(xs.dims(), p, xs.device())?.to_dtype(xs.dtype())?),
         _ => Ok(xs.clone()),
+    }
+}
+
+/// Inverted dropout with the mask a function of (seed, element index): `x / (1 − p)` where kept, 0 where
+/// dropped. The backward is the same op on the gradient (the mask regenerated).
+#[derive(Clone, Copy)]
+struct HashedDropout {
+    seed: u64,
+    p: f32,
+}
+
+impl HashedDropout {
+    /// Whether element `i` is kept: the top 24 bits of SplitMix64(seed, i) as a uniform in [0, 1) against p.
+    fn keeps(&self, i: usize) -> bool {
+        let mut z = self.seed.wrapping_add((i as u64).wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        ((z >> 40) as f32) * (1.0 / (1u64 << 24) as f32) >= self.p
+    }
+}
+
+impl candle_core::CustomOp1 for HashedDropout {
+    fn name(&self) -> &'static str {
+        "dropout"
+    }
+
+    fn cpu_fwd(
+        &self,
+        storage: &candle_core::CpuStorage,
+        layout: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let x = cpu::f32_values(storage, layout, self.name())?;
+        let scale = 1.0 / (1.0 - self.p);
+        let mut out = vec![0f32; x.len()];
+        const CHUNK: usize = 1 << 14;
+        out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).enumerate().for_each(|(c, (dst, src))| {
+            for (j, (d, &v)) in dst.iter_mut().zip(src).enumerate() {
+                *d = if self.keeps(c * CHUNK + j) { v * scale } else { 0.0 };
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), layout.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.contiguous()?.apply_op1_no_bwd(self)?))
+    }
+}
+
+/// `xs · constant` (same shape), differentiated for `xs` only. candle's backward of a plain product also
+/// computes a full-size gradient for the other factor and keeps it in the gradient store until the store
+/// is dropped, after the optimizer step: for every dropout mask, a map the size of the activation that
+/// nothing reads.
+pub fn mul_by_constant(xs: &Tensor, constant: &Tensor) -> Result<Tensor> {
+    xs.apply_op2(constant, MulByConstant)
+}
+
+/// The op of [`mul_by_constant`]: candle's own elementwise product on each device, with a backward for the
+/// first argument alone.
+struct MulByConstant;
+
+impl candle_core::CustomOp2 for MulByConstant {
+    fn name(&self) -> &'static str {
+        "mul-by-constant"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use candle_core::backend::BackendStorage;
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("{}: {:?} times {:?}", self.name(), l1.shape(), l2.shape())
+        }
+        Ok((s1.binary_impl::<candle_core::op::Mul>(s2, l1, l2)?, l1.shape().clone()))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, candle_core::Shape)> {
+        use candle_core::backend::BackendStorage;
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("{}: {:?} times {:?}", self.name(), l1.shape(), l2.shape())
+        }
+        Ok((s1.binary_impl::<candle_core::op::Mul>(s2, l1, l2)?, l1.shape().clone()))
+    }
+
+    fn bwd(&self, _xs: &Tensor, constant: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(grad.mul(constant)?), None))
     }
 }
 
@@ -176,6 +376,47 @@ pub fn dropout(xs: &Tensor, p: f32, rng: Option<&TrainRng>) -> Result<Tensor> {
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    /// The CPU dropout drops about p of the elements, scales the rest by 1/(1−p), regenerates the same mask
+    /// for its gradient, and gives another mask on the next draw.
+    #[test]
+    fn hashed_dropout_masks_its_gradient_alike() -> Result<()> {
+        let dev = Device::Cpu;
+        let n = 100_000;
+        let x = Var::from_tensor(&Tensor::ones(n, DType::F32, &dev)?)?;
+        let rng = TrainRng::for_step(3, 7);
+        let y = dropout(x.as_tensor(), 0.1, Some(&rng))?;
+        let values = y.to_vec1::<f32>()?;
+        let dropped = values.iter().filter(|v| **v == 0.0).count() as f64 / n as f64;
+        assert!((dropped - 0.1).abs() < 0.005, "dropped {dropped}");
+        assert!(values.iter().all(|v| *v == 0.0 || (v - 1.0 / 0.9).abs() < 1e-6));
+        let grad = y.sum_all()?.backward()?.get(&x).expect("gradient").to_vec1::<f32>()?;
+        assert_eq!(grad, values, "the gradient's mask is the output's");
+        let again = dropout(x.as_tensor(), 0.1, Some(&rng))?.to_vec1::<f32>()?;
+        assert!(again != values, "a second call draws another mask");
+        let same = dropout(x.as_tensor(), 0.1, Some(&TrainRng::for_step(3, 7)))?.to_vec1::<f32>()?;
+        assert_eq!(same, values, "the same (seed, step) gives the same mask");
+        assert_eq!(dropout(x.as_tensor(), 0.1, None)?.to_vec1::<f32>()?, vec![1.0; n], "no rng: identity");
+        Ok(())
+    }
+
+    /// The constant factor gets no gradient (candle's product would store a full-size one for it), the
+    /// other the product's.
+    #[test]
+    fn mul_by_constant_differentiates_one_factor() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::from_vec(vec![1f32, -2., 3., 0.5], (2, 2), &dev)?;
+        let mask = Tensor::new(&[[0f32, 2.], [2., 0.]], &dev)?;
+        let w = Tensor::new(&[[1f32, 2.], [3., 4.]], &dev)?;
+        let y = mul_by_constant(x.as_tensor(), &mask)?;
+        assert_eq!(y.to_vec2::<f32>()?, (x.as_tensor() * &mask)?.to_vec2::<f32>()?);
+        let grads = (y * &w)?.sum_all()?.backward()?;
+        assert_eq!(grads.get(&x).expect("x's gradient").to_vec2::<f32>()?, [[0., 4.], [6., 0.]]);
+        assert!(grads.get(&mask).is_none(), "the constant got a gradient");
+        let plain = ((x.as_tensor() * &mask)? * &w)?.sum_all()?.backward()?;
+        assert!(plain.get(&mask).is_some(), "candle's product stores one for it (if not, this op can go)");
+        Ok(())
+    }
 
     #[test]
     fn softmax_matches_candle_and_has_gradient() -> Result<()> {
@@ -189,6 +430,28 @@ mod tests {
         let grads = (ours * w)?.sum_all()?.backward()?;
         let g = grads.get(&x).expect("softmax input gets a gradient");
         assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        Ok(())
+    }
+
+    /// The one-op CPU softmax (last dimension) equals the composed one (the same rows as the first
+    /// dimension of the transpose), forward and backward, with masked (−∞) entries and rows split over
+    /// threads.
+    #[test]
+    fn last_dim_softmax_op_matches_the_composed_one() -> Result<()> {
+        let dev = Device::Cpu;
+        let (rows, n) = (300, 77);
+        let x = Tensor::randn(0f32, 3.0, (rows, n), &dev)?;
+        let masked = Tensor::arange(0u32, n as u32, &dev)?.ge(70u32)?.broadcast_as((rows, n))?;
+        let x = Var::from_tensor(&masked.where_cond(&Tensor::full(f32::NEG_INFINITY, (rows, n), &dev)?, &x)?)?;
+        let fused = softmax(x.as_tensor(), D::Minus1)?;
+        let composed = softmax(&x.as_tensor().t()?, 0)?.t()?;
+        let diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+        assert!(diff(&fused, &composed)? < 1e-6);
+        let w = Tensor::randn(0f32, 1.0, (rows, n), &dev)?;
+        let (a, b) = ((fused * &w)?.sum_all()?.backward()?, (composed * &w)?.sum_all()?.backward()?);
+        let (ga, gb) = (a.get(&x).expect("gradient"), b.get(&x).expect("gradient"));
+        assert!(diff(ga, gb)? < 1e-6, "gradients differ by {}", diff(ga, gb)?);
+        assert!(ga.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
         Ok(())
     }
 
