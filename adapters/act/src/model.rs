@@ -55,8 +55,12 @@ impl FeedForward {
     }
 
     fn forward(&self, x: &Tensor, rng: Option<&TrainRng>) -> Result<Tensor> {
-        let h = self.activation.forward(&self.linear1.forward(x)?)?;
-        self.linear2.forward(&dropout(&h, self.dropout, rng)?)
+        let h = match self.activation {
+            // One op on the CPU, keeping one hidden map for the backward instead of three.
+            Activation::Relu => self.linear1.forward_relu_dropout(x, self.dropout, rng)?,
+            other => dropout(&other.forward(&self.linear1.forward(x)?)?, self.dropout, rng)?,
+        };
+        self.linear2.forward(&h)
     }
 }
 

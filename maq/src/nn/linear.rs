@@ -15,6 +15,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Mo
 use candle_nn::{Init, VarBuilder};
 
 use super::cpu::{f32_values, matmul_weight_t};
+use super::{HashedDropout, TrainRng};
 
 /// Sums a contiguous f32 `(n, m)` buffer over its rows into `(m)`.
 struct RowSum {
@@ -114,8 +115,12 @@ pub fn repeat_batch(x: &Tensor, batch: usize) -> Result<Tensor> {
 }
 
 /// `x Wᵀ + b` for contiguous f32 `x (rows, in)`, `W (out, in)` and `b (out)`: the bias added in place on the
-/// product; the backward reads `x` and `W`.
-struct LinearWithBias;
+/// product; the backward reads `x` and `W`. With `relu_dropout`, `dropout(relu(x Wᵀ + b))` in the same pass,
+/// whose backward reads the output as well: an element passes gradient exactly where the output is
+/// positive (kept and positive before the ReLU), scaled as dropout scaled it.
+struct LinearWithBias {
+    relu_dropout: Option<Option<HashedDropout>>,
+}
 
 impl CustomOp3 for LinearWithBias {
     fn name(&self) -> &'static str {
@@ -138,8 +143,18 @@ impl CustomOp3 for LinearWithBias {
         }
         let mut y = Vec::new();
         matmul_weight_t(&mut y, x, w, rows, outputs, inputs)?;
-        for row in y.chunks_exact_mut(outputs) {
-            row.iter_mut().zip(b).for_each(|(y, b)| *y += b);
+        match self.relu_dropout {
+            None => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(b).for_each(|(y, b)| *y += b)),
+            Some(dropout) => y.chunks_exact_mut(outputs).enumerate().for_each(|(r, row)| {
+                for (j, (y, b)) in row.iter_mut().zip(b).enumerate() {
+                    let v = (*y + b).max(0.0);
+                    *y = match dropout {
+                        Some(d) if d.keeps(r * outputs + j) => v * d.scale(),
+                        Some(_) => 0.0,
+                        None => v,
+                    };
+                }
+            }),
         }
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
@@ -149,14 +164,42 @@ impl CustomOp3 for LinearWithBias {
         x: &Tensor,
         w: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
+        res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let through = match self.relu_dropout {
+            Some(dropout) => {
+                let scale = dropout.map_or(1.0, |d| d.scale());
+                grad.contiguous()?.apply_op2_no_bwd(&res.contiguous()?, &PassWherePositive { scale })?
+            }
+            None => grad.clone(),
+        };
+        let grad = &through;
         // The input's gradient only where something upstream needs it (not for a layer reading raw inputs).
         let grad_x = if x.track_op() { Some(grad.matmul(w)?) } else { None };
         let grad_w = if w.track_op() { Some(grad.t()?.matmul(x)?) } else { None };
         let grad_b = if b.track_op() { Some(sum_rows_like(grad, b)?) } else { None };
         Ok((grad_x, grad_w, grad_b))
+    }
+}
+
+/// `grad · scale` where `out > 0`, else 0: the backward of ReLU (+ dropout) from its output.
+struct PassWherePositive {
+    scale: f32,
+}
+
+impl CustomOp2 for PassWherePositive {
+    fn name(&self) -> &'static str {
+        "pass-where-positive"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (g, out) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("{}: gradient {:?} and output {:?} differ", self.name(), l1.shape(), l2.shape())
+        }
+        let passed = g.iter().zip(out).map(|(g, o)| if *o > 0.0 { g * self.scale } else { 0.0 }).collect();
+        Ok((CpuStorage::F32(passed), l1.shape().clone()))
     }
 }
 
@@ -182,8 +225,20 @@ impl Linear {
     }
 }
 
-impl Module for Linear {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl Linear {
+    /// `dropout(relu(self(x)))` (a transformer's feed-forward hidden layer): on the CPU (f32, with a bias)
+    /// one op that keeps only its output for the backward, where candle's ops would keep the product, the
+    /// ReLU's output and the dropout's.
+    pub fn forward_relu_dropout(&self, x: &Tensor, p: f32, rng: Option<&TrainRng>) -> Result<Tensor> {
+        let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+        match &self.bias {
+            Some(b) if cpu_f32(x) && cpu_f32(&self.weight) && cpu_f32(b) => self.forward_with(x, Some(HashedDropout::draw(p, rng))),
+            _ => super::dropout(&self.forward(x)?.relu()?, p, rng),
+        }
+    }
+
+    /// `x Wᵀ + b`, followed by ReLU and dropout when `relu_dropout` is set (CPU f32 layers with a bias).
+    fn forward_with(&self, x: &Tensor, relu_dropout: Option<Option<HashedDropout>>) -> Result<Tensor> {
         let (out_dim, in_dim) = self.weight.dims2()?;
         let dims = x.dims();
         let Some((&last, lead)) = dims.split_last() else { candle_core::bail!("linear: a scalar input") };
@@ -196,14 +251,21 @@ impl Module for Linear {
         let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
         let y = match &self.bias {
             Some(b) if cpu_f32(&x) && cpu_f32(&self.weight) && cpu_f32(b) => {
-                x.contiguous()?.apply_op3(&self.weight.contiguous()?, &b.contiguous()?, LinearWithBias)?
+                x.contiguous()?.apply_op3(&self.weight.contiguous()?, &b.contiguous()?, LinearWithBias { relu_dropout })?
             }
+            _ if relu_dropout.is_some() => candle_core::bail!("linear: the fused ReLU + dropout needs a CPU f32 layer with a bias"),
             Some(b) => add_rows(&x.matmul(&self.weight.t()?)?, b)?,
             None => x.matmul(&self.weight.t()?)?,
         };
         let mut shape = lead.to_vec();
         shape.push(out_dim);
         y.reshape(shape)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, None)
     }
 }
 
@@ -227,6 +289,33 @@ mod tests {
 
     fn diff(a: &Tensor, b: &Tensor) -> Result<f32> {
         (a - b)?.abs()?.max_all()?.to_scalar::<f32>()
+    }
+
+    /// The fused linear → ReLU → dropout equals the three ops (the same hashed mask from the same stream),
+    /// forward and every gradient; without an rng it is linear → ReLU.
+    #[test]
+    fn fused_relu_dropout_matches_the_three_ops() -> Result<()> {
+        let dev = Device::Cpu;
+        let x = Var::randn(0f32, 1.0, (3, 40, 16), &dev)?;
+        let w = Var::randn(0f32, 0.5, (24, 16), &dev)?;
+        let b = Var::randn(0f32, 0.5, 24, &dev)?;
+        let layer = Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
+        let target = Tensor::randn(0f32, 1.0, (3, 40, 24), &dev)?;
+        for rng in [Some((5u64, 2usize)), None] {
+            let draw = || rng.map(|(seed, step)| TrainRng::for_step(seed, step));
+            let (r1, r2) = (draw(), draw());
+            let fused = layer.forward_relu_dropout(x.as_tensor(), 0.25, r1.as_ref())?;
+            let three = super::super::dropout(&layer.forward(x.as_tensor())?.relu()?, 0.25, r2.as_ref())?;
+            assert!(diff(&fused, &three)? < 1e-6);
+            let zeros = fused.eq(0f32)?.to_dtype(DType::F32)?.mean_all()?.to_scalar::<f32>()?;
+            assert!(zeros > 0.3, "ReLU (and dropout) zero part of the output: {zeros}");
+            let (ga, gb) = ((&fused * &target)?.sum_all()?.backward()?, (&three * &target)?.sum_all()?.backward()?);
+            for v in [&x, &w, &b] {
+                let (a, c) = (ga.get(v).expect("gradient"), gb.get(v).expect("gradient"));
+                assert!(diff(a, c)? < 1e-4, "gradient differs by {}", diff(a, c)?);
+            }
+        }
+        Ok(())
     }
 
     /// Same values and gradients as candle-nn's broadcasting versions.

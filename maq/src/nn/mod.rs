@@ -151,7 +151,25 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f
 ///
 /// Statistics are computed in f32 even for half-precision inputs, as PyTorch does; the normalized values
 /// are cast back before the (input-dtype) affine.
+///
+/// On the CPU in f32 it is one op ([`LayerNormOp`]) whose backward recomputes the row statistics from the
+/// input, so that the graph keeps only the output, not the centered, normalized and scaled maps as well.
 pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
+    let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
+    let d = xs.dims().last().copied().unwrap_or(0);
+    let fits = weight.dims() == [d] && bias.is_none_or(|b| b.dims() == [d]);
+    if fits && cpu_f32(xs) && cpu_f32(weight) && bias.is_none_or(cpu_f32) {
+        let bias = match bias {
+            Some(b) => b.contiguous()?,
+            None => Tensor::zeros(d, DType::F32, xs.device())?,
+        };
+        return xs.contiguous()?.apply_op3(&weight.contiguous()?, &bias, LayerNormOp { eps: eps as f32 });
+    }
+    layer_norm_composed(xs, weight, bias, eps)
+}
+
+/// [`layer_norm`] of differentiable tensor ops, for any device and dtype.
+fn layer_norm_composed(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let dtype = xs.dtype();
     let xs = upcast_half(xs)?;
     let mean = xs.mean_keepdim(D::Minus1)?;
@@ -162,6 +180,178 @@ pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64)
     match bias {
         Some(b) => add_rows(&scaled, b),
         None => Ok(scaled),
+    }
+}
+
+/// Layer norm over the last dimension of contiguous f32 `(…, D)` maps with weight and bias `(D)`.
+struct LayerNormOp {
+    eps: f32,
+}
+
+/// Rows of `d` values per parallel task at least this many values.
+const NORM_ROWS_PER_TASK: usize = 1 << 14;
+
+impl LayerNormOp {
+    /// (mean, 1/√(var + eps)) of one row.
+    fn stats(&self, row: &[f32]) -> (f32, f32) {
+        let n = row.len() as f32;
+        let mean = row.iter().sum::<f32>() / n;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        (mean, 1.0 / (var + self.eps).sqrt())
+    }
+}
+
+impl candle_core::CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (x, w, b) =
+            (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?, cpu::f32_values(s3, l3, self.name())?);
+        let d = w.len().max(1);
+        let mut out = vec![0f32; x.len()];
+        let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
+        out.par_chunks_mut(rows * d).zip(x.par_chunks(rows * d)).for_each(|(dst, src)| {
+            for (y, x) in dst.chunks_exact_mut(d).zip(src.chunks_exact(d)) {
+                let (mean, rstd) = self.stats(x);
+                for (((y, &x), &w), &b) in y.iter_mut().zip(x).zip(w).zip(b) {
+                    *y = (x - mean) * rstd * w + b;
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let grad_x = if x.track_op() { Some(x.apply_op3_no_bwd(w, &grad, &LayerNormInputGrad { eps: self.eps })?) } else { None };
+        let (grad_w, grad_b) = if w.track_op() || b.track_op() {
+            let both = x.apply_op2_no_bwd(&grad, &LayerNormAffineGrad { eps: self.eps, d: w.elem_count() })?;
+            (w.track_op().then(|| both.get(0)).transpose()?, b.track_op().then(|| both.get(1)).transpose()?)
+        } else {
+            (None, None)
+        };
+        Ok((grad_x, grad_w, grad_b))
+    }
+}
+
+/// `∂x = rstd · (ĝ − mean(ĝ) − x̂ · mean(ĝ ⊙ x̂))` per row, with `ĝ = g ⊙ w` and `x̂` the normalized input.
+struct LayerNormInputGrad {
+    eps: f32,
+}
+
+impl candle_core::CustomOp3 for LayerNormInputGrad {
+    fn name(&self) -> &'static str {
+        "layer-norm-input-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (x, w, g) =
+            (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?, cpu::f32_values(s3, l3, self.name())?);
+        if x.len() != g.len() {
+            candle_core::bail!("{}: input {:?} and gradient {:?} differ", self.name(), l1.shape(), l3.shape())
+        }
+        let d = w.len().max(1);
+        let stats = LayerNormOp { eps: self.eps };
+        let mut out = vec![0f32; x.len()];
+        let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
+        out.par_chunks_mut(rows * d).enumerate().for_each(|(i, dst)| {
+            let start = i * rows * d;
+            for (r, dx) in dst.chunks_exact_mut(d).enumerate() {
+                let at = start + r * d;
+                let (x, g) = (&x[at..at + d], &g[at..at + d]);
+                let (mean, rstd) = stats.stats(x);
+                let (mut mean_g, mut mean_gx) = (0f32, 0f32);
+                for ((&x, &g), &w) in x.iter().zip(g).zip(w) {
+                    let (gh, xh) = (g * w, (x - mean) * rstd);
+                    mean_g += gh;
+                    mean_gx += gh * xh;
+                }
+                let (mean_g, mean_gx) = (mean_g / d as f32, mean_gx / d as f32);
+                for (((dx, &x), &g), &w) in dx.iter_mut().zip(x).zip(g).zip(w) {
+                    let xh = (x - mean) * rstd;
+                    *dx = rstd * (g * w - mean_g - xh * mean_gx);
+                }
+            }
+        });
+        Ok((candle_core::CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// `(2, D)`: the weight's gradient `Σ g ⊙ x̂` and the bias's `Σ g` over all rows.
+struct LayerNormAffineGrad {
+    eps: f32,
+    d: usize,
+}
+
+impl candle_core::CustomOp2 for LayerNormAffineGrad {
+    fn name(&self) -> &'static str {
+        "layer-norm-affine-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        use rayon::prelude::*;
+        let (x, g) = (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?);
+        let d = self.d.max(1);
+        if x.len() != g.len() || x.len() % d != 0 {
+            candle_core::bail!("{}: input {:?} and gradient {:?} for {d} features", self.name(), l1.shape(), l2.shape())
+        }
+        let stats = LayerNormOp { eps: self.eps };
+        let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
+        // Partial sums per block of rows, added in block order (the same result for any thread count).
+        let partial: Vec<Vec<f32>> = x
+            .par_chunks(rows * d)
+            .zip(g.par_chunks(rows * d))
+            .map(|(x, g)| {
+                let mut acc = vec![0f32; 2 * d];
+                for (x, g) in x.chunks_exact(d).zip(g.chunks_exact(d)) {
+                    let (mean, rstd) = stats.stats(x);
+                    let (gw, gb) = acc.split_at_mut(d);
+                    for (((gw, gb), &x), &g) in gw.iter_mut().zip(gb.iter_mut()).zip(x).zip(g) {
+                        *gw += g * (x - mean) * rstd;
+                        *gb += g;
+                    }
+                }
+                acc
+            })
+            .collect();
+        let mut out = vec![0f32; 2 * d];
+        for p in partial {
+            out.iter_mut().zip(p).for_each(|(o, p)| *o += p);
+        }
+        Ok((candle_core::CpuStorage::F32(out), candle_core::Shape::from((2, d))))
     }
 }
 
@@ -266,8 +456,8 @@ impl TrainRng {
 /// Elsewhere the mask is a tensor, multiplied with [`mul_by_constant`].
 pub fn dropout(xs: &Tensor, p: f32, rng: Option<&TrainRng>) -> Result<Tensor> {
     match rng {
-        Some(rng) if p > 0.0 && xs.device().is_cpu() && xs.dtype() == DType::F32 => {
-            xs.contiguous()?.apply_op1(HashedDropout { seed: rng.next_seed(), p })
+        Some(_) if p > 0.0 && xs.device().is_cpu() && xs.dtype() == DType::F32 => {
+            xs.contiguous()?.apply_op1(HashedDropout::draw(p, rng).expect("p > 0 with an rng"))
         }
         Some(rng) if p > 0.0 => mul_by_constant(xs, &rng.dropout_mask(xs.dims(), p, xs.device())?.to_dtype(xs.dtype())?),
         _ => Ok(xs.clone()),
@@ -276,15 +466,25 @@ pub fn dropout(xs: &Tensor, p: f32, rng: Option<&TrainRng>) -> Result<Tensor> {
 
 /// Inverted dropout with the mask a function of (seed, element index): `x / (1 − p)` where kept, 0 where
 /// dropped. The backward is the same op on the gradient (the mask regenerated).
-#[derive(Clone, Copy)]
-struct HashedDropout {
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct HashedDropout {
     seed: u64,
     p: f32,
 }
 
 impl HashedDropout {
+    /// A new mask for a training pass, dropping with probability `p` (`None` when nothing is dropped).
+    pub(crate) fn draw(p: f32, rng: Option<&TrainRng>) -> Option<Self> {
+        rng.filter(|_| p > 0.0).map(|rng| Self { seed: rng.next_seed(), p })
+    }
+
+    /// The scale of the kept elements, `1/(1 − p)`.
+    pub(crate) fn scale(&self) -> f32 {
+        1.0 / (1.0 - self.p)
+    }
+
     /// Whether element `i` is kept: the top 24 bits of SplitMix64(seed, i) as a uniform in [0, 1) against p.
-    fn keeps(&self, i: usize) -> bool {
+    pub(crate) fn keeps(&self, i: usize) -> bool {
         let mut z = self.seed.wrapping_add((i as u64).wrapping_add(1).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
@@ -305,7 +505,7 @@ impl candle_core::CustomOp1 for HashedDropout {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         use rayon::prelude::*;
         let x = cpu::f32_values(storage, layout, self.name())?;
-        let scale = 1.0 / (1.0 - self.p);
+        let scale = self.scale();
         let mut out = vec![0f32; x.len()];
         const CHUNK: usize = 1 << 14;
         out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).enumerate().for_each(|(c, (dst, src))| {
@@ -450,7 +650,8 @@ mod tests {
         let w = Tensor::randn(0f32, 1.0, (rows, n), &dev)?;
         let (a, b) = ((fused * &w)?.sum_all()?.backward()?, (composed * &w)?.sum_all()?.backward()?);
         let (ga, gb) = (a.get(&x).expect("gradient"), b.get(&x).expect("gradient"));
-        assert!(diff(ga, gb)? < 1e-6, "gradients differ by {}", diff(ga, gb)?);
+        // Random rows (std 3) reach probabilities near 1, whose gradients are |w|-sized: f32 rounding.
+        assert!(diff(ga, gb)? < 1e-5, "gradients differ by {}", diff(ga, gb)?);
         assert!(ga.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
         Ok(())
     }
@@ -458,6 +659,26 @@ mod tests {
     #[test]
     fn layer_norm_matches_candle_and_has_gradient() -> Result<()> {
         let dev = Device::Cpu;
+        // The one-op CPU layer norm against the composed one, forward and every gradient (rows split over
+        // threads), with and without a bias.
+        let x = Var::randn(0f32, 2.0, (3, 900, 24), &dev)?;
+        let w = Var::randn(1f32, 0.3, 24, &dev)?;
+        let b = Var::randn(0f32, 0.3, 24, &dev)?;
+        let target = Tensor::randn(0f32, 1.0, (3, 900, 24), &dev)?;
+        let diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+        for bias in [Some(b.as_tensor()), None] {
+            let fused = layer_norm(x.as_tensor(), w.as_tensor(), bias, 1e-5)?;
+            let composed = layer_norm_composed(x.as_tensor(), w.as_tensor(), bias, 1e-5)?;
+            assert!(diff(&fused, &composed)? < 1e-5);
+            let ga = (&fused * &target)?.sum_all()?.backward()?;
+            let gb = (&composed * &target)?.sum_all()?.backward()?;
+            for v in [&x, &w].into_iter().chain(bias.map(|_| &b)) {
+                let (a, c) = (ga.get(v).expect("gradient"), gb.get(v).expect("gradient"));
+                let scale = c.abs()?.max_all()?.to_scalar::<f32>()?.max(1.0);
+                assert!(diff(a, c)? < 1e-4 * scale, "gradient differs by {}", diff(a, c)?);
+            }
+            assert_eq!(bias.is_some(), ga.get(&b).is_some());
+        }
         let x = Var::randn(0f32, 2.0, (4, 7), &dev)?;
         let w = Var::randn(1f32, 0.1, 7, &dev)?;
         let b = Var::randn(0f32, 0.1, 7, &dev)?;
