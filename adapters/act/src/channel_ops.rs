@@ -12,22 +12,17 @@
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
-use maq::nn::cpu::f32_values;
+use maq::nn::cpu::{f32_values, for_each_chunk_mut};
 
 use crate::im2col::Conv2dNhwc;
-
-/// Below this many elements one thread does the pass: splitting costs more than it saves.
-const PARALLEL_MIN: usize = 1 << 15;
 
 /// Rewrites `out` pixel by pixel: `f(out_pixel, [input_pixel; N])` gets one pixel's `channels` values of the
 /// output and of each input (so that its loops over channels vectorize), in parallel for large maps.
 fn for_each_pixel<const N: usize>(channels: usize, out: &mut [f32], inputs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) {
-    let len = out.len();
-    let share = if len < PARALLEL_MIN { len } else { len.div_ceil(rayon::current_num_threads() * 4) };
+    let share = out.len().div_ceil(rayon::current_num_threads() * 4);
     let chunk = share.div_ceil(channels).max(1) * channels;
-    out.par_chunks_mut(chunk).enumerate().for_each(|(i, dst)| {
+    for_each_chunk_mut(out, chunk, |i, dst| {
         let start = i * chunk;
         for (p, out_pixel) in dst.chunks_exact_mut(channels).enumerate() {
             let at = start + p * channels;

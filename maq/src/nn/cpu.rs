@@ -2,6 +2,28 @@
 //! the custom ops (candle's `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters.
 
 use candle_core::{CpuStorage, Layout, Result, Storage};
+use rayon::prelude::*;
+
+/// Below this many values a kernel runs on the calling thread: handing work to rayon's pool from outside it
+/// costs a thread wake-up (tens of µs), more than a small pass takes, and a small model makes hundreds of
+/// such passes per step.
+pub const PARALLEL_MIN: usize = 1 << 15;
+
+/// Whether a pass over `len` values is worth rayon's pool.
+pub fn worth_parallel(len: usize) -> bool {
+    len >= PARALLEL_MIN && rayon::current_num_threads() > 1
+}
+
+/// `f(i, chunk)` for the `chunk_len`-sized chunks of `out` in order of `i` (the last may be shorter), in
+/// parallel when `out` is large ([`worth_parallel`]).
+pub fn for_each_chunk_mut(out: &mut [f32], chunk_len: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    let chunk_len = chunk_len.max(1);
+    if worth_parallel(out.len()) {
+        out.par_chunks_mut(chunk_len).enumerate().for_each(|(i, c)| f(i, c));
+    } else {
+        out.chunks_mut(chunk_len).enumerate().for_each(|(i, c)| f(i, c));
+    }
+}
 
 /// The values of a contiguous f32 tensor's CPU storage; `op` names the kernel in the error.
 pub fn f32_values<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {

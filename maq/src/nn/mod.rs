@@ -67,12 +67,11 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
         storage: &candle_core::CpuStorage,
         layout: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
         let x = cpu::f32_values(storage, layout, self.name())?;
         let n = layout.shape().dims().last().copied().unwrap_or(1).max(1);
         let mut out = x.to_vec();
         let rows = SOFTMAX_ROWS_PER_TASK.div_ceil(n).max(1);
-        out.par_chunks_mut(rows * n).for_each(|block| {
+        cpu::for_each_chunk_mut(&mut out, rows * n, |_, block| {
             for row in block.chunks_exact_mut(n) {
                 let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 let mut sum = 0f32;
@@ -107,7 +106,6 @@ impl candle_core::CustomOp2 for SoftmaxGrad {
         s2: &candle_core::CpuStorage,
         l2: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
         let (g, y) = (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?);
         if l1.shape() != l2.shape() {
             candle_core::bail!("{}: gradient {:?} and output {:?} differ", self.name(), l1.shape(), l2.shape())
@@ -115,7 +113,7 @@ impl candle_core::CustomOp2 for SoftmaxGrad {
         let n = l1.shape().dims().last().copied().unwrap_or(1).max(1);
         let mut out = vec![0f32; g.len()];
         let rows = SOFTMAX_ROWS_PER_TASK.div_ceil(n).max(1);
-        out.par_chunks_mut(rows * n).enumerate().for_each(|(i, block)| {
+        cpu::for_each_chunk_mut(&mut out, rows * n, |i, block| {
             let start = i * rows * n;
             for (r, dst) in block.chunks_exact_mut(n).enumerate() {
                 let at = start + r * n;
@@ -215,13 +213,13 @@ impl candle_core::CustomOp3 for LayerNormOp {
         s3: &candle_core::CpuStorage,
         l3: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
         let (x, w, b) =
             (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?, cpu::f32_values(s3, l3, self.name())?);
         let d = w.len().max(1);
         let mut out = vec![0f32; x.len()];
         let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
-        out.par_chunks_mut(rows * d).zip(x.par_chunks(rows * d)).for_each(|(dst, src)| {
+        cpu::for_each_chunk_mut(&mut out, rows * d, |i, dst| {
+            let src = &x[i * rows * d..i * rows * d + dst.len()];
             for (y, x) in dst.chunks_exact_mut(d).zip(src.chunks_exact(d)) {
                 let (mean, rstd) = self.stats(x);
                 for (((y, &x), &w), &b) in y.iter_mut().zip(x).zip(w).zip(b) {
@@ -271,7 +269,6 @@ impl candle_core::CustomOp3 for LayerNormInputGrad {
         s3: &candle_core::CpuStorage,
         l3: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
         let (x, w, g) =
             (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?, cpu::f32_values(s3, l3, self.name())?);
         if x.len() != g.len() {
@@ -281,7 +278,7 @@ impl candle_core::CustomOp3 for LayerNormInputGrad {
         let stats = LayerNormOp { eps: self.eps };
         let mut out = vec![0f32; x.len()];
         let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
-        out.par_chunks_mut(rows * d).enumerate().for_each(|(i, dst)| {
+        cpu::for_each_chunk_mut(&mut out, rows * d, |i, dst| {
             let start = i * rows * d;
             for (r, dx) in dst.chunks_exact_mut(d).enumerate() {
                 let at = start + r * d;
@@ -331,22 +328,23 @@ impl candle_core::CustomOp2 for LayerNormAffineGrad {
         let stats = LayerNormOp { eps: self.eps };
         let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
         // Partial sums per block of rows, added in block order (the same result for any thread count).
-        let partial: Vec<Vec<f32>> = x
-            .par_chunks(rows * d)
-            .zip(g.par_chunks(rows * d))
-            .map(|(x, g)| {
-                let mut acc = vec![0f32; 2 * d];
-                for (x, g) in x.chunks_exact(d).zip(g.chunks_exact(d)) {
-                    let (mean, rstd) = stats.stats(x);
-                    let (gw, gb) = acc.split_at_mut(d);
-                    for (((gw, gb), &x), &g) in gw.iter_mut().zip(gb.iter_mut()).zip(x).zip(g) {
-                        *gw += g * (x - mean) * rstd;
-                        *gb += g;
-                    }
+        let block = |(x, g): (&[f32], &[f32])| {
+            let mut acc = vec![0f32; 2 * d];
+            for (x, g) in x.chunks_exact(d).zip(g.chunks_exact(d)) {
+                let (mean, rstd) = stats.stats(x);
+                let (gw, gb) = acc.split_at_mut(d);
+                for (((gw, gb), &x), &g) in gw.iter_mut().zip(gb.iter_mut()).zip(x).zip(g) {
+                    *gw += g * (x - mean) * rstd;
+                    *gb += g;
                 }
-                acc
-            })
-            .collect();
+            }
+            acc
+        };
+        let partial: Vec<Vec<f32>> = if cpu::worth_parallel(x.len()) {
+            x.par_chunks(rows * d).zip(g.par_chunks(rows * d)).map(block).collect()
+        } else {
+            x.chunks(rows * d).zip(g.chunks(rows * d)).map(block).collect()
+        };
         let mut out = vec![0f32; 2 * d];
         for p in partial {
             out.iter_mut().zip(p).for_each(|(o, p)| *o += p);
@@ -503,13 +501,12 @@ impl candle_core::CustomOp1 for HashedDropout {
         storage: &candle_core::CpuStorage,
         layout: &candle_core::Layout,
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use rayon::prelude::*;
         let x = cpu::f32_values(storage, layout, self.name())?;
         let scale = self.scale();
         let mut out = vec![0f32; x.len()];
         const CHUNK: usize = 1 << 14;
-        out.par_chunks_mut(CHUNK).zip(x.par_chunks(CHUNK)).enumerate().for_each(|(c, (dst, src))| {
-            for (j, (d, &v)) in dst.iter_mut().zip(src).enumerate() {
+        cpu::for_each_chunk_mut(&mut out, CHUNK, |c, dst| {
+            for (j, (d, &v)) in dst.iter_mut().zip(&x[c * CHUNK..]).enumerate() {
                 *d = if self.keeps(c * CHUNK + j) { v * scale } else { 0.0 };
             }
         });
