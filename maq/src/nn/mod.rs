@@ -530,6 +530,20 @@ pub fn mul_by_constant(xs: &Tensor, constant: &Tensor) -> Result<Tensor> {
 /// first argument alone.
 struct MulByConstant;
 
+/// candle's own elementwise product of two same-shape storages, on any backend.
+fn same_shape_product<S: candle_core::backend::BackendStorage>(
+    op: &str,
+    s1: &S,
+    l1: &candle_core::Layout,
+    s2: &S,
+    l2: &candle_core::Layout,
+) -> candle_core::Result<(S, candle_core::Shape)> {
+    if l1.shape() != l2.shape() {
+        candle_core::bail!("{op}: {:?} times {:?}", l1.shape(), l2.shape())
+    }
+    Ok((s1.binary_impl::<candle_core::op::Mul>(s2, l1, l2)?, l1.shape().clone()))
+}
+
 impl candle_core::CustomOp2 for MulByConstant {
     fn name(&self) -> &'static str {
         "mul-by-constant"
@@ -542,11 +556,7 @@ impl candle_core::CustomOp2 for MulByConstant {
         s2: &candle_core::CpuStorage,
         l2: &candle_core::Layout,
     ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
-        use candle_core::backend::BackendStorage;
-        if l1.shape() != l2.shape() {
-            candle_core::bail!("{}: {:?} times {:?}", self.name(), l1.shape(), l2.shape())
-        }
-        Ok((s1.binary_impl::<candle_core::op::Mul>(s2, l1, l2)?, l1.shape().clone()))
+        same_shape_product(self.name(), s1, l1, s2, l2)
     }
 
     #[cfg(feature = "cuda")]
@@ -557,11 +567,7 @@ impl candle_core::CustomOp2 for MulByConstant {
         s2: &candle_core::CudaStorage,
         l2: &candle_core::Layout,
     ) -> candle_core::Result<(candle_core::CudaStorage, candle_core::Shape)> {
-        use candle_core::backend::BackendStorage;
-        if l1.shape() != l2.shape() {
-            candle_core::bail!("{}: {:?} times {:?}", self.name(), l1.shape(), l2.shape())
-        }
-        Ok((s1.binary_impl::<candle_core::op::Mul>(s2, l1, l2)?, l1.shape().clone()))
+        same_shape_product(self.name(), s1, l1, s2, l2)
     }
 
     fn bwd(&self, _xs: &Tensor, constant: &Tensor, _res: &Tensor, grad: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
