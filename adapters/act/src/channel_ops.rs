@@ -13,29 +13,41 @@ use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use maq::nn::cpu::{f32_values, for_each_chunk_mut};
+use maq::nn::cpu::{f32_values, for_each_chunk_mut, vec_by_chunks};
 
 use crate::im2col::Conv2dNhwc;
+
+/// Whole pixels of `channels` values, a quarter of one thread's share of `len`: a task's chunk of a map.
+fn pixel_chunk(channels: usize, len: usize) -> usize {
+    let share = len.div_ceil(rayon::current_num_threads() * 4);
+    share.div_ceil(channels).max(1) * channels
+}
+
+/// `f(out_pixel, [input_pixel; N])` for each pixel of the chunk `dst` that starts at value `start`.
+fn pixels_of_chunk<const N: usize>(
+    start: usize,
+    dst: &mut [f32],
+    channels: usize,
+    inputs: [&[f32]; N],
+    f: &impl Fn(&mut [f32], [&[f32]; N]),
+) {
+    for (p, out_pixel) in dst.chunks_exact_mut(channels).enumerate() {
+        let at = start + p * channels;
+        f(out_pixel, inputs.map(|x| &x[at..at + channels]));
+    }
+}
 
 /// Rewrites `out` pixel by pixel: `f(out_pixel, [input_pixel; N])` gets one pixel's `channels` values of the
 /// output and of each input (so that its loops over channels vectorize), in parallel for large maps.
 fn for_each_pixel<const N: usize>(channels: usize, out: &mut [f32], inputs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) {
-    let share = out.len().div_ceil(rayon::current_num_threads() * 4);
-    let chunk = share.div_ceil(channels).max(1) * channels;
-    for_each_chunk_mut(out, chunk, |i, dst| {
-        let start = i * chunk;
-        for (p, out_pixel) in dst.chunks_exact_mut(channels).enumerate() {
-            let at = start + p * channels;
-            f(out_pixel, inputs.map(|x| &x[at..at + channels]));
-        }
-    });
+    let chunk = pixel_chunk(channels, out.len());
+    for_each_chunk_mut(out, chunk, |i, dst| pixels_of_chunk(i * chunk, dst, channels, inputs, &f));
 }
 
-/// A new map built pixel by pixel from `inputs` ([`for_each_pixel`]).
+/// A new map built pixel by pixel from `inputs`, as [`for_each_pixel`] rewrites one (each pixel zeroed first).
 fn map_pixels<const N: usize>(channels: usize, inputs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) -> Vec<f32> {
-    let mut out = vec![0f32; inputs[0].len()];
-    for_each_pixel(channels, &mut out, inputs, f);
-    out
+    let chunk = pixel_chunk(channels, inputs[0].len());
+    vec_by_chunks(inputs[0].len(), chunk, |i, dst| pixels_of_chunk(i * chunk, dst, channels, inputs, &f))
 }
 
 /// The per-channel affine map of a frozen batch norm (`x·scale + shift`).

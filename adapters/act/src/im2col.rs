@@ -17,7 +17,7 @@
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use maq::nn::cpu::{f32_values, matmul_weight_t, storage_f32_values};
+use maq::nn::cpu::{f32_values, matmul_weight_t, storage_f32_values, vec_by_chunks};
 use rayon::prelude::*;
 
 use crate::winograd::{Winograd, F2X2_3X3, F4X4_3X3};
@@ -125,9 +125,8 @@ impl CustomOp1 for Col2Im {
         let (ho, wo) = op.out_size(h, w);
         let kk = op.k * op.k;
         let row = kk * c;
-        let mut out = vec![0f32; b * h * w * c];
         // Parallel over images; within one, output pixels overlap, so accumulate sequentially.
-        out.par_chunks_mut(h * w * c).enumerate().for_each(|(bi, dst)| {
+        let out = vec_by_chunks(b * h * w * c, h * w * c, |bi, dst| {
             for oy in 0..ho {
                 for ox in 0..wo {
                     let base = ((bi * ho + oy) * wo + ox) * row;

@@ -9,7 +9,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use maq::nn::cpu::{f32_values, storage_f32_values};
+use maq::nn::cpu::{f32_values, storage_f32_values, vec_by_chunks};
 
 /// Output side of the pool for an input side.
 pub fn pooled_size(side: usize) -> usize {
@@ -76,9 +76,8 @@ impl CustomOp2 for MaxPoolGrad {
         if l2.shape().dims() != [b, ho, wo, c] || pooled.len() != grad.len() {
             candle_core::bail!("{}: gradient {:?} for a ({b}, {h}, {w}, {c}) input", self.name(), l2.shape())
         }
-        let mut out = vec![0f32; b * h * w * c];
         // Windows overlap, so each image is accumulated by one thread.
-        out.par_chunks_mut(h * w * c).enumerate().for_each(|(bi, dx)| {
+        let out = vec_by_chunks(b * h * w * c, h * w * c, |bi, dx| {
             let mut found = vec![false; c];
             for oy in 0..ho {
                 for ox in 0..wo {

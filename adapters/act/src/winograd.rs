@@ -15,6 +15,7 @@
 //! products reads its operands with a row stride (gemm packs them anyway).
 
 use gemm::Parallelism;
+use maq::nn::cpu::vec_by_chunks;
 use rayon::prelude::*;
 
 /// One Winograd algorithm: output tiles of `m × m` from input patches of `α × α`, `α = m + 2`.
@@ -191,8 +192,7 @@ impl Winograd {
         let (a, m, bt) = (self.alpha, self.m, self.bt);
         let (th, tw) = self.grid(h, w);
         let block = self.points() * c;
-        let mut out = vec![0f32; b * th * tw * block];
-        out.par_chunks_mut(tw * block).enumerate().for_each(|(row, dst)| {
+        vec_by_chunks(b * th * tw * block, tw * block, |row, dst| {
             let (bi, ty) = (row / th, row % th);
             // tmp[i][j] = Σ_k Bᵀ[i][k] d[k][j], over channels.
             let mut tmp = vec![0f32; block];
@@ -224,8 +224,7 @@ impl Winograd {
                     }
                 }
             }
-        });
-        out
+        })
     }
 
     /// `G g Gᵀ` of every kernel of the contiguous `(cout, cin, 3, 3)` weight, as `[out][α²][in]`. With
@@ -235,8 +234,7 @@ impl Winograd {
     pub fn transform_weight(&self, weight: &[f32], cout: usize, cin: usize, flipped: bool) -> Vec<f32> {
         let (a, g) = (self.alpha, self.g);
         let (n_out, n_in) = if flipped { (cin, cout) } else { (cout, cin) };
-        let mut out = vec![0f32; n_out * self.points() * n_in];
-        out.par_chunks_mut(self.points() * n_in).enumerate().for_each(|(o, dst)| {
+        vec_by_chunks(n_out * self.points() * n_in, self.points() * n_in, |o, dst| {
             // taps[r][s][i] = g'[o][i][r][s].
             let mut taps = vec![0f32; 9 * n_in];
             for i in 0..n_in {
@@ -267,8 +265,7 @@ impl Winograd {
                     }
                 }
             }
-        });
-        out
+        })
     }
 
     /// `M_ξ = V_ξ U_ξᵀ` for every Winograd point: `[tile][α²][n_out]` from `[tile][α²][n_in]` and
@@ -291,8 +288,7 @@ impl Winograd {
         let (a, m, at) = (self.alpha, self.m, self.at);
         let (th, tw) = self.grid(h, w);
         let block = self.points() * n;
-        let mut out = vec![0f32; b * h * w * n];
-        out.par_chunks_mut(h * w * n).enumerate().for_each(|(bi, image)| {
+        vec_by_chunks(b * h * w * n, h * w * n, |bi, image| {
             image.par_chunks_mut(m * w * n).enumerate().for_each(|(ty, rows)| {
                 let rows_here = rows.len() / (w * n);
                 // tmp[p][j] = Σ_i Aᵀ[p][i] M[i][j].
@@ -324,8 +320,7 @@ impl Winograd {
                     }
                 }
             });
-        });
-        out
+        })
     }
 
     /// The adjoint of [`Self::transform_output`]: `dM = A dY Aᵀ` per tile (zero for pixels beyond the map).
@@ -333,8 +328,7 @@ impl Winograd {
         let (a, m, at) = (self.alpha, self.m, self.at);
         let (th, tw) = self.grid(h, w);
         let block = self.points() * n;
-        let mut out = vec![0f32; b * th * tw * block];
-        out.par_chunks_mut(tw * block).enumerate().for_each(|(row, dst)| {
+        vec_by_chunks(b * th * tw * block, tw * block, |row, dst| {
             let (bi, ty) = (row / th, row % th);
             // tmp[p][j] = Σ_q dY[p][q] Aᵀ[q][j].
             let mut tmp = vec![0f32; m * a * n];
@@ -363,8 +357,7 @@ impl Winograd {
                     }
                 }
             }
-        });
-        out
+        })
     }
 
     /// The weight gradient from the transformed output gradient `dM` (`[tile][α²][cout]`) and input `V`
@@ -380,8 +373,7 @@ impl Winograd {
             (dm, Strided { point_offset: cout, row: 1, col: p * cout }),
             (v, Strided { point_offset: cin, row: p * cin, col: 1 }),
         );
-        let mut out = vec![0f32; cout * cin * 9];
-        out.par_chunks_mut(cin * 9).enumerate().for_each(|(o, dst)| {
+        vec_by_chunks(cout * cin * 9, cin * 9, |o, dst| {
             let du = &du[o * p * cin..][..p * cin];
             // tmp[pp][s] = Σ_q dU[pp][q] G[q][s], then taps[r][s] = Σ_pp G[pp][r] tmp[pp][s], over channels.
             let mut tmp = vec![0f32; a * 3 * cin];
@@ -411,8 +403,7 @@ impl Winograd {
                     *k = taps[rs * cin + i];
                 }
             }
-        });
-        out
+        })
     }
 
     /// The stride-1, padding-1 3×3 convolution `(b, h, w, cin) → (b, h, w, cout)` with a weight already

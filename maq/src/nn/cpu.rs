@@ -1,6 +1,8 @@
 //! Access to the values of contiguous f32 CPU storage, and the matrix product with a weight as stored, for
 //! the custom ops (candle's `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters.
 
+use std::mem::MaybeUninit;
+
 use candle_core::{CpuStorage, Layout, Result, Storage};
 use rayon::prelude::*;
 
@@ -23,6 +25,29 @@ pub fn for_each_chunk_mut(out: &mut [f32], chunk_len: usize, f: impl Fn(usize, &
     } else {
         out.chunks_mut(chunk_len).enumerate().for_each(|(i, c)| f(i, c));
     }
+}
+
+/// A new buffer of `len` values written chunk by chunk by `f(i, chunk)`, as [`for_each_chunk_mut`] writes
+/// one. Each chunk reaches `f` zeroed, by the task that then writes it while it is in that core's cache:
+/// zeroing the whole buffer first (`vec![0.0; len]`) is a memset on the calling thread while the other
+/// cores wait, ~1 % of an ACT training step's samples at 480×640 before this.
+pub fn vec_by_chunks(len: usize, chunk_len: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
+    let mut out = Vec::with_capacity(len);
+    let write = |i: usize, chunk: &mut [MaybeUninit<f32>]| {
+        chunk.fill(MaybeUninit::new(0.0));
+        // SAFETY: every element was initialized on the line above, and `MaybeUninit<f32>` has `f32`'s layout.
+        f(i, unsafe { &mut *(chunk as *mut [MaybeUninit<f32>] as *mut [f32]) })
+    };
+    let spare = &mut out.spare_capacity_mut()[..len];
+    let chunk_len = chunk_len.max(1);
+    if worth_parallel(len) {
+        spare.par_chunks_mut(chunk_len).enumerate().for_each(|(i, c)| write(i, c));
+    } else {
+        spare.chunks_mut(chunk_len).enumerate().for_each(|(i, c)| write(i, c));
+    }
+    // SAFETY: the chunks cover the first `len` values, and `write` initialized each of them.
+    unsafe { out.set_len(len) };
+    out
 }
 
 /// The values of a contiguous f32 tensor's CPU storage; `op` names the kernel in the error.
@@ -91,4 +116,29 @@ pub fn matmul_weight_t(dst: &mut Vec<f32>, lhs: &[f32], rhs: &[f32], m: usize, n
         dst.set_len(start + m * n);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every chunk reaches `f` zeroed, with its index, the last one shorter: on the calling thread for a
+    /// small buffer and in a pool of two threads for a large one.
+    #[test]
+    fn vec_by_chunks_hands_out_zeroed_chunks_in_order() {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        for len in [0, 1, 999, 3 * PARALLEL_MIN + 5] {
+            let chunk = 1000;
+            let out = pool.install(|| {
+                vec_by_chunks(len, chunk, |i, dst| {
+                    assert!(dst.len() == chunk || (i + 1) * chunk >= len, "chunk {i} of {len} has {} values", dst.len());
+                    for (j, v) in dst.iter_mut().enumerate() {
+                        *v += (i * chunk + j) as f32; // `+=`: the chunk must arrive zeroed
+                    }
+                })
+            });
+            assert_eq!(out.len(), len);
+            assert!(out.iter().enumerate().all(|(k, &v)| v == k as f32), "len {len}");
+        }
+    }
 }

@@ -14,7 +14,16 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::cpu::{f32_values, matmul_weight_t};
+use super::cpu::{f32_values, for_each_chunk_mut, matmul_weight_t, vec_by_chunks};
+
+/// About this many values per parallel task in the element-wise passes below (whole rows of at least one).
+const VALUES_PER_TASK: usize = 1 << 14;
+
+/// Whole rows of `row_len` values, about [`VALUES_PER_TASK`] in all: a task's chunk for a row-wise pass.
+fn rows_chunk(row_len: usize) -> usize {
+    let row_len = row_len.max(1);
+    VALUES_PER_TASK.div_ceil(row_len) * row_len
+}
 use super::{HashedDropout, TrainRng};
 
 /// Sums a contiguous f32 `(n, m)` buffer over its rows into `(m)`.
@@ -62,13 +71,17 @@ impl CustomOp2 for RowOp {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (x, v) = (f32_values(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
-        let mut out = x.to_vec();
-        for row in out.chunks_exact_mut(v.len()) {
-            match self {
-                RowOp::Add => row.iter_mut().zip(v).for_each(|(o, b)| *o += b),
-                RowOp::Mul => row.iter_mut().zip(v).for_each(|(o, g)| *o *= g),
+        let (row_len, chunk) = (v.len().max(1), rows_chunk(v.len()));
+        let out = vec_by_chunks(x.len(), chunk, |i, dst| {
+            for (row, x) in dst.chunks_exact_mut(row_len).zip(x[i * chunk..].chunks_exact(row_len)) {
+                for ((o, &x), &v) in row.iter_mut().zip(x).zip(v) {
+                    *o = match self {
+                        RowOp::Add => x + v,
+                        RowOp::Mul => x * v,
+                    };
+                }
             }
-        }
+        });
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -143,19 +156,23 @@ impl CustomOp3 for LinearWithBias {
         }
         let mut y = Vec::new();
         matmul_weight_t(&mut y, x, w, rows, outputs, inputs)?;
-        match self.relu_dropout {
-            None => y.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(b).for_each(|(y, b)| *y += b)),
-            Some(dropout) => y.chunks_exact_mut(outputs).enumerate().for_each(|(r, row)| {
-                for (j, (y, b)) in row.iter_mut().zip(b).enumerate() {
-                    let v = (*y + b).max(0.0);
-                    *y = match dropout {
-                        Some(d) if d.keeps(r * outputs + j) => v * d.scale(),
-                        Some(_) => 0.0,
-                        None => v,
-                    };
+        let chunk = rows_chunk(outputs);
+        for_each_chunk_mut(&mut y, chunk, |i, dst| match self.relu_dropout {
+            None => dst.chunks_exact_mut(outputs).for_each(|row| row.iter_mut().zip(b).for_each(|(y, b)| *y += b)),
+            Some(dropout) => {
+                for (r, row) in dst.chunks_exact_mut(outputs).enumerate() {
+                    let start = i * chunk + r * outputs;
+                    for (j, (y, b)) in row.iter_mut().zip(b).enumerate() {
+                        let v = (*y + b).max(0.0);
+                        *y = match dropout {
+                            Some(d) if d.keeps(start + j) => v * d.scale(),
+                            Some(_) => 0.0,
+                            None => v,
+                        };
+                    }
                 }
-            }),
-        }
+            }
+        });
         Ok((CpuStorage::F32(y), Shape::from((rows, outputs))))
     }
 
@@ -198,7 +215,12 @@ impl CustomOp2 for PassWherePositive {
         if l1.shape() != l2.shape() {
             candle_core::bail!("{}: gradient {:?} and output {:?} differ", self.name(), l1.shape(), l2.shape())
         }
-        let passed = g.iter().zip(out).map(|(g, o)| if *o > 0.0 { g * self.scale } else { 0.0 }).collect();
+        let passed = vec_by_chunks(g.len(), VALUES_PER_TASK, |i, dst| {
+            let at = i * VALUES_PER_TASK;
+            for ((d, &g), &o) in dst.iter_mut().zip(&g[at..]).zip(&out[at..]) {
+                *d = if o > 0.0 { g * self.scale } else { 0.0 };
+            }
+        });
         Ok((CpuStorage::F32(passed), l1.shape().clone()))
     }
 }

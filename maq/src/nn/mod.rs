@@ -69,14 +69,13 @@ impl candle_core::CustomOp1 for SoftmaxLastDim {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = cpu::f32_values(storage, layout, self.name())?;
         let n = layout.shape().dims().last().copied().unwrap_or(1).max(1);
-        let mut out = x.to_vec();
         let rows = SOFTMAX_ROWS_PER_TASK.div_ceil(n).max(1);
-        cpu::for_each_chunk_mut(&mut out, rows * n, |_, block| {
-            for row in block.chunks_exact_mut(n) {
-                let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let out = cpu::vec_by_chunks(x.len(), rows * n, |i, block| {
+            for (row, x) in block.chunks_exact_mut(n).zip(x[i * rows * n..].chunks_exact(n)) {
+                let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 let mut sum = 0f32;
-                for v in row.iter_mut() {
-                    *v = (*v - max).exp();
+                for (v, &x) in row.iter_mut().zip(x) {
+                    *v = (x - max).exp();
                     sum += *v;
                 }
                 let inv = 1.0 / sum;
@@ -111,9 +110,8 @@ impl candle_core::CustomOp2 for SoftmaxGrad {
             candle_core::bail!("{}: gradient {:?} and output {:?} differ", self.name(), l1.shape(), l2.shape())
         }
         let n = l1.shape().dims().last().copied().unwrap_or(1).max(1);
-        let mut out = vec![0f32; g.len()];
         let rows = SOFTMAX_ROWS_PER_TASK.div_ceil(n).max(1);
-        cpu::for_each_chunk_mut(&mut out, rows * n, |i, block| {
+        let out = cpu::vec_by_chunks(g.len(), rows * n, |i, block| {
             let start = i * rows * n;
             for (r, dst) in block.chunks_exact_mut(n).enumerate() {
                 let at = start + r * n;
@@ -216,9 +214,8 @@ impl candle_core::CustomOp3 for LayerNormOp {
         let (x, w, b) =
             (cpu::f32_values(s1, l1, self.name())?, cpu::f32_values(s2, l2, self.name())?, cpu::f32_values(s3, l3, self.name())?);
         let d = w.len().max(1);
-        let mut out = vec![0f32; x.len()];
         let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
-        cpu::for_each_chunk_mut(&mut out, rows * d, |i, dst| {
+        let out = cpu::vec_by_chunks(x.len(), rows * d, |i, dst| {
             let src = &x[i * rows * d..i * rows * d + dst.len()];
             for (y, x) in dst.chunks_exact_mut(d).zip(src.chunks_exact(d)) {
                 let (mean, rstd) = self.stats(x);
@@ -276,9 +273,8 @@ impl candle_core::CustomOp3 for LayerNormInputGrad {
         }
         let d = w.len().max(1);
         let stats = LayerNormOp { eps: self.eps };
-        let mut out = vec![0f32; x.len()];
         let rows = NORM_ROWS_PER_TASK.div_ceil(d).max(1);
-        cpu::for_each_chunk_mut(&mut out, rows * d, |i, dst| {
+        let out = cpu::vec_by_chunks(x.len(), rows * d, |i, dst| {
             let start = i * rows * d;
             for (r, dx) in dst.chunks_exact_mut(d).enumerate() {
                 let at = start + r * d;
@@ -503,9 +499,8 @@ impl candle_core::CustomOp1 for HashedDropout {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = cpu::f32_values(storage, layout, self.name())?;
         let scale = self.scale();
-        let mut out = vec![0f32; x.len()];
         const CHUNK: usize = 1 << 14;
-        cpu::for_each_chunk_mut(&mut out, CHUNK, |c, dst| {
+        let out = cpu::vec_by_chunks(x.len(), CHUNK, |c, dst| {
             for (j, (d, &v)) in dst.iter_mut().zip(&x[c * CHUNK..]).enumerate() {
                 *d = if self.keeps(c * CHUNK + j) { v * scale } else { 0.0 };
             }
