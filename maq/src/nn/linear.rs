@@ -15,6 +15,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Mo
 use candle_nn::{Init, VarBuilder};
 
 use super::cpu::{f32_values, for_each_chunk_mut, matmul_weight_t, vec_by_chunks};
+use super::{HashedDropout, TrainRng};
 
 /// About this many values per parallel task in the element-wise passes below (whole rows of at least one).
 const VALUES_PER_TASK: usize = 1 << 14;
@@ -24,7 +25,6 @@ fn rows_chunk(row_len: usize) -> usize {
     let row_len = row_len.max(1);
     VALUES_PER_TASK.div_ceil(row_len) * row_len
 }
-use super::{HashedDropout, TrainRng};
 
 /// Sums a contiguous f32 `(n, m)` buffer over its rows into `(m)`.
 struct RowSum {
