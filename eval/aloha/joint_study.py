@@ -4,8 +4,9 @@ on both tasks, several training seeds, both execution modes, success and episode
     benchmark.py joint --maq BIN [--out runs/aloha-joint] [--policies act,maq8] [--train-seeds 3] [--steps 12000]
 
 Everything it does is resumable and recorded in OUT/results.json, written after every training and every
-evaluation: a run whose final checkpoint exists is not trained again (a cut one resumes from its newest
-checkpoint), and an evaluation already in results.json is not redone. `--report` only renders the table of
+evaluation: a run whose training and evaluations are all in results.json is skipped (its directory may be gone),
+a run whose final checkpoint exists is not trained again (a cut one resumes from its newest checkpoint), and an
+evaluation already in results.json is not redone. `--report` only renders the table of
 what results.json holds.
 
 Layout of OUT:
@@ -114,6 +115,16 @@ def flat_step(val, tolerance):
         return None
     best = min(v for _, v in val)
     return next(s for s, v in val if v <= best * (1 + tolerance))
+
+
+def finished(entry, policy, steps):
+    """Whether results.json holds a run's whole training and every evaluation: such a run is not redone, even where
+    its working directory (checkpoints, metrics.csv) is gone, as on a fresh machine."""
+    if entry is None or entry["training"].get("steps") != steps:
+        return False
+    wanted = [f"{task}/{mode}" for task in TASKS for mode in MODES]
+    replays = [f"{task}/replay" for task in TASKS] if POLICIES[policy][0] == "maq" else []
+    return all(k in entry["evals"] for k in wanted) and all("mean_max_gate" in entry["evals"].get(k, {}) for k in replays)
 
 
 def train(args, policy, seed, results, results_path):
@@ -405,6 +416,8 @@ def run(args):
         ensure_demos(args)
         for seed in seeds:
             for policy in policies:
+                if finished(results["runs"].get(run_name(policy, seed)), policy, args.steps):
+                    continue
                 checkpoint = train(args, policy, seed, results, results_path)
                 evaluate_run(args, policy, seed, checkpoint, results, results_path)
                 variant_curves(args, policy, results)
