@@ -4,10 +4,10 @@
 use std::collections::{HashMap, HashSet};
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, DType, InplaceOp2, InplaceOp3, Layout, Storage, Tensor, Var};
+use candle_core::{CpuStorage, CustomOp1, DType, InplaceOp2, InplaceOp3, Layout, Shape, Storage, Tensor, Var};
 use rayon::prelude::*;
 
-use crate::nn::cpu::{f32_values, f32_values_mut};
+use crate::nn::cpu::{f32_values, f32_values_mut, vec_by_chunks};
 
 use crate::{Error, Result};
 
@@ -300,12 +300,35 @@ pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Res
     if coef < 1.0 {
         for v in vars {
             if let Some(g) = grads.get(v.as_tensor()) {
-                let scaled = (g * coef)?;
+                let scaled = if g.device().is_cpu() && g.dtype() == DType::F32 {
+                    g.contiguous()?.apply_op1_no_bwd(&ScaleBy(coef as f32))?
+                } else {
+                    (g * coef)?
+                };
                 grads.insert(v.as_tensor(), scaled);
             }
         }
     }
     Ok(norm)
+}
+
+/// `x · c` of a contiguous f32 CPU tensor in rayon's pool (candle's `affine` runs on one thread in the
+/// `maq` binary, `CANDLE_NUM_THREADS=1`: scaling every gradient was ~1 % of a small ACT training step).
+struct ScaleBy(f32);
+
+impl CustomOp1 for ScaleBy {
+    fn name(&self) -> &'static str {
+        "scale-by"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
+        let x = f32_values(storage, layout, self.name())?;
+        const CHUNK: usize = 1 << 14;
+        let out = vec_by_chunks(x.len(), CHUNK, |i, dst| {
+            dst.iter_mut().zip(&x[i * CHUNK..]).for_each(|(d, &x)| *d = x * self.0);
+        });
+        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    }
 }
 
 /// How the masked L1 loss is averaged.

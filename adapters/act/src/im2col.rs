@@ -16,8 +16,8 @@
 
 use std::sync::Arc;
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
-use maq::nn::cpu::{f32_values, matmul_weight_t, storage_f32_values, vec_by_chunks};
+use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
+use maq::nn::cpu::{f32_values, matmul_add, matmul_append, matmul_weight_t, storage_f32_values, vec_by_chunks, MatRef};
 use rayon::prelude::*;
 
 use crate::winograd::{Winograd, F2X2_3X3, F4X4_3X3};
@@ -90,50 +90,22 @@ impl Im2Col {
         unsafe { out.set_len(total) };
         out
     }
-}
 
-impl CustomOp1 for Im2Col {
-    fn name(&self) -> &'static str {
-        "im2col-nhwc"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = f32_values(storage, layout, self.name())?;
-        let (b, h, w, c) = layout.shape().dims4()?;
+    /// The adjoint of [`Self::columns`]: each entry of the `(b·ho·wo, k²·c)` column gradient `g` summed back
+    /// into its input pixel of the `(b, h, w, c)` map.
+    fn columns_adjoint(&self, g: &[f32], (b, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
         let (ho, wo) = self.out_size(h, w);
-        Ok((CpuStorage::F32(self.columns(x, (b, h, w, c))), Shape::from((b * ho * wo, self.k * self.k * c))))
-    }
-}
-
-/// The adjoint of [`Im2Col`]: sums each column entry back into its input pixel.
-struct Col2Im {
-    op: Im2Col,
-    b: usize,
-    h: usize,
-    w: usize,
-    c: usize,
-}
-
-impl CustomOp1 for Col2Im {
-    fn name(&self) -> &'static str {
-        "col2im-nhwc"
-    }
-
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let g = f32_values(storage, layout, self.name())?;
-        let Col2Im { op, b, h, w, c } = *self;
-        let (ho, wo) = op.out_size(h, w);
-        let kk = op.k * op.k;
+        let kk = self.k * self.k;
         let row = kk * c;
         // Parallel over images; within one, output pixels overlap, so accumulate sequentially.
-        let out = vec_by_chunks(b * h * w * c, h * w * c, |bi, dst| {
+        vec_by_chunks(b * h * w * c, h * w * c, |bi, dst| {
             for oy in 0..ho {
                 for ox in 0..wo {
                     let base = ((bi * ho + oy) * wo + ox) * row;
-                    for ky in 0..op.k {
-                        for kx in 0..op.k {
-                            if let Some((iy, ix)) = op.source(oy, ox, ky, kx, h, w) {
-                                let offset = base + ky * op.k + kx;
+                    for ky in 0..self.k {
+                        for kx in 0..self.k {
+                            if let Some((iy, ix)) = self.source(oy, ox, ky, kx, h, w) {
+                                let offset = base + ky * self.k + kx;
                                 let d = (iy * w + ix) * c;
                                 for (ci, o) in dst[d..d + c].iter_mut().enumerate() {
                                     *o += g[offset + ci * kk];
@@ -143,8 +115,7 @@ impl CustomOp1 for Col2Im {
                     }
                 }
             }
-        });
-        Ok((CpuStorage::F32(out), Shape::from((b, h, w, c))))
+        })
     }
 }
 
@@ -264,55 +235,87 @@ impl CustomOp2 for Conv2dNhwc {
 
     fn bwd(&self, x: &Tensor, weight: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (b, h, w, c) = x.dims4()?;
-        let (cout, _, k, _) = weight.dims4()?;
+        let (cout, _, _, _) = weight.dims4()?;
         let (ho, wo) = self.geometry.out_size(h, w);
+        if grad.dims() != [b, ho, wo, cout] {
+            candle_core::bail!("{}: gradient {:?} for a ({b}, {ho}, {wo}, {cout}) output", self.name(), grad.dims())
+        }
         // The input's gradient only where something upstream needs it (not for the image into the stem).
         let needs_input_grad = x.track_op();
-        if let ConvAlgorithm::Winograd(winograd) = self.algorithm {
-            let (x, weight, grad) = (x.contiguous()?, weight.contiguous()?, grad.contiguous()?);
-            let ((xs, xl), (ws, wl), (gs, gl)) = (x.storage_and_layout(), weight.storage_and_layout(), grad.storage_and_layout());
-            let op = "conv2d-nhwc backward";
-            let (xv, wv, gv) = (storage_f32_values(&xs, xl, op)?, storage_f32_values(&ws, wl, op)?, storage_f32_values(&gs, gl, op)?);
-            let (grad_x, grad_weight) = winograd.conv_backward(xv, wv, gv, (b, h, w, c), cout, needs_input_grad);
-            let grad_x = grad_x.map(|g| Tensor::from_vec(g, (b, h, w, c), x.device())).transpose()?;
-            return Ok((grad_x, Some(Tensor::from_vec(grad_weight, weight.dims(), weight.device())?)));
-        }
+        let (x, weight, grad) = (x.contiguous()?, weight.contiguous()?, grad.contiguous()?);
+        let ((xs, xl), (ws, wl), (gs, gl)) = (x.storage_and_layout(), weight.storage_and_layout(), grad.storage_and_layout());
+        let op = "conv2d-nhwc backward";
+        let (xv, wv, gv) = (storage_f32_values(&xs, xl, op)?, storage_f32_values(&ws, wl, op)?, storage_f32_values(&gs, gl, op)?);
+        let (grad_x, grad_weight) = match self.algorithm {
+            ConvAlgorithm::Winograd(winograd) => winograd.conv_backward(xv, wv, gv, (b, h, w, c), cout, needs_input_grad),
+            ConvAlgorithm::Im2Col => self.im2col_backward(xv, wv, gv, (b, h, w, c), cout, needs_input_grad)?,
+        };
+        let grad_x = grad_x.map(|g| Tensor::from_vec(g, (b, h, w, c), x.device())).transpose()?;
+        Ok((grad_x, Some(Tensor::from_vec(grad_weight, weight.dims(), weight.device())?)))
+    }
+}
+
+impl Conv2dNhwc {
+    /// The input gradient (when `needs_input_grad`) and the weight gradient of the im2col convolution from
+    /// the output gradient `grad`, in the forward pass's chunks of images. The columns are recomputed rather
+    /// than kept from the forward pass (one im2col is cheaper than holding k² copies of every input map for
+    /// the whole step). The chunks' weight gradients are summed in place by the products themselves.
+    fn im2col_backward(
+        &self,
+        x: &[f32],
+        weight: &[f32],
+        grad: &[f32],
+        (b, h, w, c): (usize, usize, usize, usize),
+        cout: usize,
+        needs_input_grad: bool,
+    ) -> Result<(Option<Vec<f32>>, Vec<f32>)> {
+        let k = self.geometry.k;
+        let (ho, wo) = self.geometry.out_size(h, w);
+        let row = k * k * c;
         let pointwise = k == 1 && self.geometry.stride == 1 && self.geometry.padding == 0;
-        let (x, grad) = (x.contiguous()?, grad.contiguous()?);
-        let weight_2d = weight.reshape((cout, k * k * c))?;
-        // The columns are recomputed rather than kept from the forward pass (one im2col is cheaper than
-        // holding k² copies of every input map for the whole step), in the forward pass's chunks of images.
         let chunk = if pointwise { b.max(1) } else { self.geometry.images_per_chunk((h, w, c), self.column_budget) };
-        let mut grad_weight: Option<Tensor> = None;
+        let weight = MatRef::row_major(weight, cout, row)?;
+        let mut grad_weight = Vec::with_capacity(cout * row);
         let mut grad_x_parts = Vec::new();
         for start in (0..b).step_by(chunk) {
             let images = chunk.min(b - start);
-            let (x, grad) = (x.narrow(0, start, images)?, grad.narrow(0, start, images)?.reshape((images * ho * wo, cout))?);
-            let cols = if pointwise { x.reshape((images * h * w, c))? } else { x.apply_op1_no_bwd(&self.geometry)? };
-            let part = grad.t()?.matmul(&cols)?;
-            grad_weight = Some(match grad_weight {
-                Some(sum) => (sum + part)?,
-                None => part,
-            });
+            let x = &x[start * h * w * c..][..images * h * w * c];
+            let rows = images * ho * wo;
+            let grad = MatRef::row_major(&grad[start * ho * wo * cout..][..rows * cout], rows, cout)?;
+            let owned;
+            let cols = match pointwise {
+                true => x,
+                false => {
+                    owned = self.geometry.columns(x, (images, h, w, c));
+                    &owned
+                }
+            };
+            // ∂W (out, k²·in) = Σ over chunks of gradᵀ (out, rows) · columns (rows, k²·in).
+            let cols = MatRef::row_major(cols, rows, row)?;
+            match start {
+                0 => matmul_append(&mut grad_weight, grad.t(), cols)?,
+                _ => matmul_add(&mut grad_weight, grad.t(), cols)?,
+            }
+            // ∂columns (rows, k²·in) = grad (rows, out) · W (out, k²·in), summed back into the input pixels.
             if needs_input_grad {
-                let grad_cols = grad.matmul(&weight_2d)?;
-                grad_x_parts.push(if pointwise {
-                    grad_cols.reshape((images, h, w, c))?
-                } else {
-                    grad_cols.apply_op1_no_bwd(&Col2Im { op: self.geometry, b: images, h, w, c })?
+                let mut grad_cols = Vec::new();
+                matmul_append(&mut grad_cols, grad, weight)?;
+                grad_x_parts.push(match pointwise {
+                    true => grad_cols,
+                    false => self.geometry.columns_adjoint(&grad_cols, (images, h, w, c)),
                 });
             }
         }
-        let grad_weight = match grad_weight {
-            Some(g) => g.reshape(weight.dims())?,
-            None => weight.zeros_like()?, // an empty batch
-        };
+        if b == 0 {
+            grad_weight.resize(cout * row, 0.0);
+        }
         let grad_x = match grad_x_parts.len() {
+            0 if needs_input_grad => Some(Vec::new()), // an empty batch
             0 => None,
             1 => grad_x_parts.pop(),
-            _ => Some(Tensor::cat(&grad_x_parts, 0)?),
+            _ => Some(grad_x_parts.concat()),
         };
-        Ok((grad_x, Some(grad_weight)))
+        Ok((grad_x, grad_weight))
     }
 }
 

@@ -77,45 +77,115 @@ pub fn f32_values_mut<'a>(storage: &'a mut CpuStorage, layout: &Layout, op: &str
     }
 }
 
-/// Appends `(m, n) = lhs (m, k) · rhsᵀ` to `dst`, where `rhs` is `(n, k)` row-major: a convolution's or a
-/// linear layer's product with the weight as stored (PyTorch's `(out, in)`). The appended rows are fully
-/// written (gemm with `read_dst = false`).
-pub fn matmul_weight_t(dst: &mut Vec<f32>, lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Result<()> {
-    if lhs.len() != m * k || rhs.len() != n * k {
-        candle_core::bail!("matmul: {} and {} values for ({m}, {k})·({n}, {k})ᵀ", lhs.len(), rhs.len())
+/// A matrix read from a slice through a row and a column stride: a row-major matrix, or its transpose
+/// (the same values, strides swapped), for [`matmul_append`] / [`matmul_add`].
+#[derive(Debug, Clone, Copy)]
+pub struct MatRef<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    row_stride: usize,
+    col_stride: usize,
+}
+
+impl<'a> MatRef<'a> {
+    /// The row-major `(rows, cols)` matrix `data`; an error unless it has exactly that many values.
+    pub fn row_major(data: &'a [f32], rows: usize, cols: usize) -> Result<Self> {
+        if data.len() != rows * cols {
+            candle_core::bail!("matmul: {} values for a ({rows}, {cols}) matrix", data.len())
+        }
+        Ok(Self { data, rows, cols, row_stride: cols, col_stride: 1 })
     }
-    dst.reserve(m * n);
-    let start = dst.len();
+
+    /// The transpose, reading the same values.
+    pub fn t(self) -> Self {
+        Self { rows: self.cols, cols: self.rows, row_stride: self.col_stride, col_stride: self.row_stride, ..self }
+    }
+}
+
+/// `lhs · rhs` written to (`accumulate`: added to) the row-major `(lhs.rows, rhs.cols)` buffer at `dst`, on
+/// rayon's pool.
+///
+/// SAFETY: `dst` must be valid for writes of `lhs.rows · rhs.cols` values, and for reads when `accumulate`;
+/// `lhs.cols == rhs.rows`. Every operand index is in bounds because a [`MatRef`] is a whole row-major
+/// matrix or its transpose.
+unsafe fn gemm_into(dst: *mut f32, lhs: MatRef, rhs: MatRef, accumulate: bool) {
+    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
     let threads = rayon::current_num_threads();
     let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    // SAFETY: the pointers cover (m, k), (n, k) and (m, n) row-major buffers (checked above, and `dst` has
-    // room for m·n more); with `read_dst = false` gemm only writes those m·n entries, every one of them,
-    // before `set_len`.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr().add(start),
-            1,
-            n as isize,
-            false,
-            lhs.as_ptr(),
-            1,
-            k as isize,
-            rhs.as_ptr(),
-            k as isize,
-            1,
-            0.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism,
-        );
-        dst.set_len(start + m * n);
+    let (lhs_cs, lhs_rs, rhs_cs, rhs_rs) =
+        (lhs.col_stride as isize, lhs.row_stride as isize, rhs.col_stride as isize, rhs.row_stride as isize);
+    // dst ← α·dst + β·lhs·rhs, with α read only when `accumulate` (gemm's `read_dst`).
+    let alpha = if accumulate { 1.0 } else { 0.0 };
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        n as isize,
+        accumulate,
+        lhs.data.as_ptr(),
+        lhs_cs,
+        lhs_rs,
+        rhs.data.as_ptr(),
+        rhs_cs,
+        rhs_rs,
+        alpha,
+        1.0,
+        false,
+        false,
+        false,
+        parallelism,
+    );
+}
+
+fn check_inner(lhs: &MatRef, rhs: &MatRef) -> Result<()> {
+    if lhs.cols != rhs.rows {
+        candle_core::bail!("matmul: ({}, {})·({}, {})", lhs.rows, lhs.cols, rhs.rows, rhs.cols)
     }
     Ok(())
+}
+
+/// Appends the row-major `(lhs.rows, rhs.cols)` product `lhs · rhs` to `dst`. The new values are written
+/// once, never zero-filled first.
+pub fn matmul_append(dst: &mut Vec<f32>, lhs: MatRef, rhs: MatRef) -> Result<()> {
+    check_inner(&lhs, &rhs)?;
+    let len = lhs.rows * rhs.cols;
+    if lhs.cols == 0 {
+        dst.resize(dst.len() + len, 0.0); // an empty sum, which gemm would leave unwritten
+        return Ok(());
+    }
+    dst.reserve(len);
+    let start = dst.len();
+    // SAFETY: `dst` has room for `len` more values; with `accumulate = false` gemm writes each of them and
+    // reads none, before `set_len`.
+    unsafe {
+        gemm_into(dst.as_mut_ptr().add(start), lhs, rhs, false);
+        dst.set_len(start + len);
+    }
+    Ok(())
+}
+
+/// `dst += lhs · rhs` for a row-major `(lhs.rows, rhs.cols)` `dst`: a sum of products over chunks of rows
+/// without a buffer for each product.
+pub fn matmul_add(dst: &mut [f32], lhs: MatRef, rhs: MatRef) -> Result<()> {
+    check_inner(&lhs, &rhs)?;
+    if dst.len() != lhs.rows * rhs.cols {
+        candle_core::bail!("matmul: {} values to add a ({}, {}) product to", dst.len(), lhs.rows, rhs.cols)
+    }
+    if lhs.cols == 0 {
+        return Ok(());
+    }
+    // SAFETY: `dst` holds exactly the product's values, initialized, read and written in place.
+    unsafe { gemm_into(dst.as_mut_ptr(), lhs, rhs, true) };
+    Ok(())
+}
+
+/// Appends `(m, n) = lhs (m, k) · rhsᵀ` to `dst`, where `rhs` is `(n, k)` row-major: a convolution's or a
+/// linear layer's product with the weight as stored (PyTorch's `(out, in)`).
+pub fn matmul_weight_t(dst: &mut Vec<f32>, lhs: &[f32], rhs: &[f32], m: usize, n: usize, k: usize) -> Result<()> {
+    matmul_append(dst, MatRef::row_major(lhs, m, k)?, MatRef::row_major(rhs, n, k)?.t())
 }
 
 #[cfg(test)]
@@ -140,5 +210,38 @@ mod tests {
             assert_eq!(out.len(), len);
             assert!(out.iter().enumerate().all(|(k, &v)| v == k as f32), "len {len}");
         }
+    }
+
+    /// Row-major and transposed operands, appended and then accumulated, against the triple loop (small
+    /// integers, so every sum is exact).
+    #[test]
+    fn strided_products_match_the_triple_loop() -> Result<()> {
+        let values = |n: usize, seed: usize| (0..n).map(|i| ((i * 7 + seed * 13) % 11) as f32 - 5.0).collect::<Vec<f32>>();
+        let (m, k, n) = (5, 7, 3);
+        let (a, a_t, b, b_t) = (values(m * k, 1), values(k * m, 2), values(k * n, 3), values(n * k, 4));
+        // (operand, its (row, col) entry) for the row-major (m, k) `a`, and `a_t` stored as (k, m) and read transposed.
+        type Entry<'a> = Box<dyn Fn(usize, usize) -> f32 + 'a>;
+        let lhs_cases: [(MatRef, Entry); 2] = [
+            (MatRef::row_major(&a, m, k)?, Box::new(|i, l| a[i * k + l])),
+            (MatRef::row_major(&a_t, k, m)?.t(), Box::new(|i, l| a_t[l * m + i])),
+        ];
+        let rhs_cases: [(MatRef, Entry); 2] = [
+            (MatRef::row_major(&b, k, n)?, Box::new(|l, j| b[l * n + j])),
+            (MatRef::row_major(&b_t, n, k)?.t(), Box::new(|l, j| b_t[j * k + l])),
+        ];
+        for (lhs, x) in &lhs_cases {
+            for (rhs, y) in &rhs_cases {
+                let expected: Vec<f32> = (0..m * n).map(|ij| (0..k).map(|l| x(ij / n, l) * y(l, ij % n)).sum()).collect();
+                let mut out = vec![1.5];
+                matmul_append(&mut out, *lhs, *rhs)?;
+                assert_eq!(out[0], 1.5, "the values before are kept");
+                assert_eq!(out[1..], expected[..]);
+                matmul_add(&mut out[1..], *lhs, *rhs)?;
+                assert!(out[1..].iter().zip(&expected).all(|(o, e)| *o == 2.0 * e));
+            }
+        }
+        assert!(matmul_append(&mut Vec::new(), lhs_cases[0].0, lhs_cases[0].0).is_err(), "(5, 7)·(5, 7)");
+        assert!(matmul_add(&mut [0.0; 3], lhs_cases[0].0, rhs_cases[0].0).is_err(), "3 values for (5, 3)");
+        Ok(())
     }
 }
