@@ -7,7 +7,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, CustomOp1, DType, InplaceOp2, InplaceOp3, Layout, Shape, Storage, Tensor, Var};
 use rayon::prelude::*;
 
-use crate::nn::cpu::{f32_values, f32_values_mut, vec_by_chunks};
+use crate::nn::cpu::{f32_values, f32_values_mut, vec_by_chunks, VALUES_PER_TASK};
 
 use crate::{Error, Result};
 
@@ -323,9 +323,8 @@ impl CustomOp1 for ScaleBy {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let x = f32_values(storage, layout, self.name())?;
-        const CHUNK: usize = 1 << 14;
-        let out = vec_by_chunks(x.len(), CHUNK, |i, dst| {
-            dst.iter_mut().zip(&x[i * CHUNK..]).for_each(|(d, &x)| *d = x * self.0);
+        let out = vec_by_chunks(x.len(), VALUES_PER_TASK, |i, dst| {
+            dst.iter_mut().zip(&x[i * VALUES_PER_TASK..]).for_each(|(d, &x)| *d = x * self.0);
         });
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }

@@ -1,5 +1,6 @@
-//! Access to the values of contiguous f32 CPU storage, and the matrix product with a weight as stored, for
-//! the custom ops (candle's `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters.
+//! Access to the values of contiguous f32 CPU storage, chunked parallel passes and new buffers, and gemm
+//! products into slices, for the custom ops (candle's `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and
+//! its adapters.
 
 use std::mem::MaybeUninit;
 
@@ -10,6 +11,10 @@ use rayon::prelude::*;
 /// costs a thread wake-up (tens of µs), more than a small pass takes, and a small model makes hundreds of
 /// such passes per step.
 pub const PARALLEL_MIN: usize = 1 << 15;
+
+/// About this many values per parallel task in an element-wise pass (a chunk for [`vec_by_chunks`] /
+/// [`for_each_chunk_mut`]).
+pub const VALUES_PER_TASK: usize = 1 << 14;
 
 /// Whether a pass over `len` values is worth rayon's pool.
 pub fn worth_parallel(len: usize) -> bool {

@@ -14,11 +14,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::cpu::{f32_values, for_each_chunk_mut, matmul_weight_t, vec_by_chunks};
+use super::cpu::{f32_values, for_each_chunk_mut, matmul_weight_t, vec_by_chunks, VALUES_PER_TASK};
 use super::{HashedDropout, TrainRng};
-
-/// About this many values per parallel task in the element-wise passes below (whole rows of at least one).
-const VALUES_PER_TASK: usize = 1 << 14;
 
 /// Whole rows of `row_len` values, about [`VALUES_PER_TASK`] in all: a task's chunk for a row-wise pass.
 fn rows_chunk(row_len: usize) -> usize {

@@ -499,7 +499,7 @@ impl candle_core::CustomOp1 for HashedDropout {
     ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
         let x = cpu::f32_values(storage, layout, self.name())?;
         let scale = self.scale();
-        const CHUNK: usize = 1 << 14;
+        const CHUNK: usize = cpu::VALUES_PER_TASK;
         let out = cpu::vec_by_chunks(x.len(), CHUNK, |c, dst| {
             for (j, (d, &v)) in dst.iter_mut().zip(&x[c * CHUNK..]).enumerate() {
                 *d = if self.keeps(c * CHUNK + j) { v * scale } else { 0.0 };
