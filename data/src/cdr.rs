@@ -26,7 +26,7 @@ impl CdrWriter {
         Self { buf: vec![0, 1, 0, 0] }
     }
     fn align(&mut self, n: usize) {
-        while (self.buf.len() - 4) % n != 0 {
+        while !(self.buf.len() - 4).is_multiple_of(n) {
             self.buf.push(0);
         }
     }

@@ -51,7 +51,7 @@ impl RouterConfig {
     /// The latent pooling router for width `d` with MAQ-ACT defaults: 4 latents, D' = d/8 (64 at ACT's
     /// d = 512), an MLP of 256, and 8 heads (fewer when 8 does not divide d).
     pub fn latent_pooling_for_width(d: usize) -> Self {
-        let num_heads = [8, 4, 2, 1].into_iter().find(|h| d % h == 0).unwrap_or(1);
+        let num_heads = [8, 4, 2, 1].into_iter().find(|h| d.is_multiple_of(*h)).unwrap_or(1);
         RouterConfig::LatentPooling { num_latents: 4, num_heads, proj_dim: (d / 8).clamp(1, 64), hidden_dim: 256 }
     }
 
@@ -159,7 +159,7 @@ impl LatentPoolingRouter {
         if proj_dim >= d {
             return Err(Error::Config(format!("latent pooling router: proj_dim D' = {proj_dim} must be below the width D = {d}")));
         }
-        if d % num_heads != 0 {
+        if !d.is_multiple_of(num_heads) {
             return Err(Error::Config(format!("latent pooling router: width {d} is not divisible by {num_heads} heads")));
         }
         Ok(Self {

@@ -162,10 +162,10 @@ impl ActConfig {
         self.validate_lerobot_fields()?;
         self.validate_features()?;
         self.validate_sizes()?;
-        if self.dim_model % self.n_heads != 0 {
+        if !self.dim_model.is_multiple_of(self.n_heads) {
             return bad(format!("dim_model {} must be a positive multiple of n_heads {}", self.dim_model, self.n_heads));
         }
-        if self.dim_model % 4 != 0 && !self.image_features().is_empty() {
+        if !self.dim_model.is_multiple_of(4) && !self.image_features().is_empty() {
             return bad(format!("dim_model {} must be divisible by 4 for the 2D sine position embedding", self.dim_model));
         }
         if self.n_action_steps > self.chunk_size {

@@ -12,10 +12,10 @@
 //!
 //! Buffers are tile-major — `[tile][α²][channel]` for the transformed maps and `[out][α²][in]` for the
 //! transformed kernels — so the transforms run over contiguous chunks in parallel, and each of the α²
-//! products reads its operands with a row stride (gemm packs them anyway).
+//! products reads its operands with a row stride (the product packs its right-hand side anyway, and reads
+//! the left-hand one row by row).
 
-use gemm::Parallelism;
-use maq::nn::cpu::vec_by_chunks;
+use maq::nn::cpu::{gemm_strided, vec_by_chunks, StridedMat};
 use rayon::prelude::*;
 
 /// One Winograd algorithm: output tiles of `m × m` from input patches of `α × α`, `α = m + 2`.
@@ -125,8 +125,10 @@ struct Strided {
 }
 
 impl PointProducts {
-    /// Runs the products into a new buffer of `len` values, every one of which they write.
+    /// Runs the products into a new buffer of `len` values, every one of which they write; `dst`'s columns
+    /// are adjacent (`dst.col == 1`).
     fn run(&self, len: usize, dst: Strided, lhs: (&[f32], Strided), rhs: (&[f32], Strided)) -> Vec<f32> {
+        assert_eq!(dst.col, 1, "Winograd products write rows of adjacent values");
         let mut out: Vec<f32> = Vec::with_capacity(len);
         let base = SharedPtr(out.as_mut_ptr());
         let (lhs, ls) = lhs;
@@ -138,28 +140,16 @@ impl PointProducts {
             let base = base;
             // SAFETY: the callers' strides address, for each ξ, the disjoint set of `m·n` entries of point ξ
             // inside `out[..len]` (and inside `lhs` / `rhs` for the reads: their lengths are checked by the
-            // callers' shapes); with `read_dst = false` gemm writes every such entry and reads none.
+            // callers' shapes); without `accumulate` the product writes every such entry and reads none.
             unsafe {
-                gemm::gemm(
-                    self.m,
-                    self.n,
-                    self.k,
+                gemm_strided(
+                    (self.m, self.n, self.k),
                     base.0.add(xi * dst.point_offset),
-                    dst.col as isize,
-                    dst.row as isize,
+                    dst.row,
                     false,
-                    lhs.as_ptr().add(xi * ls.point_offset),
-                    ls.col as isize,
-                    ls.row as isize,
-                    rhs.as_ptr().add(xi * rs.point_offset),
-                    rs.col as isize,
-                    rs.row as isize,
-                    0.0,
-                    1.0,
+                    StridedMat { ptr: lhs.as_ptr().add(xi * ls.point_offset), row_stride: ls.row as isize, col_stride: ls.col as isize },
+                    StridedMat { ptr: rhs.as_ptr().add(xi * rs.point_offset), row_stride: rs.row as isize, col_stride: rs.col as isize },
                     false,
-                    false,
-                    false,
-                    Parallelism::None,
                 );
             }
         });

@@ -302,7 +302,7 @@ impl ClipRtConfig {
 }
 
 fn check_tower(name: &str, width: usize, heads: usize, layers: usize, mlp_width: usize) -> Result<()> {
-    if width == 0 || width > MAX_WIDTH || heads == 0 || width % heads != 0 {
+    if width == 0 || width > MAX_WIDTH || heads == 0 || !width.is_multiple_of(heads) {
         return Err(Error::Config(format!("{name}: width {width} must be in 1..={MAX_WIDTH} and divisible by {heads} heads")));
     }
     if layers == 0 || layers > MAX_LAYERS || mlp_width == 0 || mlp_width > 8 * MAX_WIDTH {

@@ -104,10 +104,10 @@ impl VitConfig {
 
     fn validate(&self, name: &str) -> Result<()> {
         let bad = |m: String| Err(Error::Config(format!("{name}: {m}")));
-        if self.patch_size == 0 || self.image_size == 0 || self.image_size % self.patch_size != 0 {
+        if self.patch_size == 0 || self.image_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
             return bad(format!("image size {} must be a positive multiple of the patch size {}", self.image_size, self.patch_size));
         }
-        if self.num_heads == 0 || self.width % self.num_heads != 0 {
+        if self.num_heads == 0 || !self.width.is_multiple_of(self.num_heads) {
             return bad(format!("width {} is not divisible by {} heads", self.width, self.num_heads));
         }
         // Prismatic reads the output of block depth − 2 (the second-to-last).
@@ -165,14 +165,14 @@ impl LlamaConfig {
     fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(format!("language model: {m}")));
         let (h, kv) = (self.num_attention_heads, self.num_key_value_heads);
-        if h == 0 || self.hidden_size % h != 0 {
+        if h == 0 || !self.hidden_size.is_multiple_of(h) {
             return bad(format!("hidden size {} is not divisible by {h} heads", self.hidden_size));
         }
         if kv == 0 || h % kv != 0 {
             return bad(format!("{h} attention heads are not a multiple of {kv} key/value heads"));
         }
         // Rotary embeddings rotate pairs of channels.
-        if self.head_dim() % 2 != 0 {
+        if !self.head_dim().is_multiple_of(2) {
             return bad(format!("head dim {} must be even for rotary embeddings", self.head_dim()));
         }
         if self.num_hidden_layers == 0 || self.vocab_size == 0 || self.intermediate_size == 0 {

@@ -37,8 +37,9 @@ fn batch(cfg: &OftConfig, n: usize, seed: u64) -> Batch {
     b = b.with("observation.state", Tensor::from_vec(vals(n * p, 10), (n, p), &dev).unwrap());
     let (k, a) = (cfg.chunk_size, cfg.action_dim);
     b = b.with("action", Tensor::from_vec(vals(n * k * a, 11), (n, k, a), &dev).unwrap().affine(2.0, -1.0).unwrap());
-    b.instructions =
-        (0..n).map(|i| if (i as u64 + seed) % 2 == 0 { "put the bowl on the plate".into() } else { "open the drawer".into() }).collect();
+    b.instructions = (0..n)
+        .map(|i| if (i as u64 + seed).is_multiple_of(2) { "put the bowl on the plate".into() } else { "open the drawer".into() })
+        .collect();
     b
 }
 

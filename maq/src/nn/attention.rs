@@ -37,7 +37,7 @@ impl MultiheadAttention {
     /// PEFT puts on `out_proj` (an `nn.Linear`) but never on `in_proj` (a bare parameter). Such an
     /// attention has no [`MultiheadAttention::forward`].
     pub fn input_projection_only(embed_dim: usize, num_heads: usize, dropout: f32, vb: VarBuilder) -> Result<Self> {
-        if num_heads == 0 || embed_dim % num_heads != 0 {
+        if num_heads == 0 || !embed_dim.is_multiple_of(num_heads) {
             candle_core::bail!("attention {}: embed dim {embed_dim} is not divisible by {num_heads} heads", vb.prefix())
         }
         let d = embed_dim;

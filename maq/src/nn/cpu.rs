@@ -1,6 +1,6 @@
-//! Access to the values of contiguous f32 CPU storage, chunked parallel passes and new buffers, and gemm
-//! products into slices, for the custom ops (candle's `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and
-//! its adapters.
+//! Access to the values of contiguous f32 CPU storage, chunked parallel passes and new buffers, and matrix
+//! products into slices (maq's AVX-512 kernel, `avx512`, or gemm's), for the custom ops (candle's
+//! `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters.
 
 use std::mem::MaybeUninit;
 
@@ -108,6 +108,98 @@ impl<'a> MatRef<'a> {
     }
 }
 
+/// A matrix read through a base pointer and its row and column strides (in values): the raw form of a
+/// [`MatRef`], for products whose operands interleave in one buffer (the Winograd convolution's points).
+#[derive(Debug, Clone, Copy)]
+pub struct StridedMat {
+    pub ptr: *const f32,
+    pub row_stride: isize,
+    pub col_stride: isize,
+}
+
+impl MatRef<'_> {
+    fn strided(&self) -> StridedMat {
+        StridedMat { ptr: self.data.as_ptr(), row_stride: self.row_stride as isize, col_stride: self.col_stride as isize }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+
+/// Whether the products run maq's AVX-512 kernel: where the CPU has AVX-512F, unless `MAQ_AVX512=off` (to
+/// compare with gemm's AVX2 kernels in one build). Decided once per process.
+pub fn avx512_products() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *ON.get_or_init(|| avx512::available() && std::env::var("MAQ_AVX512").map_or(true, |v| v != "off"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// The `(m, n)` product `lhs (m, k) · rhs (k, n)` written to, or (`accumulate`) added to, `dst`, whose rows
+/// are `dst_row_stride` values apart and whose columns are adjacent; on rayon's pool when `parallel` (and
+/// the product is large enough to gain from it). maq's AVX-512 kernel where [`avx512_products`] and the
+/// product has enough rows to repay packing `rhs`, else gemm's (AVX2 / FMA or baseline, chosen by gemm at
+/// run time).
+///
+/// # Safety
+/// `lhs` and `rhs` must be readable at every `(row, col)` of their shapes through their strides, and `dst`
+/// writable (and readable when `accumulate`) at every `(i, j)`, `i < m`, `j < n`, and not overlap them.
+pub unsafe fn gemm_strided(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    dst_row_stride: usize,
+    accumulate: bool,
+    lhs: StridedMat,
+    rhs: StridedMat,
+    parallel: bool,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if m >= avx512::MIN_ROWS && avx512_products() {
+        // SAFETY: the caller's contract, and AVX-512F is present.
+        return unsafe { avx512::gemm((m, n, k), dst, dst_row_stride, accumulate, lhs, rhs, parallel) };
+    }
+    if k == 0 {
+        // An empty sum, which gemm would leave unwritten.
+        if !accumulate {
+            for i in 0..m {
+                unsafe { std::ptr::write_bytes(dst.add(i * dst_row_stride), 0, n) };
+            }
+        }
+        return;
+    }
+    let threads = rayon::current_num_threads();
+    let parallelism = if parallel && threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    // dst ← α·dst + β·lhs·rhs, with α read only when `accumulate` (gemm's `read_dst`).
+    let alpha = if accumulate { 1.0 } else { 0.0 };
+    // SAFETY: the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            dst_row_stride as isize,
+            accumulate,
+            lhs.ptr,
+            lhs.col_stride,
+            lhs.row_stride,
+            rhs.ptr,
+            rhs.col_stride,
+            rhs.row_stride,
+            alpha,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
 /// `lhs · rhs` written to (`accumulate`: added to) the row-major `(lhs.rows, rhs.cols)` buffer at `dst`, on
 /// rayon's pool.
 ///
@@ -115,34 +207,7 @@ impl<'a> MatRef<'a> {
 /// `lhs.cols == rhs.rows`. Every operand index is in bounds because a [`MatRef`] is a whole row-major
 /// matrix or its transpose.
 unsafe fn gemm_into(dst: *mut f32, lhs: MatRef, rhs: MatRef, accumulate: bool) {
-    let (m, k, n) = (lhs.rows, lhs.cols, rhs.cols);
-    let threads = rayon::current_num_threads();
-    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    let (lhs_cs, lhs_rs, rhs_cs, rhs_rs) =
-        (lhs.col_stride as isize, lhs.row_stride as isize, rhs.col_stride as isize, rhs.row_stride as isize);
-    // dst ← α·dst + β·lhs·rhs, with α read only when `accumulate` (gemm's `read_dst`).
-    let alpha = if accumulate { 1.0 } else { 0.0 };
-    gemm::gemm(
-        m,
-        n,
-        k,
-        dst,
-        1,
-        n as isize,
-        accumulate,
-        lhs.data.as_ptr(),
-        lhs_cs,
-        lhs_rs,
-        rhs.data.as_ptr(),
-        rhs_cs,
-        rhs_rs,
-        alpha,
-        1.0,
-        false,
-        false,
-        false,
-        parallelism,
-    );
+    unsafe { gemm_strided((lhs.rows, rhs.cols, lhs.cols), dst, rhs.cols, accumulate, lhs.strided(), rhs.strided(), true) }
 }
 
 fn check_inner(lhs: &MatRef, rhs: &MatRef) -> Result<()> {
@@ -157,14 +222,10 @@ fn check_inner(lhs: &MatRef, rhs: &MatRef) -> Result<()> {
 pub fn matmul_append(dst: &mut Vec<f32>, lhs: MatRef, rhs: MatRef) -> Result<()> {
     check_inner(&lhs, &rhs)?;
     let len = lhs.rows * rhs.cols;
-    if lhs.cols == 0 {
-        dst.resize(dst.len() + len, 0.0); // an empty sum, which gemm would leave unwritten
-        return Ok(());
-    }
     dst.reserve(len);
     let start = dst.len();
-    // SAFETY: `dst` has room for `len` more values; with `accumulate = false` gemm writes each of them and
-    // reads none, before `set_len`.
+    // SAFETY: `dst` has room for `len` more values; with `accumulate = false` the product writes each of
+    // them and reads none, before `set_len`.
     unsafe {
         gemm_into(dst.as_mut_ptr().add(start), lhs, rhs, false);
         dst.set_len(start + len);
@@ -178,9 +239,6 @@ pub fn matmul_add(dst: &mut [f32], lhs: MatRef, rhs: MatRef) -> Result<()> {
     check_inner(&lhs, &rhs)?;
     if dst.len() != lhs.rows * rhs.cols {
         candle_core::bail!("matmul: {} values to add a ({}, {}) product to", dst.len(), lhs.rows, rhs.cols)
-    }
-    if lhs.cols == 0 {
-        return Ok(());
     }
     // SAFETY: `dst` holds exactly the product's values, initialized, read and written in place.
     unsafe { gemm_into(dst.as_mut_ptr(), lhs, rhs, true) };

@@ -22,7 +22,7 @@ pub fn sinusoid_table_1d(n_positions: usize, dim: usize, device: &Device) -> Res
 /// (+1e-6) and scaled by 2π; channel `j` of each half uses frequency `10000^(2⌊j/2⌋/(dim/2))` with sine on
 /// even and cosine on odd `j`.
 pub fn sine_position_embedding_2d(h: usize, w: usize, dim: usize, device: &Device) -> Result<Tensor> {
-    if dim % 2 != 0 {
+    if !dim.is_multiple_of(2) {
         candle_core::bail!("2D sine position embedding needs an even dimension, got {dim}")
     }
     let half = dim / 2;
@@ -31,7 +31,7 @@ pub fn sine_position_embedding_2d(h: usize, w: usize, dim: usize, device: &Devic
     let freq: Vec<f64> = (0..half).map(|j| 10000f64.powf(2.0 * (j / 2) as f64 / half as f64)).collect();
     let encode = |coord: f64, j: usize| -> f32 {
         let v = coord / freq[j];
-        (if j % 2 == 0 { v.sin() } else { v.cos() }) as f32
+        (if j.is_multiple_of(2) { v.sin() } else { v.cos() }) as f32
     };
     let mut data = vec![0f32; dim * h * w];
     for y in 0..h {
