@@ -124,7 +124,7 @@ impl MatRef<'_> {
 }
 
 #[cfg(target_arch = "x86_64")]
-mod avx512;
+pub mod avx512;
 
 /// Whether the products run maq's AVX-512 kernel: where the CPU has AVX-512F, unless `MAQ_AVX512=off` (to
 /// compare with gemm's AVX2 kernels in one build). Decided once per process.

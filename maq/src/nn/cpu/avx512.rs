@@ -20,8 +20,9 @@ const NR: usize = 32;
 /// Depth of a packed panel of `rhs`: `KC × NR` values (32 KiB) stay in L1 beside the `MR` rows of `lhs`.
 const KC: usize = 256;
 /// Products with fewer rows go to gemm: `rhs` is packed whole for every product, which a few rows do not
-/// repay. Single-threaded on the AVX-512 Xeon (README), against gemm's AVX2 kernels at ACT's shapes: 1.3–1.6×
-/// gemm's speed from 48 rows up, level at 24, up to 1.9× slower at 8.
+/// repay. One thread on the AVX-512 Xeon of the README, against gemm's AVX2 kernels (`cargo run --release
+/// -p maq --example product_bench`): 1.3–1.6× gemm's speed at ACT's shapes, 1.2× at 48 rows, level at 24,
+/// slower below.
 pub const MIN_ROWS: usize = 48;
 /// Products with fewer multiply-adds than this run on the calling thread.
 const PARALLEL_MIN_FMAS: usize = 1 << 20;
