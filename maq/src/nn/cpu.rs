@@ -164,9 +164,7 @@ pub unsafe fn gemm_strided(
     if k == 0 {
         // An empty sum, which gemm would leave unwritten.
         if !accumulate {
-            for i in 0..m {
-                unsafe { std::ptr::write_bytes(dst.add(i * dst_row_stride), 0, n) };
-            }
+            unsafe { zero_rows(dst, m, n, dst_row_stride) };
         }
         return;
     }
@@ -197,6 +195,15 @@ pub unsafe fn gemm_strided(
             false,
             parallelism,
         )
+    }
+}
+
+/// Zeroes the first `n` values of each of `m` rows `row_stride` values apart: an empty sum's product.
+///
+/// SAFETY: `dst` must be writable at those values.
+unsafe fn zero_rows(dst: *mut f32, m: usize, n: usize, row_stride: usize) {
+    for i in 0..m {
+        unsafe { std::ptr::write_bytes(dst.add(i * row_stride), 0, n) };
     }
 }
 

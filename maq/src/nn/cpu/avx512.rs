@@ -54,9 +54,7 @@ pub unsafe fn gemm(
     }
     if k == 0 {
         if !accumulate {
-            for i in 0..m {
-                std::ptr::write_bytes(dst.add(i * dst_row_stride), 0, n);
-            }
+            super::zero_rows(dst, m, n, dst_row_stride);
         }
         return;
     }
