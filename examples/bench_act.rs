@@ -1,7 +1,7 @@
 //! Times ACT / MAQ-ACT: chunk inference (batch 1) or one training step (forward with the CVAE, backward,
-//! AdamW). Prints one JSON line per model: the median time, the process's peak RSS and, for MAQ-ACT, the
-//! query provider's own time (the router and the mixture, forward and in training backward, timed apart
-//! on an encoder memory of the same shape). `scripts/bench_act.sh` runs it next to LeRobot on PyTorch and
+//! AdamW). Prints one JSON line per model: the median time (and a training step's phases), the process's
+//! peak RSS and, for MAQ-ACT, the query provider's own time (the router and the mixture, forward and in
+//! training backward, timed apart on an encoder memory of the same shape). `scripts/bench_act.sh` runs it next to LeRobot on PyTorch and
 //! prints the comparison table; `scripts/gpu_check.sh` runs it on a GPU.
 //!
 //! `cargo run --release --example bench_act -- <default|small> <infer|train> <fixed|maq|both> <iters> <batch> [cpu|cuda] [f32|bf16]`
@@ -39,6 +39,9 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// A training step's phases, ms: forward with the loss, backward, clipping, AdamW.
+type Phases = [f64; 4];
+
 /// One model under test with its optimizer and its per-iteration timings.
 struct Subject {
     queries: String,
@@ -48,6 +51,8 @@ struct Subject {
     times: Vec<f64>,
     /// The query provider's time per iteration (MAQ-ACT only).
     provider_times: Vec<f64>,
+    /// A training step's phases per iteration.
+    phase_times: Vec<Phases>,
 }
 
 impl Subject {
@@ -60,12 +65,20 @@ impl Subject {
         let vars =
             varmap.data().lock().unwrap().iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
         let opt = AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-5, weight_decay: 1e-4, vars }], AdamWConfig::default())?;
-        Ok(Self { queries: queries.into(), cfg, act, opt, times: Vec::new(), provider_times: Vec::new() })
+        Ok(Self { queries: queries.into(), cfg, act, opt, times: Vec::new(), provider_times: Vec::new(), phase_times: Vec::new() })
     }
 
-    /// One timed iteration: chunk inference, or a training step (forward with the CVAE, backward, clip, AdamW).
-    fn iteration(&mut self, inputs: &ActInputs, actions: &Tensor, train: bool, i: usize) -> Result<f64, Box<dyn std::error::Error>> {
+    /// One timed iteration: chunk inference, or a training step (forward with the CVAE, backward, clip,
+    /// AdamW; with the time of each phase).
+    fn iteration(
+        &mut self,
+        inputs: &ActInputs,
+        actions: &Tensor,
+        train: bool,
+        i: usize,
+    ) -> Result<(f64, Option<Phases>), Box<dyn std::error::Error>> {
         let t0 = Instant::now();
+        let mut phases = None;
         if train {
             let out = self.act.forward(inputs, Some(&maq::nn::TrainRng::for_step(0, i)), i)?;
             let (mu, logvar) = out.latent.expect("VAE");
@@ -74,15 +87,23 @@ impl Subject {
             if let Some(aux) = out.query.aux_loss {
                 loss = (loss + aux)?;
             }
+            // On a GPU the phases are only as apart as the launches (no synchronization in between, which
+            // would slow the step); on the CPU each op has finished when it returns.
+            let forward = t0.elapsed();
             let mut grads = loss.backward()?;
+            let backward = t0.elapsed();
             maq::train::clip_grad_norm(&mut grads, &self.opt.vars(), 10.0)?;
+            let clip = t0.elapsed();
             self.opt.step(&grads, 1.0)?;
             actions.device().synchronize()?;
+            let end = t0.elapsed();
+            let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+            phases = Some([ms(forward), ms(backward - forward), ms(clip - backward), ms(end - clip)]);
         } else {
             let out = self.act.forward(inputs, None, 0)?;
             out.actions.to_vec3::<f32>()?;
         }
-        Ok(t0.elapsed().as_secs_f64() * 1e3)
+        Ok((t0.elapsed().as_secs_f64() * 1e3, phases))
     }
 
     /// The query provider alone on an encoder memory of ACT's shape `(B, S, D)`: forward, and in training
@@ -137,11 +158,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let n = subjects.len();
         for k in 0..n {
             let subject = &mut subjects[if i % 2 == 0 { k } else { n - 1 - k }];
-            let ms = subject.iteration(&inputs, &actions, train, i)?;
+            let (ms, phases) = subject.iteration(&inputs, &actions, train, i)?;
             let provider_ms = if subject.queries == "maq" { Some(subject.provider_iteration(&memory, train, i)?) } else { None };
             if i >= 2 {
                 subject.times.push(ms); // the first two are warm-up
                 subject.provider_times.extend(provider_ms);
+                subject.phase_times.extend(phases);
             }
         }
     }
@@ -160,6 +182,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         };
         if !subject.provider_times.is_empty() {
             extra += &format!(", \"provider_ms\": {:.3}", median(subject.provider_times));
+        }
+        if !subject.phase_times.is_empty() {
+            let phase = |i: usize| median(subject.phase_times.iter().map(|p| p[i]).collect());
+            extra += &format!(
+                ", \"phases_ms\": {{\"forward\": {:.3}, \"backward\": {:.3}, \"clip\": {:.3}, \"optimizer\": {:.3}}}",
+                phase(0),
+                phase(1),
+                phase(2),
+                phase(3)
+            );
         }
         println!(
             "{{\"impl\": \"maq\", \"config\": \"{name}\", \"mode\": \"{mode}\", \"queries\": \"{}\", \"batch\": {batch}, \"device\": \"{}\", \"dtype\": \"{dtype}\", \"median_ms\": {:.3}, \"peak_rss_mib\": {peak_rss:.0}, \"models_in_process\": {n_models}{extra}}}",

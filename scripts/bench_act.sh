@@ -6,7 +6,8 @@
 # Each run times N iterations after 2 warm-up ones: N = 5 (default inference), 3 (default training step at
 # batch 8, the paper's), 40 (small inference), 8 (small training step), times the scale. Then one ACT
 # training run per implementation at the default geometry, batch 8, alone in its process, for the peak RSS.
-# Prints the CPU, its vector features and both sides' thread counts beside the tables.
+# Prints the CPU, its vector features and both sides' thread counts beside the tables, and the training
+# steps' phases (forward, backward, clipping, AdamW) side by side.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 rounds=${1:-3}
@@ -64,4 +65,13 @@ for k in dict.fromkeys(key(r) for r in rows):
     # share of ACT'"'"'s time: the part of the overhead the mixture itself costs.
     provider = statistics.median(r["provider_ms"] for r in rows if key(r) == k and "provider_ms" in r)
     print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (paired - 1):+.1f}% | {100 * provider / fx:.1f}% |")
+# Where a training step'"'"'s time goes: each phase'"'"'s median over rounds (ACT, the fixed query, on both sides).
+print()
+print("| config | training step phase | PyTorch ms | maq ACT ms | maq / PyTorch |")
+print("| --- | --- | --- | --- | --- |")
+for k in dict.fromkeys(key(r) for r in rows if r["mode"] == "train"):
+    for phase in ["forward", "backward", "clip", "optimizer"]:
+        med = lambda impl: statistics.median(r["phases_ms"][phase] for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == "fixed")
+        pt, fx = med("pytorch"), med("maq")
+        print(f"| {k[0]} | {phase} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x |")
 '

@@ -34,7 +34,7 @@ def main():
     policy = ACTPolicy(cfg)
     cam = cfg.input_features["observation.images.top"].shape
     b = {"observation.state": torch.randn(batch, 14), "observation.images.top": torch.randn(batch, *cam)}
-    times = []
+    times, phases = [], []  # phases: forward with the loss, backward, clipping, AdamW
     if mode == "train":
         policy.train()
         opt = torch.optim.AdamW(policy.parameters(), lr=1e-5, weight_decay=1e-4)
@@ -42,12 +42,17 @@ def main():
         for i in range(iters + 2):
             t0 = time.perf_counter()
             loss, _ = policy.forward(dict(b))
+            t1 = time.perf_counter()
             opt.zero_grad()
             loss.backward()
+            t2 = time.perf_counter()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), 10.0)
+            t3 = time.perf_counter()
             opt.step()
+            t4 = time.perf_counter()
             if i >= 2:
-                times.append((time.perf_counter() - t0) * 1e3)
+                times.append((t4 - t0) * 1e3)
+                phases.append([(t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3])
     else:
         policy.eval()
         mb = dict(b, **{"observation.images": [b["observation.images.top"]]})
@@ -57,9 +62,13 @@ def main():
                 policy.model(mb)[0].numpy()
                 if i >= 2:
                     times.append((time.perf_counter() - t0) * 1e3)
-    print(json.dumps({"impl": "pytorch", "config": name, "mode": mode, "queries": "fixed", "batch": batch,
-                      "median_ms": round(statistics.median(times), 3), "threads": torch.get_num_threads(),
-                      "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}))
+    row = {"impl": "pytorch", "config": name, "mode": mode, "queries": "fixed", "batch": batch,
+           "median_ms": round(statistics.median(times), 3), "threads": torch.get_num_threads(),
+           "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}
+    if phases:
+        row["phases_ms"] = {n: round(statistics.median(p[i] for p in phases), 3)
+                            for i, n in enumerate(["forward", "backward", "clip", "optimizer"])}
+    print(json.dumps(row))
 
 
 if __name__ == "__main__":

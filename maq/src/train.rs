@@ -4,10 +4,10 @@
 use std::collections::{HashMap, HashSet};
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, CustomOp1, DType, InplaceOp2, InplaceOp3, Layout, Shape, Storage, Tensor, Var};
+use candle_core::{CpuStorage, DType, InplaceOp1, InplaceOp2, InplaceOp3, Layout, Storage, Tensor, Var};
 use rayon::prelude::*;
 
-use crate::nn::cpu::{f32_values, f32_values_mut, vec_by_chunks, VALUES_PER_TASK};
+use crate::nn::cpu::{f32_values, f32_values_mut};
 
 use crate::{Error, Result};
 
@@ -263,12 +263,27 @@ fn cpu_sum_of_squares(g: &Tensor) -> Result<Option<f64>> {
     let (storage, layout) = g.storage_and_layout();
     let Storage::Cpu(storage) = &*storage else { return Ok(None) };
     let values = f32_values(storage, layout, "sum of squares")?;
-    Ok(Some(values.par_chunks(PARALLEL_MIN).map(|c| c.iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>()).sum()))
+    Ok(Some(values.par_chunks(PARALLEL_MIN).map(sum_of_squares).sum()))
+}
+
+/// `Σ x²` in f64 over eight running sums: one sum is a chain of dependent additions (~4 cycles each),
+/// eight independent ones vectorize.
+fn sum_of_squares(x: &[f32]) -> f64 {
+    let mut lanes = [0f64; 8];
+    let chunks = x.chunks_exact(lanes.len());
+    let rest: f64 = chunks.remainder().iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+    for chunk in chunks {
+        for (lane, &v) in lanes.iter_mut().zip(chunk) {
+            *lane += f64::from(v) * f64::from(v);
+        }
+    }
+    lanes.iter().sum::<f64>() + rest
 }
 
 /// Scales the gradients of `vars` so that their global L2 norm is at most `max_norm`, exactly as
-/// `torch.nn.utils.clip_grad_norm_` (coefficient `max_norm / (norm + 1e-6)`, capped at 1). Returns the
-/// norm before clipping.
+/// `torch.nn.utils.clip_grad_norm_` (coefficient `max_norm / (norm + 1e-6)`, capped at 1), in place where
+/// a gradient is contiguous CPU f32 (another may be replaced by its scaled copy). Returns the norm before
+/// clipping.
 ///
 /// CPU f32 gradients are summed on the host in f64. Gradients elsewhere (a GPU) are squared and summed in
 /// f32 on their device into one running scalar that is read back once, not once per variable: a LoRA
@@ -299,12 +314,14 @@ pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Res
     let coef = max_norm / (norm + 1e-6);
     if coef < 1.0 {
         for v in vars {
-            if let Some(g) = grads.get(v.as_tensor()) {
-                let scaled = if g.device().is_cpu() && g.dtype() == DType::F32 {
-                    g.contiguous()?.apply_op1_no_bwd(&ScaleBy(coef as f32))?
-                } else {
-                    (g * coef)?
-                };
+            let Some(g) = grads.get(v.as_tensor()) else { continue };
+            if g.device().is_cpu() && g.dtype() == DType::F32 && g.is_contiguous() {
+                // In place, as PyTorch's `clip_grad_norm_`: each gradient is a tensor of its own (backward
+                // makes every one new) or a disjoint slice of an all-reduced bucket, and a scaled copy cost
+                // an allocation and a pass more (clipping a small ACT step's gradients: 21 → 9 ms).
+                g.inplace_op1(&ScaleInPlace(coef as f32))?;
+            } else {
+                let scaled = (g * coef)?;
                 grads.insert(v.as_tensor(), scaled);
             }
         }
@@ -312,21 +329,19 @@ pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Res
     Ok(norm)
 }
 
-/// `x · c` of a contiguous f32 CPU tensor in rayon's pool (candle's `affine` runs on one thread in the
-/// `maq` binary, `CANDLE_NUM_THREADS=1`: scaling every gradient was ~1 % of a small ACT training step).
-struct ScaleBy(f32);
+/// `x ← x · c` of a contiguous f32 CPU tensor in rayon's pool (candle's `affine` runs on one thread in
+/// the `maq` binary, `CANDLE_NUM_THREADS=1`: scaling every gradient was ~1 % of a small ACT training step).
+struct ScaleInPlace(f32);
 
-impl CustomOp1 for ScaleBy {
+impl InplaceOp1 for ScaleInPlace {
     fn name(&self) -> &'static str {
-        "scale-by"
+        "scale-in-place"
     }
 
-    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
-        let x = f32_values(storage, layout, self.name())?;
-        let out = vec_by_chunks(x.len(), VALUES_PER_TASK, |i, dst| {
-            dst.iter_mut().zip(&x[i * VALUES_PER_TASK..]).for_each(|(d, &x)| *d = x * self.0);
-        });
-        Ok((CpuStorage::F32(out), layout.shape().clone()))
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
+        let x = f32_values_mut(storage, layout, self.name())?;
+        zip_chunks(x, [], |x, []| x.iter_mut().for_each(|x| *x *= self.0));
+        Ok(())
     }
 }
 

@@ -184,20 +184,36 @@ impl CustomOp2 for GradThroughAffine {
             candle_core::bail!("{}: gradient {:?} and output {:?} differ", self.name(), l1.shape(), l2.shape())
         }
         let c = *l1.shape().dims().last().unwrap_or(&1);
-        let relu = self.relu;
-        let pass = |o: f32| !relu || o > 0.0;
-        let result = match &self.scale {
-            Some(scale) => map_pixels(c, [grad, out], |dst, [g, o]| {
+        let result = match (&self.scale, self.relu) {
+            (Some(scale), true) => map_pixels(c, [grad, out], |dst, [g, o]| {
                 for (((d, &g), &o), &s) in dst.iter_mut().zip(g).zip(o).zip(scale.iter()) {
-                    *d = if pass(o) { g * s } else { 0.0 };
+                    *d = relu_gate(g * s, o);
                 }
             }),
-            None => map_pixels(c, [grad, out], |dst, [g, o]| {
+            (Some(scale), false) => map_pixels(c, [grad], |dst, [g]| {
+                for ((d, &g), &s) in dst.iter_mut().zip(g).zip(scale.iter()) {
+                    *d = g * s;
+                }
+            }),
+            (None, true) => map_pixels(c, [grad, out], |dst, [g, o]| {
                 for ((d, &g), &o) in dst.iter_mut().zip(g).zip(o) {
-                    *d = if pass(o) { g } else { 0.0 };
+                    *d = relu_gate(g, o);
                 }
             }),
+            (None, false) => grad.to_vec(),
         };
         Ok((CpuStorage::F32(result), l1.shape().clone()))
+    }
+}
+
+/// The gradient `g` through a ReLU whose output was `out`. A select, not a branch, and the ReLU choice made
+/// outside the loops: with `!relu || out > 0` tested per value the loop stayed scalar and took 6.6× the time
+/// (perf, the stem at batch 8 and 96×128).
+#[inline(always)]
+fn relu_gate(g: f32, out: f32) -> f32 {
+    if out > 0.0 {
+        g
+    } else {
+        0.0
     }
 }

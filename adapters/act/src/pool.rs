@@ -78,22 +78,23 @@ impl CustomOp2 for MaxPoolGrad {
         }
         // Windows overlap, so each image is accumulated by one thread.
         let out = vec_by_chunks(b * h * w * c, h * w * c, |bi, dx| {
-            let mut found = vec![false; c];
+            // Per channel, the gradient not yet sent: the first maximum takes it and leaves zero for the
+            // rest. Selects rather than branches, so the loop over channels vectorizes: a branch per channel
+            // took 13× the time (perf, batch 8 at 96×128).
+            let mut pending = vec![0f32; c];
             for oy in 0..ho {
                 for ox in 0..wo {
                     let at = ((bi * ho + oy) * wo + ox) * c;
-                    let (max, g) = (&pooled[at..at + c], &grad[at..at + c]);
-                    found.fill(false);
+                    let max = &pooled[at..at + c];
+                    pending.copy_from_slice(&grad[at..at + c]);
                     for iy in window(oy, h) {
                         for ix in window(ox, w) {
-                            let src = (bi * h + iy) * w + ix;
+                            let src = &x[((bi * h + iy) * w + ix) * c..][..c];
                             let d = &mut dx[(iy * w + ix) * c..][..c];
-                            for ci in 0..c {
-                                let v = x[src * c + ci];
-                                if !found[ci] && (v == max[ci] || v.is_nan()) {
-                                    found[ci] = true;
-                                    d[ci] += g[ci];
-                                }
+                            for (((d, p), &v), &m) in d.iter_mut().zip(pending.iter_mut()).zip(src).zip(max) {
+                                let first_max = (v == m) | v.is_nan(); // `|`: `||` would branch
+                                *d += if first_max { *p } else { 0.0 };
+                                *p = if first_max { 0.0 } else { *p };
                             }
                         }
                     }

@@ -15,7 +15,7 @@
 //! products reads its operands with a row stride (the product packs its right-hand side anyway, and reads
 //! the left-hand one row by row).
 
-use maq::nn::cpu::{gemm_strided, vec_by_chunks, StridedMat};
+use maq::nn::cpu::{axpy, gemm_strided, vec_by_chunks, StridedMat};
 use rayon::prelude::*;
 
 /// One Winograd algorithm: output tiles of `m × m` from input patches of `α × α`, `α = m + 2`.
@@ -91,14 +91,6 @@ pub const F2X2_3X3: Winograd = Winograd {
         0.0, 1.0, -1.0, -1.0,
     ],
 };
-
-/// `dst += a · src`, elementwise (vectorized by the compiler).
-#[inline]
-fn axpy(dst: &mut [f32], a: f32, src: &[f32]) {
-    for (d, s) in dst.iter_mut().zip(src) {
-        *d += a * s;
-    }
-}
 
 /// A raw pointer shared by the α² products, which write disjoint entries of one buffer.
 #[derive(Clone, Copy)]

@@ -126,9 +126,10 @@ impl MatRef<'_> {
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
 
-/// Whether the products run maq's AVX-512 kernel: where the CPU has AVX-512F, unless `MAQ_AVX512=off` (to
-/// compare with gemm's AVX2 kernels in one build). Decided once per process.
-pub fn avx512_products() -> bool {
+/// Whether maq's AVX-512 code runs (the products' kernel, [`axpy`]'s 16-wide loop): where the CPU has
+/// AVX-512F, unless `MAQ_AVX512=off` (to compare with gemm's AVX2 kernels and the narrower loops in one
+/// build). Decided once per process.
+pub fn avx512_enabled() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static ON: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
@@ -138,9 +139,46 @@ pub fn avx512_products() -> bool {
     false
 }
 
+/// `dst += a · src`, element by element, on the widest vectors the CPU has (AVX-512F: 16 lanes, AVX2: 8;
+/// the build itself targets baseline x86-64, 4 lanes). The same multiplications and additions in every
+/// case (no fused multiply-add), so the same results on every CPU. The Winograd transforms are made of it.
+pub fn axpy(dst: &mut [f32], a: f32, src: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx512_enabled() {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { axpy_avx512(dst, a, src) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { axpy_avx2(dst, a, src) };
+        }
+    }
+    axpy_baseline(dst, a, src)
+}
+
+#[inline(always)]
+fn axpy_baseline(dst: &mut [f32], a: f32, src: &[f32]) {
+    for (d, s) in dst.iter_mut().zip(src) {
+        *d += a * s;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn axpy_avx512(dst: &mut [f32], a: f32, src: &[f32]) {
+    axpy_baseline(dst, a, src)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn axpy_avx2(dst: &mut [f32], a: f32, src: &[f32]) {
+    axpy_baseline(dst, a, src)
+}
+
 /// The `(m, n)` product `lhs (m, k) · rhs (k, n)` written to, or (`accumulate`) added to, `dst`, whose rows
 /// are `dst_row_stride` values apart and whose columns are adjacent; on rayon's pool when `parallel` (and
-/// the product is large enough to gain from it). maq's AVX-512 kernel where [`avx512_products`] and the
+/// the product is large enough to gain from it). maq's AVX-512 kernel where [`avx512_enabled`] and the
 /// product has enough rows to repay packing `rhs`, else gemm's (AVX2 / FMA or baseline, chosen by gemm at
 /// run time).
 ///
@@ -157,7 +195,7 @@ pub unsafe fn gemm_strided(
     parallel: bool,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if m >= avx512::MIN_ROWS && avx512_products() {
+    if m >= avx512::MIN_ROWS && avx512_enabled() {
         // SAFETY: the caller's contract, and AVX-512F is present.
         return unsafe { avx512::gemm((m, n, k), dst, dst_row_stride, accumulate, lhs, rhs, parallel) };
     }

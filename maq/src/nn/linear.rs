@@ -14,7 +14,9 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Module, Result, Shape, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use super::cpu::{f32_values, for_each_chunk_mut, matmul_weight_t, vec_by_chunks, VALUES_PER_TASK};
+use super::cpu::{
+    f32_values, for_each_chunk_mut, matmul_append, matmul_weight_t, storage_f32_values, vec_by_chunks, MatRef, VALUES_PER_TASK,
+};
 use super::{HashedDropout, TrainRng};
 
 /// Whole rows of `row_len` values, about [`VALUES_PER_TASK`] in all: a task's chunk for a row-wise pass.
@@ -188,13 +190,32 @@ impl CustomOp3 for LinearWithBias {
             }
             None => grad.clone(),
         };
-        let grad = &through;
+        let grad = &through.contiguous()?;
         // The input's gradient only where something upstream needs it (not for a layer reading raw inputs).
-        let grad_x = if x.track_op() { Some(grad.matmul(w)?) } else { None };
-        let grad_w = if w.track_op() { Some(grad.t()?.matmul(x)?) } else { None };
+        let (grad_x, grad_w) = linear_backward(x, w, grad, (x.track_op(), w.track_op()))?;
         let grad_b = if b.track_op() { Some(sum_rows_like(grad, b)?) } else { None };
         Ok((grad_x, grad_w, grad_b))
     }
+}
+
+/// The input and weight gradients of `y = x Wᵀ` (`x (rows, in)`, `W (out, in)`, CPU f32) from `∂y`, each
+/// when `needed`: `∂x = ∂y W` and `∂W = ∂yᵀ x`, with maq's products (candle's matmul runs gemm's AVX2
+/// kernels also where the CPU has AVX-512: a fifth of an ACT training step at 480×640 was there).
+fn linear_backward(x: &Tensor, w: &Tensor, grad: &Tensor, needed: (bool, bool)) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    let ((rows, inputs), outputs) = (x.dims2()?, w.dim(0)?);
+    let op = "linear-with-bias backward";
+    let ((xs, xl), (ws, wl), (gs, gl)) = (x.storage_and_layout(), w.storage_and_layout(), grad.storage_and_layout());
+    let (xv, wv, gv) = (storage_f32_values(&xs, xl, op)?, storage_f32_values(&ws, wl, op)?, storage_f32_values(&gs, gl, op)?);
+    let grad = MatRef::row_major(gv, rows, outputs)?;
+    let product = |lhs: MatRef, rhs: MatRef, shape: (usize, usize)| -> Result<Tensor> {
+        let mut values = Vec::new();
+        matmul_append(&mut values, lhs, rhs)?;
+        Tensor::from_vec(values, shape, x.device())
+    };
+    let grad_x = needed.0.then(|| product(grad, MatRef::row_major(wv, outputs, inputs)?, (rows, inputs))).transpose()?;
+    let grad_w = needed.1.then(|| product(grad.t(), MatRef::row_major(xv, rows, inputs)?, (outputs, inputs))).transpose()?;
+    Ok((grad_x, grad_w))
 }
 
 /// `grad · scale` where `out > 0`, else 0: the backward of ReLU (+ dropout) from its output.

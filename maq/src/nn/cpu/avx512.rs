@@ -10,6 +10,7 @@
 
 use rayon::prelude::*;
 use std::arch::x86_64::*;
+use std::mem::MaybeUninit;
 
 use super::StridedMat;
 
@@ -24,8 +25,13 @@ const KC: usize = 256;
 /// -p maq --example product_bench`): 1.3–1.6× gemm's speed at ACT's shapes, 1.2× at 48 rows, level at 24,
 /// slower below.
 pub const MIN_ROWS: usize = 48;
-/// Products with fewer multiply-adds than this run on the calling thread.
+/// Products with fewer multiply-adds than this (per round, below) run on the calling thread.
 const PARALLEL_MIN_FMAS: usize = 1 << 20;
+/// The depth is taken in rounds of whole `KC` blocks whose packed panels fit in this many values (4 MiB; at
+/// least one `KC` block): each round packs in one pass of the thread pool and multiplies in another. A
+/// round per `KC` block was 36 of those passes for one layer4 convolution of ACT's small geometry (`k` =
+/// 4608). Small in the tests, so that their shapes take several rounds.
+const PACKED_PER_ROUND: usize = if cfg!(test) { 1 << 14 } else { 1 << 20 };
 
 /// Whether this CPU runs AVX-512 Foundation instructions (checked once, then cached by std).
 pub fn available() -> bool {
@@ -60,33 +66,47 @@ pub unsafe fn gemm(
     }
     let (panels, row_blocks) = (n.div_ceil(NR), m.div_ceil(MR));
     let parallel = parallel && rayon::current_num_threads() > 1;
-    let mut packed = vec![0.0; panels * KC.min(k) * NR];
+    let round = (PACKED_PER_ROUND / (panels * NR) / KC * KC).max(KC);
+    // Not zero-filled: each round's panels are written whole (padding included) before they are read.
+    let mut packed: Vec<f32> = Vec::with_capacity(panels * NR * round.min(k));
     let shared = Shared { dst, lhs, rhs };
-    for depth in (0..k).step_by(KC) {
-        let kc = KC.min(k - depth);
-        let packed = &mut packed[..panels * kc * NR];
-        let pack = |panel: usize, out: &mut [f32]| {
+    for start in (0..k).step_by(round) {
+        let depth_here = round.min(k - start);
+        // The round's packed panels, block by `KC` block of depth: block `s` (depth `start + s·KC`) of
+        // panel `p` starts at `(s·KC·panels + p·kc)·NR`, `kc` its depth.
+        let mut panel_slices = Vec::with_capacity(depth_here.div_ceil(KC) * panels);
+        let mut rest = &mut packed.spare_capacity_mut()[..panels * NR * depth_here];
+        for depth in (start..start + depth_here).step_by(KC) {
+            let kc = KC.min(k - depth);
+            let (this, next) = rest.split_at_mut(panels * kc * NR);
+            panel_slices.extend(this.chunks_mut(kc * NR).enumerate().map(|(panel, out)| (depth, panel, out)));
+            rest = next;
+        }
+        let pack = |(depth, panel, out): (usize, usize, &mut [MaybeUninit<f32>])| {
             // The whole `Shared` (which is `Sync`), not its raw-pointer fields, is captured.
             #[allow(clippy::redundant_locals)]
             let shared = shared;
             pack_panel(shared.rhs, depth, panel * NR, NR.min(n - panel * NR), out)
         };
-        if parallel && super::worth_parallel(packed.len()) {
-            packed.par_chunks_mut(kc * NR).enumerate().for_each(|(panel, out)| pack(panel, out));
+        if parallel && super::worth_parallel(panels * NR * depth_here) {
+            panel_slices.into_par_iter().for_each(pack);
         } else {
-            packed.chunks_mut(kc * NR).enumerate().for_each(|(panel, out)| pack(panel, out));
+            panel_slices.into_iter().for_each(pack);
         }
-        let packed = &packed[..];
-        let load = accumulate || depth > 0;
-        // One `MR × NR` block of the result over this depth.
-        let tile = |block: usize, panel: usize| {
+        // SAFETY: `pack_panel` wrote every value of the round's panels, which is all that is read below.
+        let packed = std::slice::from_raw_parts(packed.as_ptr(), panels * NR * depth_here);
+        // One `MR × NR` block of the result over one `KC` block of depth (`sub` of this round).
+        let tile = |block: usize, panel: usize, sub: usize| {
             // The whole `Shared` (which is `Sync`), not its raw-pointer fields, is captured.
             #[allow(clippy::redundant_locals)]
             let shared = shared;
+            let depth = start + sub * KC;
+            let kc = KC.min(k - depth);
             let (row, col) = (block * MR, panel * NR);
             let a = shared.lhs.ptr.offset(row as isize * shared.lhs.row_stride + depth as isize * shared.lhs.col_stride);
-            let b = packed.as_ptr().add(panel * kc * NR);
+            let b = packed.as_ptr().add((sub * KC * panels + panel * kc) * NR);
             let c = shared.dst.add(row * dst_row_stride + col);
+            let load = accumulate || depth > 0;
             let args = (kc, a, shared.lhs.row_stride, shared.lhs.col_stride, b, c, dst_row_stride, NR.min(n - col), load);
             match MR.min(m - row) {
                 12 => kernel::<12>(args),
@@ -103,15 +123,24 @@ pub unsafe fn gemm(
                 _ => kernel::<1>(args),
             }
         };
-        // In parallel over the longer of the two axes: rows for most products, columns for the weight
-        // gradients (few output channels, a long sum over pixels). A task's inner loop keeps one operand's
-        // block in L1 (the rows of `lhs`, or the packed panel) while the other streams.
-        if !parallel || m * n * kc < PARALLEL_MIN_FMAS {
-            (0..row_blocks).for_each(|block| (0..panels).for_each(|panel| tile(block, panel)));
+        let subs = depth_here.div_ceil(KC);
+        // Row blocks `blocks` over the round: a `KC` block of every panel (`KC · n` values) stays in L2 over
+        // the blocks, the `MR` rows of `lhs` in L1 over the panels.
+        let rows = |blocks: std::ops::Range<usize>| {
+            (0..subs).for_each(|sub| blocks.clone().for_each(|block| (0..panels).for_each(|panel| tile(block, panel, sub))))
+        };
+        // In parallel over the longer of the two axes: rows for most products (a few contiguous ranges of
+        // row blocks per thread), columns for the weight gradients (few output channels, a long sum over
+        // pixels), where a packed panel stays in L1 over a `KC` block while the rows of `lhs` stream.
+        if !parallel || m * n * depth_here < PARALLEL_MIN_FMAS {
+            rows(0..row_blocks);
         } else if row_blocks >= panels {
-            (0..row_blocks).into_par_iter().for_each(|block| (0..panels).for_each(|panel| tile(block, panel)));
+            let per_task = row_blocks.div_ceil(2 * rayon::current_num_threads());
+            (0..row_blocks.div_ceil(per_task)).into_par_iter().for_each(|t| rows(t * per_task..((t + 1) * per_task).min(row_blocks)));
         } else {
-            (0..panels).into_par_iter().for_each(|panel| (0..row_blocks).for_each(|block| tile(block, panel)));
+            (0..panels)
+                .into_par_iter()
+                .for_each(|panel| (0..subs).for_each(|sub| (0..row_blocks).for_each(|block| tile(block, panel, sub))));
         }
     }
 }
@@ -131,17 +160,26 @@ unsafe impl Sync for Shared {}
 /// contiguous values, the columns past `cols` zero.
 ///
 /// SAFETY: those entries of `rhs` must be readable; `out` holds `kc · NR` values.
-unsafe fn pack_panel(rhs: StridedMat, depth: usize, col: usize, cols: usize, out: &mut [f32]) {
-    for (p, dst) in out.chunks_exact_mut(NR).enumerate() {
-        let row = rhs.ptr.offset((depth + p) as isize * rhs.row_stride + col as isize * rhs.col_stride);
-        if rhs.col_stride == 1 {
-            dst[..cols].copy_from_slice(std::slice::from_raw_parts(row, cols));
-        } else {
-            for (j, d) in dst[..cols].iter_mut().enumerate() {
-                *d = *row.offset(j as isize * rhs.col_stride);
+unsafe fn pack_panel(rhs: StridedMat, depth: usize, col: usize, cols: usize, out: &mut [MaybeUninit<f32>]) {
+    let kc = out.len() / NR;
+    let from = rhs.ptr.offset(depth as isize * rhs.row_stride + col as isize * rhs.col_stride);
+    let to = out.as_mut_ptr() as *mut f32;
+    if rhs.col_stride == 1 {
+        for p in 0..kc {
+            std::ptr::copy_nonoverlapping(from.offset(p as isize * rhs.row_stride), to.add(p * NR), cols);
+        }
+    } else {
+        for p in 0..kc {
+            let row = from.offset(p as isize * rhs.row_stride);
+            for j in 0..cols {
+                *to.add(p * NR + j) = *row.offset(j as isize * rhs.col_stride);
             }
         }
-        dst[cols..].fill(0.0);
+    }
+    if cols < NR {
+        for p in 0..kc {
+            std::ptr::write_bytes(to.add(p * NR + cols), 0, NR - cols);
+        }
     }
 }
 
