@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # ACT on CPU, maq vs LeRobot/PyTorch side by side in one run. The machine is shared and noisy, so the three
 # implementations run interleaved for several rounds and the table reports the median over rounds of
-# each run's median, and their ratios. Needs the reference venv (.venv-ref with lerobot, see README).
+# each run's median; the ratio of maq to PyTorch is taken per round (the two ran back to back) and the table
+# gives the median and range of those, which a host whose speed drifts by 2x over minutes (seen on a shared
+# EPYC) moves far less than a ratio of medians taken from different rounds. Needs the reference venv
+# (.venv-ref with lerobot, see README).
 #   scripts/bench_act.sh [rounds] [iteration scale]
 # Each run times N iterations after 2 warm-up ones: N = 5 (default inference), 3 (default training step at
 # batch 8, the paper's), 40 (small inference), 8 (small training step), times the scale. Then one ACT
@@ -18,8 +21,9 @@ cargo build --release -q --example bench_act
 bin=target/release/examples/bench_act
 py=.venv-ref/bin/python
 rows=()
-run() { while read -r line; do rows+=("$line"); done < <("$@" 2>/dev/null | grep '^{'); }
-for _ in $(seq "$rounds"); do
+# Each result line with the round it ran in prepended.
+run() { while read -r line; do rows+=("{\"round\": $round, ${line#\{}"); done < <("$@" 2>/dev/null | grep '^{'); }
+for round in $(seq "$rounds"); do
   for spec in "default infer 1 5" "default train 8 3" "small infer 1 40" "small train 8 8"; do
     set -- $spec
     iters=$(( $4 * scale ))
@@ -53,10 +57,19 @@ printf '%s\n' "${rows[@]}" | python3 -c '
 import json, statistics, sys
 rows = [json.loads(l) for l in sys.stdin if l.strip()]
 key = lambda r: (r["config"], r["mode"], r["batch"])
-print("| config | mode | batch | PyTorch ms | maq ACT ms | maq / PyTorch | maq MAQ-ACT ms | MAQ overhead | of which the query provider |")
+rounds = sorted({r["round"] for r in rows})
+def one(k, impl, queries, rnd, value=lambda r: r["median_ms"]):
+    [r] = [r for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == queries and r["round"] == rnd]
+    return value(r)
+def per_round(k, value=lambda r: r["median_ms"]):
+    """maq ACT over PyTorch in each round: (median, min, max)."""
+    ratios = [one(k, "maq", "fixed", n, value) / one(k, "pytorch", "fixed", n, value) for n in rounds]
+    return statistics.median(ratios), min(ratios), max(ratios)
+ratio = lambda m, lo, hi: f"{m:.2f}x ({lo:.2f}-{hi:.2f})"
+print("| config | mode | batch | PyTorch ms | maq ACT ms | maq / PyTorch, per round: median (range) | maq MAQ-ACT ms | MAQ overhead | of which the query provider |")
 print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
 for k in dict.fromkeys(key(r) for r in rows):
-    med = lambda impl, q: statistics.median(r["median_ms"] for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == q)
+    med = lambda impl, q: statistics.median(one(k, impl, q, n) for n in rounds)
     pt, fx, mq = med("pytorch", "fixed"), med("maq", "fixed"), med("maq", "maq")
     # MAQ overhead: the median over rounds of the median per-iteration ratio of each run (MAQ-ACT and ACT
     # alternate in one process, so each ratio compares neighbouring iterations).
@@ -64,14 +77,14 @@ for k in dict.fromkeys(key(r) for r in rows):
     # The router and mixture timed alone (forward, and backward in training) on the encoder memory, as a
     # share of ACT'"'"'s time: the part of the overhead the mixture itself costs.
     provider = statistics.median(r["provider_ms"] for r in rows if key(r) == k and "provider_ms" in r)
-    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x | {mq:.1f} | {100 * (paired - 1):+.1f}% | {100 * provider / fx:.1f}% |")
+    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {ratio(*per_round(k))} | {mq:.1f} | {100 * (paired - 1):+.1f}% | {100 * provider / fx:.1f}% |")
 # Where a training step'"'"'s time goes: each phase'"'"'s median over rounds (ACT, the fixed query, on both sides).
 print()
-print("| config | training step phase | PyTorch ms | maq ACT ms | maq / PyTorch |")
+print("| config | training step phase | PyTorch ms | maq ACT ms | maq / PyTorch, per round: median (range) |")
 print("| --- | --- | --- | --- | --- |")
 for k in dict.fromkeys(key(r) for r in rows if r["mode"] == "train"):
     for phase in ["forward", "backward", "clip", "optimizer"]:
-        med = lambda impl: statistics.median(r["phases_ms"][phase] for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == "fixed")
-        pt, fx = med("pytorch"), med("maq")
-        print(f"| {k[0]} | {phase} | {pt:.1f} | {fx:.1f} | {fx / pt:.2f}x |")
+        value = lambda r: r["phases_ms"][phase]
+        pt, fx = (statistics.median(one(k, impl, "fixed", n, value) for n in rounds) for impl in ["pytorch", "maq"])
+        print(f"| {k[0]} | {phase} | {pt:.1f} | {fx:.1f} | {ratio(*per_round(k, value))} |")
 '

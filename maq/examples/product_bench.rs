@@ -1,6 +1,7 @@
 //! maq's AVX-512 product against gemm's kernels (AVX2 / FMA on x86), one thread, on ACT's product shapes and
 //! a sweep over the row count: the figures behind `maq::nn::cpu::avx512::MIN_ROWS`. The two alternate
-//! seven times per shape; the table has each one's median.
+//! seven times per shape; the table has each one's median. On a CPU without AVX-512F only gemm's column is
+//! filled: what its kernels reach on that CPU.
 //!
 //! `cargo run --release -p maq --example product_bench`
 
@@ -8,9 +9,9 @@
 fn main() {
     use maq::nn::cpu::{avx512, StridedMat};
     use std::time::Instant;
-    if !avx512::available() {
-        println!("this CPU has no AVX-512F: maq's products all run gemm's kernels, nothing to compare");
-        return;
+    let with_avx512 = avx512::available();
+    if !with_avx512 {
+        println!("this CPU has no AVX-512F: maq's products all run gemm's kernels, timed alone");
     }
     // (what, m, n, k, rhs stored transposed): a linear layer's or convolution's weight is read transposed.
     let mut shapes = vec![
@@ -71,15 +72,22 @@ fn main() {
                 StridedMat { ptr: a.as_ptr(), row_stride: ars, col_stride: acs },
                 StridedMat { ptr: b.as_ptr(), row_stride: brs, col_stride: bcs },
             );
-            with_maq.push(time(&mut || unsafe { avx512::gemm((m, n, k), out.as_mut_ptr(), n, false, lhs, rhs, false) }));
+            if with_avx512 {
+                with_maq.push(time(&mut || unsafe { avx512::gemm((m, n, k), out.as_mut_ptr(), n, false, lhs, rhs, false) }));
+            }
         }
         let median = |mut v: Vec<f64>| {
             v.sort_by(f64::total_cmp);
             v[v.len() / 2]
         };
-        let (g, q) = (median(with_gemm), median(with_maq));
         let gflops = |t: f64| 2.0 * (m * n * k) as f64 / t / 1e9;
-        println!("| {what} | {m} × {n} × {k} | {:.1} | {:.1} | {:.2} |", gflops(g), gflops(q), q / g);
+        let g = median(with_gemm);
+        if with_avx512 {
+            let q = median(with_maq);
+            println!("| {what} | {m} × {n} × {k} | {:.1} | {:.1} | {:.2} |", gflops(g), gflops(q), q / g);
+        } else {
+            println!("| {what} | {m} × {n} × {k} | {:.1} | – | – |", gflops(g));
+        }
     }
 }
 
