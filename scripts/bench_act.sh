@@ -59,8 +59,10 @@ rows = [json.loads(l) for l in sys.stdin if l.strip()]
 key = lambda r: (r["config"], r["mode"], r["batch"])
 rounds = sorted({r["round"] for r in rows})
 def one(k, impl, queries, rnd, value=lambda r: r["median_ms"]):
-    [r] = [r for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == queries and r["round"] == rnd]
-    return value(r)
+    found = [r for r in rows if key(r) == k and r["impl"] == impl and r["queries"] == queries and r["round"] == rnd]
+    if len(found) != 1:
+        sys.exit(f"{len(found)} results of {impl} ({queries}) for {k} in round {rnd}: a run failed? raw rows: target/bench_act.jsonl")
+    return value(found[0])
 def per_round(k, value=lambda r: r["median_ms"]):
     """maq ACT over PyTorch in each round: (median, min, max)."""
     ratios = [one(k, "maq", "fixed", n, value) / one(k, "pytorch", "fixed", n, value) for n in rounds]
