@@ -15,7 +15,10 @@
 //! products reads its operands with a row stride (the product packs its right-hand side anyway, and reads
 //! the left-hand one row by row).
 
-use maq::nn::cpu::{axpy, gemm_strided, vec_by_chunks, StridedMat};
+use std::marker::PhantomData;
+use std::mem::MaybeUninit;
+
+use maq::nn::cpu::{axpy, gemm_strided, run_on_widest_lanes, vec_by_chunks, vec_by_chunks_uninit, LaneKernel, Lanes, StridedMat};
 use rayon::prelude::*;
 
 /// One Winograd algorithm: output tiles of `m × m` from input patches of `α × α`, `α = m + 2`.
@@ -24,29 +27,19 @@ pub struct Winograd {
     pub name: &'static str,
     m: usize,
     alpha: usize,
-    /// `Bᵀ`, α × α: the input transform.
-    bt: &'static [f32],
     /// `G`, α × 3: the kernel transform.
     g: &'static [f32],
-    /// `Aᵀ`, m × α: the output transform.
-    at: &'static [f32],
+    /// The input and output transforms (`Bᵀ`, `Aᵀ`), as formulas.
+    formulas: Formulas,
 }
 
-/// F(4×4, 3×3) with interpolation points 0, ±1, ±2, ∞ (Lavin & Gray's matrices). Its rounding error on f32
-/// maps is a few 1e-6 relative to the largest output, far below the 1e-4 parity tolerance (tested against im2col below).
+/// F(4×4, 3×3) with interpolation points 0, ±1, ±2, ∞ (Lavin & Gray's matrices; `Bᵀ` and `Aᵀ` are in the
+/// tests, which check [`F4`]'s formulas against them). Its rounding error on f32 maps is a few 1e-6 relative
+/// to the largest output, far below the 1e-4 parity tolerance (tested against im2col below).
 pub const F4X4_3X3: Winograd = Winograd {
     name: "F(4x4, 3x3)",
     m: 4,
     alpha: 6,
-    #[rustfmt::skip]
-    bt: &[
-        4.0, 0.0, -5.0, 0.0, 1.0, 0.0,
-        0.0, -4.0, -4.0, 1.0, 1.0, 0.0,
-        0.0, 4.0, -4.0, -1.0, 1.0, 0.0,
-        0.0, -2.0, -1.0, 2.0, 1.0, 0.0,
-        0.0, 2.0, -1.0, -2.0, 1.0, 0.0,
-        0.0, 4.0, 0.0, -5.0, 0.0, 1.0,
-    ],
     #[rustfmt::skip]
     g: &[
         1.0 / 4.0, 0.0, 0.0,
@@ -56,13 +49,7 @@ pub const F4X4_3X3: Winograd = Winograd {
         1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0,
         0.0, 0.0, 1.0,
     ],
-    #[rustfmt::skip]
-    at: &[
-        1.0, 1.0, 1.0, 1.0, 1.0, 0.0,
-        0.0, 1.0, -1.0, 2.0, -2.0, 0.0,
-        0.0, 1.0, 1.0, 4.0, 4.0, 0.0,
-        0.0, 1.0, -1.0, 8.0, -8.0, 1.0,
-    ],
+    formulas: Formulas::F4x4,
 };
 
 /// F(2×2, 3×3): 16 products per 4 output pixels (2.25× fewer multiply-adds), for small maps where 4×4
@@ -72,25 +59,378 @@ pub const F2X2_3X3: Winograd = Winograd {
     m: 2,
     alpha: 4,
     #[rustfmt::skip]
-    bt: &[
-        1.0, 0.0, -1.0, 0.0,
-        0.0, 1.0, 1.0, 0.0,
-        0.0, -1.0, 1.0, 0.0,
-        0.0, 1.0, 0.0, -1.0,
-    ],
-    #[rustfmt::skip]
     g: &[
         1.0, 0.0, 0.0,
         0.5, 0.5, 0.5,
         0.5, -0.5, 0.5,
         0.0, 0.0, 1.0,
     ],
-    #[rustfmt::skip]
-    at: &[
-        1.0, 1.0, 1.0, 0.0,
-        0.0, 1.0, -1.0, -1.0,
-    ],
+    formulas: Formulas::F2x2,
 };
+
+/// Which [`TileFormulas`] a [`Winograd`] transforms its tiles with.
+#[derive(Debug, Clone, Copy)]
+enum Formulas {
+    F4x4,
+    F2x2,
+}
+
+/// The 1-D transforms of one tile size, written out with their common terms shared (F(4×4)'s input transform
+/// takes 12 additions and 7 multiplications per 6 vectors, against the 22 nonzero entries of `Bᵀ`). A tile's
+/// 2-D transform applies one to its columns and then to its rows ([`sandwich`]), each on vectors of
+/// adjacent channels held in registers: where the transforms were `axpy` passes over a tile buffer (each
+/// vector loaded and stored once per matrix entry) they took about half of a layer1 convolution's time at
+/// 480×640 (`conv_bench`). Arrays have 6 entries whatever α and m; those past them are unused.
+trait TileFormulas {
+    const M: usize;
+    const ALPHA: usize;
+    /// `Bᵀ d`: α vectors to α.
+    fn input<const L: usize>(d: &[Lanes<L>; 6]) -> [Lanes<L>; 6];
+    /// `Aᵀ v`: α vectors to m.
+    fn output<const L: usize>(v: &[Lanes<L>; 6]) -> [Lanes<L>; 6];
+    /// `A y`, the adjoint of [`Self::output`]: m vectors to α.
+    fn output_adjoint<const L: usize>(y: &[Lanes<L>; 6]) -> [Lanes<L>; 6];
+}
+
+/// F(4×4, 3×3)'s `Bᵀ` and `Aᵀ` ([`F4X4_3X3`]).
+struct F4;
+
+impl TileFormulas for F4 {
+    const M: usize = 4;
+    const ALPHA: usize = 6;
+
+    #[inline(always)]
+    fn input<const L: usize>(d: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        let (even, odd) = (d[4] - d[2] * 4.0, d[3] - d[1] * 4.0);
+        let (even2, odd2) = (d[4] - d[2], (d[3] - d[1]) * 2.0);
+        [d[0] * 4.0 - d[2] * 5.0 + d[4], even + odd, even - odd, even2 + odd2, even2 - odd2, d[1] * 4.0 - d[3] * 5.0 + d[5]]
+    }
+
+    #[inline(always)]
+    fn output<const L: usize>(v: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        let (s12, d12, s34, d34) = (v[1] + v[2], v[1] - v[2], v[3] + v[4], v[3] - v[4]);
+        [v[0] + s12 + s34, d12 + d34 * 2.0, s12 + s34 * 4.0, d12 + d34 * 8.0 + v[5], Lanes::ZERO, Lanes::ZERO]
+    }
+
+    #[inline(always)]
+    fn output_adjoint<const L: usize>(y: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        let (even, odd) = (y[0] + y[2], y[1] + y[3]);
+        let (even4, odd4) = (y[0] + y[2] * 4.0, y[1] * 2.0 + y[3] * 8.0);
+        [y[0], even + odd, even - odd, even4 + odd4, even4 - odd4, y[3]]
+    }
+}
+
+/// F(2×2, 3×3)'s `Bᵀ` and `Aᵀ` ([`F2X2_3X3`]).
+struct F2;
+
+impl TileFormulas for F2 {
+    const M: usize = 2;
+    const ALPHA: usize = 4;
+
+    #[inline(always)]
+    fn input<const L: usize>(d: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        [d[0] - d[2], d[1] + d[2], d[2] - d[1], d[1] - d[3], Lanes::ZERO, Lanes::ZERO]
+    }
+
+    #[inline(always)]
+    fn output<const L: usize>(v: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        [v[0] + v[1] + v[2], v[1] - v[2] - v[3], Lanes::ZERO, Lanes::ZERO, Lanes::ZERO, Lanes::ZERO]
+    }
+
+    #[inline(always)]
+    fn output_adjoint<const L: usize>(y: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        [y[0], y[0] + y[1], y[0] - y[1], -y[1], Lanes::ZERO, Lanes::ZERO]
+    }
+}
+
+/// One of a tile size's 1-D transforms, `N_IN` vectors to `N_OUT`, as a type, so that [`sandwich`] calls
+/// (and inlines) it directly.
+trait Transform1d {
+    const N_IN: usize;
+    const N_OUT: usize;
+    fn apply<const L: usize>(v: &[Lanes<L>; 6]) -> [Lanes<L>; 6];
+}
+
+/// [`TileFormulas::input`].
+struct InputTransform<T>(PhantomData<T>);
+/// [`TileFormulas::output`].
+struct OutputTransform<T>(PhantomData<T>);
+/// [`TileFormulas::output_adjoint`].
+struct AdjointTransform<T>(PhantomData<T>);
+
+impl<T: TileFormulas> Transform1d for InputTransform<T> {
+    const N_IN: usize = T::ALPHA;
+    const N_OUT: usize = T::ALPHA;
+    #[inline(always)]
+    fn apply<const L: usize>(v: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        T::input(v)
+    }
+}
+
+impl<T: TileFormulas> Transform1d for OutputTransform<T> {
+    const N_IN: usize = T::ALPHA;
+    const N_OUT: usize = T::M;
+    #[inline(always)]
+    fn apply<const L: usize>(v: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        T::output(v)
+    }
+}
+
+impl<T: TileFormulas> Transform1d for AdjointTransform<T> {
+    const N_IN: usize = T::M;
+    const N_OUT: usize = T::ALPHA;
+    #[inline(always)]
+    fn apply<const L: usize>(v: &[Lanes<L>; 6]) -> [Lanes<L>; 6] {
+        T::output_adjoint(v)
+    }
+}
+
+/// `P X Pᵀ` for the 1-D transform `P`: `X`'s `N_IN × N_IN` vectors read by `load(row, column)`, the
+/// result's `N_OUT × N_OUT` handed to `store(row, column, value)`; the columns transformed first, then the
+/// rows, through `scratch`, whose entries past `N_IN` in each row must be zero (they are never written, so
+/// one zeroed buffer serves every tile).
+#[inline(always)]
+fn sandwich<P: Transform1d, const L: usize>(
+    scratch: &mut [[Lanes<L>; 6]; 6],
+    load: impl Fn(usize, usize) -> Lanes<L>,
+    mut store: impl FnMut(usize, usize, Lanes<L>),
+) {
+    for j in 0..P::N_IN {
+        let mut column = [Lanes::ZERO; 6];
+        for (k, value) in column.iter_mut().enumerate().take(P::N_IN) {
+            *value = load(k, j);
+        }
+        for (row, value) in scratch.iter_mut().zip(P::apply(&column)).take(P::N_OUT) {
+            row[j] = value;
+        }
+    }
+    for (i, row) in scratch.iter().enumerate().take(P::N_OUT) {
+        for (j, value) in P::apply(row).into_iter().enumerate().take(P::N_OUT) {
+            store(i, j, value);
+        }
+    }
+}
+
+/// The map rows (counted from the batch's first, `image · h + y`) and columns of the `side × side` pixels
+/// of tile `(ty, tx)` of an `m × m` tiling of an `h × w` map, `shift` pixels up and left (1: the padded
+/// input patch, 0: the output tile); `None` outside the map.
+#[inline(always)]
+fn tile_pixels(
+    (image, ty, tx): (usize, usize, usize),
+    (h, w): (usize, usize),
+    (m, side, shift): (usize, usize, usize),
+) -> ([Option<usize>; 6], [Option<usize>; 6]) {
+    let (mut ys, mut xs) = ([None; 6], [None; 6]);
+    for k in 0..side {
+        ys[k] = (ty * m + k).checked_sub(shift).filter(|&y| y < h).map(|y| image * h + y);
+        xs[k] = (tx * m + k).checked_sub(shift).filter(|&x| x < w);
+    }
+    (ys, xs)
+}
+
+/// Where a row of tiles lies: the map's `(b, h, w, channels)`, its image and tile row.
+#[derive(Clone, Copy)]
+struct TileRow {
+    dims: (usize, usize, usize, usize),
+    image: usize,
+    tile_row: usize,
+}
+
+/// `Bᵀ d B` of one row of tiles into `dst` (the row's `[tile][α²][c]` values), for [`transform_input`].
+struct InputRow<'a, T> {
+    x: &'a [f32],
+    at: TileRow,
+    dst: &'a mut [MaybeUninit<f32>],
+    formulas: PhantomData<T>,
+}
+
+impl<T: TileFormulas> LaneKernel for InputRow<'_, T> {
+    #[inline(always)]
+    fn run<const L: usize>(&mut self) {
+        let TileRow { dims: (_, h, w, c), image, tile_row } = self.at;
+        let (a, x) = (T::ALPHA, self.x);
+        let (mut scratch, mut scratch_1) = ([[Lanes::<L>::ZERO; 6]; 6], [[Lanes::<1>::ZERO; 6]; 6]);
+        for (tx, tile) in self.dst.chunks_exact_mut(a * a * c).enumerate() {
+            let (ys, xs) = tile_pixels((image, tile_row, tx), (h, w), (T::M, a, 1));
+            let at = |k: usize, j: usize| Some((ys[k]? * w + xs[j]?) * c);
+            // Blocks of L channels, then any left over one at a time.
+            let bulk = c - c % L;
+            for cb in (0..bulk).step_by(L) {
+                input_tile::<T, L>(&mut scratch, x, &at, c, cb, tile);
+            }
+            for cb in bulk..c {
+                input_tile::<T, 1>(&mut scratch_1, x, &at, c, cb, tile);
+            }
+        }
+    }
+}
+
+/// One tile's channels `cb..cb + L` for [`InputRow`]; `at(k, j)`: where the patch's pixel `(k, j)` starts
+/// in `x` (`None` in the padding).
+#[inline(always)]
+fn input_tile<T: TileFormulas, const L: usize>(
+    scratch: &mut [[Lanes<L>; 6]; 6],
+    x: &[f32],
+    at: &impl Fn(usize, usize) -> Option<usize>,
+    c: usize,
+    cb: usize,
+    tile: &mut [MaybeUninit<f32>],
+) {
+    let a = T::ALPHA;
+    sandwich::<InputTransform<T>, L>(
+        scratch,
+        |k, j| at(k, j).map_or(Lanes::ZERO, |at| Lanes::load(x, at + cb)),
+        |i, j, value| value.write(tile, (i * a + j) * c + cb),
+    );
+}
+
+/// `Aᵀ M A` of one row of tiles into `rows` (the output map's rows that the tile row covers), for
+/// [`transform_output`]; tile pixels beyond the map are dropped.
+struct OutputRows<'a, T> {
+    mt: &'a [f32],
+    at: TileRow,
+    rows: &'a mut [MaybeUninit<f32>],
+    formulas: PhantomData<T>,
+}
+
+impl<T: TileFormulas> LaneKernel for OutputRows<'_, T> {
+    #[inline(always)]
+    fn run<const L: usize>(&mut self) {
+        let TileRow { dims: (_, h, w, n), image, tile_row } = self.at;
+        let (a, m) = (T::ALPHA, T::M);
+        let (th, tw) = (h.div_ceil(m), w.div_ceil(m));
+        let (block, rows_here) = (a * a * n, self.rows.len() / (w * n));
+        let (mut scratch, mut scratch_1) = ([[Lanes::<L>::ZERO; 6]; 6], [[Lanes::<1>::ZERO; 6]; 6]);
+        for tx in 0..tw {
+            let src = &self.mt[((image * th + tile_row) * tw + tx) * block..][..block];
+            // The tile's pixels within `rows` (this tile row's part of the map).
+            let (ys, xs) = tile_pixels((0, 0, tx), (rows_here, w), (m, m, 0));
+            let at = |p: usize, q: usize| Some((ys[p]? * w + xs[q]?) * n);
+            let bulk = n - n % L;
+            for cb in (0..bulk).step_by(L) {
+                output_tile::<T, L>(&mut scratch, src, &at, n, cb, self.rows);
+            }
+            for cb in bulk..n {
+                output_tile::<T, 1>(&mut scratch_1, src, &at, n, cb, self.rows);
+            }
+        }
+    }
+}
+
+/// One tile's channels `cb..cb + L` for [`OutputRows`]; `at(p, q)`: where the tile's pixel `(p, q)` starts
+/// in `rows` (`None` beyond the map).
+#[inline(always)]
+fn output_tile<T: TileFormulas, const L: usize>(
+    scratch: &mut [[Lanes<L>; 6]; 6],
+    src: &[f32],
+    at: &impl Fn(usize, usize) -> Option<usize>,
+    n: usize,
+    cb: usize,
+    rows: &mut [MaybeUninit<f32>],
+) {
+    let a = T::ALPHA;
+    sandwich::<OutputTransform<T>, L>(
+        scratch,
+        |i, j| Lanes::load(src, (i * a + j) * n + cb),
+        |p, q, value| {
+            if let Some(at) = at(p, q) {
+                value.write(rows, at + cb)
+            }
+        },
+    );
+}
+
+/// `A dY Aᵀ` of one row of tiles into `dst` (`[tile][α²][n]`), for [`output_adjoint`]; zero for pixels
+/// beyond the map.
+struct AdjointRow<'a, T> {
+    dy: &'a [f32],
+    at: TileRow,
+    dst: &'a mut [MaybeUninit<f32>],
+    formulas: PhantomData<T>,
+}
+
+impl<T: TileFormulas> LaneKernel for AdjointRow<'_, T> {
+    #[inline(always)]
+    fn run<const L: usize>(&mut self) {
+        let TileRow { dims: (_, h, w, n), image, tile_row } = self.at;
+        let (a, m, dy) = (T::ALPHA, T::M, self.dy);
+        let (mut scratch, mut scratch_1) = ([[Lanes::<L>::ZERO; 6]; 6], [[Lanes::<1>::ZERO; 6]; 6]);
+        for (tx, tile) in self.dst.chunks_exact_mut(a * a * n).enumerate() {
+            let (ys, xs) = tile_pixels((image, tile_row, tx), (h, w), (m, m, 0));
+            let at = |p: usize, q: usize| Some((ys[p]? * w + xs[q]?) * n);
+            let bulk = n - n % L;
+            for cb in (0..bulk).step_by(L) {
+                adjoint_tile::<T, L>(&mut scratch, dy, &at, n, cb, tile);
+            }
+            for cb in bulk..n {
+                adjoint_tile::<T, 1>(&mut scratch_1, dy, &at, n, cb, tile);
+            }
+        }
+    }
+}
+
+/// One tile's channels `cb..cb + L` for [`AdjointRow`]; `at(p, q)`: where the tile's pixel `(p, q)` starts in
+/// `dy` (`None` beyond the map).
+#[inline(always)]
+fn adjoint_tile<T: TileFormulas, const L: usize>(
+    scratch: &mut [[Lanes<L>; 6]; 6],
+    dy: &[f32],
+    at: &impl Fn(usize, usize) -> Option<usize>,
+    n: usize,
+    cb: usize,
+    tile: &mut [MaybeUninit<f32>],
+) {
+    let a = T::ALPHA;
+    sandwich::<AdjointTransform<T>, L>(
+        scratch,
+        |p, q| at(p, q).map_or(Lanes::ZERO, |at| Lanes::load(dy, at + cb)),
+        |i, j, value| value.write(tile, (i * a + j) * n + cb),
+    );
+}
+
+/// `Bᵀ d B` of every tile's α×α input patch (zero outside the map: padding 1): `[tile][α²][c]`, tiles in
+/// `(b, tile row, tile column)` order.
+fn transform_input<T: TileFormulas>(x: &[f32], dims: (usize, usize, usize, usize)) -> Vec<f32> {
+    let (b, h, w, c) = dims;
+    let (th, tw) = (h.div_ceil(T::M), w.div_ceil(T::M));
+    let block = T::ALPHA * T::ALPHA * c;
+    // SAFETY: each chunk is one row of tiles, all of whose values (every point of every tile, every
+    // channel) `InputRow` writes.
+    unsafe {
+        vec_by_chunks_uninit(b * th * tw * block, tw * block, |row, dst| {
+            let at = TileRow { dims, image: row / th, tile_row: row % th };
+            run_on_widest_lanes(&mut InputRow::<T> { x, at, dst, formulas: PhantomData })
+        })
+    }
+}
+
+/// `Aᵀ M A` of every tile into the `(b, h, w, n)` output (tile pixels beyond the map dropped).
+fn transform_output<T: TileFormulas>(mt: &[f32], dims: (usize, usize, usize, usize)) -> Vec<f32> {
+    let (b, h, w, n) = dims;
+    // SAFETY: each chunk is one image, cut into the rows of pixels of each row of tiles; `OutputRows` writes
+    // every pixel of those (the tiles cover the map) and every channel.
+    unsafe {
+        vec_by_chunks_uninit(b * h * w * n, h * w * n, |image, map| {
+            map.par_chunks_mut(T::M * w * n).enumerate().for_each(|(tile_row, rows)| {
+                run_on_widest_lanes(&mut OutputRows::<T> { mt, at: TileRow { dims, image, tile_row }, rows, formulas: PhantomData })
+            });
+        })
+    }
+}
+
+/// The adjoint of [`transform_output`]: `dM = A dY Aᵀ` per tile (zero for pixels beyond the map).
+fn output_adjoint<T: TileFormulas>(dy: &[f32], dims: (usize, usize, usize, usize)) -> Vec<f32> {
+    let (b, h, w, n) = dims;
+    let (th, tw) = (h.div_ceil(T::M), w.div_ceil(T::M));
+    let block = T::ALPHA * T::ALPHA * n;
+    // SAFETY: as in `transform_input`: `AdjointRow` writes all of its row of tiles, zeros included.
+    unsafe {
+        vec_by_chunks_uninit(b * th * tw * block, tw * block, |row, dst| {
+            let at = TileRow { dims, image: row / th, tile_row: row % th };
+            run_on_widest_lanes(&mut AdjointRow::<T> { dy, at, dst, formulas: PhantomData })
+        })
+    }
+}
 
 /// A raw pointer shared by the α² products, which write disjoint entries of one buffer.
 #[derive(Clone, Copy)]
@@ -168,45 +508,28 @@ impl Winograd {
         (h.div_ceil(self.m), w.div_ceil(self.m))
     }
 
-    /// `Bᵀ d B` of every tile's α×α input patch (zero outside the map: padding 1): `[tile][α²][c]`, tiles in
-    /// `(b, tile row, tile column)` order.
-    fn transform_input(&self, x: &[f32], (b, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
-        let (a, m, bt) = (self.alpha, self.m, self.bt);
-        let (th, tw) = self.grid(h, w);
-        let block = self.points() * c;
-        vec_by_chunks(b * th * tw * block, tw * block, |row, dst| {
-            let (bi, ty) = (row / th, row % th);
-            // tmp[i][j] = Σ_k Bᵀ[i][k] d[k][j], over channels.
-            let mut tmp = vec![0f32; block];
-            for (tx, tile) in dst.chunks_exact_mut(block).enumerate() {
-                tmp.fill(0.0);
-                for k in 0..a {
-                    let Some(iy) = (ty * m + k).checked_sub(1).filter(|&y| y < h) else { continue };
-                    for j in 0..a {
-                        let Some(ix) = (tx * m + j).checked_sub(1).filter(|&x| x < w) else { continue };
-                        let src = &x[((bi * h + iy) * w + ix) * c..][..c];
-                        for i in 0..a {
-                            let coef = bt[i * a + k];
-                            if coef != 0.0 {
-                                axpy(&mut tmp[(i * a + j) * c..][..c], coef, src);
-                            }
-                        }
-                    }
-                }
-                // tile[i][jj] = Σ_j tmp[i][j] Bᵀ[jj][j].
-                for i in 0..a {
-                    for jj in 0..a {
-                        let d = &mut tile[(i * a + jj) * c..][..c];
-                        for j in 0..a {
-                            let coef = bt[jj * a + j];
-                            if coef != 0.0 {
-                                axpy(d, coef, &tmp[(i * a + j) * c..][..c]);
-                            }
-                        }
-                    }
-                }
-            }
-        })
+    /// [`transform_input`] with this algorithm's formulas.
+    fn transform_input(&self, x: &[f32], dims: (usize, usize, usize, usize)) -> Vec<f32> {
+        match self.formulas {
+            Formulas::F4x4 => transform_input::<F4>(x, dims),
+            Formulas::F2x2 => transform_input::<F2>(x, dims),
+        }
+    }
+
+    /// [`transform_output`] with this algorithm's formulas.
+    fn transform_output(&self, mt: &[f32], dims: (usize, usize, usize, usize)) -> Vec<f32> {
+        match self.formulas {
+            Formulas::F4x4 => transform_output::<F4>(mt, dims),
+            Formulas::F2x2 => transform_output::<F2>(mt, dims),
+        }
+    }
+
+    /// [`output_adjoint`] with this algorithm's formulas.
+    fn output_adjoint(&self, dy: &[f32], dims: (usize, usize, usize, usize)) -> Vec<f32> {
+        match self.formulas {
+            Formulas::F4x4 => output_adjoint::<F4>(dy, dims),
+            Formulas::F2x2 => output_adjoint::<F2>(dy, dims),
+        }
     }
 
     /// `G g Gᵀ` of every kernel of the contiguous `(cout, cin, 3, 3)` weight, as `[out][α²][in]`. With
@@ -263,83 +586,6 @@ impl Winograd {
             // rhs (k = in, n = out) is U as stored, read transposed.
             (u, Strided { point_offset: n_in, row: 1, col: p * n_in }),
         )
-    }
-
-    /// `Aᵀ M A` of every tile into the `(b, h, w, n)` output (tile pixels beyond the map dropped).
-    fn transform_output(&self, mt: &[f32], (b, h, w, n): (usize, usize, usize, usize)) -> Vec<f32> {
-        let (a, m, at) = (self.alpha, self.m, self.at);
-        let (th, tw) = self.grid(h, w);
-        let block = self.points() * n;
-        vec_by_chunks(b * h * w * n, h * w * n, |bi, image| {
-            image.par_chunks_mut(m * w * n).enumerate().for_each(|(ty, rows)| {
-                let rows_here = rows.len() / (w * n);
-                // tmp[p][j] = Σ_i Aᵀ[p][i] M[i][j].
-                let mut tmp = vec![0f32; m * a * n];
-                for tx in 0..tw {
-                    let src = &mt[((bi * th + ty) * tw + tx) * block..][..block];
-                    tmp.fill(0.0);
-                    for p in 0..m {
-                        for i in 0..a {
-                            let coef = at[p * a + i];
-                            if coef != 0.0 {
-                                for j in 0..a {
-                                    axpy(&mut tmp[(p * a + j) * n..][..n], coef, &src[(i * a + j) * n..][..n]);
-                                }
-                            }
-                        }
-                    }
-                    // y[p][q] = Σ_j tmp[p][j] Aᵀ[q][j].
-                    for p in 0..rows_here {
-                        for q in 0..m.min(w - tx * m) {
-                            let d = &mut rows[(p * w + tx * m + q) * n..][..n];
-                            for j in 0..a {
-                                let coef = at[q * a + j];
-                                if coef != 0.0 {
-                                    axpy(d, coef, &tmp[(p * a + j) * n..][..n]);
-                                }
-                            }
-                        }
-                    }
-                }
-            });
-        })
-    }
-
-    /// The adjoint of [`Self::transform_output`]: `dM = A dY Aᵀ` per tile (zero for pixels beyond the map).
-    fn output_adjoint(&self, dy: &[f32], (b, h, w, n): (usize, usize, usize, usize)) -> Vec<f32> {
-        let (a, m, at) = (self.alpha, self.m, self.at);
-        let (th, tw) = self.grid(h, w);
-        let block = self.points() * n;
-        vec_by_chunks(b * th * tw * block, tw * block, |row, dst| {
-            let (bi, ty) = (row / th, row % th);
-            // tmp[p][j] = Σ_q dY[p][q] Aᵀ[q][j].
-            let mut tmp = vec![0f32; m * a * n];
-            for (tx, tile) in dst.chunks_exact_mut(block).enumerate() {
-                tmp.fill(0.0);
-                for p in 0..m.min(h - ty * m) {
-                    for q in 0..m.min(w - tx * m) {
-                        let src = &dy[((bi * h + ty * m + p) * w + tx * m + q) * n..][..n];
-                        for j in 0..a {
-                            let coef = at[q * a + j];
-                            if coef != 0.0 {
-                                axpy(&mut tmp[(p * a + j) * n..][..n], coef, src);
-                            }
-                        }
-                    }
-                }
-                // dM[i][j] = Σ_p Aᵀ[p][i] tmp[p][j].
-                for i in 0..a {
-                    for p in 0..m {
-                        let coef = at[p * a + i];
-                        if coef != 0.0 {
-                            for j in 0..a {
-                                axpy(&mut tile[(i * a + j) * n..][..n], coef, &tmp[(p * a + j) * n..][..n]);
-                            }
-                        }
-                    }
-                }
-            }
-        })
     }
 
     /// The weight gradient from the transformed output gradient `dM` (`[tile][α²][cout]`) and input `V`
@@ -503,6 +749,96 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// Lavin & Gray's `Bᵀ` and `Aᵀ`, row-major: what the formulas of [`F4`] and [`F2`] compute.
+    #[rustfmt::skip]
+    const F4_BT: [[f32; 6]; 6] = [
+        [4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
+        [0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
+        [0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
+        [0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
+        [0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
+        [0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
+    ];
+    #[rustfmt::skip]
+    const F4_AT: [[f32; 6]; 4] = [
+        [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+        [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+        [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+        [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+    ];
+    #[rustfmt::skip]
+    const F2_BT: [[f32; 4]; 4] = [
+        [1.0, 0.0, -1.0, 0.0],
+        [0.0, 1.0, 1.0, 0.0],
+        [0.0, -1.0, 1.0, 0.0],
+        [0.0, 1.0, 0.0, -1.0],
+    ];
+    #[rustfmt::skip]
+    const F2_AT: [[f32; 4]; 2] = [
+        [1.0, 1.0, 1.0, 0.0],
+        [0.0, 1.0, -1.0, -1.0],
+    ];
+
+    /// The `(n_out, n_in)` matrix of a 1-D transform, column by column from unit vectors.
+    fn matrix_of(transform: fn(&[Lanes<1>; 6]) -> [Lanes<1>; 6], n_in: usize, n_out: usize) -> Vec<Vec<f32>> {
+        let columns: Vec<[Lanes<1>; 6]> =
+            (0..n_in).map(|k| transform(&std::array::from_fn(|i| Lanes([if i == k { 1.0 } else { 0.0 }])))).collect();
+        (0..n_out).map(|i| columns.iter().map(|column| column[i].0[0]).collect()).collect()
+    }
+
+    fn check_formulas<T: TileFormulas, const A: usize, const M: usize>(winograd: &Winograd, bt: &[[f32; A]; A], at: &[[f32; A]; M]) {
+        assert_eq!((T::ALPHA, T::M), (winograd.alpha, winograd.m), "{}", winograd.name);
+        assert_eq!((A, M), (winograd.alpha, winograd.m), "{}", winograd.name);
+        let rows = |matrix: &[[f32; A]]| matrix.iter().map(|row| row.to_vec()).collect::<Vec<_>>();
+        assert_eq!(matrix_of(T::input::<1>, A, A), rows(bt), "{}: Bᵀ", winograd.name);
+        assert_eq!(matrix_of(T::output::<1>, A, M), rows(at), "{}: Aᵀ", winograd.name);
+        let a_matrix: Vec<Vec<f32>> = (0..A).map(|j| (0..M).map(|q| at[q][j]).collect()).collect();
+        assert_eq!(matrix_of(T::output_adjoint::<1>, M, A), a_matrix, "{}: A", winograd.name);
+    }
+
+    #[test]
+    fn tile_formulas_compute_lavin_and_grays_matrices() {
+        check_formulas::<F4, 6, 4>(&F4X4_3X3, &F4_BT, &F4_AT);
+        check_formulas::<F2, 4, 2>(&F2X2_3X3, &F2_BT, &F2_AT);
+    }
+
+    /// Every vector width gives the same values, bit for bit (19 channels: whole blocks and a remainder for
+    /// each width), for the three tile transforms: the same arithmetic per channel whatever the CPU. And each
+    /// writes every value of its buffer, as `vec_by_chunks_uninit` requires (edge tiles included: 7 × 10 maps).
+    #[test]
+    fn tile_transforms_agree_across_vector_widths() {
+        fn run_with(mut kernel: impl LaneKernel, lanes: usize) {
+            match lanes {
+                1 => kernel.run::<1>(),
+                4 => kernel.run::<4>(),
+                8 => kernel.run::<8>(),
+                _ => kernel.run::<16>(),
+            }
+        }
+        // NaN where a kernel failed to write (which `vec_by_chunks_uninit` relies on).
+        let widths = |len: usize, run: &dyn Fn(&mut [MaybeUninit<f32>], usize)| {
+            [1, 4, 8, 16].map(|lanes| {
+                let mut out = vec![MaybeUninit::new(f32::NAN); len];
+                run(&mut out, lanes);
+                // SAFETY: every value was initialized (NaN) above.
+                out.into_iter().map(|v| unsafe { v.assume_init() }).collect::<Vec<f32>>()
+            })
+        };
+        let dims @ (_, h, w, c) = (2, 7, 10, 19);
+        let (x, tw, at) = (random(2 * h * w * c, 4), w.div_ceil(4), TileRow { dims, image: 1, tile_row: 1 });
+        let block = 36 * c;
+        let inputs = widths(tw * block, &|dst, lanes| run_with(InputRow::<F4> { x: &x, at, dst, formulas: PhantomData }, lanes));
+        let mt = random(2 * h.div_ceil(4) * tw * block, 5);
+        let outputs = widths(4 * w * c, &|rows, lanes| run_with(OutputRows::<F4> { mt: &mt, at, rows, formulas: PhantomData }, lanes));
+        let adjoints = widths(tw * block, &|dst, lanes| run_with(AdjointRow::<F4> { dy: &x, at, dst, formulas: PhantomData }, lanes));
+        for (name, results) in [("input", inputs), ("output", outputs), ("output adjoint", adjoints)] {
+            assert!(results[0].iter().all(|v| v.is_finite()), "{name}: values left unwritten");
+            for (width, result) in [4, 8, 16].iter().zip(&results[1..]) {
+                assert!(result == &results[0], "{name}: {width} lanes differ from one");
             }
         }
     }

@@ -37,20 +37,31 @@ pub fn for_each_chunk_mut(out: &mut [f32], chunk_len: usize, f: impl Fn(usize, &
 /// zeroing the whole buffer first (`vec![0.0; len]`) is a memset on the calling thread while the other
 /// cores wait, ~1 % of an ACT training step's samples at 480×640 before this.
 pub fn vec_by_chunks(len: usize, chunk_len: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) -> Vec<f32> {
-    let mut out = Vec::with_capacity(len);
     let write = |i: usize, chunk: &mut [MaybeUninit<f32>]| {
         chunk.fill(MaybeUninit::new(0.0));
         // SAFETY: every element was initialized on the line above, and `MaybeUninit<f32>` has `f32`'s layout.
         f(i, unsafe { &mut *(chunk as *mut [MaybeUninit<f32>] as *mut [f32]) })
     };
+    // SAFETY: `write` initializes every value of its chunk.
+    unsafe { vec_by_chunks_uninit(len, chunk_len, write) }
+}
+
+/// [`vec_by_chunks`] for a kernel that writes every value of its chunk, which then reaches `f` as it was
+/// allocated: zero-filling it first is a whole extra write pass over the buffer (memset took 22 % of the samples
+/// of a benchmark of the Winograd map transforms at ResNet18's 480×640 layer shapes, perf).
+///
+/// # Safety
+/// `f(i, chunk)` must write every value of `chunk`.
+pub unsafe fn vec_by_chunks_uninit(len: usize, chunk_len: usize, f: impl Fn(usize, &mut [MaybeUninit<f32>]) + Sync + Send) -> Vec<f32> {
+    let mut out = Vec::with_capacity(len);
     let spare = &mut out.spare_capacity_mut()[..len];
     let chunk_len = chunk_len.max(1);
     if worth_parallel(len) {
-        spare.par_chunks_mut(chunk_len).enumerate().for_each(|(i, c)| write(i, c));
+        spare.par_chunks_mut(chunk_len).enumerate().for_each(|(i, c)| f(i, c));
     } else {
-        spare.chunks_mut(chunk_len).enumerate().for_each(|(i, c)| write(i, c));
+        spare.chunks_mut(chunk_len).enumerate().for_each(|(i, c)| f(i, c));
     }
-    // SAFETY: the chunks cover the first `len` values, and `write` initialized each of them.
+    // SAFETY: the chunks cover the first `len` values, and the caller's `f` wrote each of them.
     unsafe { out.set_len(len) };
     out
 }
@@ -141,7 +152,8 @@ pub fn avx512_enabled() -> bool {
 
 /// `dst += a · src`, element by element, on the widest vectors the CPU has (AVX-512F: 16 lanes, AVX2: 8;
 /// the build itself targets baseline x86-64, 4 lanes). The same multiplications and additions in every
-/// case (no fused multiply-add), so the same results on every CPU. The Winograd transforms are made of it.
+/// case (no fused multiply-add), so the same results on every CPU. The Winograd kernel transforms are made
+/// of it.
 pub fn axpy(dst: &mut [f32], a: f32, src: &[f32]) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -174,6 +186,124 @@ unsafe fn axpy_avx512(dst: &mut [f32], a: f32, src: &[f32]) {
 #[target_feature(enable = "avx2")]
 unsafe fn axpy_avx2(dst: &mut [f32], a: f32, src: &[f32]) {
     axpy_baseline(dst, a, src)
+}
+
+/// `L` adjacent f32 values handled as one vector: a pixel's or a Winograd point's values for `L` adjacent
+/// channels. Its operations are element-wise loops that compile to one vector instruction each inside a
+/// [`LaneKernel`] run by [`run_on_widest_lanes`] with `L` at the CPU's vector width; like [`axpy`], plain
+/// multiplications and additions (no fused multiply-add), so every width gives the same values.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lanes<const L: usize>(pub [f32; L]);
+
+impl<const L: usize> Lanes<L> {
+    pub const ZERO: Self = Self([0.0; L]);
+
+    /// The `L` values of `src` from `at`.
+    #[inline(always)]
+    pub fn load(src: &[f32], at: usize) -> Self {
+        Self(src[at..at + L].try_into().expect("L values"))
+    }
+
+    /// Writes the `L` values to `dst` from `at`.
+    #[inline(always)]
+    pub fn store(self, dst: &mut [f32], at: usize) {
+        dst[at..at + L].copy_from_slice(&self.0);
+    }
+
+    /// [`Self::store`] into a buffer being initialized ([`vec_by_chunks_uninit`]).
+    #[inline(always)]
+    pub fn write(self, dst: &mut [MaybeUninit<f32>], at: usize) {
+        for (d, v) in dst[at..at + L].iter_mut().zip(self.0) {
+            d.write(v);
+        }
+    }
+
+    /// `f` applied lane by lane. Plain loops here: `array::from_fn`'s closures were left uninlined (and
+    /// scalar) inside the transforms.
+    #[inline(always)]
+    fn map(mut self, f: impl Fn(f32) -> f32) -> Self {
+        for a in self.0.iter_mut() {
+            *a = f(*a);
+        }
+        self
+    }
+
+    /// `f` applied to the lanes of `self` and `rhs` pairwise.
+    #[inline(always)]
+    fn zip_with(mut self, rhs: Self, f: impl Fn(f32, f32) -> f32) -> Self {
+        for (a, b) in self.0.iter_mut().zip(rhs.0) {
+            *a = f(*a, b);
+        }
+        self
+    }
+}
+
+impl<const L: usize> std::ops::Add for Lanes<L> {
+    type Output = Self;
+    #[inline(always)]
+    fn add(self, rhs: Self) -> Self {
+        self.zip_with(rhs, |a, b| a + b)
+    }
+}
+
+impl<const L: usize> std::ops::Sub for Lanes<L> {
+    type Output = Self;
+    #[inline(always)]
+    fn sub(self, rhs: Self) -> Self {
+        self.zip_with(rhs, |a, b| a - b)
+    }
+}
+
+impl<const L: usize> std::ops::Neg for Lanes<L> {
+    type Output = Self;
+    #[inline(always)]
+    fn neg(self) -> Self {
+        self.map(|a| -a)
+    }
+}
+
+impl<const L: usize> std::ops::Mul<f32> for Lanes<L> {
+    type Output = Self;
+    #[inline(always)]
+    fn mul(self, rhs: f32) -> Self {
+        self.map(|a| a * rhs)
+    }
+}
+
+/// Work written once for vectors of any width `L` ([`Lanes`]), which [`run_on_widest_lanes`] compiles for
+/// each vector extension and runs with the CPU's. Mark `run` (and what it calls) `#[inline(always)]`: the
+/// extension applies to the code inlined into the dispatching function only.
+pub trait LaneKernel {
+    fn run<const L: usize>(&mut self);
+}
+
+/// `kernel.run::<L>()` with AVX-512F and 16 lanes where [`avx512_enabled`], AVX2 and 8 lanes where the CPU
+/// has AVX2, else baseline x86-64 (SSE2) and 4 lanes.
+pub fn run_on_widest_lanes(kernel: &mut impl LaneKernel) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if avx512_enabled() {
+            // SAFETY: the CPU has AVX-512F.
+            return unsafe { run_avx512(kernel) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { run_avx2(kernel) };
+        }
+    }
+    kernel.run::<4>()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn run_avx512(kernel: &mut impl LaneKernel) {
+    kernel.run::<16>()
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn run_avx2(kernel: &mut impl LaneKernel) {
+    kernel.run::<8>()
 }
 
 /// The `(m, n)` product `lhs (m, k) · rhs (k, n)` written to, or (`accumulate`) added to, `dst`, whose rows
