@@ -6,8 +6,10 @@
 # EPYC) moves far less than a ratio of medians taken from different rounds. Needs the reference venv
 # (.venv-ref with lerobot, see README).
 #   scripts/bench_act.sh [rounds] [iteration scale]
-# Each run times N iterations after 2 warm-up ones: N = 5 (default inference), 3 (default training step at
-# batch 8, the paper's), 40 (small inference), 8 (small training step), times the scale. Then one ACT
+# Each run times N iterations after 2 warm-up ones: N = 10 (default inference), 3 (default training step at
+# batch 8, the paper's), 40 (small inference), 16 (small training step), times the scale. (The MAQ overhead
+# is the median of pair ratios within a run; with 4 pairs, a burst of load on the host once read +21 % for
+# a small training step that 8 pairs put at -0.1 to +3 %.) Then one ACT
 # training run per implementation at the default geometry, batch 8, alone in its process, for the peak RSS.
 # Prints the CPU, its vector features and both sides' thread counts beside the tables, and the training
 # steps' phases (forward, backward, clipping, AdamW) side by side.
@@ -24,7 +26,7 @@ rows=()
 # Each result line with the round it ran in prepended.
 run() { while read -r line; do rows+=("{\"round\": $round, ${line#\{}"); done < <("$@" 2>/dev/null | grep '^{'); }
 for round in $(seq "$rounds"); do
-  for spec in "default infer 1 5" "default train 8 3" "small infer 1 40" "small train 8 8"; do
+  for spec in "default infer 1 10" "default train 8 3" "small infer 1 40" "small train 8 16"; do
     set -- $spec
     iters=$(( $4 * scale ))
     run $py scripts/bench_act_torch.py "$1" "$2" "$iters" "$3"
