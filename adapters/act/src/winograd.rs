@@ -78,9 +78,10 @@ enum Formulas {
 /// The 1-D transforms of one tile size, written out with their common terms shared (F(4×4)'s input transform
 /// takes 12 additions and 7 multiplications per 6 vectors, against the 22 nonzero entries of `Bᵀ`). A tile's
 /// 2-D transform applies one to its columns and then to its rows ([`sandwich`]), each on vectors of
-/// adjacent channels held in registers: where the transforms were `axpy` passes over a tile buffer (each
-/// vector loaded and stored once per matrix entry) they took about half of a layer1 convolution's time at
-/// 480×640 (`conv_bench`). Arrays have 6 entries whatever α and m; those past them are unused.
+/// adjacent channels held in registers. As `axpy` passes over a tile buffer (each vector loaded and stored
+/// once per matrix entry) the input and output transforms took 8.1 ms of a 15–27 ms layer1 convolution at
+/// 480×640 on a Zen 1 EPYC, 4.3 ms now (README). Arrays have 6 entries whatever α and m; those past them are
+/// unused.
 trait TileFormulas {
     const M: usize;
     const ALPHA: usize;
