@@ -237,50 +237,55 @@ struct TileRow {
     tile_row: usize,
 }
 
-/// `Bᵀ d B` of one row of tiles into `dst` (the row's `[tile][α²][c]` values), for [`transform_input`].
-struct InputRow<'a, T> {
-    x: &'a [f32],
+/// Map pixels transformed into tiles, one row of tiles into `dst` (`[tile][α²][channels]`): `Bᵀ d B` of the
+/// padded input patches (`P` = [`InputTransform`], `shift` 1) for [`transform_input`], or `A dY Aᵀ` of the
+/// output tiles (`P` = [`AdjointTransform`], `shift` 0) for [`output_adjoint`]; zero outside the map. `m`:
+/// the output tile's side.
+struct MapToTiles<'a, P> {
+    map: &'a [f32],
     at: TileRow,
+    m: usize,
+    shift: usize,
     dst: &'a mut [MaybeUninit<f32>],
-    formulas: PhantomData<T>,
+    transform: PhantomData<P>,
 }
 
-impl<T: TileFormulas> LaneKernel for InputRow<'_, T> {
+impl<P: Transform1d> LaneKernel for MapToTiles<'_, P> {
     #[inline(always)]
     fn run<const L: usize>(&mut self) {
         let TileRow { dims: (_, h, w, c), image, tile_row } = self.at;
-        let (a, x) = (T::ALPHA, self.x);
+        let (a, map) = (P::N_OUT, self.map);
         let (mut scratch, mut scratch_1) = ([[Lanes::<L>::ZERO; 6]; 6], [[Lanes::<1>::ZERO; 6]; 6]);
         for (tx, tile) in self.dst.chunks_exact_mut(a * a * c).enumerate() {
-            let (ys, xs) = tile_pixels((image, tile_row, tx), (h, w), (T::M, a, 1));
+            let (ys, xs) = tile_pixels((image, tile_row, tx), (h, w), (self.m, P::N_IN, self.shift));
             let at = |k: usize, j: usize| Some((ys[k]? * w + xs[j]?) * c);
             // Blocks of L channels, then any left over one at a time.
             let bulk = c - c % L;
             for cb in (0..bulk).step_by(L) {
-                input_tile::<T, L>(&mut scratch, x, &at, c, cb, tile);
+                map_tile::<P, L>(&mut scratch, map, &at, c, cb, tile);
             }
             for cb in bulk..c {
-                input_tile::<T, 1>(&mut scratch_1, x, &at, c, cb, tile);
+                map_tile::<P, 1>(&mut scratch_1, map, &at, c, cb, tile);
             }
         }
     }
 }
 
-/// One tile's channels `cb..cb + L` for [`InputRow`]; `at(k, j)`: where the patch's pixel `(k, j)` starts
-/// in `x` (`None` in the padding).
+/// One tile's channels `cb..cb + L` for [`MapToTiles`]; `at(k, j)`: where the tile's pixel `(k, j)` starts in
+/// `map` (`None` outside the map).
 #[inline(always)]
-fn input_tile<T: TileFormulas, const L: usize>(
+fn map_tile<P: Transform1d, const L: usize>(
     scratch: &mut [[Lanes<L>; 6]; 6],
-    x: &[f32],
+    map: &[f32],
     at: &impl Fn(usize, usize) -> Option<usize>,
     c: usize,
     cb: usize,
     tile: &mut [MaybeUninit<f32>],
 ) {
-    let a = T::ALPHA;
-    sandwich::<InputTransform<T>, L>(
+    let a = P::N_OUT;
+    sandwich::<P, L>(
         scratch,
-        |k, j| at(k, j).map_or(Lanes::ZERO, |at| Lanes::load(x, at + cb)),
+        |k, j| at(k, j).map_or(Lanes::ZERO, |at| Lanes::load(map, at + cb)),
         |i, j, value| value.write(tile, (i * a + j) * c + cb),
     );
 }
@@ -341,54 +346,6 @@ fn output_tile<T: TileFormulas, const L: usize>(
     );
 }
 
-/// `A dY Aᵀ` of one row of tiles into `dst` (`[tile][α²][n]`), for [`output_adjoint`]; zero for pixels
-/// beyond the map.
-struct AdjointRow<'a, T> {
-    dy: &'a [f32],
-    at: TileRow,
-    dst: &'a mut [MaybeUninit<f32>],
-    formulas: PhantomData<T>,
-}
-
-impl<T: TileFormulas> LaneKernel for AdjointRow<'_, T> {
-    #[inline(always)]
-    fn run<const L: usize>(&mut self) {
-        let TileRow { dims: (_, h, w, n), image, tile_row } = self.at;
-        let (a, m, dy) = (T::ALPHA, T::M, self.dy);
-        let (mut scratch, mut scratch_1) = ([[Lanes::<L>::ZERO; 6]; 6], [[Lanes::<1>::ZERO; 6]; 6]);
-        for (tx, tile) in self.dst.chunks_exact_mut(a * a * n).enumerate() {
-            let (ys, xs) = tile_pixels((image, tile_row, tx), (h, w), (m, m, 0));
-            let at = |p: usize, q: usize| Some((ys[p]? * w + xs[q]?) * n);
-            let bulk = n - n % L;
-            for cb in (0..bulk).step_by(L) {
-                adjoint_tile::<T, L>(&mut scratch, dy, &at, n, cb, tile);
-            }
-            for cb in bulk..n {
-                adjoint_tile::<T, 1>(&mut scratch_1, dy, &at, n, cb, tile);
-            }
-        }
-    }
-}
-
-/// One tile's channels `cb..cb + L` for [`AdjointRow`]; `at(p, q)`: where the tile's pixel `(p, q)` starts in
-/// `dy` (`None` beyond the map).
-#[inline(always)]
-fn adjoint_tile<T: TileFormulas, const L: usize>(
-    scratch: &mut [[Lanes<L>; 6]; 6],
-    dy: &[f32],
-    at: &impl Fn(usize, usize) -> Option<usize>,
-    n: usize,
-    cb: usize,
-    tile: &mut [MaybeUninit<f32>],
-) {
-    let a = T::ALPHA;
-    sandwich::<AdjointTransform<T>, L>(
-        scratch,
-        |p, q| at(p, q).map_or(Lanes::ZERO, |at| Lanes::load(dy, at + cb)),
-        |i, j, value| value.write(tile, (i * a + j) * n + cb),
-    );
-}
-
 /// `Bᵀ d B` of every tile's α×α input patch (zero outside the map: padding 1): `[tile][α²][c]`, tiles in
 /// `(b, tile row, tile column)` order.
 fn transform_input<T: TileFormulas>(x: &[f32], dims: (usize, usize, usize, usize)) -> Vec<f32> {
@@ -396,11 +353,11 @@ fn transform_input<T: TileFormulas>(x: &[f32], dims: (usize, usize, usize, usize
     let (th, tw) = (h.div_ceil(T::M), w.div_ceil(T::M));
     let block = T::ALPHA * T::ALPHA * c;
     // SAFETY: each chunk is one row of tiles, all of whose values (every point of every tile, every
-    // channel) `InputRow` writes.
+    // channel) `MapToTiles` writes.
     unsafe {
         vec_by_chunks_uninit(b * th * tw * block, tw * block, |row, dst| {
             let at = TileRow { dims, image: row / th, tile_row: row % th };
-            run_on_widest_lanes(&mut InputRow::<T> { x, at, dst, formulas: PhantomData })
+            run_on_widest_lanes(&mut MapToTiles::<InputTransform<T>> { map: x, at, m: T::M, shift: 1, dst, transform: PhantomData })
         })
     }
 }
@@ -424,11 +381,11 @@ fn output_adjoint<T: TileFormulas>(dy: &[f32], dims: (usize, usize, usize, usize
     let (b, h, w, n) = dims;
     let (th, tw) = (h.div_ceil(T::M), w.div_ceil(T::M));
     let block = T::ALPHA * T::ALPHA * n;
-    // SAFETY: as in `transform_input`: `AdjointRow` writes all of its row of tiles, zeros included.
+    // SAFETY: as in `transform_input`: `MapToTiles` writes all of its row of tiles, zeros included.
     unsafe {
         vec_by_chunks_uninit(b * th * tw * block, tw * block, |row, dst| {
             let at = TileRow { dims, image: row / th, tile_row: row % th };
-            run_on_widest_lanes(&mut AdjointRow::<T> { dy, at, dst, formulas: PhantomData })
+            run_on_widest_lanes(&mut MapToTiles::<AdjointTransform<T>> { map: dy, at, m: T::M, shift: 0, dst, transform: PhantomData })
         })
     }
 }
@@ -832,10 +789,14 @@ mod tests {
         let dims @ (_, h, w, c) = (2, 7, 10, 19);
         let (x, tw, at) = (random(2 * h * w * c, 4), w.div_ceil(4), TileRow { dims, image: 1, tile_row: 1 });
         let block = 36 * c;
-        let inputs = widths(tw * block, &|dst, lanes| run_with(InputRow::<F4> { x: &x, at, dst, formulas: PhantomData }, lanes));
+        let inputs = widths(tw * block, &|dst, lanes| {
+            run_with(MapToTiles::<InputTransform<F4>> { map: &x, at, m: 4, shift: 1, dst, transform: PhantomData }, lanes)
+        });
         let mt = random(2 * h.div_ceil(4) * tw * block, 5);
         let outputs = widths(4 * w * c, &|rows, lanes| run_with(OutputRows::<F4> { mt: &mt, at, rows, formulas: PhantomData }, lanes));
-        let adjoints = widths(tw * block, &|dst, lanes| run_with(AdjointRow::<F4> { dy: &x, at, dst, formulas: PhantomData }, lanes));
+        let adjoints = widths(tw * block, &|dst, lanes| {
+            run_with(MapToTiles::<AdjointTransform<F4>> { map: &x, at, m: 4, shift: 0, dst, transform: PhantomData }, lanes)
+        });
         for (name, results) in [("input", inputs), ("output", outputs), ("output adjoint", adjoints)] {
             assert!(results[0].iter().all(|v| v.is_finite()), "{name}: values left unwritten");
             for (width, result) in [4, 8, 16].iter().zip(&results[1..]) {
