@@ -1,13 +1,14 @@
 //! Training utilities candle lacks: AdamW with parameter groups, global-norm gradient clipping and the
 //! masked L1 loss of action chunks. (Learning-rate schedules are in [`crate::schedule`].)
 
+use std::cell::RefCell;
 use std::collections::{HashMap, HashSet};
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, DType, InplaceOp1, InplaceOp2, InplaceOp3, Layout, Storage, Tensor, Var};
+use candle_core::{CpuStorage, DType, InplaceOp1, InplaceOp2, Layout, Storage, Tensor, Var};
 use rayon::prelude::*;
 
-use crate::nn::cpu::{f32_values, f32_values_mut};
+use crate::nn::cpu::{f32_values, f32_values_mut, run_on_widest_lanes, LaneKernel};
 
 use crate::{Error, Result};
 
@@ -38,8 +39,30 @@ impl Default for AdamWConfig {
 struct ParamState {
     name: String,
     var: Var,
-    exp_avg: Tensor,
-    exp_avg_sq: Tensor,
+    moments: Moments,
+}
+
+/// Adam's two moment estimates of one variable (`exp_avg`, `exp_avg_sq` in PyTorch's names).
+enum Moments {
+    /// A contiguous f32 CPU variable's, as plain buffers: the variable and both moments are updated in one
+    /// pass ([`AdamWStep`]), where three in-place tensor ops (one per buffer, as candle's in-place ops write
+    /// only their first operand) read the moments twice.
+    Host { exp_avg: Vec<f32>, exp_avg_sq: Vec<f32> },
+    /// Any other variable's (a GPU's, another dtype): f32 tensors on its device, updated op by op.
+    Tensors { exp_avg: Tensor, exp_avg_sq: Tensor },
+}
+
+impl Moments {
+    /// Zeros for `var`: buffers of its own where [`AdamWStep`] applies, tensors on its device otherwise.
+    fn zeros_for(var: &Var) -> Result<Self> {
+        let t = var.as_tensor();
+        if t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous() {
+            return Ok(Self::Host { exp_avg: vec![0.0; t.elem_count()], exp_avg_sq: vec![0.0; t.elem_count()] });
+        }
+        // Two allocations: the moments are replaced step by step, never shared.
+        let zeros = || Tensor::zeros(t.shape(), DType::F32, t.device());
+        Ok(Self::Tensors { exp_avg: zeros()?, exp_avg_sq: zeros()? })
+    }
 }
 
 struct GroupState {
@@ -77,10 +100,8 @@ impl AdamW {
                 if !seen.insert(name.clone()) {
                     return Err(Error::Config(format!("variable '{name}' is in more than one parameter group")));
                 }
-                // Two allocations: the moments are updated in place, so they must not share storage.
-                let zeros = || Tensor::zeros(var.shape(), DType::F32, var.device());
-                let (exp_avg, exp_avg_sq) = (zeros()?, zeros()?);
-                params.push(ParamState { name, var, exp_avg, exp_avg_sq });
+                let moments = Moments::zeros_for(&var)?;
+                params.push(ParamState { name, var, moments });
             }
             states.push(GroupState { lr: g.lr, weight_decay: g.weight_decay, params });
         }
@@ -102,29 +123,38 @@ impl AdamW {
         let bias2_sqrt = (1.0 - beta2.powi(t)).sqrt();
         for group in &mut self.groups {
             let lr = group.lr * lr_factor;
-            let update = ParamUpdate { decay: 1.0 - lr * group.weight_decay, step_size: lr / bias1, bias2_sqrt, eps };
+            let (decay, step_size) = (1.0 - lr * group.weight_decay, lr / bias1);
             for p in &mut group.params {
                 let Some(grad) = grads.get(p.var.as_tensor()) else { continue };
                 // Detached: a gradient carries the backward graph, which the moments would otherwise keep
                 // alive from step to step.
                 let grad = grad.detach();
-                if fused_update_applies(p, &grad) {
-                    // In place, one pass per tensor: the op-by-op version below allocates ten temporaries
-                    // per variable, which was 12 % of an ACT training step on the CPU.
-                    let grad = grad.contiguous()?;
-                    p.exp_avg.inplace_op2(&grad, &MomentUpdate { beta: beta1, squared: false })?;
-                    p.exp_avg_sq.inplace_op2(&grad, &MomentUpdate { beta: beta2, squared: true })?;
-                    p.var.as_tensor().inplace_op3(&p.exp_avg, &p.exp_avg_sq, &update)?;
-                    continue;
+                match &mut p.moments {
+                    Moments::Host { exp_avg, exp_avg_sq } => {
+                        // In place, one pass per variable: the op-by-op version below allocates ten
+                        // temporaries per variable, which was 12 % of an ACT training step on the CPU.
+                        let rates = AdamWRates {
+                            beta1: (beta1 as f32, (1.0 - beta1) as f32),
+                            beta2: (beta2 as f32, (1.0 - beta2) as f32),
+                            decay: decay as f32,
+                            step_size: step_size as f32,
+                            bias2_sqrt: bias2_sqrt as f32,
+                            eps: eps as f32,
+                        };
+                        let step = AdamWStep { rates, moments: RefCell::new(Some((exp_avg, exp_avg_sq))) };
+                        p.var.as_tensor().inplace_op2(&grad.contiguous()?, &step)?;
+                    }
+                    Moments::Tensors { exp_avg, exp_avg_sq } => {
+                        let dtype = p.var.dtype();
+                        let grad = grad.to_dtype(DType::F32)?;
+                        let theta = (p.var.as_tensor().detach().to_dtype(DType::F32)? * decay)?;
+                        *exp_avg = ((&*exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?.detach();
+                        *exp_avg_sq = ((&*exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?.detach();
+                        let denom = ((exp_avg_sq.sqrt()? / bias2_sqrt)? + eps)?;
+                        let step = ((&*exp_avg / &denom)? * step_size)?;
+                        p.var.set(&(theta - step)?.to_dtype(dtype)?)?;
+                    }
                 }
-                let dtype = p.var.dtype();
-                let grad = grad.to_dtype(DType::F32)?;
-                let theta = (p.var.as_tensor().detach().to_dtype(DType::F32)? * update.decay)?;
-                p.exp_avg = ((&p.exp_avg * beta1)? + (&grad * (1.0 - beta1))?)?.detach();
-                p.exp_avg_sq = ((&p.exp_avg_sq * beta2)? + (grad.sqr()? * (1.0 - beta2))?)?.detach();
-                let denom = ((p.exp_avg_sq.sqrt()? / bias2_sqrt)? + eps)?;
-                let step = ((&p.exp_avg / &denom)? * update.step_size)?;
-                p.var.set(&(theta - step)?.to_dtype(dtype)?)?;
             }
         }
         Ok(())
@@ -140,8 +170,15 @@ impl AdamW {
     pub fn state_tensors(&self) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
         for p in self.groups.iter().flat_map(|g| &g.params) {
-            out.insert(format!("{}.exp_avg", p.name), p.exp_avg.copy()?);
-            out.insert(format!("{}.exp_avg_sq", p.name), p.exp_avg_sq.copy()?);
+            let (exp_avg, exp_avg_sq) = match &p.moments {
+                Moments::Host { exp_avg, exp_avg_sq } => {
+                    let tensor = |m: &[f32]| Tensor::from_slice(m, p.var.shape(), p.var.device());
+                    (tensor(exp_avg)?, tensor(exp_avg_sq)?)
+                }
+                Moments::Tensors { exp_avg, exp_avg_sq } => (exp_avg.copy()?, exp_avg_sq.copy()?),
+            };
+            out.insert(format!("{}.exp_avg", p.name), exp_avg);
+            out.insert(format!("{}.exp_avg_sq", p.name), exp_avg_sq);
         }
         let device = self.groups.iter().flat_map(|g| &g.params).next().map(|p| p.var.device().clone());
         let device = device.unwrap_or(candle_core::Device::Cpu);
@@ -155,101 +192,119 @@ impl AdamW {
         let step = step.flatten_all()?.to_vec1::<i64>()?;
         let step = *step.first().ok_or_else(|| Error::Config("optimizer state __step__ is empty".into()))?;
         for p in self.groups.iter_mut().flat_map(|g| &mut g.params) {
-            for (suffix, slot) in [("exp_avg", &mut p.exp_avg), ("exp_avg_sq", &mut p.exp_avg_sq)] {
+            let moment = |suffix: &str| -> Result<Tensor> {
                 let key = format!("{}.{suffix}", p.name);
                 let t = state.get(&key).ok_or_else(|| Error::Config(format!("optimizer state lacks '{key}'")))?;
-                if t.dims() != slot.dims() {
-                    return Err(Error::shape(format!("optimizer state '{key}'"), format!("{:?}", slot.dims()), t.dims()));
+                if t.dims() != p.var.dims() {
+                    return Err(Error::shape(format!("optimizer state '{key}'"), format!("{:?}", p.var.dims()), t.dims()));
                 }
-                // A copy of our own: the moments are updated in place.
-                *slot = t.to_dtype(DType::F32)?.to_device(slot.device())?.copy()?;
-            }
+                Ok(t.to_dtype(DType::F32)?.to_device(p.var.device())?)
+            };
+            let (exp_avg, exp_avg_sq) = (moment("exp_avg")?, moment("exp_avg_sq")?);
+            p.moments = match p.moments {
+                Moments::Host { .. } => {
+                    let values = |t: Tensor| t.flatten_all()?.to_vec1::<f32>();
+                    Moments::Host { exp_avg: values(exp_avg)?, exp_avg_sq: values(exp_avg_sq)? }
+                }
+                // Copies of our own: `to_dtype` / `to_device` may return the caller's storage.
+                Moments::Tensors { .. } => Moments::Tensors { exp_avg: exp_avg.copy()?, exp_avg_sq: exp_avg_sq.copy()? },
+            };
         }
         self.step = step.max(0) as usize;
         Ok(())
     }
 }
 
-/// Whether [`AdamW::step`] can update `p` in place: f32 on the CPU, variable and moments contiguous.
-/// Anything else (a GPU's tensors, another dtype) takes the op-by-op update, which runs on the variable's
-/// own device and keeps its moments there.
-fn fused_update_applies(p: &ParamState, grad: &Tensor) -> bool {
-    let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;
-    [p.var.as_tensor(), &p.exp_avg, &p.exp_avg_sq].iter().all(|t| cpu_f32(t) && t.is_contiguous()) && cpu_f32(grad)
-}
-
 /// Below this many elements a tensor is updated on one thread: splitting costs more than it saves.
 const PARALLEL_MIN: usize = 1 << 16;
 
-/// Runs `f` over matching chunks of `dst` and the sources, in parallel for large tensors.
-fn zip_chunks<const N: usize>(dst: &mut [f32], srcs: [&[f32]; N], f: impl Fn(&mut [f32], [&[f32]; N]) + Sync) {
-    let chunk = if dst.len() < PARALLEL_MIN { dst.len().max(1) } else { dst.len().div_ceil(rayon::current_num_threads()) };
-    dst.par_chunks_mut(chunk).enumerate().for_each(|(i, d)| {
-        let start = i * chunk;
-        f(d, srcs.map(|s| &s[start..start + d.len()]))
-    });
+/// The chunk of a tensor of `len` values that one task updates: all of it when small, else one thread's share.
+fn task_chunk(len: usize) -> usize {
+    if len < PARALLEL_MIN {
+        len.max(1)
+    } else {
+        len.div_ceil(rayon::current_num_threads())
+    }
 }
 
-/// `m ← β·m + (1 − β)·g` (or `g²`): one of Adam's moment estimates, in place.
-struct MomentUpdate {
-    beta: f64,
-    squared: bool,
+/// One AdamW step of a contiguous f32 CPU variable, in place and in one pass over the variable, its
+/// gradient and its moments (held by the op, as candle's in-place ops write only their first operand).
+/// In three passes (each moment, then the variable) a small ACT training step's AdamW took 25–29 ms on a
+/// Zen 1 EPYC, 6 % of the step's samples; in one, 20–21 ms.
+struct AdamWStep<'a> {
+    rates: AdamWRates,
+    /// `(m, v)`, taken by the op's one run.
+    moments: RefCell<Option<(&'a mut [f32], &'a mut [f32])>>,
 }
 
-impl InplaceOp2 for MomentUpdate {
+/// What one AdamW step applies to every value: `m ← β₁·m + (1 − β₁)·g`, `v ← β₂·v + (1 − β₂)·g²`,
+/// `θ ← θ·decay − step_size · m / (√v / bias2_sqrt + eps)` (decoupled weight decay; `step_size` is the rate
+/// over the first moment's bias correction).
+#[derive(Debug, Clone, Copy)]
+struct AdamWRates {
+    /// `(β, 1 − β)` of each moment, the difference taken in f64 as PyTorch's.
+    beta1: (f32, f32),
+    beta2: (f32, f32),
+    decay: f32,
+    step_size: f32,
+    bias2_sqrt: f32,
+    eps: f32,
+}
+
+impl AdamWRates {
+    /// The step of one value: `θ` and its moments, given its gradient.
+    #[inline(always)]
+    fn update(self, theta: &mut f32, m: &mut f32, v: &mut f32, g: f32) {
+        *m = *m * self.beta1.0 + g * self.beta1.1;
+        *v = *v * self.beta2.0 + g * g * self.beta2.1;
+        *theta = *theta * self.decay - self.step_size * (*m / (v.sqrt() / self.bias2_sqrt + self.eps));
+    }
+}
+
+/// [`AdamWRates`] applied to matching chunks of a variable, its moments and its gradient.
+struct AdamWChunk<'s> {
+    rates: AdamWRates,
+    theta: &'s mut [f32],
+    m: &'s mut [f32],
+    v: &'s mut [f32],
+    grad: &'s [f32],
+}
+
+impl LaneKernel for AdamWChunk<'_> {
+    /// A plain loop over the values, which the compiler vectorizes at the width [`run_on_widest_lanes`]
+    /// compiles it for (`L` goes unused: written `L` at a time, the loop was vectorized across the
+    /// vectors, with shuffles). The same operations on every value, so every width gives the same results.
+    #[inline(always)]
+    fn run<const L: usize>(&mut self) {
+        let values = self.theta.iter_mut().zip(self.m.iter_mut()).zip(self.v.iter_mut()).zip(self.grad);
+        for (((t, m), v), &g) in values {
+            self.rates.update(t, m, v, g);
+        }
+    }
+}
+
+impl InplaceOp2 for AdamWStep<'_> {
     fn name(&self) -> &'static str {
-        "adamw-moment"
+        "adamw-step"
     }
 
     fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
-        let (moment, grad) = (f32_values_mut(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
-        if moment.len() != grad.len() {
-            candle_core::bail!("{}: {} moments for {} gradients", self.name(), moment.len(), grad.len())
+        let (theta, grad) = (f32_values_mut(s1, l1, self.name())?, f32_values(s2, l2, self.name())?);
+        let Some((m, v)) = self.moments.borrow_mut().take() else { candle_core::bail!("{}: run twice", self.name()) };
+        if grad.len() != theta.len() || m.len() != theta.len() || v.len() != theta.len() {
+            candle_core::bail!(
+                "{}: {} parameters for {} gradients and {}/{} moments",
+                self.name(),
+                theta.len(),
+                grad.len(),
+                m.len(),
+                v.len()
+            )
         }
-        let (beta, rest) = (self.beta as f32, (1.0 - self.beta) as f32);
-        let squared = self.squared;
-        zip_chunks(moment, [grad], |m, [g]| {
-            for (m, &g) in m.iter_mut().zip(g) {
-                *m = *m * beta + (if squared { g * g } else { g }) * rest;
-            }
-        });
-        Ok(())
-    }
-}
-
-/// `θ ← θ·decay − step_size · m / (√v / bias2_sqrt + eps)`: decoupled weight decay and the Adam step.
-struct ParamUpdate {
-    decay: f64,
-    step_size: f64,
-    bias2_sqrt: f64,
-    eps: f64,
-}
-
-impl InplaceOp3 for ParamUpdate {
-    fn name(&self) -> &'static str {
-        "adamw-param"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> candle_core::Result<()> {
-        let theta = f32_values_mut(s1, l1, self.name())?;
-        let (m, v) = (f32_values(s2, l2, self.name())?, f32_values(s3, l3, self.name())?);
-        if m.len() != theta.len() || v.len() != theta.len() {
-            candle_core::bail!("{}: {} parameters for {}/{} moments", self.name(), theta.len(), m.len(), v.len())
-        }
-        let (decay, step_size, bias2_sqrt, eps) = (self.decay as f32, self.step_size as f32, self.bias2_sqrt as f32, self.eps as f32);
-        zip_chunks(theta, [m, v], |t, [m, v]| {
-            for ((t, &m), &v) in t.iter_mut().zip(m).zip(v) {
-                *t = *t * decay - step_size * (m / (v.sqrt() / bias2_sqrt + eps));
-            }
-        });
+        let chunk = task_chunk(theta.len());
+        let chunks = theta.par_chunks_mut(chunk).zip(m.par_chunks_mut(chunk)).zip(v.par_chunks_mut(chunk)).zip(grad.par_chunks(chunk));
+        let rates = self.rates;
+        chunks.for_each(|(((theta, m), v), grad)| run_on_widest_lanes(&mut AdamWChunk { rates, theta, m, v, grad }));
         Ok(())
     }
 }
@@ -340,7 +395,7 @@ impl InplaceOp1 for ScaleInPlace {
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> candle_core::Result<()> {
         let x = f32_values_mut(storage, layout, self.name())?;
-        zip_chunks(x, [], |x, []| x.iter_mut().for_each(|x| *x *= self.0));
+        x.par_chunks_mut(task_chunk(x.len())).for_each(|x| x.iter_mut().for_each(|x| *x *= self.0));
         Ok(())
     }
 }
@@ -416,7 +471,50 @@ mod tests {
         )?;
         fresh.load_state_tensors(&state)?;
         assert_eq!(fresh.step_count(), 2);
+        let reloaded = fresh.state_tensors()?;
+        for key in ["w.exp_avg", "w.exp_avg_sq"] {
+            let (saved, back) = (state[key].to_vec1::<f32>()?, reloaded[key].to_vec1::<f32>()?);
+            assert!(saved.iter().any(|&m| m != 0.0), "{key} was written: {saved:?}");
+            assert_eq!(saved, back, "{key} after a round trip");
+        }
         Ok(())
+    }
+
+    /// The one-pass CPU step gives the same values on the CPU's widest vectors as in the baseline build (the
+    /// tail past the last whole vector included), and they are AdamW's (computed in f64 here).
+    #[test]
+    fn adamw_step_is_the_same_at_every_vector_width() {
+        let n = 16 * 3 + 5;
+        let values = |k: usize, scale: f32| -> Vec<f32> { (0..n).map(|i| ((i * k) % 23) as f32 * scale - 0.6).collect() };
+        let (theta, m, grad) = (values(7, 0.05), values(11, 0.03), values(37, 0.07));
+        let v: Vec<f32> = values(13, 0.01).iter().map(|x| x * x).collect();
+        let rates = AdamWRates {
+            beta1: (0.9, 0.1),
+            beta2: (0.999, (1.0f64 - 0.999) as f32),
+            decay: 0.99,
+            step_size: 0.01,
+            bias2_sqrt: 0.3,
+            eps: 1e-8,
+        };
+        let run = |widest: bool| {
+            let (mut theta, mut m, mut v) = (theta.clone(), m.clone(), v.clone());
+            let mut chunk = AdamWChunk { rates, theta: &mut theta, m: &mut m, v: &mut v, grad: &grad };
+            if widest {
+                run_on_widest_lanes(&mut chunk)
+            } else {
+                chunk.run::<4>()
+            }
+            (theta, m, v)
+        };
+        let one = run(false);
+        assert_eq!(run(true), one, "the CPU's widest vectors against the baseline build's");
+        for i in 0..n {
+            let g = f64::from(grad[i]);
+            let m = 0.9 * f64::from(m[i]) + 0.1 * g;
+            let v = 0.999 * f64::from(v[i]) + 0.001 * g * g;
+            let expect = f64::from(theta[i]) * 0.99 - 0.01 * m / (v.sqrt() / 0.3 + 1e-8);
+            assert!((f64::from(one.0[i]) - expect).abs() < 1e-5, "value {i}: {} against {expect}", one.0[i]);
+        }
     }
 
     /// The in-place CPU update (f32) and the op-by-op one (taken for f64) agree over several steps,
