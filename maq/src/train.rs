@@ -230,7 +230,7 @@ fn task_chunk(len: usize) -> usize {
 /// One AdamW step of a contiguous f32 CPU variable, in place and in one pass over the variable, its
 /// gradient and its moments (held by the op, as candle's in-place ops write only their first operand).
 /// In three passes (each moment, then the variable) a small ACT training step's AdamW took 25–29 ms on a
-/// Zen 1 EPYC, 6 % of the step's samples; in one, 20–21 ms.
+/// Zen 1 EPYC, 4–5 % of the step's samples (perf); in one, 20–21 ms.
 struct AdamWStep<'a> {
     rates: AdamWRates,
     /// `(m, v)`, taken by the op's one run.
@@ -483,7 +483,7 @@ mod tests {
     /// The one-pass CPU step gives the same values on the CPU's widest vectors as in the baseline build (the
     /// tail past the last whole vector included), and they are AdamW's (computed in f64 here).
     #[test]
-    fn adamw_step_is_the_same_at_every_vector_width() {
+    fn adamw_step_is_the_same_on_the_widest_vectors() {
         let n = 16 * 3 + 5;
         let values = |k: usize, scale: f32| -> Vec<f32> { (0..n).map(|i| ((i * k) % 23) as f32 * scale - 0.6).collect() };
         let (theta, m, grad) = (values(7, 0.05), values(11, 0.03), values(37, 0.07));
