@@ -34,9 +34,14 @@ fn config(name: &str, queries: &str) -> ActConfig {
     cfg
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+fn median(v: Vec<f64>) -> f64 {
+    quantile(v, 0.5)
+}
+
+/// The `q`-quantile of `v` (the nearest rank below; `v` not empty).
+fn quantile(mut v: Vec<f64>, q: f64) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
+    v[((v.len() as f64 * q) as usize).min(v.len() - 1)]
 }
 
 /// A training step's phases, ms: forward with the loss, backward, clipping, AdamW.
@@ -168,16 +173,18 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     // With both: MAQ-ACT's time over ACT's within each two consecutive iterations (one in each order), so
-    // that a burst of load on the shared machine hits both sides of each ratio alike; the median of those.
-    let paired = (subjects.len() == 2).then(|| {
+    // that a burst of load on the shared machine hits both sides of each ratio alike; the median of those,
+    // and their quartiles, which say how far this run settles it.
+    let paired = (subjects.len() == 2 && iters >= 2).then(|| {
         let pair_sums = |t: &[f64]| t.chunks_exact(2).map(|p| p[0] + p[1]).collect::<Vec<f64>>();
-        median(pair_sums(&subjects[1].times).iter().zip(pair_sums(&subjects[0].times)).map(|(m, f)| m / f).collect())
+        let ratios: Vec<f64> = pair_sums(&subjects[1].times).iter().zip(pair_sums(&subjects[0].times)).map(|(m, f)| m / f).collect();
+        (median(ratios.clone()), quantile(ratios.clone(), 0.25), quantile(ratios, 0.75))
     });
     let peak_rss = maq::io::process_memory_mib("VmHWM").unwrap_or(f64::NAN);
     let n_models = subjects.len();
     for (k, subject) in subjects.into_iter().enumerate() {
         let mut extra = match paired {
-            Some(r) if k == 1 => format!(", \"paired_ratio\": {r:.4}"),
+            Some((r, q1, q3)) if k == 1 => format!(", \"paired_ratio\": {r:.4}, \"paired_ratio_quartiles\": [{q1:.4}, {q3:.4}]"),
             _ => String::new(),
         };
         if !subject.provider_times.is_empty() {

@@ -1,7 +1,7 @@
 //! Argument groups several subcommands share, each written once: the query choice, the model a backbone
 //! builds, and where a policy runs.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
@@ -96,6 +96,63 @@ pub struct RuntimeArgs {
 
 fn parse_compute_dtype(s: &str) -> Result<ComputeDtype, String> {
     s.parse().map_err(|e: maq::Error| e.to_string())
+}
+
+/// An output file a command writes (its directories made as needed), checked before the work: it ends in
+/// `.extension` (any case), is not a directory, lies under no existing file, and replaces an existing file
+/// only with `overwrite` (`--overwrite`).
+pub fn check_output_file(path: &Path, extension: &str, overwrite: bool) -> anyhow::Result<()> {
+    if !path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case(extension)) {
+        anyhow::bail!("{}: the output must be a .{extension} file", path.display());
+    }
+    if path.is_dir() {
+        anyhow::bail!("{} is a directory: the output is a .{extension} file", path.display());
+    }
+    check_no_file_above(path)?;
+    if path.exists() && !overwrite {
+        anyhow::bail!("{} exists: pass --overwrite to replace it, or choose another --out", path.display());
+    }
+    Ok(())
+}
+
+/// Fails when an existing ancestor of `path` (to be created) is a file rather than a directory.
+pub fn check_no_file_above(path: &Path) -> anyhow::Result<()> {
+    if let Some(file) = path.ancestors().skip(1).find(|a| a.exists()).filter(|a| !a.is_dir()) {
+        anyhow::bail!("{}: {} is a file, not a directory", path.display(), file.display());
+    }
+    Ok(())
+}
+
+/// An output directory a command creates or fills (a run, a demo): not an existing file, under no file.
+pub fn check_output_dir(path: &Path) -> anyhow::Result<()> {
+    if path.exists() && !path.is_dir() {
+        anyhow::bail!("{} is a file: the output is a directory", path.display());
+    }
+    check_no_file_above(path)
+}
+
+/// A whole number of at least 1 (counts, sizes).
+pub fn at_least_one(text: &str) -> Result<usize, String> {
+    match text.parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!("'{text}' is not a whole number of at least 1")),
+    }
+}
+
+/// A finite number above zero (a learning rate, a clipping norm, LoRA's alpha).
+pub fn positive_number(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(x) if x > 0.0 && x.is_finite() => Ok(x),
+        _ => Err(format!("'{text}' is not a finite number above 0")),
+    }
+}
+
+/// A finite number of 0 or more (a weight decay; a parameter group's learning rate, 0 freezing it).
+pub fn non_negative_number(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(x) if x >= 0.0 && x.is_finite() => Ok(x),
+        _ => Err(format!("'{text}' is not a finite number of 0 or more")),
+    }
 }
 
 impl RuntimeArgs {

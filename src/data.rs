@@ -53,6 +53,9 @@ enum DataCommand {
         /// Read only these LeRobot features (repeatable), e.g. to leave out video cameras
         #[arg(long = "feature", value_name = "NAME")]
         features: Vec<String>,
+        /// Replace an existing .mcap OUT (a LeRobot dataset directory is never replaced)
+        #[arg(long)]
+        overwrite: bool,
     },
     /// Generate expert demonstrations in the built-in simulator
     #[command(long_about = "Run the scripted experts of the built-in simulator and write their successful \
@@ -111,6 +114,10 @@ pub fn open_datasets(paths: &[PathBuf], fps: Option<f64>) -> anyhow::Result<Arc<
     match paths {
         [one] => open_dataset(one, fps, &[]),
         several => {
+            let same_file = |a: &PathBuf, b: &PathBuf| a == b || a.canonicalize().is_ok_and(|a| b.canonicalize().is_ok_and(|b| a == b));
+            if let Some((i, p)) = several.iter().enumerate().find(|(i, p)| several[..*i].iter().any(|q| same_file(p, q))) {
+                bail!("{}: given twice (dataset {} of {}); its episodes would count double", p.display(), i + 1, several.len());
+            }
             let parts =
                 several.iter().map(|p| Ok((p.display().to_string(), open_dataset(p, fps, &[])?))).collect::<anyhow::Result<Vec<_>>>()?;
             Ok(Arc::new(maq_data::ConcatDataset::new(parts)?))
@@ -136,12 +143,7 @@ pub fn parse_image_size(text: &str) -> Result<ImageSize, String> {
 /// Generates expert demonstrations and writes them to `out` (MCAP), replacing an existing file only when
 /// `overwrite`; returns the dataset.
 pub fn generate(cfg: &DemoConfig, out: &Path, overwrite: bool) -> anyhow::Result<Arc<InMemoryDataset>> {
-    if out.extension().and_then(|e| e.to_str()) != Some("mcap") {
-        bail!("{}: the output must be an .mcap file", out.display());
-    }
-    if out.exists() && !overwrite {
-        bail!("{} exists: pass --overwrite to replace it, or choose another --out", out.display());
-    }
+    crate::args::check_output_file(out, "mcap", overwrite)?;
     if cfg.episodes_per_task == 0 {
         bail!("--episodes must be at least 1");
     }
@@ -190,16 +192,24 @@ pub fn run(args: DataArgs) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        DataCommand::Convert { input, output, fps, features } => {
+        DataCommand::Convert { input, output, fps, features, overwrite } => {
+            // The output is checked before the input is read (which can take minutes).
+            let to_mcap = maq_data::is_lerobot_dir(&input);
+            if to_mcap {
+                crate::args::check_output_file(&output, "mcap", overwrite)
+                    .with_context(|| format!("{} is a LeRobot dataset, so OUT is an MCAP file", input.display()))?;
+            } else if output.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap")) {
+                bail!(
+                    "{}: an MCAP file converts to a LeRobot dataset directory, so OUT names a new directory, not an .mcap file",
+                    output.display()
+                );
+            } else if output.exists() {
+                bail!("{} exists: OUT must be a new directory for the LeRobot dataset", output.display());
+            } else {
+                crate::args::check_no_file_above(&output)?;
+            }
             let ds = open_dataset(&input, fps, &features).with_context(|| format!("reading {}", input.display()))?;
-            if maq_data::is_lerobot_dir(&input) {
-                if output.extension().is_none_or(|e| e != "mcap") {
-                    bail!(
-                        "{} is a LeRobot dataset, so OUT is an MCAP file and must end in .mcap (got {})",
-                        input.display(),
-                        output.display()
-                    );
-                }
+            if to_mcap {
                 maq_data::write_mcap(&output, ds.as_ref())?;
             } else {
                 maq_data::write_lerobot(&output, ds.as_ref())?;

@@ -15,6 +15,7 @@ use maq_eval::demos::DemoConfig;
 use maq_eval::sim::Task;
 use maq_eval::Execution;
 
+use crate::args::at_least_one;
 use crate::data::{parse_image_size, ImageSize};
 use crate::eval::{evaluate, table, write_outputs, EvalReport, EvalSettings};
 use crate::train::{train, RecipeOverrides, TrainJob};
@@ -39,18 +40,19 @@ pub struct DemoArgs {
     #[arg(long, default_value = "builtin:all")]
     env: String,
     /// Expert demonstrations per task [default: 200, --quick 20]
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     episodes: Option<usize>,
     /// Training steps of each policy [default: 6000, --quick 400]
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     steps: Option<usize>,
-    #[arg(long, default_value_t = 32)]
+    /// Samples per training batch
+    #[arg(long, default_value_t = 32, value_parser = at_least_one)]
     batch_size: usize,
     /// Number of mixed queries N of the MAQ policy [default: the paper's value for the backbone]
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     num_queries: Option<usize>,
     /// Evaluation episodes per task and policy [default: 50, --quick 10]
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     eval_episodes: Option<usize>,
     /// Seed of the demos, the training runs and the evaluation
     #[arg(long, default_value_t = 0)]
@@ -91,6 +93,12 @@ pub fn run(args: DemoArgs, cli: &Invocation) -> anyhow::Result<()> {
     };
     cli.registry.check_options(backbone, &cli.options)?;
     let preset = args.preset.clone().unwrap_or_else(|| backbone.sim_preset().to_string());
+    // Before the demonstrations are generated (minutes): what would only fail later.
+    crate::args::check_output_dir(&args.out).context("--out")?;
+    if !backbone.presets().iter().any(|p| p.name == preset) {
+        let names: Vec<&str> = backbone.presets().iter().map(|p| p.name).collect();
+        anyhow::bail!("--preset {preset}: {} has the presets {}", backbone.name(), names.join(", "));
+    }
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
     let episodes = args.episodes.unwrap_or(if args.quick { 20 } else { 200 });
     let steps = args.steps.unwrap_or(if args.quick { 400 } else { 6000 });

@@ -12,7 +12,7 @@ use maq_eval::sim::Task;
 use maq_eval::{Execution, RolloutConfig, RoutingTrace, StageAgreement, TaskReport};
 use serde::Serialize;
 
-use crate::args::RuntimeArgs;
+use crate::args::{at_least_one, RuntimeArgs};
 use crate::progress::Progress;
 use crate::Invocation;
 
@@ -46,15 +46,15 @@ pub struct EvalArgs {
     /// Temporal ensembling with this coefficient m (weights exp(−m·i), ACT's 0.01); the default
     #[arg(long, conflicts_with = "n_action_steps")]
     temporal_ensemble: Option<f64>,
-    /// Execute the first K actions of each chunk open loop instead of ensembling
-    #[arg(long)]
+    /// Execute the first K actions of each chunk open loop instead of ensembling (1 ≤ K ≤ the chunk size)
+    #[arg(long, value_parser = at_least_one)]
     n_action_steps: Option<usize>,
     /// Held-out expert episodes per task on which the router's dominant query is compared with the
     /// expert's stage labels (NMI, purity); 0 to skip
     #[arg(long, default_value_t = 10)]
     stage_episodes: usize,
     /// Episodes simulated together (one batched forward per control step)
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = at_least_one)]
     parallel: usize,
     /// Directory for eval.json, routing.csv (gates of every rollout chunk) and routing_stages.csv
     #[arg(long)]
@@ -195,7 +195,14 @@ pub fn run(args: EvalArgs, cli: &Invocation) -> anyhow::Result<()> {
     }
     // Any trained policy; language-conditioned ones read the task's instruction, which every observation
     // batch carries.
+    if let Some(dir) = &args.out {
+        crate::args::check_output_dir(dir).context("--out (the directory for eval.json and the routing traces)")?;
+    }
     let (policy, _) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
+    let chunk = policy.spec().chunk_size;
+    if let Some(k) = args.n_action_steps.filter(|k| *k > chunk) {
+        anyhow::bail!("--n-action-steps {k}: {} predicts chunks of {chunk} actions", args.checkpoint.display());
+    }
     let settings = EvalSettings {
         tasks: tasks.iter().map(|t| t.name().to_string()).collect(),
         episodes: args.episodes,

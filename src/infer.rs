@@ -27,12 +27,15 @@ pub struct InferArgs {
     /// (B, 3, H, W) as f32 in [0, 1] or uint8 in [0, 255] (scaled by 1/255), observation.environment_state (B, E)
     #[arg(long)]
     observation: PathBuf,
-    /// Output file: `action` (B, chunk, A) un-normalized, and `gates` (B, N) for MAQ policies
+    /// Output .safetensors file (replaced if it exists): `action` (B, chunk, A) un-normalized, and `gates`
+    /// (B, N) for MAQ policies
     #[arg(long)]
     out: PathBuf,
 }
 
 pub fn run(args: InferArgs, cli: &Invocation) -> anyhow::Result<()> {
+    // A result file, written again by each run: replaced, but only where it is one (never a dataset's file).
+    crate::args::check_output_file(&args.out, "safetensors", true).context("--out")?;
     let (policy, _) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
     // Read on the host; the policy moves its inputs to its device.
     let observation = maq::io::load_safetensors(&args.observation, &Device::Cpu)?;

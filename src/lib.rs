@@ -63,9 +63,10 @@ enum Command {
         long_about = "Fine-tune a backbone that declares LoRA targets (OpenVLA-OFT: every linear layer of the vision \
         towers, projector and LLM) while its base weights stay frozen; the modules the backbone trains in full \
         (OpenVLA-OFT: the proprio projector, the L1 head, FiLM) and the action queries (placeholders, or a Mixture \
-        of Action Queries with --queries maq) train with them. This is `maq train --lora`: the same trainer, \
+        of Action Queries with --queries maq) train with them. `maq finetune --backbone NAME --lora` is `maq train \
+        --backbone NAME --lora` (both flags required, so that the command says what it trains): the same trainer, \
         progress, metrics, atomic checkpoints (with a PEFT-format lora_adapter/), --resume and --world-size; --merge \
-        also writes the base with LoRA folded in as safetensors shards.",
+        also writes the base with LoRA folded in as safetensors shards (OpenVLA-OFT).",
         after_help = "Example:\n  maq data generate --env builtin:all --episodes 20 --image 64x80 --out demos.mcap\n  \
         maq finetune --backbone openvla-oft --lora --preset tiny --dataset demos.mcap --out runs/oft --steps 200 --batch-size 4"
     )]
@@ -123,10 +124,32 @@ pub fn main(backbones: &[&dyn Backbone]) -> ExitCode {
     match run(backbones, std::env::args_os()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// The error and its causes, each said once: an error that prints its source in its own message (a file's
+/// path with the OS error, as `maq::Error::Io` does) would otherwise repeat it in anyhow's `{:#}`.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in e.chain() {
+        let part = cause.to_string();
+        if text.is_empty() {
+            text = part;
+        } else if !text.contains(&part) {
+            text = format!("{text}: {part}");
+        }
+    }
+    text
+}
+
+/// Every option's value may start with a minus (`--lr -1`), so that the value's own check names the option
+/// at fault, where clap would read `-1` as an unknown flag.
+fn negative_numbers_as_values(cmd: clap::Command) -> clap::Command {
+    cmd.mut_args(|a| if a.get_action().takes_values() { a.allow_negative_numbers(true) } else { a })
+        .mut_subcommands(negative_numbers_as_values)
 }
 
 /// Runs the command for `backbones` on `args` (the program name first), as [`main`] does.
@@ -158,13 +181,13 @@ pub fn run(backbones: &[&dyn Backbone], args: impl IntoIterator<Item = impl Into
 fn command(registry: &Registry) -> anyhow::Result<clap::Command> {
     let names = registry.names();
     let listing: Vec<String> = registry.iter().map(|b| format!("  {:<14} {}", b.name(), b.description())).collect();
-    let mut cmd = Cli::command().after_help(format!(
+    let mut cmd = negative_numbers_as_values(Cli::command()).after_help(format!(
         "Backbones:\n{}\n\nStart with `maq audit --backbone {} --queries maq` to see what MAQ adds to a backbone.",
         listing.join("\n"),
         names[0]
     ));
-    let helps = registry_helps(registry);
     for sub in POLICY_COMMANDS {
+        let helps = registry_helps(registry, sub);
         let own = cmd.find_subcommand(sub).map(|c| c.get_arguments().filter_map(|a| a.get_long()).map(str::to_string).collect::<Vec<_>>());
         if let Some(clash) = registry.options().iter().find(|(o, _)| own.iter().flatten().any(|l| l == o.name)) {
             anyhow::bail!("backbone {} declares the option --{}, which `maq {sub}` already has", clash.1.join(", "), clash.0.name);
@@ -187,8 +210,9 @@ fn command(registry: &Registry) -> anyhow::Result<clap::Command> {
     Ok(cmd)
 }
 
-/// Help texts whose defaults are the registered backbones' own, so that `--help` says what each does.
-fn registry_helps(registry: &Registry) -> Vec<(&'static str, String)> {
+/// Help texts of subcommand `sub` whose defaults are the registered backbones' own, so that `--help` says
+/// what each does.
+fn registry_helps(registry: &Registry, sub: &str) -> Vec<(&'static str, String)> {
     let per_backbone = |f: &dyn Fn(&dyn Backbone) -> String| -> String {
         registry.iter().map(|b| format!("{}: {}", b.name(), f(b))).collect::<Vec<_>>().join("; ")
     };
@@ -202,8 +226,13 @@ fn registry_helps(registry: &Registry) -> Vec<(&'static str, String)> {
         (
             "preset",
             format!(
-                "Named geometry of the backbone ({}) [default: the first]",
-                per_backbone(&|b| b.presets().iter().map(|p| p.name).collect::<Vec<_>>().join(", "))
+                "Named geometry of the backbone ({}) [default: {}]",
+                per_backbone(&|b| b.presets().iter().map(|p| p.name).collect::<Vec<_>>().join(", ")),
+                // The demo trains on the built-in simulator, with each backbone's preset sized for it.
+                match sub {
+                    "demo" => format!("the one for the built-in simulator ({})", per_backbone(&|b| b.sim_preset().to_string())),
+                    _ => "the first".to_string(),
+                }
             ),
         ),
     ]

@@ -92,10 +92,7 @@ impl<'a> Registry<'a> {
         if !path.exists() {
             bail!("{}: no such file or directory", path.display());
         }
-        let dir = match maq::trainer::latest_checkpoint(path)? {
-            Some((_, dir)) if !path.join(CONFIG_FILE).is_file() => dir,
-            _ => path.to_path_buf(),
-        };
+        let dir = policy_dir(path)?;
         if let Some(kind) = policy_type(&dir)? {
             return Ok((self.get(&kind).with_context(|| format!("{}: policy type '{kind}'", dir.join(CONFIG_FILE).display()))?, dir));
         }
@@ -163,4 +160,12 @@ fn policy_type(dir: &Path) -> anyhow::Result<Option<String>> {
     let text = std::fs::read_to_string(&file).with_context(|| format!("{}: cannot read the policy config", file.display()))?;
     let value: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: invalid JSON", file.display()))?;
     Ok(value.get("type").and_then(|t| t.as_str()).map(str::to_string))
+}
+
+/// The policy directory `path` names: itself, or for a training run's output directory its newest checkpoint.
+pub fn policy_dir(path: &Path) -> anyhow::Result<PathBuf> {
+    Ok(match maq::trainer::latest_checkpoint(path)? {
+        Some((_, dir)) if !path.join(CONFIG_FILE).is_file() => dir,
+        _ => path.to_path_buf(),
+    })
 }

@@ -9,7 +9,7 @@ use maq::QueryKind;
 use maq_eval::server::{CameraMap, PolicyServer, ServerConfig};
 use maq_eval::Execution;
 
-use crate::args::RuntimeArgs;
+use crate::args::{at_least_one, RuntimeArgs};
 use crate::Invocation;
 
 #[derive(Args)]
@@ -48,23 +48,24 @@ pub struct ServeArgs {
     #[arg(long, conflicts_with = "n_action_steps")]
     temporal_ensemble: Option<f64>,
     /// Reply with the first K actions of each chunk (open loop) instead of the whole chunk
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     n_action_steps: Option<usize>,
     /// Map a request camera to a policy camera, e.g. cam_high=observation.images.top (repeatable)
     #[arg(long = "camera-map", value_name = "CAM=FEATURE", value_parser = CameraMap::parse_entry)]
     camera_map: Vec<(String, String)>,
     /// Largest request accepted, in MiB
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = at_least_one)]
     max_message_size: usize,
     /// Clients served at once; the model serves them in turn. A client over the limit takes the slot of the
     /// longest-idle connection if that one has idled --evict-idle-after seconds, else gets a 503
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = 16, value_parser = at_least_one)]
     max_connections: usize,
-    /// Seconds the HTTP upgrade request may take to arrive
-    #[arg(long, default_value_t = 10.0, value_parser = parse_seconds)]
+    /// Seconds the HTTP upgrade request may take to arrive (above 0)
+    #[arg(long, default_value_t = 10.0, value_parser = parse_positive_seconds)]
     handshake_timeout: f64,
-    /// Seconds a request that has begun may go without a byte (a client stalled mid-frame is closed, 1008)
-    #[arg(long, default_value_t = 10.0, value_parser = parse_seconds)]
+    /// Seconds a request that has begun may go without a byte (a client stalled mid-frame is closed, 1008;
+    /// above 0)
+    #[arg(long, default_value_t = 10.0, value_parser = parse_positive_seconds)]
     frame_timeout: f64,
     /// Close a connection that sent no request for this many seconds (1001); 0 = never. Clients between
     /// episodes idle; at the connection limit the longest-idle one gives way anyway (--evict-idle-after)
@@ -75,7 +76,7 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 5.0, value_parser = parse_seconds)]
     evict_idle_after: f64,
     /// MiB of large request frames (≥ 1 MiB) held at once over all connections; larger ones wait their turn
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, default_value_t = 256, value_parser = at_least_one)]
     max_mib_in_flight: usize,
     /// No per-connection log lines on stderr
     #[arg(long)]
@@ -89,6 +90,16 @@ fn parse_seconds(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(s) if (0.0..=86_400.0).contains(&s) => Ok(s),
         _ => Err(format!("'{text}' is not a number of seconds from 0 to 86400")),
+    }
+}
+
+/// Seconds above 0 and at most a day: a timeout that cannot be turned off.
+fn parse_positive_seconds(text: &str) -> Result<f64, String> {
+    let seconds = parse_seconds(text)?;
+    if seconds > 0.0 {
+        Ok(seconds)
+    } else {
+        Err("0 would close every connection at once; this timeout cannot be turned off".into())
     }
 }
 

@@ -2,7 +2,7 @@
 //! generic trainer (the backbone's reference recipe, overridden by the flags), from scratch or from a
 //! checkpoint, in full or with LoRA; `maq finetune` is `maq train` with `--lora` required.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -13,21 +13,22 @@ use maq::trainer::{latest_checkpoint, Start, Trainer, TrainerConfig, Validation}
 use maq::{Backbone, DatasetSummary, LoraRequest, LrSchedule, Policy, Runtime, TrainRequest, TrainingRecipe};
 use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
 
-use crate::args::{ModelArgs, RuntimeArgs};
+use crate::args::{at_least_one, non_negative_number, positive_number, ModelArgs, RuntimeArgs};
 use crate::launch::Rank;
 use crate::progress::Progress;
 use crate::Invocation;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Backbone to train (see `maq --help`) [default for `maq train`: the first registered, act]
+    /// Backbone to train (see `maq --help`) [default for `maq train`: the first registered, act; `maq
+    /// finetune` needs it named]
     #[arg(long)]
     backbone: Option<String>,
     #[command(flatten)]
     model: ModelArgs,
     /// Checkpoint to start from (fine-tuning): a policy directory of the backbone (LeRobot ACT, OpenVLA-OFT's
-    /// Hugging Face layout with --preset naming what its files do not store, ...). Without it the weights
-    /// are freshly initialized
+    /// Hugging Face layout with --preset naming what its files do not store, ...) or a `maq train` output
+    /// directory (its newest checkpoint). Without it the weights are freshly initialized
     #[arg(long)]
     checkpoint: Option<PathBuf>,
     /// Dataset: an MCAP episode file (ROS 2 schemas, as `maq data generate` writes them or recorded on a
@@ -76,16 +77,17 @@ pub struct TrainArgs {
     #[arg(long, hide = true, requires = "rank")]
     rendezvous: Option<PathBuf>,
     /// Learning rate [default: the backbone's reference recipe (ACT: the config's optimizer_lr)]
-    #[arg(long)]
+    #[arg(long, value_parser = positive_number)]
     lr: Option<f64>,
-    /// Learning rate of the parameter group `backbone` (ACT's vision backbone) [default: the backbone's]
-    #[arg(long)]
+    /// Learning rate of the parameter group `backbone` (ACT's vision backbone; 0 freezes it) [default: the
+    /// backbone's]
+    #[arg(long, value_parser = non_negative_number)]
     lr_backbone: Option<f64>,
     /// AdamW weight decay [default: the backbone's]
-    #[arg(long)]
+    #[arg(long, value_parser = non_negative_number)]
     weight_decay: Option<f64>,
     /// Clip the global gradient norm to this value [default: the backbone's reference recipe]
-    #[arg(long)]
+    #[arg(long, value_parser = positive_number)]
     grad_clip: Option<f64>,
     /// Multiply the learning rate by 0.1 every this many steps; 0 = constant [default: the backbone's
     /// reference schedule]
@@ -94,10 +96,12 @@ pub struct TrainArgs {
     /// Actions per chunk [default: the config's]
     #[arg(long)]
     chunk_size: Option<usize>,
+    /// Seed of the weights' initialization, the batches' order and dropout: the same seed, settings and
+    /// data give the same run
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Save a checkpoint every this many steps (and after the last)
-    #[arg(long, visible_alias = "save-every", default_value_t = 10_000)]
+    #[arg(long, visible_alias = "save-every", default_value_t = 10_000, value_parser = at_least_one)]
     checkpoint_every: usize,
     /// Continue the run in --out from its newest checkpoint, to the same result as an uninterrupted run
     #[arg(long, conflicts_with = "overwrite")]
@@ -108,26 +112,21 @@ pub struct TrainArgs {
     /// Train LoRA adapters on the frozen base instead of every weight (backbones that declare LoRA targets)
     #[arg(long)]
     lora: bool,
-    /// LoRA rank r
-    #[arg(long, default_value_t = 32)]
+    /// LoRA rank r (with --lora)
+    #[arg(long, default_value_t = 32, requires = "lora")]
     lora_rank: usize,
-    /// LoRA alpha (the update is scaled by alpha / r)
-    #[arg(long, default_value_t = 16.0)]
+    /// LoRA alpha (with --lora; the update is scaled by alpha / r)
+    #[arg(long, default_value_t = 16.0, requires = "lora")]
     lora_alpha: f64,
-    #[arg(long, default_value_t = 0.0)]
+    /// Dropout on the LoRA branch's input in training, in [0, 1) (with --lora)
+    #[arg(long, default_value_t = 0.0, requires = "lora")]
     lora_dropout: f32,
-    /// After training, also write the base weights with LoRA folded in (safetensors shards + index) in OUT/merged
+    /// After training, also write the base weights with LoRA folded in (safetensors shards + index) in
+    /// OUT/merged (refused before training for a backbone that cannot)
     #[arg(long, requires = "lora")]
     merge: bool,
     #[command(flatten)]
     runtime: RuntimeArgs,
-}
-
-fn at_least_one(text: &str) -> Result<usize, String> {
-    match text.parse::<usize>() {
-        Ok(n) if n >= 1 => Ok(n),
-        _ => Err(format!("'{text}' is not a whole number of at least 1")),
-    }
 }
 
 /// Flags that override the backbone's recipe.
@@ -200,8 +199,23 @@ pub struct Trained {
     pub trainer: TrainerConfig,
 }
 
-/// The run's settings a resumed run must share (the policy's own config is in its checkpoint).
-fn run_settings(job: &TrainJob) -> BTreeMap<String, String> {
+/// A digest of the dataset's statistics (FNV-1a over their f32 bits, stable across builds): what tells one
+/// dataset from another in a run's settings, computed anyway for the normalization.
+fn statistics_digest(stats: &HashMap<String, FeatureStats>) -> u64 {
+    let mut hash = 0xcbf2_9ce4_8422_2325u64;
+    let sorted: BTreeMap<&String, &FeatureStats> = stats.iter().collect();
+    for (name, s) in sorted {
+        let values = [&s.mean, &s.std, &s.min, &s.max].into_iter().flatten().flat_map(|x| x.to_bits().to_le_bytes());
+        for byte in name.bytes().chain(values) {
+            hash = (hash ^ byte as u64).wrapping_mul(0x0100_0000_01b3);
+        }
+    }
+    hash
+}
+
+/// The run's settings a resumed run must share (the policy's own config is in its checkpoint): its data,
+/// batches, optimizer and LoRA; not the step count (a run may be resumed to more steps).
+fn run_settings(job: &TrainJob, stats: &HashMap<String, FeatureStats>, cfg: &TrainerConfig) -> BTreeMap<String, String> {
     // A step of N ranks is the step of one process accumulating N times as many micro-batches, so what a
     // resumed run must share is their product: either layout resumes the other.
     let world_size = job.rank.as_ref().map_or(1, |r| r.world_size);
@@ -214,6 +228,12 @@ fn run_settings(job: &TrainJob) -> BTreeMap<String, String> {
         "lora".into(),
         job.lora.map(|l| format!("r {} alpha {} dropout {}", l.rank, l.alpha, l.dropout)).unwrap_or_else(|| "none".into()),
     );
+    let dataset = job.dataset.as_ref();
+    let digest = statistics_digest(stats);
+    settings.insert("dataset".into(), format!("{} episodes at {} fps, statistics {digest:016x}", dataset.num_episodes(), dataset.fps()));
+    settings.insert("lr".into(), format!("{} (groups {:?})", cfg.lr, cfg.group_lr));
+    settings.insert("weight_decay".into(), format!("{} (groups {:?})", cfg.weight_decay, cfg.group_weight_decay));
+    settings.insert("grad_clip".into(), format!("{:?}", cfg.grad_clip_norm));
     // metrics.csv has a val_l1 column exactly when validating, so a resumed run must validate alike.
     let validation = job.validation.as_ref().map(|v| format!("{} every {} stride {}", v.name, v.every, v.stride));
     settings.insert("validation".into(), validation.unwrap_or_else(|| "none".into()));
@@ -250,6 +270,14 @@ fn starting_policy(job: &TrainJob, summary: DatasetSummary) -> anyhow::Result<(B
             provider.num_queries()
         );
     }
+    // The model is the checkpoint's: a chunk size that would change it cannot apply to a resumed run.
+    if let Some(chunk) = job.model.chunk_size.filter(|c| *c != policy.spec().chunk_size) {
+        bail!(
+            "--resume: {} predicts chunks of {} actions, not --chunk-size {chunk}; drop it or start a new run",
+            dir.display(),
+            policy.spec().chunk_size
+        );
+    }
     Ok((policy, true))
 }
 
@@ -281,12 +309,19 @@ fn check_dataset_fits(policy: &dyn Policy, dataset: &DatasetSummary) -> anyhow::
 /// Trains `job` with a progress bar labelled `label`.
 pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     if job.overwrite_needed() {
+        if latest_checkpoint(&job.out)?.is_none() {
+            bail!(
+                "{} holds a training run that saved no checkpoint (it stopped before its first), so it cannot be resumed: pass --overwrite to move it aside, or another --out",
+                job.out.display()
+            );
+        }
         bail!(
             "{} already holds a training run: pass --resume to continue it, --overwrite to move it aside, or another --out",
             job.out.display()
         );
     }
-    let stats = FeatureStats::flat(&compute_stats(job.dataset.as_ref())?)?;
+    let feature_stats = compute_stats(job.dataset.as_ref())?;
+    let stats = FeatureStats::flat(&feature_stats)?;
     let summary = DatasetSummary { name: &job.dataset_name, features: job.dataset.features(), stats: &stats };
     let (policy, resumed) = starting_policy(job, summary)?;
     check_dataset_fits(policy.as_ref(), &summary)?;
@@ -305,10 +340,18 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
         lr_schedule: recipe.lr_schedule,
         checkpoint_every: job.checkpoint_every,
         grad_accum: job.grad_accum,
-        settings: run_settings(job),
+        settings: BTreeMap::new(),
     };
+    let trainer_cfg = TrainerConfig { settings: run_settings(job, &feature_stats, &trainer_cfg), ..trainer_cfg };
     let chunk_size = policy.spec().chunk_size;
     let mut sampler = ChunkSampler::new(job.dataset.clone(), chunk_size, job.batch_size, job.seed)?;
+    let longest = sampler.longest_episode();
+    if chunk_size > longest && job.rank.as_ref().is_none_or(|r| r.rank == 0) {
+        eprintln!(
+            "warning: chunks of {chunk_size} actions are longer than every episode of {} (at most {longest} frames): each chunk's targets past its episode's end are padding, which the loss skips",
+            job.dataset_name
+        );
+    }
     let mut trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
     let reports = job.rank.as_ref().is_none_or(|r| r.rank == 0);
     if let Some(rank) = &job.rank {
@@ -321,7 +364,8 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     }
     let start_step = if resumed { latest_checkpoint(&job.out)?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
     // Ranks after the first train silently: rank 0's progress is the run's.
-    let progress = reports.then(|| Progress::new(label, steps as u64, start_step as u64, "steps"));
+    // A run resumed at or past its last step has nothing to show progress of.
+    let progress = (reports && start_step < steps).then(|| Progress::new(label, steps as u64, start_step as u64, "steps"));
     let started = Instant::now();
     let mut last = None;
     let start = if resumed { Start::Resume(policy) } else { Start::Fresh(policy) };
@@ -390,6 +434,13 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
     if args.lora && backbone.lora_targets().is_none() {
         bail!("{} declares no LoRA targets: train it in full with `maq train` (without --lora)", backbone.name());
     }
+    if args.merge && !backbone.merges_lora() {
+        bail!(
+            "--merge: {} cannot fold its LoRA adapters into the base; its checkpoints keep them apart in lora_adapter/ (PEFT's format), which maq loads with the base",
+            backbone.name()
+        );
+    }
+    crate::args::check_output_dir(&args.out).context("--out (the run's directory)")?;
     let rank = match (args.world_size, args.rank, &args.rendezvous) {
         (_, Some(rank), Some(dir)) if rank < args.world_size => {
             args.runtime.device = crate::launch::rank_device(&args.runtime.device, rank)?;
@@ -411,6 +462,8 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
     if args.overwrite && rank.is_none() && maq::trainer::holds_run(&args.out) {
         move_run_aside(&args.out)?;
     }
+    // A `maq train` output directory starts from its newest checkpoint, as eval, infer and serve read it.
+    let init = args.checkpoint.as_deref().map(crate::registry::policy_dir).transpose()?;
     let dataset = crate::data::open_datasets(&args.dataset, args.fps)?;
     let validation = match args.val_dataset.as_slice() {
         [] => None,
@@ -426,7 +479,7 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
         model: args.model.request(&cli.options, args.chunk_size),
         dataset,
         dataset_name: args.dataset.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + "),
-        init: args.checkpoint.as_deref(),
+        init: init.as_deref(),
         lora: args.lora.then_some(LoraRequest { rank: args.lora_rank, alpha: args.lora_alpha, dropout: args.lora_dropout }),
         runtime,
         steps: args.steps,
@@ -458,7 +511,10 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
             trained.checkpoint.display(),
             args.out.join("metrics.csv").display()
         ),
-        None => eprintln!("nothing to do: {} already holds step {}", args.out.display(), trained.trainer.steps),
+        None => {
+            let held = latest_checkpoint(&args.out)?.map_or(0, |(step, _)| step);
+            eprintln!("nothing to do: {} already holds step {held} (--steps {})", args.out.display(), trained.trainer.steps)
+        }
     }
     if args.merge {
         let merged = args.out.join("merged");

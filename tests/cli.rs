@@ -145,6 +145,57 @@ fn infer_reproduces_lerobot_chunks_and_rejects_bad_input() {
     candle_core::safetensors::save(&short, &short_obs).unwrap();
     let err = String::from_utf8_lossy(&run(&short_obs).stderr).into_owned();
     assert!(err.contains("observation.state") && err.contains("same batch size"), "{err}");
+    // Float pixels in 0-255 (not scaled to [0, 1]) are named, not run.
+    let mut unscaled = inputs.clone();
+    let camera = inputs.keys().find(|k| k.starts_with("observation.images.")).expect("a camera").clone();
+    unscaled.insert(camera.clone(), (&inputs[&camera] * 255.0).unwrap());
+    let unscaled_obs = dir.path().join("unscaled.safetensors");
+    candle_core::safetensors::save(&unscaled, &unscaled_obs).unwrap();
+    let err = String::from_utf8_lossy(&run(&unscaled_obs).stderr).into_owned();
+    assert!(err.contains(&camera) && err.contains("must lie in [0, 1]"), "{err}");
+    // The output must be a .safetensors file: never a dataset's file, checked before any work.
+    let res = maq(&["infer", "--checkpoint", "/nonexistent", "--observation", "x.safetensors", "--out", "demos.mcap"]);
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(!res.status.success() && err.contains("demos.mcap") && err.contains(".safetensors file"), "{err}");
+}
+
+/// Bad values get an error that names the option (a negative number too, which clap would read as a flag),
+/// before any work; an OS error is said once.
+#[test]
+fn bad_values_are_named_before_any_work() {
+    let fails = |args: &[&str]| -> String {
+        let out = maq(args);
+        assert!(!out.status.success(), "maq {args:?} should fail");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let train = |extra: &[&str]| fails(&[&["train", "--dataset", "/nonexistent/d.mcap", "--out", "/nonexistent/out"][..], extra].concat());
+    for (flag, value, says) in [
+        ("--lr", "-1", "above 0"),
+        ("--lr", "0", "above 0"),
+        ("--lr", "inf", "above 0"),
+        ("--weight-decay", "-0.5", "0 or more"),
+        ("--grad-clip", "0", "above 0"),
+        ("--checkpoint-every", "0", "at least 1"),
+    ] {
+        let e = train(&[flag, value]);
+        assert!(e.contains(flag) && e.contains(says), "{flag} {value}: {e}");
+    }
+    let e =
+        fails(&["finetune", "--backbone", "clip-rt", "--lora", "--merge", "--dataset", "/nonexistent/d.mcap", "--out", "/nonexistent/o"]);
+    assert!(e.contains("--merge: clip-rt cannot fold"), "refused before training: {e}");
+    let e = fails(&["audit", "--backbone", "act", "--config", "/nonexistent/config.json"]);
+    assert_eq!(e.matches("os error 2").count(), 1, "{e}");
+    let e = fails(&["eval", "--checkpoint", "/nonexistent", "--parallel", "0"]);
+    assert!(e.contains("--parallel"), "{e}");
+    let e = fails(&["serve", "--checkpoint", "/nonexistent", "--handshake-timeout", "0"]);
+    assert!(e.contains("--handshake-timeout") && e.contains("cannot be turned off"), "{e}");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let e = fails(&["demo", "--preset", "huge", "--out", out.to_str().unwrap()]);
+    assert!(e.contains("--preset huge") && e.contains("sim"), "{e}");
+    assert!(!out.join("demos.mcap").exists(), "no demonstrations generated");
+    let e = fails(&["data", "generate", "--env", "builtin:nothing", "--out", dir.path().join("x.mcap").to_str().unwrap()]);
+    assert!(e.contains("unknown built-in task 'nothing'"), "{e}");
 }
 
 #[test]

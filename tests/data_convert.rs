@@ -43,7 +43,22 @@ fn convert_lerobot_to_mcap_and_back() {
 fn convert_refuses_what_it_cannot_do() {
     let dir = tempfile::tempdir().unwrap();
     let err = fails(&["data", "convert", &fixture(), &dir.path().join("out").display().to_string()]);
-    assert!(err.contains("must end in .mcap"), "{err}");
+    assert!(err.contains("OUT is an MCAP file") && err.contains("must be a .mcap file"), "{err}");
+    // An existing MCAP file is replaced only with --overwrite; an MCAP file converts to a directory, never
+    // to another MCAP file.
+    let mcap = dir.path().join("ds.MCAP").display().to_string();
+    ok(&["data", "convert", &fixture(), &mcap]);
+    let err = fails(&["data", "convert", &fixture(), &mcap]);
+    assert!(err.contains("exists") && err.contains("--overwrite"), "{err}");
+    ok(&["data", "convert", &fixture(), &mcap, "--overwrite"]);
+    let err = fails(&["data", "convert", &mcap, &dir.path().join("again.mcap").display().to_string()]);
+    assert!(err.contains("LeRobot dataset directory"), "{err}");
+    assert!(!dir.path().join("again.mcap").exists(), "nothing written");
+    // maq's own MCAP at another rate than its own: refused (its episodes are counted at 10 fps), not read
+    // as one long episode.
+    let err = fails(&["data", "info", &mcap, "--fps", "30"]);
+    assert!(err.contains("recorded by maq at 10 fps"), "{err}");
+    assert!(ok(&["data", "info", &mcap, "--fps", "10"]).contains("3 episodes"));
     let err = fails(&["data", "info", &fixture(), "--fps", "30"]);
     assert!(err.contains("LeRobot dataset at 10 fps"), "{err}");
     let err = fails(&["data", "info", &dir.path().display().to_string()]);

@@ -10,12 +10,17 @@ fn maq(args: &[&str]) -> std::process::Output {
 }
 
 fn dataset() -> InMemoryDataset {
+    dataset_of(3)
+}
+
+/// `episodes` episodes of 12 frames (the first ones of [`dataset`]).
+fn dataset_of(episodes: usize) -> InMemoryDataset {
     let features = vec![
         Feature { name: "observation.state".into(), kind: FeatureKind::State, shape: vec![2] },
         Feature { name: "observation.images.top".into(), kind: FeatureKind::Visual, shape: vec![3, 32, 32] },
         Feature { name: "action".into(), kind: FeatureKind::Action, shape: vec![2] },
     ];
-    let episodes = (0..3)
+    let episodes = (0..episodes)
         .map(|e| {
             let n = 12;
             let state: Vec<f32> = (0..n * 2).map(|i| ((e * 31 + i) as f32 * 0.37).sin()).collect();
@@ -180,13 +185,28 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     assert!(e.contains("fixed queries"), "{e}");
     let e = err(train(&run1, &["--resume", "--steps", "4", "--backbone", "openvla-oft"]));
     assert!(e.contains("holds a run of backbone act, not openvla-oft"), "{e}");
+    // ... its data and optimizer too, and the checkpoint's chunk size.
+    let e = err(train(&run1, &["--resume", "--steps", "4", "--lr", "0.1"]));
+    assert!(e.contains("lr was") && e.contains("now 0.1"), "{e}");
+    let more = dir.path().join("more.mcap");
+    write_mcap(&more, &dataset_of(2)).unwrap();
+    let e = err(train(&run1, &["--resume", "--steps", "4", "--dataset", more.to_str().unwrap()]));
+    assert!(e.contains("dataset was 3 episodes") && e.contains("now 5 episodes"), "{e}");
+    let e = err(train(&run1, &["--resume", "--steps", "4", "--chunk-size", "2"]));
+    assert!(e.contains("chunks of 4 actions"), "{e}");
+    let e = err(train(&run1, &["--resume", "--steps", "4", "--dataset", data.to_str().unwrap()]));
+    assert!(e.contains("given twice"), "{e}");
+    // LoRA's settings without --lora are an error, not ignored.
+    let e = err(train(&dir.path().join("run3"), &["--lora-rank", "4"]));
+    assert!(e.contains("--lora"), "{e}");
 
-    // Fine-tuning into MAQ-ACT with a learning rate too small to move a weight: the start is the checkpoint.
+    // Fine-tuning into MAQ-ACT with a learning rate too small to move a weight: the start is the checkpoint,
+    // here named by its run's directory (whose newest checkpoint it is).
     let run2 = dir.path().join("run2");
     let ckpt = run1.join("checkpoints/step_00000003");
     let tiny = [
         "--checkpoint",
-        ckpt.to_str().unwrap(),
+        run1.to_str().unwrap(),
         "--queries",
         "maq",
         "--num-queries",

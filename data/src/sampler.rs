@@ -70,6 +70,11 @@ impl ChunkSampler {
         self.core.total_frames()
     }
 
+    /// The longest episode's frame count.
+    pub fn longest_episode(&self) -> usize {
+        self.core.offsets.windows(2).map(|w| w[1] - w[0]).max().unwrap_or(0)
+    }
+
     /// The batch of `step`.
     pub fn sample(&self, step: usize) -> Result<Batch> {
         self.core.sample(step)

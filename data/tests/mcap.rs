@@ -52,6 +52,12 @@ fn episodes_round_trip_through_mcap() -> Result<(), Box<dyn std::error::Error>> 
         assert_eq!(a.stages, b.stages, "episode {e}: stage labels survive (episode 1 has none)");
         assert_eq!(a.values, b.values, "episode {e}: values survive (png is lossless)");
     }
+    // Its own fps given again keeps its episodes; another one is refused (the episodes are frame counts at
+    // the file's rate), rather than reading the file as one recording.
+    let same = read_mcap(&path, &ReadOptions { fps: Some(50.0), features: None })?;
+    assert_eq!((same.num_episodes(), same.episode(1)?.frames), (2, 6));
+    let e = read_mcap(&path, &ReadOptions { fps: Some(30.0), features: None }).unwrap_err().to_string();
+    assert!(e.contains("demo.mcap") && e.contains("50 fps") && e.contains("30"), "{e}");
     // The file is a real MCAP with ROS 2 schemas.
     let bytes = std::fs::read(&path)?;
     let summary = mcap::Summary::read(&bytes)?.expect("summary");

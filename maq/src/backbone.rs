@@ -332,6 +332,12 @@ pub trait Backbone: Send + Sync {
         None
     }
 
+    /// Whether its LoRA fine-tuned policies fold their adapters into the base ([`crate::Policy::write_merged`],
+    /// `--merge`); asked before training, so that a run does not fail at its end.
+    fn merges_lora(&self) -> bool {
+        false
+    }
+
     /// Whether it runs on `runtime` (device and dtype); the default is the host in f32.
     fn check_runtime(&self, runtime: &Runtime) -> Result<()> {
         if runtime.is_cpu_f32() {

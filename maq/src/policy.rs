@@ -160,13 +160,34 @@ impl Batch {
             let want: Vec<String> = feature.shape.iter().map(|d| d.to_string()).collect();
             return Err(Error::Input(format!("'{}' has shape {dims:?}, expected (B, {})", feature.name, want.join(", "))));
         }
+        let float_image = feature.kind == FeatureKind::Visual && t.dtype() != DType::U8;
         let t = match (t.dtype(), feature.kind) {
             (DType::U8, FeatureKind::Visual) => (t.to_device(device)?.to_dtype(DType::F32)? / 255.0)?,
             _ => t.to_device(device)?.to_dtype(DType::F32)?,
         };
         check_finite(&t, &format!("'{}'", feature.name))?;
+        if float_image {
+            check_unit_images(&t, &feature.name)?;
+        }
         Ok(t)
     }
+}
+
+/// How far past [0, 1] a float camera image may reach: rounding and resampling overshoot a little, while the
+/// usual mistakes (0–255 pixels as floats, images normalized with ImageNet's statistics) go far past it.
+const IMAGE_RANGE_SLACK: f32 = 0.01;
+
+/// Fails when the float camera images `images` (finite) leave [0, 1], naming them `name`: such input would
+/// otherwise run, silently wrong.
+pub fn check_unit_images(images: &Tensor, name: &str) -> Result<()> {
+    let images = images.to_dtype(DType::F32)?;
+    let (lo, hi) = (images.min_all()?.to_scalar::<f32>()?, images.max_all()?.to_scalar::<f32>()?);
+    if lo < -IMAGE_RANGE_SLACK || hi > 1.0 + IMAGE_RANGE_SLACK {
+        return Err(Error::Input(format!(
+            "'{name}' holds float pixels from {lo} to {hi}; float camera images must lie in [0, 1] (send 0-255 pixels as uint8, and images before any normalization)"
+        )));
+    }
+    Ok(())
 }
 
 /// Fails when `t` holds a NaN or an infinity, naming it as `what`.

@@ -182,8 +182,16 @@ impl Trainer {
         if cfg.steps == 0 {
             return Err(Error::Config("training needs at least one step".into()));
         }
-        if !(cfg.lr > 0.0) || cfg.group_lr.values().any(|lr| !(*lr >= 0.0)) || !(cfg.weight_decay >= 0.0) {
-            return Err(Error::Config(format!("learning rates must be positive and weight decay non-negative ({cfg:?})")));
+        if !(cfg.lr > 0.0 && cfg.lr.is_finite()) {
+            return Err(Error::Config(format!("the learning rate must be a finite number above 0, not {}", cfg.lr)));
+        }
+        if let Some((group, lr)) = cfg.group_lr.iter().find(|(_, lr)| !(**lr >= 0.0 && lr.is_finite())) {
+            return Err(Error::Config(format!(
+                "parameter group '{group}': the learning rate must be a finite number of 0 or more, not {lr}"
+            )));
+        }
+        if !(cfg.weight_decay >= 0.0 && cfg.weight_decay.is_finite()) {
+            return Err(Error::Config(format!("the weight decay must be a finite number of 0 or more, not {}", cfg.weight_decay)));
         }
         if cfg.grad_accum == 0 {
             return Err(Error::Config("grad_accum must be at least 1".into()));
@@ -196,7 +204,10 @@ impl Trainer {
             || !(0.0..1.0).contains(&cfg.adam.beta1)
             || !(0.0..1.0).contains(&cfg.adam.beta2)
         {
-            return Err(Error::Config(format!("weight decays must be non-negative, AdamW's betas in [0, 1) and eps positive ({cfg:?})")));
+            return Err(Error::Config(format!(
+                "weight decays must be non-negative, AdamW's betas in [0, 1) and eps positive (group weight decays {:?}, {:?})",
+                cfg.group_weight_decay, cfg.adam
+            )));
         }
         cfg.lr_schedule.validate()?;
         Ok(Self { cfg, out: out.to_path_buf(), device: device.clone(), validation: None, group: None })

@@ -175,6 +175,13 @@ impl Backbone for Act {
         if request.lora.is_some() {
             return Err(maq::Error::Config("ACT has no LoRA targets: train it in full (drop --lora)".into()));
         }
+        // A checkpoint to start from is also the model's config: then a preset has nothing to say.
+        if let (Some(init), None, Some(preset)) = (request.init, request.model.config, request.model.preset) {
+            return Err(maq::Error::Config(format!(
+                "--preset {preset} with --checkpoint {}: the model is the checkpoint's (its config.json); drop --preset",
+                init.display()
+            )));
+        }
         let model = ModelRequest { config: request.model.config.or(request.init), ..request.model };
         let mut cfg = base_config(&model)?;
         cfg.set_features(request.dataset.features);
@@ -214,6 +221,7 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
     let file = dir.join(checkpoint::MODEL_FILE);
     let query_prefix = crate::model::query_prefix(policy.config());
     let data = policy.varmap().data().lock().expect("varmap lock");
+    let mut missing: Vec<&String> = Vec::new();
     for (name, var) in data.iter() {
         match weights.get(&format!("model.{name}")) {
             Some(t) if t.dims() == var.dims() => maq::params::set_var(var, &t.to_dtype(DType::F32)?.to_device(var.device())?)?,
@@ -224,10 +232,19 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
                 })
             }
             None if maq::params::is_under(name, query_prefix) => {}
-            None => {
-                return Err(Error::Checkpoint { path: file, message: format!("has no '{name}' to start from (another architecture?)") })
-            }
+            None => missing.push(name),
         }
+    }
+    if let Some(first) = missing.iter().min() {
+        // The usual cause: a dataset with a camera on a policy trained without one (no ResNet18).
+        let why = match missing.iter().any(|n| n.starts_with("backbone.")) {
+            true => "the cameras' ResNet18: the checkpoint's policy reads no camera, while this dataset has one",
+            false => "another architecture?",
+        };
+        return Err(Error::Checkpoint {
+            path: file,
+            message: format!("lacks {} of this model's tensors, e.g. '{first}', to start from ({why})", missing.len()),
+        });
     }
     Ok(())
 }

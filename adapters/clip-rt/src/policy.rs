@@ -285,13 +285,18 @@ impl ClipRtPolicy {
         Ok((name, &batch.tensors[name]))
     }
 
-    /// `t` as f32 on the policy's device (uint8 images scaled by 1/255, as [`Batch::input`] does), finite.
+    /// `t` as f32 on the policy's device (uint8 images scaled by 1/255, as [`Batch::input`] does), finite, and
+    /// float images in [0, 1].
     fn finite(&self, name: &str, t: &Tensor) -> Result<Tensor> {
+        let float_image = name.starts_with(CAMERA_PREFIX) && t.dtype() != DType::U8;
         let t = match t.dtype() {
             DType::U8 if name.starts_with(CAMERA_PREFIX) => (t.to_device(&self.device)?.to_dtype(DType::F32)? / 255.0)?,
             _ => t.to_device(&self.device)?.to_dtype(DType::F32)?,
         };
         maq::check_finite(&t, &format!("'{name}'"))?;
+        if float_image {
+            maq::check_unit_images(&t, name)?;
+        }
         Ok(t)
     }
 

@@ -190,6 +190,10 @@ impl Backbone for OpenVlaOft {
         Some("every linear layer of both vision towers, the projector and the LLM (PEFT's all-linear); the proprio projector, the L1 head, FiLM and the queries train in full")
     }
 
+    fn merges_lora(&self) -> bool {
+        true
+    }
+
     /// The CPU, or CUDA in a build with `--features cuda`; the base in f32, bf16 or f16.
     fn check_runtime(&self, _runtime: &Runtime) -> maq::Result<()> {
         Ok(())

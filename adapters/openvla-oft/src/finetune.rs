@@ -158,6 +158,10 @@ pub fn prepare_cameras(cfg: &OftConfig, mut batch: Batch) -> Result<Batch> {
                 return Err(Error::Input(format!("'{camera}' has shape {:?}, expected (B, 3, H, W)", image.dims())));
             }
             if image.dim(2)? != s || image.dim(3)? != s {
+                // Float images are taken as the uint8 pixels they came from, clamped: first their range.
+                if image.dtype() != candle_core::DType::U8 {
+                    maq::check_unit_images(image, camera)?;
+                }
                 // The reference resize (TensorFlow's antialiased lanczos3, as OpenVLA-OFT's data pipeline);
                 // no center crop, which OFT applies only at evaluation.
                 batch.tensors.insert(camera.clone(), crate::preprocess::prepare_images(image, s, false)?);

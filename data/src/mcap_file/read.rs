@@ -18,7 +18,8 @@ use crate::{Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
 
 /// What a reader needs to know about files without `maq.dataset` metadata.
 pub struct ReadOptions {
-    /// The frame rate to align on (files `maq` wrote carry their own).
+    /// The frame rate to align a foreign recording on. Files `maq` wrote carry their own, with their
+    /// episodes counted in frames at it: for them this may only repeat it.
     pub fps: Option<f64>,
     /// The features to read (files `maq` wrote carry their own).
     pub features: Option<Vec<Feature>>,
@@ -129,9 +130,21 @@ fn check_features(path: &Path, features: &[Feature]) -> Result<()> {
 /// The fps and features: the caller's, else the file's `maq.dataset` metadata.
 fn layout(path: &Path, options: &ReadOptions, meta: Option<&BTreeMap<String, String>>) -> Result<(f64, Vec<Feature>)> {
     let meta_value = |k: &str| meta.and_then(|m| m.get(k));
-    let fps = match (options.fps, meta_value("fps")) {
-        (Some(f), _) => f,
-        (None, Some(f)) => f.parse().map_err(|_| file_error(path, format!("maq.dataset fps '{f}' is not a number")))?,
+    let own_fps = meta_value("fps")
+        .map(|f| f.parse::<f64>().map_err(|_| file_error(path, format!("maq.dataset fps '{f}' is not a number"))))
+        .transpose()?;
+    let fps = match (options.fps, own_fps) {
+        // The metadata's episodes are frame counts at the file's own rate: aligned on another one, they
+        // would no longer end where the episodes do.
+        (Some(f), Some(own)) if f != own && meta_value("episodes").is_some() => {
+            return Err(file_error(
+                path,
+                format!(
+                    "recorded by maq at {own} fps, its episodes counted in frames at that rate; an fps of {f} is for foreign recordings"
+                ),
+            ))
+        }
+        (Some(f), _) | (None, Some(f)) => f,
         (None, None) => return Err(file_error(path, "no maq.dataset metadata: give the fps to align frames on")),
     };
     if !(fps > 0.0 && fps.is_finite()) {
@@ -171,11 +184,10 @@ fn frame_time(t0: u64, k: usize, period: f64) -> Option<u64> {
     t0.checked_add((k as f64 * period).round() as u64)
 }
 
-/// Episodes `(start time, frames)`: the metadata's (when the file's own fps is used), in time order and
+/// Episodes `(start time, frames)`: the metadata's (at the file's own fps, [`layout`]), in time order and
 /// apart; else one spanning the time every feature topic has spoken.
-fn boundaries(path: &Path, contents: &Contents, topics: &TopicMap, options: &ReadOptions, period: f64) -> Result<Vec<(u64, usize)>> {
-    let from_meta = contents.meta.as_ref().and_then(|m| m.get("episodes")).filter(|_| options.fps.is_none());
-    let Some(text) = from_meta else {
+fn boundaries(path: &Path, contents: &Contents, topics: &TopicMap, period: f64) -> Result<Vec<(u64, usize)>> {
+    let Some(text) = contents.meta.as_ref().and_then(|m| m.get("episodes")) else {
         // check_topics made sure every feature track has messages.
         let first = |t: &String| contents.tracks[t].messages.first().map_or(0, |m| m.0);
         let last = |t: &String| contents.tracks[t].messages.last().map_or(0, |m| m.0);
@@ -374,7 +386,7 @@ pub fn read_mcap_bytes(path: &Path, bytes: &[u8], options: &ReadOptions) -> Resu
     let topics = TopicMap::defaults(&features);
     check_topics(path, &contents, &topics)?;
     let period = 1e9 / fps;
-    let spans = boundaries(path, &contents, &topics, options, period)?;
+    let spans = boundaries(path, &contents, &topics, period)?;
     let episodes = spans
         .into_iter()
         .enumerate()

@@ -97,21 +97,28 @@ impl Task {
     }
 
     /// Tasks named by an environment spec: `builtin:transfer-cube`, `builtin:insertion`, `builtin:all`
-    /// or a comma-separated list (`builtin:transfer-cube,insertion`).
+    /// or a comma-separated list (`builtin:transfer-cube,insertion` or `builtin:transfer-cube,builtin:insertion`).
     pub fn parse_env(spec: &str) -> Result<Vec<Task>, String> {
-        let names = spec
-            .strip_prefix("builtin:")
-            .ok_or_else(|| format!("environment '{spec}' is not built in: use builtin:transfer-cube, builtin:insertion or builtin:all"))?;
-        if names == "all" {
-            return Ok(Task::ALL.to_vec());
+        if !spec.starts_with("builtin:") {
+            return Err(format!("environment '{spec}' is not built in: use builtin:transfer-cube, builtin:insertion or builtin:all"));
         }
+        // A comma-separated list, each entry with its `builtin:` or not (`builtin:transfer-cube,insertion`).
         let mut tasks = Vec::new();
-        for name in names.split(',') {
-            let task = Task::from_name(name.trim())
-                .ok_or_else(|| format!("unknown built-in task '{name}' (have: {})", Task::ALL.map(|t| t.name()).join(", ")))?;
-            if !tasks.contains(&task) {
-                tasks.push(task);
+        for entry in spec.split(',').map(str::trim).filter(|e| !e.is_empty()) {
+            let name = entry.strip_prefix("builtin:").unwrap_or(entry);
+            let named = match name {
+                "all" => Task::ALL.to_vec(),
+                _ => vec![Task::from_name(name)
+                    .ok_or_else(|| format!("unknown built-in task '{name}' (have: {}, or all)", Task::ALL.map(|t| t.name()).join(", ")))?],
+            };
+            for task in named {
+                if !tasks.contains(&task) {
+                    tasks.push(task);
+                }
             }
+        }
+        if tasks.is_empty() {
+            return Err(format!("environment '{spec}' names no task"));
         }
         Ok(tasks)
     }
@@ -486,6 +493,8 @@ mod tests {
     fn env_specs_parse() {
         assert_eq!(Task::parse_env("builtin:all").unwrap(), Task::ALL.to_vec());
         assert_eq!(Task::parse_env("builtin:insertion,transfer-cube").unwrap(), vec![Task::Insertion, Task::TransferCube]);
+        assert_eq!(Task::parse_env("builtin:insertion, builtin:transfer-cube,").unwrap(), vec![Task::Insertion, Task::TransferCube]);
+        assert_eq!(Task::parse_env("builtin:insertion,all").unwrap(), vec![Task::Insertion, Task::TransferCube]);
         assert!(Task::parse_env("aloha:insertion").unwrap_err().contains("not built in"));
         assert!(Task::parse_env("builtin:stack").unwrap_err().contains("transfer-cube"));
     }
