@@ -193,11 +193,11 @@ pub fn run(args: EvalArgs, cli: &Invocation) -> anyhow::Result<()> {
     if args.episodes == 0 || args.seeds == 0 {
         anyhow::bail!("--episodes and --seeds must be at least 1");
     }
-    // Any trained policy; language-conditioned ones read the task's instruction, which every observation
-    // batch carries.
     if let Some(dir) = &args.out {
         crate::args::check_output_dir(dir).context("--out (the directory for eval.json and the routing traces)")?;
     }
+    // Any trained policy; language-conditioned ones read the task's instruction, which every observation
+    // batch carries.
     let (policy, _) = cli.registry.load(&args.checkpoint, &args.runtime.runtime()?, &cli.options)?;
     let chunk = policy.spec().chunk_size;
     if let Some(k) = args.n_action_steps.filter(|k| *k > chunk) {
