@@ -139,7 +139,7 @@ pub fn at_least_one(text: &str) -> Result<usize, String> {
     }
 }
 
-/// A finite number above zero (a learning rate, a clipping norm, LoRA's alpha).
+/// A finite number above zero (a learning rate, a clipping norm).
 pub fn positive_number(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(x) if x > 0.0 && x.is_finite() => Ok(x),

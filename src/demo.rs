@@ -95,10 +95,7 @@ pub fn run(args: DemoArgs, cli: &Invocation) -> anyhow::Result<()> {
     let preset = args.preset.clone().unwrap_or_else(|| backbone.sim_preset().to_string());
     // Before the demonstrations are generated (minutes): what would only fail later.
     crate::args::check_output_dir(&args.out).context("--out")?;
-    if !backbone.presets().iter().any(|p| p.name == preset) {
-        let names: Vec<&str> = backbone.presets().iter().map(|p| p.name).collect();
-        anyhow::bail!("--preset {preset}: {} has the presets {}", backbone.name(), names.join(", "));
-    }
+    maq::preset_name(backbone, Some(&preset)).with_context(|| format!("--preset {preset}"))?;
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
     let episodes = args.episodes.unwrap_or(if args.quick { 20 } else { 200 });
     let steps = args.steps.unwrap_or(if args.quick { 400 } else { 6000 });

@@ -345,15 +345,15 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     let trainer_cfg = TrainerConfig { settings: run_settings(job, &feature_stats, &trainer_cfg), ..trainer_cfg };
     let chunk_size = policy.spec().chunk_size;
     let mut sampler = ChunkSampler::new(job.dataset.clone(), chunk_size, job.batch_size, job.seed)?;
+    let mut trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
+    let reports = job.rank.as_ref().is_none_or(|r| r.rank == 0);
     let longest = sampler.longest_episode();
-    if chunk_size > longest && job.rank.as_ref().is_none_or(|r| r.rank == 0) {
+    if chunk_size > longest && reports {
         eprintln!(
             "warning: chunks of {chunk_size} actions are longer than every episode of {} (at most {longest} frames): each chunk's targets past its episode's end are padding, which the loss skips",
             job.dataset_name
         );
     }
-    let mut trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
-    let reports = job.rank.as_ref().is_none_or(|r| r.rank == 0);
     if let Some(rank) = &job.rank {
         trainer = trainer.with_group(crate::launch::join(rank, &job.runtime.device)?);
     }
