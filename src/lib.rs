@@ -101,10 +101,12 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Inspect, convert and generate datasets
     Data(data::DataArgs),
-    /// Inspect what a run recorded: plot routing traces
+    /// Inspect what a run recorded: plot routing traces and training curves
     #[command(long_about = "Inspect what a run recorded. `maq inspect routing --trace TRACE --out DIR` draws a routing \
         trace (CSV or JSON) as PNG plots: the mean gate per task/stage and query, and each query's gate over the \
-        steps of an episode with the expert's stages as bands, to see which query the policy uses when.")]
+        steps of an episode with the expert's stages as bands, to see which query the policy uses when. \
+        `maq inspect metrics --metrics RUN --out DIR` draws the training and validation L1 of one or several runs \
+        and says from which step the validation L1 is flat.")]
     Inspect(inspect::InspectArgs),
 }
 

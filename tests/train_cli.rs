@@ -188,6 +188,8 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     // ... its data and optimizer too, and the checkpoint's chunk size.
     let e = err(train(&run1, &["--resume", "--steps", "4", "--lr", "0.1"]));
     assert!(e.contains("lr was") && e.contains("now 0.1"), "{e}");
+    let e = err(train(&run1, &["--resume", "--steps", "4", "--lr-decay-every", "2"]));
+    assert!(e.contains("lr_schedule was constant, now ×0.1 every 2 steps"), "{e}");
     let more = dir.path().join("more.mcap");
     write_mcap(&more, &dataset_of(2)).unwrap();
     let e = err(train(&run1, &["--resume", "--steps", "4", "--dataset", more.to_str().unwrap()]));
@@ -196,6 +198,27 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     assert!(e.contains("chunks of 4 actions"), "{e}");
     let e = err(train(&run1, &["--resume", "--steps", "4", "--dataset", data.to_str().unwrap()]));
     assert!(e.contains("given twice"), "{e}");
+    // The model and the starting weights are the checkpoint's: a resumed run may leave them out (the run
+    // in run1 names its config) but not name others.
+    let resume = |steps: &str, extra: &[&str]| {
+        let base = [
+            "train",
+            "--resume",
+            "--steps",
+            steps,
+            "--batch-size",
+            "4",
+            "--dataset",
+            data.to_str().unwrap(),
+            "--out",
+            run1.to_str().unwrap(),
+        ];
+        maq(&[&base[..], extra].concat())
+    };
+    let e = err(resume("4", &["--preset", "sim"]));
+    assert!(e.contains("model was config") && e.contains("now preset sim"), "{e}");
+    let e = err(resume("4", &["--checkpoint", run1.to_str().unwrap()]));
+    assert!(e.contains("init was none, now"), "{e}");
     // LoRA's settings without --lora are an error, not ignored.
     let e = err(train(&dir.path().join("run3"), &["--lora-rank", "4"]));
     assert!(e.contains("--lora"), "{e}");
@@ -233,6 +256,14 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
         }
     }
     assert!(shared > 20 && after.len() > shared, "{shared} shared of {}", after.len());
+    let e = err(train(&run2, &["--resume", "--steps", "4", "--router", "token"]));
+    assert!(e.contains("maq queries (N = 3, router latent)"), "{e}");
+
+    // A resumed run that leaves the config out records the run's for the next one.
+    ok(resume("4", &[]));
+    let e = err(resume("5", &["--preset", "sim"]));
+    assert!(e.contains("model was config"), "{e}");
+    let metrics = std::fs::read_to_string(run1.join("metrics.csv")).unwrap();
 
     // --overwrite moves the old run aside.
     ok(train(&run1, &["--overwrite"]));

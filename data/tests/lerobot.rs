@@ -340,6 +340,15 @@ fn episode_index_gaps_are_refused() -> TestResult {
 }
 
 #[test]
+fn episodes_missing_from_the_metadata_are_named() -> TestResult {
+    let (_dir, root) = copy_fixture()?;
+    write_episodes(&root, &[(0, 5), (1, 8)])?;
+    let err = open_err(&root);
+    assert!(err.contains("meta/info.json: total_episodes is 3") && err.contains("meta/episodes lists 2"), "{err}");
+    Ok(())
+}
+
+#[test]
 fn truncated_parquet_is_an_error_not_a_panic() -> TestResult {
     for file in ["meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet", "data/chunk-000/file-000.parquet"] {
         let (_dir, root) = copy_fixture()?;

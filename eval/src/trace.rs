@@ -128,7 +128,7 @@ impl RoutingTrace {
             let stage = (!fields[3].is_empty()).then(|| fields[3].clone());
             trace.push(TraceRow { episode: index(0)?, step: index(1)?, task: fields[2].clone(), stage, gates });
         }
-        Ok(trace)
+        trace.checked(path)
     }
 
     pub fn write_json(&self, path: &Path) -> maq::Result<()> {
@@ -136,9 +136,34 @@ impl RoutingTrace {
     }
 
     pub fn read_json(path: &Path) -> maq::Result<Self> {
-        maq::io::read_json(path)
+        maq::io::read_json::<Self>(path)?.checked(path)
+    }
+
+    /// The trace read from `path` if every row's gates are a distribution over the same N ≥ 1 queries
+    /// (finite, in [0, 1], summing to 1 up to rounding), as a router's softmax gives them; else an error
+    /// naming the row, since the plots and the stage agreement would silently misread it.
+    fn checked(self, path: &Path) -> maq::Result<Self> {
+        let n = self.rows.first().map_or(0, |r| r.gates.len());
+        for (i, r) in self.rows.iter().enumerate() {
+            let at = || format!("row {i} (episode {}, step {})", r.episode, r.step);
+            let sum: f32 = r.gates.iter().sum();
+            let message = if r.gates.is_empty() {
+                format!("{}: no gates", at())
+            } else if r.gates.len() != n {
+                format!("{}: {} gates, the first row has {n}", at(), r.gates.len())
+            } else if r.gates.iter().any(|g| !(-GATE_ROUNDING..=1.0 + GATE_ROUNDING).contains(g)) || (sum - 1.0).abs() > GATE_ROUNDING {
+                format!("{}: gates {:?} are not a distribution (each in [0, 1], summing to 1; these sum to {sum})", at(), r.gates)
+            } else {
+                continue;
+            };
+            return Err(maq::Error::file(path, message));
+        }
+        Ok(self)
     }
 }
+
+/// How far gates read back may stray from a distribution: a softmax's f32 rounding, summed over N queries.
+const GATE_ROUNDING: f32 = 1e-3;
 
 /// CSV records with the line each starts on: fields split on commas, `"…"` quoting with `""` for a quote
 /// (so a quoted field may hold commas and newlines), `\r\n` or `\n` line ends, blank lines skipped.
@@ -250,5 +275,22 @@ mod tests {
         let err = read("episode,step,task,stage,gate_0\n0,1,\"lift,,0.5\n").unwrap_err();
         assert!(err.contains("line 2: a quoted field is not closed"), "{err}");
         assert!(read("").unwrap_err().contains("empty file"));
+        // Gates must be a distribution: a NaN, a negative gate or a row summing to 2 is named.
+        for row in ["0,1,lift,,nan,1", "0,1,lift,,-0.5,1.5", "0,1,lift,,1,1"] {
+            let err = read(&format!("episode,step,task,stage,gate_0,gate_1\n0,0,lift,,0.5,0.5\n{row}\n")).unwrap_err();
+            assert!(err.contains("t.csv: row 1 (episode 0, step 1): gates") && err.contains("not a distribution"), "{row}: {err}");
+        }
+    }
+
+    #[test]
+    fn json_traces_are_checked_alike() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.json");
+        let mut t = RoutingTrace::default();
+        t.push(TraceRow { episode: 0, step: 0, task: "lift".into(), stage: None, gates: vec![0.5, 0.5] });
+        t.push(TraceRow { episode: 0, step: 1, task: "lift".into(), stage: None, gates: vec![1.0] });
+        t.write_json(&p).unwrap();
+        let err = RoutingTrace::read_json(&p).unwrap_err().to_string();
+        assert!(err.contains("row 1 (episode 0, step 1): 1 gates, the first row has 2"), "{err}");
     }
 }

@@ -41,8 +41,8 @@ pub use error::{Error, Result};
 pub use normalize::{NormMode, Normalizer};
 pub use params::{Audit, AuditComponent, FinetuneMemory, ParamCount};
 pub use policy::{
-    check_finite, check_unit_images, Batch, BatchSource, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec, Prediction,
-    TrainableGroup, TrainingRecipe, ACTION_IS_PAD_KEY, ACTION_KEY,
+    check_finite, check_unit_images, input_as_f32, Batch, BatchSource, Feature, FeatureKind, Mode, Policy, PolicyOutput, PolicySpec,
+    Prediction, TrainableGroup, TrainingRecipe, ACTION_IS_PAD_KEY, ACTION_KEY,
 };
 pub use query::{
     build_query_provider, FixedQueries, MixtureConfig, MixtureOfActionQueries, PlaceholderQueries, QueryConfig, QueryContext, QueryOutput,

@@ -160,28 +160,40 @@ impl Batch {
             let want: Vec<String> = feature.shape.iter().map(|d| d.to_string()).collect();
             return Err(Error::Input(format!("'{}' has shape {dims:?}, expected (B, {})", feature.name, want.join(", "))));
         }
-        let float_image = feature.kind == FeatureKind::Visual && t.dtype() != DType::U8;
-        let t = match (t.dtype(), feature.kind) {
-            (DType::U8, FeatureKind::Visual) => (t.to_device(device)?.to_dtype(DType::F32)? / 255.0)?,
-            _ => t.to_device(device)?.to_dtype(DType::F32)?,
-        };
-        check_finite(&t, &format!("'{}'", feature.name))?;
-        if float_image {
-            check_unit_images(&t, &feature.name)?;
-        }
-        Ok(t)
+        input_as_f32(t, &feature.name, feature.kind == FeatureKind::Visual, device)
     }
+}
+
+/// Input `name`'s values `t` as f32 on `device`: camera images (`camera`) in uint8 scaled by 1/255, in
+/// float checked to lie in [0, 1] ([`check_unit_images`]), and every value finite.
+pub fn input_as_f32(t: &Tensor, name: &str, camera: bool, device: &Device) -> Result<Tensor> {
+    let values = match (t.dtype(), camera) {
+        (DType::U8, true) => (t.to_device(device)?.to_dtype(DType::F32)? / 255.0)?,
+        _ => t.to_device(device)?.to_dtype(DType::F32)?,
+    };
+    if camera && t.dtype() != DType::U8 {
+        check_unit_images(&values, name)?;
+    } else {
+        check_finite(&values, &format!("'{name}'"))?;
+    }
+    Ok(values)
 }
 
 /// How far past [0, 1] a float camera image may reach: rounding and resampling overshoot a little, while the
 /// usual mistakes (0–255 pixels as floats, images normalized with ImageNet's statistics) go far past it.
 const IMAGE_RANGE_SLACK: f32 = 0.01;
 
-/// Fails when the float camera images `images` (finite) leave [0, 1], naming them `name`: such input would
-/// otherwise run, silently wrong.
+/// Fails when the float camera images `images` hold a NaN or an infinity ([`check_finite`]) or leave
+/// [0, 1], naming them `name`: such input would otherwise run, silently wrong.
 pub fn check_unit_images(images: &Tensor, name: &str) -> Result<()> {
     let images = images.to_dtype(DType::F32)?;
-    let (lo, hi) = (images.min_all()?.to_scalar::<f32>()?, images.max_all()?.to_scalar::<f32>()?);
+    // One read back for the three, which on a GPU is one wait for the device instead of three per camera
+    // and step.
+    let summary = Tensor::stack(&[non_finite_sum(&images)?, images.min_all()?, images.max_all()?], 0)?.to_vec1::<f32>()?;
+    let (finite, lo, hi) = (summary[0] == 0.0, summary[1], summary[2]);
+    if !finite {
+        return Err(non_finite(&format!("'{name}'")));
+    }
     if lo < -IMAGE_RANGE_SLACK || hi > 1.0 + IMAGE_RANGE_SLACK {
         return Err(Error::Input(format!(
             "'{name}' holds float pixels from {lo} to {hi}; float camera images must lie in [0, 1] (send 0-255 pixels as uint8, and images before any normalization)"
@@ -192,13 +204,21 @@ pub fn check_unit_images(images: &Tensor, name: &str) -> Result<()> {
 
 /// Fails when `t` holds a NaN or an infinity, naming it as `what`.
 pub fn check_finite(t: &Tensor, what: &str) -> Result<()> {
-    // 0 · x is 0 for every finite x and NaN for NaN and ±∞, so the sum is exact and cannot overflow: one
-    // reduction instead of a host copy.
-    if t.to_dtype(DType::F32)?.affine(0.0, 0.0)?.sum_all()?.to_scalar::<f32>()? == 0.0 {
+    if non_finite_sum(&t.to_dtype(DType::F32)?)?.to_scalar::<f32>()? == 0.0 {
         Ok(())
     } else {
-        Err(Error::Input(format!("{what} contains NaN or infinite values")))
+        Err(non_finite(what))
     }
+}
+
+/// A scalar that is 0 exactly when every value of the f32 tensor `t` is finite: 0 · x is 0 for every finite
+/// x and NaN for NaN and ±∞, so the sum is exact and cannot overflow (one reduction instead of a host copy).
+fn non_finite_sum(t: &Tensor) -> Result<Tensor> {
+    Ok(t.affine(0.0, 0.0)?.sum_all()?)
+}
+
+fn non_finite(what: &str) -> Error {
+    Error::Input(format!("{what} contains NaN or infinite values"))
 }
 
 /// Training or inference. Training enables dropout and the CVAE posterior; its step drives the router
@@ -367,4 +387,32 @@ pub trait Policy: Send + Sync {
 /// resumed run sees exactly the batches an uninterrupted one would.
 pub trait BatchSource: Send {
     fn batch(&mut self, step: usize) -> Result<Batch>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `values` as input `kind` of shape (1, 2): the value [`Batch::input`] gives, or its error.
+    fn input(kind: FeatureKind, values: Tensor) -> std::result::Result<Vec<f32>, String> {
+        let feature = Feature { name: "observation.images.top".into(), kind, shape: vec![2] };
+        let batch = Batch::new().with(&feature.name, values.reshape((1, 2)).unwrap());
+        batch.input(&feature, &Device::Cpu).map(|t| t.flatten_all().unwrap().to_vec1().unwrap()).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn camera_images_are_scaled_and_checked() {
+        let floats = |v: [f32; 2]| Tensor::new(&v, &Device::Cpu).unwrap();
+        assert_eq!(input(FeatureKind::Visual, Tensor::new(&[0u8, 255], &Device::Cpu).unwrap()).unwrap(), [0.0, 1.0]);
+        assert_eq!(input(FeatureKind::Visual, floats([0.25, 1.005])).unwrap(), [0.25, 1.005]);
+        let e = input(FeatureKind::Visual, floats([0.0, 255.0])).unwrap_err();
+        assert!(e.contains("from 0 to 255") && e.contains("[0, 1]"), "{e}");
+        for bad in [f32::NAN, f32::INFINITY] {
+            let e = input(FeatureKind::Visual, floats([bad, 0.5])).unwrap_err();
+            assert!(e.contains("'observation.images.top' contains NaN or infinite values"), "{e}");
+        }
+        // Other inputs have no range, but must be finite.
+        assert_eq!(input(FeatureKind::State, floats([300.0, -5.0])).unwrap(), [300.0, -5.0]);
+        assert!(input(FeatureKind::State, floats([f32::NAN, 0.0])).unwrap_err().contains("NaN"));
+    }
 }

@@ -134,6 +134,10 @@ pub trait QueryProvider: Send + Sync {
     fn num_queries(&self) -> usize {
         1
     }
+    /// The kind of router that mixes the queries (`None` for providers that do not route).
+    fn router(&self) -> Option<crate::RouterKind> {
+        None
+    }
     /// The chunk query for this context.
     fn forward(&self, ctx: &QueryContext) -> Result<QueryOutput>;
 }
@@ -272,6 +276,7 @@ impl MixtureConfig {
 pub struct MixtureOfActionQueries {
     queries: Tensor,
     router: Box<dyn Router>,
+    router_kind: crate::RouterKind,
     temperature: TemperatureSchedule,
     load_balance_weight: f64,
 }
@@ -284,7 +289,8 @@ impl MixtureOfActionQueries {
         }
         let queries = vb.get_with_hints((cfg.num_queries, k, d), "queries", Init::Randn { mean: 0.0, stdev: cfg.query_init_std })?;
         let router = build_router(&cfg.router, d, cfg.num_queries, vb.pp("router"))?;
-        Ok(Self { queries, router, temperature: cfg.temperature, load_balance_weight: cfg.load_balance_weight })
+        let router_kind = cfg.router.kind();
+        Ok(Self { queries, router, router_kind, temperature: cfg.temperature, load_balance_weight: cfg.load_balance_weight })
     }
 
     /// Mixes the queries with given gates `(B, N)`: `Σ_i p_i Q_i`, `(B, K, D)`.
@@ -315,6 +321,9 @@ impl QueryProvider for MixtureOfActionQueries {
     }
     fn num_queries(&self) -> usize {
         self.queries.dims()[0]
+    }
+    fn router(&self) -> Option<crate::RouterKind> {
+        Some(self.router_kind)
     }
     fn forward(&self, ctx: &QueryContext) -> Result<QueryOutput> {
         if ctx.width()? != self.width() {

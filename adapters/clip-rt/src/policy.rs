@@ -285,19 +285,9 @@ impl ClipRtPolicy {
         Ok((name, &batch.tensors[name]))
     }
 
-    /// `t` as f32 on the policy's device (uint8 images scaled by 1/255, as [`Batch::input`] does), finite, and
-    /// float images in [0, 1].
+    /// `t` as f32 on the policy's device, checked as [`maq::Batch::input`] checks an input.
     fn finite(&self, name: &str, t: &Tensor) -> Result<Tensor> {
-        let float_image = name.starts_with(CAMERA_PREFIX) && t.dtype() != DType::U8;
-        let t = match t.dtype() {
-            DType::U8 if name.starts_with(CAMERA_PREFIX) => (t.to_device(&self.device)?.to_dtype(DType::F32)? / 255.0)?,
-            _ => t.to_device(&self.device)?.to_dtype(DType::F32)?,
-        };
-        maq::check_finite(&t, &format!("'{name}'"))?;
-        if float_image {
-            maq::check_unit_images(&t, name)?;
-        }
-        Ok(t)
+        Ok(maq::input_as_f32(t, name, name.starts_with(CAMERA_PREFIX), &self.device)?)
     }
 
     fn check_keys(&self, batch: &Batch) -> Result<()> {

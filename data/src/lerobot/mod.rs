@@ -52,6 +52,9 @@ struct Info {
     #[serde(default)]
     video_path: Option<String>,
     features: IndexMap<String, InfoFeature>,
+    /// What meta/episodes must list: fewer is a copy missing files.
+    #[serde(default)]
+    total_episodes: Option<usize>,
 }
 
 /// The kind maq gives a LeRobot feature, by LeRobot's naming convention; `None` for features maq does not use.

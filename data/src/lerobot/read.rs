@@ -419,6 +419,14 @@ fn read_episodes(root: &Path, info: &Info, video_keys: &[String]) -> Result<Vec<
             )));
         }
     }
+    if let Some(total) = info.total_episodes.filter(|t| *t != found.len()) {
+        return Err(invalid(format!(
+            "{}: total_episodes is {total}, but {} lists {} (an incomplete copy of the dataset?)",
+            root.join(INFO).display(),
+            dir.display(),
+            found.len()
+        )));
+    }
     Ok(found.into_iter().map(|(_, _, m)| m).collect())
 }
 
