@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use clap::Args;
 use maq::trainer::{latest_checkpoint, Start, Trainer, TrainerConfig, Validation};
-use maq::{Backbone, DatasetSummary, LoraRequest, LrSchedule, ModelRequest, Policy, Runtime, TrainRequest, TrainingRecipe};
+use maq::{Backbone, DatasetSummary, LoraRequest, LrSchedule, Policy, Runtime, TrainRequest, TrainingRecipe};
 use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
 
 use crate::args::{at_least_one, non_negative_number, positive_number, ModelArgs, RuntimeArgs};
@@ -214,9 +214,8 @@ fn statistics_digest(stats: &HashMap<String, FeatureStats>) -> u64 {
 }
 
 /// The run's settings a resumed run must share (the policy's own config is in its checkpoint): its data,
-/// batches, optimizer and LoRA, and the model and starting weights it names (see [`model_settings`]); not
-/// the step count (a run may be resumed to more steps).
-fn run_settings(job: &TrainJob, stats: &HashMap<String, FeatureStats>, cfg: &TrainerConfig) -> anyhow::Result<BTreeMap<String, String>> {
+/// batches, optimizer and LoRA; not the step count (a run may be resumed to more steps).
+fn run_settings(job: &TrainJob, stats: &HashMap<String, FeatureStats>, cfg: &TrainerConfig) -> BTreeMap<String, String> {
     // A step of N ranks is the step of one process accumulating N times as many micro-batches, so what a
     // resumed run must share is their product: either layout resumes the other.
     let world_size = job.rank.as_ref().map_or(1, |r| r.world_size);
@@ -235,45 +234,18 @@ fn run_settings(job: &TrainJob, stats: &HashMap<String, FeatureStats>, cfg: &Tra
     settings.insert("lr".into(), format!("{} (groups {:?})", cfg.lr, cfg.group_lr));
     settings.insert("weight_decay".into(), format!("{} (groups {:?})", cfg.weight_decay, cfg.group_weight_decay));
     settings.insert("grad_clip".into(), format!("{:?}", cfg.grad_clip_norm));
-    // The schedule's shape, not its span: a cosine spans the run, and a run may be resumed to more steps.
+    // What --lr-decay-every changes, not a cosine's span and warm-up: those follow the run's length
+    // (`TrainingRecipe::for_steps`), and a run may be resumed to more steps.
     let schedule = match cfg.lr_schedule {
         LrSchedule::Constant => "constant".to_string(),
-        LrSchedule::Cosine { warmup_steps, min_factor, .. } => {
-            format!("cosine, warm-up {warmup_steps} steps, to ×{min_factor} at the last")
-        }
+        LrSchedule::Cosine { min_factor, .. } => format!("cosine to ×{min_factor} at the last step"),
         LrSchedule::StepDecay { step_size, gamma } => format!("×{gamma} every {step_size} steps"),
     };
     settings.insert("lr_schedule".into(), schedule);
     // metrics.csv has a val_l1 column exactly when validating, so a resumed run must validate alike.
     let validation = job.validation.as_ref().map(|v| format!("{} every {} stride {}", v.name, v.every, v.stride));
     settings.insert("validation".into(), validation.unwrap_or_else(|| "none".into()));
-    settings.extend(model_settings(job)?);
-    Ok(settings)
-}
-
-/// The geometry (`model`: --config, --preset) and starting weights (`init`: --checkpoint) of the run. A
-/// resumed run takes both from its checkpoint, so it may leave them out (the trainer then keeps the run's);
-/// what it names must be the run's, else `--resume --preset aloha` on a run of the small `sim` preset would
-/// go on silently at the run's size. Paths are canonical, so a run resumed from another directory still matches.
-fn model_settings(job: &TrainJob) -> anyhow::Result<Vec<(String, String)>> {
-    let canonical =
-        |path: &Path| std::fs::canonicalize(path).map(|p| p.display().to_string()).with_context(|| format!("{}", path.display()));
-    let ModelRequest { config, preset, .. } = job.model;
-    let mut settings = Vec::new();
-    if !job.resume || config.is_some() || preset.is_some() {
-        let model = match (config, preset, job.init) {
-            (Some(path), preset, _) => {
-                format!("config {}{}", canonical(path)?, preset.map(|p| format!(" with preset {p}")).unwrap_or_default())
-            }
-            (None, None, Some(_)) => "the starting checkpoint's".to_string(),
-            (None, preset, _) => format!("preset {}", maq::preset_name(job.backbone, preset)?),
-        };
-        settings.push(("model".to_string(), model));
-    }
-    if !job.resume || job.init.is_some() {
-        settings.push(("init".to_string(), job.init.map(canonical).transpose()?.unwrap_or_else(|| "none".into())));
-    }
-    Ok(settings)
+    settings
 }
 
 /// The policy a run starts from: built for the dataset, or on --resume the run's newest checkpoint (whose
@@ -309,7 +281,17 @@ fn starting_policy(job: &TrainJob, summary: DatasetSummary) -> anyhow::Result<(B
             provider.num_queries()
         );
     }
-    // The model is the checkpoint's: a chunk size that would change it cannot apply to a resumed run.
+    // The model and its weights are the checkpoint's: the files that would give them are not read (said, so
+    // that `--resume --preset aloha` on a run of the small sim preset does not seem to grow it), and a chunk
+    // size that would change the model cannot apply.
+    let not_read: Vec<&str> =
+        [("--config", job.model.config.is_some()), ("--preset", job.model.preset.is_some()), ("--checkpoint", job.init.is_some())]
+            .into_iter()
+            .filter_map(|(flag, given)| given.then_some(flag))
+            .collect();
+    if !not_read.is_empty() && job.rank.as_ref().is_none_or(|r| r.rank == 0) {
+        eprintln!("note: --resume continues the model and weights of {}; {} not read", dir.display(), not_read.join(", "));
+    }
     if let Some(chunk) = job.model.chunk_size.filter(|c| *c != policy.spec().chunk_size) {
         bail!(
             "--resume: {} predicts chunks of {} actions, not --chunk-size {chunk}; drop it or start a new run",
@@ -381,7 +363,7 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
         grad_accum: job.grad_accum,
         settings: BTreeMap::new(),
     };
-    let trainer_cfg = TrainerConfig { settings: run_settings(job, &feature_stats, &trainer_cfg)?, ..trainer_cfg };
+    let trainer_cfg = TrainerConfig { settings: run_settings(job, &feature_stats, &trainer_cfg), ..trainer_cfg };
     let chunk_size = policy.spec().chunk_size;
     let mut sampler = ChunkSampler::new(job.dataset.clone(), chunk_size, job.batch_size, job.seed)?;
     let mut trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;

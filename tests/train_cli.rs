@@ -198,27 +198,6 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     assert!(e.contains("chunks of 4 actions"), "{e}");
     let e = err(train(&run1, &["--resume", "--steps", "4", "--dataset", data.to_str().unwrap()]));
     assert!(e.contains("given twice"), "{e}");
-    // The model and the starting weights are the checkpoint's: a resumed run may leave them out (the run
-    // in run1 names its config) but not name others.
-    let resume = |steps: &str, extra: &[&str]| {
-        let base = [
-            "train",
-            "--resume",
-            "--steps",
-            steps,
-            "--batch-size",
-            "4",
-            "--dataset",
-            data.to_str().unwrap(),
-            "--out",
-            run1.to_str().unwrap(),
-        ];
-        maq(&[&base[..], extra].concat())
-    };
-    let e = err(resume("4", &["--preset", "sim"]));
-    assert!(e.contains("model was config") && e.contains("now preset sim"), "{e}");
-    let e = err(resume("4", &["--checkpoint", run1.to_str().unwrap()]));
-    assert!(e.contains("init was none, now"), "{e}");
     // LoRA's settings without --lora are an error, not ignored.
     let e = err(train(&dir.path().join("run3"), &["--lora-rank", "4"]));
     assert!(e.contains("--lora"), "{e}");
@@ -259,10 +238,32 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     let e = err(train(&run2, &["--resume", "--steps", "4", "--router", "token"]));
     assert!(e.contains("maq queries (N = 3, router latent)"), "{e}");
 
-    // A resumed run that leaves the config out records the run's for the next one.
-    ok(resume("4", &[]));
-    let e = err(resume("5", &["--preset", "sim"]));
-    assert!(e.contains("model was config"), "{e}");
+    // The model and the starting weights are the checkpoint's: a resume that names others is told so.
+    let res = maq(&[
+        "train",
+        "--resume",
+        "--steps",
+        "4",
+        "--batch-size",
+        "4",
+        "--dataset",
+        data.to_str().unwrap(),
+        "--out",
+        run1.to_str().unwrap(),
+        "--preset",
+        "sim",
+        "--checkpoint",
+        run2.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    assert!(res.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("note: --resume continues the model and weights of") && stderr.contains("--preset, --checkpoint not read"),
+        "{stderr}"
+    );
+    let resumed: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run1.join("checkpoints/step_00000004/config.json")).unwrap()).unwrap();
+    assert_eq!(resumed["dim_model"], 32, "the run's model, not the sim preset's");
     let metrics = std::fs::read_to_string(run1.join("metrics.csv")).unwrap();
 
     // --overwrite moves the old run aside.

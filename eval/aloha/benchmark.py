@@ -237,7 +237,7 @@ def write_routing_csv(path, task, rows):
     n = len(rows[0][3]) if rows else 0
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
-        f.write("episode,step,task,stage," + ",".join(f"gate_{k}" for k in range(n)) + "\n")
+        f.write(",".join(["episode", "step", "task", "stage"] + [f"gate_{k}" for k in range(n)]) + "\n")
         for episode, step, stage, gates in rows:
             f.write(f"{episode},{step},{task},{stage}," + ",".join(f"{g:.6g}" for g in gates) + "\n")
     os.replace(tmp, path)

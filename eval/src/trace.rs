@@ -114,7 +114,7 @@ impl RoutingTrace {
         if header.len() < 4 || header[..4] != ["episode", "step", "task", "stage"] || !gate_names_ok {
             return Err(bad(format!("line 1: expected the header episode,step,task,stage,gate_0,…, got {}", header.join(","))));
         }
-        let mut trace = RoutingTrace::default();
+        let (mut trace, mut lines) = (RoutingTrace::default(), Vec::new());
         for (line, fields) in records {
             if fields.len() != header.len() {
                 return Err(bad(format!("line {line}: {} fields, the header has {}", fields.len(), header.len())));
@@ -127,8 +127,9 @@ impl RoutingTrace {
                 .collect::<maq::Result<Vec<f32>>>()?;
             let stage = (!fields[3].is_empty()).then(|| fields[3].clone());
             trace.push(TraceRow { episode: index(0)?, step: index(1)?, task: fields[2].clone(), stage, gates });
+            lines.push(line);
         }
-        trace.checked(path)
+        trace.checked(path, |row| format!("line {}", lines[row]))
     }
 
     pub fn write_json(&self, path: &Path) -> maq::Result<()> {
@@ -136,16 +137,17 @@ impl RoutingTrace {
     }
 
     pub fn read_json(path: &Path) -> maq::Result<Self> {
-        maq::io::read_json::<Self>(path)?.checked(path)
+        maq::io::read_json::<Self>(path)?.checked(path, |row| format!("row {row}"))
     }
 
     /// The trace read from `path` if every row's gates are a distribution over the same N ≥ 1 queries
     /// (finite, in [0, 1], summing to 1 up to rounding), as a router's softmax gives them; else an error
-    /// naming the row, since the plots and the stage agreement would silently misread it.
-    fn checked(self, path: &Path) -> maq::Result<Self> {
+    /// naming the row (where in the file: `locate(row index)`), since the plots and the stage agreement
+    /// would silently misread it.
+    fn checked(self, path: &Path, locate: impl Fn(usize) -> String) -> maq::Result<Self> {
         let n = self.rows.first().map_or(0, |r| r.gates.len());
         for (i, r) in self.rows.iter().enumerate() {
-            let at = || format!("row {i} (episode {}, step {})", r.episode, r.step);
+            let at = || format!("{} (episode {}, step {})", locate(i), r.episode, r.step);
             let sum: f32 = r.gates.iter().sum();
             let message = if r.gates.is_empty() {
                 format!("{}: no gates", at())
@@ -278,7 +280,7 @@ mod tests {
         // Gates must be a distribution: a NaN, a negative gate or a row summing to 2 is named.
         for row in ["0,1,lift,,nan,1", "0,1,lift,,-0.5,1.5", "0,1,lift,,1,1"] {
             let err = read(&format!("episode,step,task,stage,gate_0,gate_1\n0,0,lift,,0.5,0.5\n{row}\n")).unwrap_err();
-            assert!(err.contains("t.csv: row 1 (episode 0, step 1): gates") && err.contains("not a distribution"), "{row}: {err}");
+            assert!(err.contains("t.csv: line 3 (episode 0, step 1): gates") && err.contains("not a distribution"), "{row}: {err}");
         }
     }
 

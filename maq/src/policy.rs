@@ -171,10 +171,11 @@ pub fn input_as_f32(t: &Tensor, name: &str, camera: bool, device: &Device) -> Re
         (DType::U8, true) => (t.to_device(device)?.to_dtype(DType::F32)? / 255.0)?,
         _ => t.to_device(device)?.to_dtype(DType::F32)?,
     };
-    if camera && t.dtype() != DType::U8 {
-        check_unit_images(&values, name)?;
-    } else {
-        check_finite(&values, &format!("'{name}'"))?;
+    // Integers are finite (and uint8 images in range) by their type: no reduction, no wait for a device.
+    match (t.dtype().is_float(), camera) {
+        (false, _) => {}
+        (true, true) => check_unit_images(&values, name)?,
+        (true, false) => check_finite(&values, &format!("'{name}'"))?,
     }
     Ok(values)
 }

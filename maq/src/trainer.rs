@@ -58,8 +58,7 @@ pub struct TrainerConfig {
     #[serde(default = "one")]
     pub grad_accum: usize,
     /// What defines the run besides the policy's own config (batch size, dataset, query choice, ...):
-    /// recorded with every checkpoint, and a resumed run must have the same (one it leaves out keeps the
-    /// run's, in the checkpoints it writes too).
+    /// recorded with every checkpoint, and a resumed run must have the same.
     #[serde(default)]
     pub settings: BTreeMap<String, String>,
 }
@@ -126,17 +125,6 @@ struct TrainerState {
     step: usize,
     seed: u64,
     #[serde(default)]
-    settings: BTreeMap<String, String>,
-}
-
-/// Where a run starts ([`Trainer::start`]).
-struct Started {
-    policy: Box<dyn Policy>,
-    /// Steps already done.
-    step: usize,
-    /// The checkpoint resumed from, whose optimizer state the run loads.
-    checkpoint: Option<PathBuf>,
-    /// What its checkpoints record ([`TrainerConfig::settings`]).
     settings: BTreeMap<String, String>,
 }
 
@@ -258,7 +246,7 @@ impl Trainer {
         latest_checkpoint(&self.out)
     }
 
-    fn save_checkpoint(&self, policy: &dyn Policy, opt: &AdamW, step: usize, settings: &BTreeMap<String, String>) -> Result<PathBuf> {
+    fn save_checkpoint(&self, policy: &dyn Policy, opt: &AdamW, step: usize) -> Result<PathBuf> {
         let name = format!("step_{step:08}");
         let root = self.checkpoints();
         let tmp = root.join(format!(".tmp-{name}"));
@@ -267,7 +255,7 @@ impl Trainer {
         std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
         policy.save(&tmp)?;
         crate::io::save_safetensors(&opt.state_tensors()?, &tmp.join(OPTIMIZER_FILE))?;
-        crate::io::write_json(&TrainerState { step, seed: self.cfg.seed, settings: settings.clone() }, &tmp.join(STATE_FILE))?;
+        crate::io::write_json(&TrainerState { step, seed: self.cfg.seed, settings: self.cfg.settings.clone() }, &tmp.join(STATE_FILE))?;
         if dir.exists() {
             std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
         }
@@ -359,9 +347,9 @@ impl Trainer {
         Ok((loss, terms, grad_norm))
     }
 
-    /// Where a run starts: a fresh policy at 0 (refused where another run is), or the newest checkpoint's,
-    /// checked against this run's seed and settings.
-    fn start(&self, start: Start) -> Result<Started> {
+    /// The policy and step a run starts from: a fresh one at 0 (refused where another run is), or the
+    /// newest checkpoint's, checked against this run's seed and settings.
+    fn start(&self, start: Start) -> Result<(Box<dyn Policy>, usize, Option<PathBuf>)> {
         match start {
             Start::Fresh(policy) => {
                 if holds_run(&self.out) {
@@ -370,7 +358,7 @@ impl Trainer {
                         self.out.display()
                     )));
                 }
-                Ok(Started { policy, step: 0, checkpoint: None, settings: self.cfg.settings.clone() })
+                Ok((policy, 0, None))
             }
             Start::Resume(policy) => {
                 let (step, dir) = self
@@ -396,10 +384,7 @@ impl Trainer {
                         differences.join("; ")
                     )));
                 }
-                // A setting this run leaves out keeps the run's value, in the checkpoints it writes too.
-                let mut settings = state.settings;
-                settings.extend(self.cfg.settings.clone());
-                Ok(Started { policy, step, checkpoint: Some(dir), settings })
+                Ok((policy, step, Some(dir)))
             }
         }
     }
@@ -407,7 +392,7 @@ impl Trainer {
     /// Trains from `start` on `data` to `cfg.steps`, reporting every step; returns the trained policy.
     /// Each batch is first reduced to what the policy reads ([`crate::PolicySpec::select`]).
     pub fn run(&self, start: Start, data: &mut dyn BatchSource, on_step: &mut dyn FnMut(&StepReport)) -> Result<Box<dyn Policy>> {
-        let Started { policy, step: start, checkpoint: resumed_from, settings } = self.start(start)?;
+        let (policy, start, resumed_from) = self.start(start)?;
         if self.writes() {
             std::fs::create_dir_all(&self.out).map_err(|e| Error::io(&self.out, e))?;
         }
@@ -478,7 +463,7 @@ impl Trainer {
             writeln!(file, "{}", row.join(",")).map_err(|e| Error::io(&metrics_path, e))?;
             let checkpoint = if done == self.cfg.steps || (self.cfg.checkpoint_every > 0 && done % self.cfg.checkpoint_every == 0) {
                 file.flush().map_err(|e| Error::io(&metrics_path, e))?;
-                Some(self.save_checkpoint(policy.as_ref(), &opt, done, &settings)?)
+                Some(self.save_checkpoint(policy.as_ref(), &opt, done)?)
             } else {
                 None
             };

@@ -421,7 +421,7 @@ fn read_episodes(root: &Path, info: &Info, video_keys: &[String]) -> Result<Vec<
     }
     if let Some(total) = info.total_episodes.filter(|t| *t != found.len()) {
         return Err(invalid(format!(
-            "{}: total_episodes is {total}, but {} lists {} (an incomplete copy of the dataset?)",
+            "{}: total_episodes is {total}, but {} lists {}: they must agree (a partly copied or edited dataset?)",
             root.join(INFO).display(),
             dir.display(),
             found.len()
