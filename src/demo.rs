@@ -138,6 +138,7 @@ pub fn run(args: DemoArgs, cli: &Invocation) -> anyhow::Result<()> {
             overrides: RecipeOverrides::default(),
             out: args.out.join(&name),
             validation: None,
+            imagenet_image_stats: true,
             rank: None,
         };
         if maq::trainer::holds_run(&job.out) {

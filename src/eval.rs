@@ -43,7 +43,9 @@ pub struct EvalArgs {
     /// lists each seed's success rate
     #[arg(long, default_value_t = 1)]
     seeds: usize,
-    /// Temporal ensembling with this coefficient m (weights exp(−m·i), ACT's 0.01); the default
+    /// Temporal ensembling with this coefficient m (weights exp(−m·i), ACT's 0.01); the default. The
+    /// checkpoint's own execution settings are not read: LeRobot's defaults (open loop over 100 actions) are
+    /// --n-action-steps 100
     #[arg(long, conflicts_with = "n_action_steps")]
     temporal_ensemble: Option<f64>,
     /// Execute the first K actions of each chunk open loop instead of ensembling (1 ≤ K ≤ the chunk size)

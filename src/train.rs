@@ -50,6 +50,10 @@ pub struct TrainArgs {
     /// Frame rate to align a foreign MCAP recording on (files written by maq and LeRobot datasets carry theirs)
     #[arg(long)]
     fps: Option<f64>,
+    /// Normalize camera images with the dataset's own per-channel mean and std instead of ImageNet's, which
+    /// LeRobot's training uses by default (this is its --dataset.use_imagenet_stats=false)
+    #[arg(long)]
+    dataset_image_stats: bool,
     /// Output directory: metrics.csv and checkpoints/step_N (the backbone's checkpoint layout; LeRobot's for ACT)
     #[arg(long)]
     out: PathBuf,
@@ -176,6 +180,8 @@ pub struct TrainJob<'a> {
     pub out: PathBuf,
     /// A held-out set to measure during the run.
     pub validation: Option<ValidationJob>,
+    /// Normalize 3-channel cameras with ImageNet's mean and std, as LeRobot trains, instead of the dataset's.
+    pub imagenet_image_stats: bool,
     /// This process's rank in a data-parallel run (`--world-size`).
     pub rank: Option<Rank>,
 }
@@ -245,6 +251,9 @@ fn run_settings(job: &TrainJob, stats: &HashMap<String, FeatureStats>, cfg: &Tra
     // metrics.csv has a val_l1 column exactly when validating, so a resumed run must validate alike.
     let validation = job.validation.as_ref().map(|v| format!("{} every {} stride {}", v.name, v.every, v.stride));
     settings.insert("validation".into(), validation.unwrap_or_else(|| "none".into()));
+    if job.dataset.features().iter().any(|f| f.kind == maq::FeatureKind::Visual) {
+        settings.insert("camera_stats".into(), if job.imagenet_image_stats { "imagenet" } else { "dataset" }.into());
+    }
     settings
 }
 
@@ -327,6 +336,25 @@ fn check_dataset_fits(policy: &dyn Policy, dataset: &DatasetSummary) -> anyhow::
     }
 }
 
+/// The statistics a new policy normalizes with: the dataset's, with ImageNet's mean and std for its
+/// 3-channel cameras when `job.imagenet_image_stats`, as LeRobot's training puts them in.
+fn normalization_stats(job: &TrainJob, stats: &HashMap<String, FeatureStats>) -> HashMap<String, FeatureStats> {
+    let mut stats = stats.clone();
+    if job.imagenet_image_stats {
+        for camera in job.dataset.features().iter().filter(|f| f.kind == maq::FeatureKind::Visual) {
+            let Some(s) = stats.get_mut(&camera.name) else { continue };
+            if !s.use_imagenet_mean_std() && job.rank.as_ref().is_none_or(|r| r.rank == 0) {
+                eprintln!(
+                    "warning: camera '{}' has {} channels, not 3: it is normalized with the dataset's own mean and std, not ImageNet's",
+                    camera.name,
+                    s.shape.first().copied().unwrap_or(0)
+                );
+            }
+        }
+    }
+    stats
+}
+
 /// Trains `job` with a progress bar labelled `label`.
 pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     if job.overwrite_needed() {
@@ -342,7 +370,7 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
         );
     }
     let feature_stats = compute_stats(job.dataset.as_ref())?;
-    let stats = FeatureStats::flat(&feature_stats)?;
+    let stats = FeatureStats::flat(&normalization_stats(job, &feature_stats))?;
     let summary = DatasetSummary { name: &job.dataset_name, features: job.dataset.features(), stats: &stats };
     let (policy, resumed) = starting_policy(job, summary)?;
     check_dataset_fits(policy.as_ref(), &summary)?;
@@ -518,6 +546,7 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
         },
         out: args.out.clone(),
         validation,
+        imagenet_image_stats: !args.dataset_image_stats,
         rank,
     };
     let label = if lora_required { "finetune" } else { "train" };

@@ -41,6 +41,13 @@ fn dataset_of(episodes: usize) -> InMemoryDataset {
     InMemoryDataset::new(features, 50.0, episodes).unwrap()
 }
 
+/// The per-channel mean and std a checkpoint's preprocessor normalizes the camera with (ACT's MEAN_STD).
+fn camera_stats(checkpoint: &std::path::Path) -> [Vec<f32>; 2] {
+    let file = checkpoint.join("policy_preprocessor_step_3_normalizer_processor.safetensors");
+    let state = candle_core::safetensors::load(&file, &candle_core::Device::Cpu).unwrap();
+    ["mean", "std"].map(|s| state[&format!("observation.images.top.{s}")].flatten_all().unwrap().to_vec1().unwrap())
+}
+
 #[test]
 fn train_resume_and_infer() {
     let dir = tempfile::tempdir().unwrap();
@@ -82,6 +89,9 @@ fn train_resume_and_infer() {
     let res = run(base("6"));
     assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
     assert_eq!(std::fs::read_to_string(out.join("checkpoints/LATEST")).unwrap(), "step_00000006");
+    // As LeRobot trains: the camera is normalized with ImageNet's mean and std.
+    let [mean, std] = camera_stats(&out.join("checkpoints/step_00000006"));
+    assert_eq!((mean, std), (maq_data::IMAGENET_MEAN.to_vec(), maq_data::IMAGENET_STD.to_vec()));
     let mut resume = base("9");
     resume.push("--resume".into());
     let res = run(resume);
@@ -198,9 +208,16 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     assert!(e.contains("chunks of 4 actions"), "{e}");
     let e = err(train(&run1, &["--resume", "--steps", "4", "--dataset", data.to_str().unwrap()]));
     assert!(e.contains("given twice"), "{e}");
+    let e = err(train(&run1, &["--resume", "--steps", "4", "--dataset-image-stats"]));
+    assert!(e.contains("camera_stats was imagenet, now dataset"), "{e}");
     // LoRA's settings without --lora are an error, not ignored.
     let e = err(train(&dir.path().join("run3"), &["--lora-rank", "4"]));
     assert!(e.contains("--lora"), "{e}");
+    // --dataset-image-stats: the camera's own statistics.
+    let run4 = dir.path().join("run4");
+    ok(train(&run4, &["--dataset-image-stats", "--steps", "1"]));
+    let mean = &camera_stats(&run4.join("checkpoints/step_00000001"))[0];
+    assert!(mean.iter().all(|m| (0.3..0.7).contains(m)) && mean != &maq_data::IMAGENET_MEAN.to_vec(), "{mean:?}");
 
     // Fine-tuning into MAQ-ACT with a learning rate too small to move a weight: the start is the checkpoint,
     // here named by its run's directory (whose newest checkpoint it is).

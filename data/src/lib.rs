@@ -19,7 +19,7 @@ pub use concat::ConcatDataset;
 pub use lerobot::{is_lerobot_dir, lerobot_kind, read_lerobot, write_lerobot, LeRobotDataset, LeRobotOptions};
 pub use mcap_file::{open_mcap, read_mcap, read_mcap_bytes, write_mcap, ReadOptions, TopicMap};
 pub use sampler::ChunkSampler;
-pub use stats::{compute_stats, FeatureStats};
+pub use stats::{compute_stats, FeatureStats, IMAGENET_MEAN, IMAGENET_STD};
 
 use std::sync::Arc;
 

@@ -1,5 +1,8 @@
-//! Dataset statistics (mean, std, min, max, q01, q99) per feature, as LeRobot's `stats.json` holds them;
-//! images get per-channel statistics shaped `(C, 1, 1)`.
+//! Dataset statistics (mean, std, min, max, q01, q99) per feature, the fields of LeRobot's `stats.json`;
+//! images get per-channel statistics shaped `(C, 1, 1)`. Mean, std (population), min and max are LeRobot's
+//! over all frames (its images are sampled, these use every pixel); q01 / q99 are the quantiles of all frames
+//! together (numpy's linear interpolation), as OpenVLA-OFT's dataset statistics, while LeRobot averages
+//! per-episode quantiles, which is narrower when episodes differ in level.
 
 use std::collections::HashMap;
 
@@ -77,7 +80,24 @@ pub fn compute_stats(dataset: &dyn EpisodeDataset) -> Result<HashMap<String, Fea
     Ok(out)
 }
 
+/// ImageNet's per-channel mean and std: what LeRobot's training normalizes every camera with instead of the
+/// dataset's own (`--dataset.use_imagenet_stats`, on by default), the statistics its pretrained vision
+/// backbones were trained with.
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
 impl FeatureStats {
+    /// Puts ImageNet's mean and std in place of a 3-channel image's own, keeping its min, max and quantiles
+    /// as LeRobot does; `false` (and nothing changed) for other shapes.
+    pub fn use_imagenet_mean_std(&mut self) -> bool {
+        if self.shape != [3, 1, 1] {
+            return false;
+        }
+        self.mean = IMAGENET_MEAN.to_vec();
+        self.std = IMAGENET_STD.to_vec();
+        true
+    }
+
     /// Flat `<feature>.<stat>` tensors, the form [`maq::Normalizer`] and LeRobot's normalizer files use.
     pub fn flat(stats: &HashMap<String, FeatureStats>) -> Result<HashMap<String, Tensor>> {
         let mut out = HashMap::new();
