@@ -298,7 +298,7 @@ fn starting_policy(job: &TrainJob, summary: DatasetSummary) -> anyhow::Result<(B
             .into_iter()
             .filter_map(|(flag, given)| given.then_some(flag))
             .collect();
-    if !not_read.is_empty() && job.rank.as_ref().is_none_or(|r| r.rank == 0) {
+    if !not_read.is_empty() && job.reports() {
         eprintln!("note: --resume continues the model and weights of {}; {} not read", dir.display(), not_read.join(", "));
     }
     if let Some(chunk) = job.model.chunk_size.filter(|c| *c != policy.spec().chunk_size) {
@@ -343,7 +343,7 @@ fn normalization_stats(job: &TrainJob, stats: &HashMap<String, FeatureStats>) ->
     if job.imagenet_image_stats {
         for camera in job.dataset.features().iter().filter(|f| f.kind == maq::FeatureKind::Visual) {
             let Some(s) = stats.get_mut(&camera.name) else { continue };
-            if !s.use_imagenet_mean_std() && job.rank.as_ref().is_none_or(|r| r.rank == 0) {
+            if !s.use_imagenet_mean_std() && job.reports() {
                 eprintln!(
                     "warning: camera '{}' has {} channels, not 3: it is normalized with the dataset's own mean and std, not ImageNet's",
                     camera.name,
@@ -395,9 +395,8 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     let chunk_size = policy.spec().chunk_size;
     let mut sampler = ChunkSampler::new(job.dataset.clone(), chunk_size, job.batch_size, job.seed)?;
     let mut trainer = Trainer::new(trainer_cfg.clone(), &job.out, &job.runtime.device)?;
-    let reports = job.rank.as_ref().is_none_or(|r| r.rank == 0);
     let longest = sampler.longest_episode();
-    if chunk_size > longest && reports {
+    if chunk_size > longest && job.reports() {
         eprintln!(
             "warning: chunks of {chunk_size} actions are longer than every episode of {} (at most {longest} frames): each chunk's targets past its episode's end are padding, which the loss skips",
             job.dataset_name
@@ -414,7 +413,7 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
     let start_step = if resumed { latest_checkpoint(&job.out)?.map(|(s, _)| s).unwrap_or(0) } else { 0 };
     // Ranks after the first train silently: rank 0's progress is the run's.
     // A run resumed at or past its last step has nothing to show progress of.
-    let progress = (reports && start_step < steps).then(|| Progress::new(label, steps as u64, start_step as u64, "steps"));
+    let progress = (job.reports() && start_step < steps).then(|| Progress::new(label, steps as u64, start_step as u64, "steps"));
     let started = Instant::now();
     let mut last = None;
     let start = if resumed { Start::Resume(policy) } else { Start::Fresh(policy) };
@@ -442,6 +441,11 @@ impl TrainJob<'_> {
     /// Whether a fresh run would write into another run's directory.
     fn overwrite_needed(&self) -> bool {
         !self.resume && maq::trainer::holds_run(&self.out)
+    }
+
+    /// Whether this process reports (warnings, progress): the only one, or rank 0 of a data-parallel run.
+    fn reports(&self) -> bool {
+        self.rank.as_ref().is_none_or(|r| r.rank == 0)
     }
 }
 
@@ -551,7 +555,7 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
     };
     let label = if lora_required { "finetune" } else { "train" };
     let trained = train(&job, label)?;
-    if job.rank.as_ref().is_some_and(|r| r.rank > 0) {
+    if !job.reports() {
         return Ok(());
     }
     match trained.last {

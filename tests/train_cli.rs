@@ -43,7 +43,7 @@ fn dataset_of(episodes: usize) -> InMemoryDataset {
 
 /// The per-channel mean and std a checkpoint's preprocessor normalizes the camera with (ACT's MEAN_STD).
 fn camera_stats(checkpoint: &std::path::Path) -> [Vec<f32>; 2] {
-    let file = checkpoint.join("policy_preprocessor_step_3_normalizer_processor.safetensors");
+    let file = checkpoint.join(maq_act::checkpoint::PREPROCESSOR_STATE);
     let state = candle_core::safetensors::load(&file, &candle_core::Device::Cpu).unwrap();
     ["mean", "std"].map(|s| state[&format!("observation.images.top.{s}")].flatten_all().unwrap().to_vec1().unwrap())
 }
@@ -256,22 +256,7 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     assert!(e.contains("maq queries (N = 3, router latent)"), "{e}");
 
     // The model and the starting weights are the checkpoint's: a resume that names others is told so.
-    let res = maq(&[
-        "train",
-        "--resume",
-        "--steps",
-        "4",
-        "--batch-size",
-        "4",
-        "--dataset",
-        data.to_str().unwrap(),
-        "--out",
-        run1.to_str().unwrap(),
-        "--preset",
-        "sim",
-        "--checkpoint",
-        run2.to_str().unwrap(),
-    ]);
+    let res = train(&run1, &["--resume", "--steps", "4", "--preset", "sim", "--checkpoint", run2.to_str().unwrap()]);
     let stderr = String::from_utf8_lossy(&res.stderr);
     assert!(res.status.success(), "{stderr}");
     assert!(

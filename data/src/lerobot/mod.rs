@@ -52,7 +52,7 @@ struct Info {
     #[serde(default)]
     video_path: Option<String>,
     features: IndexMap<String, InfoFeature>,
-    /// What meta/episodes must list: fewer is a copy missing files.
+    /// How many episodes meta/episodes must list: another count is a partly copied or edited dataset.
     #[serde(default)]
     total_episodes: Option<usize>,
 }
