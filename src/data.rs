@@ -1,11 +1,12 @@
 //! `maq data`: dataset tools.
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{bail, Context};
 use clap::{Args, Subcommand};
-use maq_data::{compute_stats, EpisodeDataset, InMemoryDataset, LeRobotDataset, LeRobotOptions, ReadOptions};
+use maq_data::{compute_stats, EpisodeDataset, FeatureStats, InMemoryDataset, LeRobotDataset, LeRobotOptions, ReadOptions};
 use maq_eval::demos::{generate_demos, DemoConfig};
 
 #[derive(Args)]
@@ -159,15 +160,28 @@ pub fn generate(cfg: &DemoConfig, out: &Path, overwrite: bool) -> anyhow::Result
 }
 
 pub fn total_frames(ds: &dyn EpisodeDataset) -> anyhow::Result<usize> {
-    Ok((0..ds.num_episodes()).map(|e| ds.episode(e).map(|ep| ep.frames)).sum::<Result<_, _>>()?)
+    Ok(episode_frames(ds)?.iter().sum())
+}
+
+fn episode_frames(ds: &dyn EpisodeDataset) -> anyhow::Result<Vec<usize>> {
+    Ok((0..ds.num_episodes()).map(|e| ds.episode_frames(e)).collect::<Result<_, _>>()?)
+}
+
+/// The dataset's statistics, with a progress bar when `show_progress` (one pass over every episode: minutes
+/// for long camera recordings).
+pub fn dataset_stats(ds: &dyn EpisodeDataset, show_progress: bool) -> anyhow::Result<HashMap<String, FeatureStats>> {
+    let bar = show_progress.then(|| crate::progress::Progress::new("statistics", ds.num_episodes() as u64, 0, "episodes"));
+    let stats = compute_stats(ds, &mut || bar.iter().for_each(|b| b.inc(1)))?;
+    bar.iter().for_each(|b| b.finish());
+    Ok(stats)
 }
 
 pub fn run(args: DataArgs) -> anyhow::Result<()> {
     match args.command {
         DataCommand::Info { path, fps, features, json } => {
             let ds = open_dataset(&path, fps, &features)?;
-            let frames: Vec<usize> = (0..ds.num_episodes()).map(|e| ds.episode(e).map(|ep| ep.frames)).collect::<Result<_, _>>()?;
-            let stats = compute_stats(ds.as_ref())?;
+            let frames = episode_frames(ds.as_ref())?;
+            let stats = dataset_stats(ds.as_ref(), true)?;
             if json {
                 let features: Vec<serde_json::Value> = ds
                     .features()

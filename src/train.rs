@@ -11,7 +11,7 @@ use anyhow::{bail, Context};
 use clap::Args;
 use maq::trainer::{latest_checkpoint, Start, Trainer, TrainerConfig, Validation};
 use maq::{Backbone, DatasetSummary, LoraRequest, LrSchedule, Policy, Runtime, TrainRequest, TrainingRecipe};
-use maq_data::{compute_stats, ChunkSampler, EpisodeDataset, FeatureStats};
+use maq_data::{ChunkSampler, EpisodeDataset, FeatureStats};
 
 use crate::args::{at_least_one, non_negative_number, positive_number, ModelArgs, RuntimeArgs};
 use crate::launch::Rank;
@@ -369,7 +369,7 @@ pub fn train(job: &TrainJob, label: &str) -> anyhow::Result<Trained> {
             job.out.display()
         );
     }
-    let feature_stats = compute_stats(job.dataset.as_ref())?;
+    let feature_stats = crate::data::dataset_stats(job.dataset.as_ref(), job.reports())?;
     let stats = FeatureStats::flat(&normalization_stats(job, &feature_stats))?;
     let summary = DatasetSummary { name: &job.dataset_name, features: job.dataset.features(), stats: &stats };
     let (policy, resumed) = starting_policy(job, summary)?;

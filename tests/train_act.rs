@@ -59,7 +59,7 @@ fn policy(ds: &InMemoryDataset, maq: bool) -> Result<ActPolicy> {
             maq::RouterConfig::LatentPooling { num_latents: 2, num_heads: 4, proj_dim: 8, hidden_dim: 16 },
         ));
     }
-    let stats = FeatureStats::flat(&compute_stats(ds)?)?;
+    let stats = FeatureStats::flat(&compute_stats(ds, &mut || {})?)?;
     let norm_map: BTreeMap<String, NormMode> = [("STATE", NormMode::MeanStd), ("ENV", NormMode::MeanStd), ("ACTION", NormMode::MeanStd)]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))

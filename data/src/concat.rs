@@ -40,6 +40,17 @@ impl ConcatDataset {
     }
 }
 
+impl ConcatDataset {
+    /// The part holding episode `index`, and the episode's index there.
+    fn locate(&self, index: usize) -> Result<(&dyn EpisodeDataset, usize)> {
+        if index >= self.num_episodes() {
+            return Err(Error::Invalid(format!("no episode {index} (have {})", self.num_episodes())));
+        }
+        let part = self.offsets.partition_point(|&o| o <= index) - 1;
+        Ok((self.parts[part].as_ref(), index - self.offsets[part]))
+    }
+}
+
 fn describe(features: &[Feature]) -> String {
     let items: Vec<String> = features.iter().map(|f| format!("{} {:?} {:?}", f.name, f.kind, f.shape)).collect();
     format!("[{}]", items.join(", "))
@@ -59,11 +70,13 @@ impl EpisodeDataset for ConcatDataset {
     }
 
     fn episode(&self, index: usize) -> Result<Arc<Episode>> {
-        if index >= self.num_episodes() {
-            return Err(Error::Invalid(format!("no episode {index} (have {})", self.num_episodes())));
-        }
-        let part = self.offsets.partition_point(|&o| o <= index) - 1;
-        self.parts[part].episode(index - self.offsets[part])
+        let (part, index) = self.locate(index)?;
+        part.episode(index)
+    }
+
+    fn episode_frames(&self, index: usize) -> Result<usize> {
+        let (part, index) = self.locate(index)?;
+        part.episode_frames(index)
     }
 }
 

@@ -100,6 +100,10 @@ pub trait EpisodeDataset: Send + Sync {
     fn num_episodes(&self) -> usize;
     /// Episode `index`, decoded (implementations may cache).
     fn episode(&self, index: usize) -> Result<Arc<Episode>>;
+    /// Episode `index`'s frame count; a dataset whose index records it answers without decoding the episode.
+    fn episode_frames(&self, index: usize) -> Result<usize> {
+        Ok(self.episode(index)?.frames)
+    }
 }
 
 /// Episodes held in memory (simulator output, tests).

@@ -39,7 +39,7 @@ impl ChunkSampler {
         }
         let mut offsets = vec![0];
         for i in 0..dataset.num_episodes() {
-            let n = dataset.episode(i)?.frames;
+            let n = dataset.episode_frames(i)?;
             offsets.push(offsets[i] + n);
         }
         let total = offsets[offsets.len() - 1];

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 
 use maq::{Feature, FeatureKind};
 use maq_data::{
-    read_lerobot, read_mcap, write_lerobot, write_mcap, Episode, EpisodeDataset, FrameValues, InMemoryDataset, LeRobotDataset,
-    LeRobotOptions, ReadOptions,
+    compute_stats, read_lerobot, read_mcap, write_lerobot, write_mcap, Episode, EpisodeDataset, FrameValues, InMemoryDataset,
+    LeRobotDataset, LeRobotOptions, ReadOptions,
 };
 
 type TestResult = Result<(), Box<dyn std::error::Error>>;
@@ -102,6 +102,7 @@ fn assert_same(a: &dyn EpisodeDataset, b: &dyn EpisodeDataset) -> TestResult {
     for e in 0..a.num_episodes() {
         let (x, y) = (a.episode(e)?, b.episode(e)?);
         assert_eq!(x.frames, y.frames, "episode {e}");
+        assert_eq!((a.episode_frames(e)?, b.episode_frames(e)?), (x.frames, y.frames), "episode {e}'s recorded length");
         assert_eq!(x.task, y.task, "episode {e}");
         assert_eq!(x.values, y.values, "episode {e}");
     }
@@ -123,6 +124,48 @@ fn fixture_round_trips_through_write_lerobot() -> TestResult {
     assert_eq!(stats["observation.images.cam"]["mean"].as_array().unwrap().len(), 3, "per-channel image stats (3, 1, 1)");
     assert_eq!(stats["action"]["count"][0], 19);
     Ok(())
+}
+
+/// Mean, std, min and max as LeRobot computed them into the fixture's meta/stats.json: its definitions,
+/// images included (the episodes are short enough that LeRobot's image sampling takes every frame). Its
+/// q01 / q99 are averages of per-episode quantiles, so they are not compared (see maq_data's stats).
+#[test]
+fn statistics_match_lerobots_stats_json() -> TestResult {
+    let ds = LeRobotDataset::open(&fixture(), &no_options())?;
+    let ours = compute_stats(&ds, &mut || {})?;
+    let mut theirs: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(fixture().join("meta/stats.json"))?)?;
+    // LeRobot 0.4.4, which wrote the fixture, squares uint8 pixels before it promotes them, so the image std it
+    // records has overflowed (0.017 here for uniform noise; lerobot#3682, fixed by #3697): the camera's std is
+    // compared with its pixels' std, computed here from the fixture's expected pixels.
+    let pixels: Vec<u8> = expected()["episodes"].as_array().unwrap().iter().flat_map(|e| flat_u8(&e["observation.images.cam"])).collect();
+    let plane = 8 * 10;
+    let channel_std = |c: usize| -> f64 {
+        let v: Vec<f64> =
+            pixels.chunks(3 * plane).flat_map(|frame| &frame[c * plane..(c + 1) * plane]).map(|&p| p as f64 / 255.0).collect();
+        let mean = v.iter().sum::<f64>() / v.len() as f64;
+        (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
+    };
+    theirs["observation.images.cam"]["std"] = serde_json::json!([channel_std(0), channel_std(1), channel_std(2)]);
+    for f in ds.features() {
+        let s = &ours[&f.name];
+        assert_eq!(theirs[&f.name]["count"][0], s.count, "{}", f.name);
+        for (stat, values) in [("mean", &s.mean), ("std", &s.std), ("min", &s.min), ("max", &s.max)] {
+            let want = numbers(&theirs[&f.name][stat]);
+            assert_eq!(want.len(), values.len(), "{} {stat}", f.name);
+            for (x, y) in values.iter().zip(&want) {
+                assert!((x - y).abs() <= 1e-6 * (1.0 + y.abs()), "{} {stat}: {values:?} vs LeRobot's {want:?}", f.name);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The numbers of a nested JSON array, in order (images' statistics are nested (3, 1, 1)).
+fn numbers(v: &serde_json::Value) -> Vec<f32> {
+    match v {
+        serde_json::Value::Array(items) => items.iter().flat_map(numbers).collect(),
+        n => vec![n.as_f64().unwrap_or_else(|| panic!("{n} is not a number")) as f32],
+    }
 }
 
 /// A maq dataset with what LeRobot stores differently: a shape-[1] feature (a plain number column), float

@@ -123,7 +123,7 @@ fn impossible_batch_sizes_are_refused_clearly() {
 #[test]
 fn statistics() -> Result<(), Box<dyn std::error::Error>> {
     let ds = InMemoryDataset::new(features(), 50.0, vec![episode(0, 5)])?;
-    let stats = compute_stats(&ds)?;
+    let stats = compute_stats(&ds, &mut || {})?;
     let s = &stats["observation.state"];
     assert_eq!((s.mean[0], s.min[0], s.max[0]), (2.0, 0.0, 4.0));
     assert!((s.std[0] - 2f32.sqrt()).abs() < 1e-6);

@@ -455,6 +455,10 @@ impl EpisodeDataset for LeRobotDataset {
         cache.push_back((index, ep.clone()));
         Ok(ep)
     }
+    fn episode_frames(&self, index: usize) -> Result<usize> {
+        // meta/episodes' length, which loading the episode checks its rows against.
+        self.episodes.get(index).map(|m| m.length).ok_or_else(|| invalid(format!("no episode {index} (have {})", self.episodes.len())))
+    }
 }
 
 /// Reads every episode of a LeRobot v3.0 dataset into memory (checked as [`InMemoryDataset::new`] checks).

@@ -332,7 +332,7 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
     )?;
 
     // Statistics: per-channel image statistics are (C, 1, 1), nested as LeRobot writes them.
-    let stats = compute_stats(dataset)?;
+    let stats = compute_stats(dataset, &mut || {})?;
     let mut stats_json = serde_json::Map::new();
     let total: usize = lengths.iter().sum();
     for f in &features {
@@ -347,7 +347,7 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
         stats_json.insert(
             f.name.clone(),
             serde_json::json!({"mean": shaped(&s.mean), "std": shaped(&s.std), "min": shaped(&s.min), "max": shaped(&s.max),
-                "q01": shaped(&s.q01), "q99": shaped(&s.q99), "count": [total]}),
+                "q01": shaped(&s.q01), "q99": shaped(&s.q99), "count": [s.count]}),
         );
     }
     write_json(&root.join("meta/stats.json"), &serde_json::Value::Object(stats_json))?;
