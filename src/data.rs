@@ -88,11 +88,14 @@ fn fmt(v: &[f32]) -> String {
     format!("[{}{}]", items.join(", "), if v.len() > 8 { ", …" } else { "" })
 }
 
-/// Opens an MCAP file or a LeRobot v3.0 directory, whichever `path` is (LeRobot episodes are decoded
-/// as they are asked for); `features` selects LeRobot features.
+/// Opens an MCAP file or a LeRobot v3.0 directory, whichever `path` is (both decode frames as they are
+/// asked for); `features` selects LeRobot features.
 pub fn open_dataset(path: &Path, fps: Option<f64>, features: &[String]) -> anyhow::Result<Arc<dyn EpisodeDataset>> {
     if maq_data::is_lerobot_dir(path) {
-        let ds = LeRobotDataset::open(path, &LeRobotOptions { features: (!features.is_empty()).then(|| features.to_vec()) })?;
+        let ds = LeRobotDataset::open(
+            path,
+            &LeRobotOptions { features: (!features.is_empty()).then(|| features.to_vec()), ..Default::default() },
+        )?;
         if let Some(fps) = fps.filter(|f| *f != ds.fps()) {
             bail!("--fps {fps}: {} is a LeRobot dataset at {} fps; --fps is for MCAP recordings", path.display(), ds.fps());
         }

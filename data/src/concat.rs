@@ -2,11 +2,12 @@
 //! one demo file per task). The datasets must agree on the features (names, kinds, shapes, in order) and the
 //! frame rate.
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use maq::Feature;
 
-use crate::{Episode, EpisodeDataset, Error, Result};
+use crate::{Episode, EpisodeDataset, Error, FrameValues, Result};
 
 pub struct ConcatDataset {
     parts: Vec<Arc<dyn EpisodeDataset>>,
@@ -77,6 +78,16 @@ impl EpisodeDataset for ConcatDataset {
     fn episode_frames(&self, index: usize) -> Result<usize> {
         let (part, index) = self.locate(index)?;
         part.episode_frames(index)
+    }
+
+    fn episode_task(&self, index: usize) -> Result<Option<String>> {
+        let (part, index) = self.locate(index)?;
+        part.episode_task(index)
+    }
+
+    fn feature_frames(&self, index: usize, feature: usize, frames: Range<usize>) -> Result<FrameValues> {
+        let (part, index) = self.locate(index)?;
+        part.feature_frames(index, feature, frames)
     }
 }
 

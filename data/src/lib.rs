@@ -3,8 +3,9 @@
 //! A dataset is a list of episodes; an episode holds, per feature, one value per frame. Training samples a
 //! frame uniformly over all frames, takes the observation there and the next `chunk` actions, padding past
 //! the episode end with the last action and marking it in `action_is_pad` (as LeRobot does).
-//! Episode files: MCAP with ROS 2 message schemas ([`write_mcap`], [`read_mcap`]) and LeRobot v3.0 dataset
-//! directories ([`LeRobotDataset`], [`read_lerobot`], [`write_lerobot`]).
+//! Episode files: MCAP with ROS 2 message schemas ([`write_mcap`], [`McapDataset`], [`read_mcap`]) and LeRobot
+//! v3.0 dataset directories ([`LeRobotDataset`], [`read_lerobot`], [`write_lerobot`]); both are read on demand,
+//! a sampled batch decoding only its samples' frames ([`EpisodeDataset::feature_frames`]).
 
 pub mod cdr;
 mod concat;
@@ -17,10 +18,11 @@ mod video;
 
 pub use concat::ConcatDataset;
 pub use lerobot::{is_lerobot_dir, lerobot_kind, read_lerobot, write_lerobot, LeRobotDataset, LeRobotOptions};
-pub use mcap_file::{open_mcap, read_mcap, read_mcap_bytes, write_mcap, ReadOptions, TopicMap};
+pub use mcap_file::{open_mcap, read_mcap, read_mcap_bytes, write_mcap, McapDataset, ReadOptions, TopicMap};
 pub use sampler::ChunkSampler;
 pub use stats::{compute_stats, FeatureStats, IMAGENET_MEAN, IMAGENET_STD};
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use maq::{Feature, FeatureKind};
@@ -78,6 +80,15 @@ impl FrameValues {
             FrameValues::U8(v) => v.len(),
         }
     }
+
+    /// Frames `frames` of these values, `per_frame` values a frame; `None` past their end.
+    fn frames(&self, per_frame: usize, frames: Range<usize>) -> Option<FrameValues> {
+        let range = frames.start.checked_mul(per_frame)?..frames.end.checked_mul(per_frame)?;
+        Some(match self {
+            FrameValues::F32(v) => FrameValues::F32(v.get(range)?.to_vec()),
+            FrameValues::U8(v) => FrameValues::U8(v.get(range)?.to_vec()),
+        })
+    }
 }
 
 /// One recorded episode.
@@ -98,11 +109,41 @@ pub trait EpisodeDataset: Send + Sync {
     fn features(&self) -> &[Feature];
     fn fps(&self) -> f64;
     fn num_episodes(&self) -> usize;
-    /// Episode `index`, decoded (implementations may cache).
+    /// Episode `index`, every frame decoded.
     fn episode(&self, index: usize) -> Result<Arc<Episode>>;
     /// Episode `index`'s frame count; a dataset whose index records it answers without decoding the episode.
     fn episode_frames(&self, index: usize) -> Result<usize> {
         Ok(self.episode(index)?.frames)
+    }
+    /// Episode `index`'s task instruction.
+    fn episode_task(&self, index: usize) -> Result<Option<String>> {
+        Ok(self.episode(index)?.task.clone())
+    }
+    /// The values of feature `feature` (its index in [`features`](Self::features)) at frames `frames` of
+    /// episode `index`: what a sampler takes (a camera's one frame, a chunk of actions). A dataset read on
+    /// demand decodes only those frames; the default cuts them from [`episode`](Self::episode).
+    fn feature_frames(&self, index: usize, feature: usize, frames: Range<usize>) -> Result<FrameValues> {
+        let f = feature_at(self.features(), feature)?;
+        let ep = self.episode(index)?;
+        let values = ep.values_of(&f.name).map_err(|m| Error::Invalid(format!("episode {index}: {m}")))?;
+        values.frames(f.shape.iter().product(), frames.clone()).ok_or_else(|| frames_error(index, f, &frames, ep.frames))
+    }
+}
+
+/// Feature `index` of `features`, or an error naming the index.
+pub(crate) fn feature_at(features: &[Feature], index: usize) -> Result<&Feature> {
+    features.get(index).ok_or_else(|| Error::Invalid(format!("no feature {index} (have {})", features.len())))
+}
+
+/// The error for frames asked of an episode that does not have them.
+pub(crate) fn frames_error(episode: usize, f: &Feature, frames: &Range<usize>, length: usize) -> Error {
+    Error::Invalid(format!("episode {episode} has {length} frames, not frames {frames:?} of '{}'", f.name))
+}
+
+impl Episode {
+    /// The values of the feature named `name`.
+    pub fn values_of(&self, name: &str) -> std::result::Result<&FrameValues, String> {
+        self.values.iter().find(|(n, _)| n == name).map(|(_, v)| v).ok_or_else(|| format!("no values of feature '{name}'"))
     }
 }
 

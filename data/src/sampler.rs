@@ -1,12 +1,13 @@
 //! Training batches: a uniformly random frame, its observation and the next `chunk` actions.
 
+use std::ops::Range;
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use maq::{Batch, BatchSource, FeatureKind};
 use rand::{Rng, SeedableRng};
 
-use crate::{Episode, EpisodeDataset, Error, FrameValues, Result};
+use crate::{EpisodeDataset, Error, FrameValues, Result};
 
 /// The most values one batch tensor may hold (1 GiB of f32).
 pub const MAX_BATCH_VALUES: usize = 1 << 28;
@@ -112,27 +113,57 @@ impl SamplerCore {
         self.batch_of(&picks)
     }
 
-    /// The batch of the chunks starting at `picks` (episode, frame).
+    /// The batch of the chunks starting at `picks` (episode, frame): per pick the observation at its frame
+    /// and the actions of the chunk, read with [`EpisodeDataset::feature_frames`] so that a dataset read on
+    /// demand decodes only those frames.
     fn batch_of(&self, picks: &[(usize, usize)]) -> Result<Batch> {
         let batch_size = picks.len();
-        let episodes: Vec<Arc<Episode>> = picks.iter().map(|(e, _)| self.dataset.episode(*e)).collect::<Result<_>>()?;
+        let lengths: Vec<usize> = picks.iter().map(|&(e, _)| self.offsets[e + 1] - self.offsets[e]).collect();
         let mut batch = Batch::new();
-        for f in self.dataset.features() {
+        for (i, f) in self.dataset.features().iter().enumerate() {
             let per_frame: usize = f.shape.iter().product();
             let frames = if f.kind == FeatureKind::Action { self.chunk_size } else { 1 };
+            let windows: Vec<Range<usize>> = picks.iter().zip(&lengths).map(|(&(_, t), &length)| t..(t + frames).min(length)).collect();
+            let read = |k: usize| self.dataset.feature_frames(picks[k].0, i, windows[k].clone());
+            let all_values: Vec<Result<FrameValues>> = if f.kind == FeatureKind::Visual {
+                // A camera frame is decoded when read (png, jpeg, or an ffmpeg process for video): the samples'
+                // frames are decoded side by side, a share of them per core.
+                let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+                let share = batch_size.div_ceil(cores).max(1);
+                std::thread::scope(|s| {
+                    let workers: Vec<_> = (0..batch_size)
+                        .step_by(share)
+                        .map(|from| s.spawn(move || (from..(from + share).min(batch_size)).map(read).collect::<Vec<_>>()))
+                        .collect();
+                    workers
+                        .into_iter()
+                        .flat_map(|w| w.join().unwrap_or_else(|_| vec![Err(Error::Invalid("a frame-reading thread panicked".into()))]))
+                        .collect()
+                })
+            } else {
+                (0..batch_size).map(read).collect()
+            };
             let mut data = Vec::with_capacity(batch_size * frames * per_frame);
-            for ((e, t), ep) in picks.iter().zip(&episodes) {
-                // Episodes come from any dataset implementation, so their layout is checked, not assumed.
-                let missing = || Error::Invalid(format!("episode {e} lacks values of '{}' for its {} frames", f.name, ep.frames));
-                let values = &ep.values.iter().find(|(n, _)| *n == f.name).ok_or_else(missing)?.1;
-                for k in 0..frames {
-                    // Past the episode end the last frame repeats (and is marked as padding for actions).
-                    let frame = (t + k).min(ep.frames - 1);
-                    let range = frame * per_frame..(frame + 1) * per_frame;
-                    match values {
-                        FrameValues::F32(v) => data.extend_from_slice(v.get(range).ok_or_else(missing)?),
-                        FrameValues::U8(v) => data.extend(v.get(range).ok_or_else(missing)?.iter().map(|x| *x as f32 / 255.0)),
-                    }
+            for ((&(e, _), window), values) in picks.iter().zip(windows).zip(all_values) {
+                let values = values?;
+                // Datasets come from any implementation, so what one returns is checked, not assumed.
+                if window.is_empty() || values.len() != window.len() * per_frame {
+                    return Err(Error::Invalid(format!(
+                        "episode {e}: frames {window:?} of '{}' came as {} values, not {} × {per_frame}",
+                        f.name,
+                        values.len(),
+                        window.len()
+                    )));
+                }
+                let start = data.len();
+                match values {
+                    FrameValues::F32(v) => data.extend_from_slice(&v),
+                    FrameValues::U8(v) => data.extend(v.iter().map(|x| *x as f32 / 255.0)),
+                }
+                // Past the episode end the last frame repeats (and is marked as padding for actions).
+                let last = start + (window.len() - 1) * per_frame;
+                for _ in window.len()..frames {
+                    data.extend_from_within(last..last + per_frame);
                 }
             }
             let mut shape = vec![batch_size];
@@ -144,13 +175,14 @@ impl SamplerCore {
             if f.kind == FeatureKind::Action {
                 let pad: Vec<u8> = picks
                     .iter()
-                    .zip(&episodes)
-                    .flat_map(|((_, t), ep)| (0..self.chunk_size).map(move |k| (t + k >= ep.frames) as u8))
+                    .zip(&lengths)
+                    .flat_map(|(&(_, t), &length)| (0..self.chunk_size).map(move |k| (t + k >= length) as u8))
                     .collect();
                 batch = batch.with("action_is_pad", Tensor::from_vec(pad, (batch_size, self.chunk_size), &self.device)?);
             }
         }
-        batch.instructions = episodes.iter().map(|e| e.task.clone().unwrap_or_default()).collect();
+        batch.instructions =
+            picks.iter().map(|(e, _)| self.dataset.episode_task(*e).map(Option::unwrap_or_default)).collect::<Result<_>>()?;
         Ok(batch)
     }
 }

@@ -137,12 +137,7 @@ pub fn compute_stats(dataset: &dyn EpisodeDataset, on_episode: &mut dyn FnMut())
     for e in 0..dataset.num_episodes() {
         let ep = dataset.episode(e)?;
         for (f, feature_channels) in features.iter().zip(&mut channels) {
-            let values = &ep
-                .values
-                .iter()
-                .find(|(n, _)| *n == f.name)
-                .ok_or_else(|| Error::Invalid(format!("episode {e} has no values for feature '{}'", f.name)))?
-                .1;
+            let values = ep.values_of(&f.name).map_err(|m| Error::Invalid(format!("episode {e}: {m}")))?;
             let per_frame: usize = f.shape.iter().product();
             if values.len() != ep.frames * per_frame {
                 return Err(Error::Invalid(format!(

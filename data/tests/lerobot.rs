@@ -84,13 +84,14 @@ fn lazy_dataset_matches_the_in_memory_read_and_filters_features() -> TestResult 
         assert_eq!(lazy.episode(e)?.values, all.episode(e)?.values, "episode {e}");
     }
     assert!(lazy.episode(3).is_err());
-    let only = LeRobotOptions { features: Some(vec!["action".into()]) };
+    let only = LeRobotOptions { features: Some(vec!["action".into()]), ..Default::default() };
     let ds = LeRobotDataset::open(&fixture(), &only)?;
     assert_eq!(ds.features().iter().map(|f| f.name.as_str()).collect::<Vec<_>>(), ["action"]);
     assert_eq!(ds.episode(1)?.values.len(), 1);
-    let err = LeRobotDataset::open(&fixture(), &LeRobotOptions { features: Some(vec!["observation.velocity".into()]) })
-        .err()
-        .expect("unknown feature");
+    let err =
+        LeRobotDataset::open(&fixture(), &LeRobotOptions { features: Some(vec!["observation.velocity".into()]), ..Default::default() })
+            .err()
+            .expect("unknown feature");
     assert!(err.to_string().contains("no feature 'observation.velocity'"), "{err}");
     Ok(())
 }
@@ -417,7 +418,7 @@ fn video_features_need_the_video_build() -> TestResult {
     let err = open_err(&root);
     assert!(err.contains("'observation.images.cam' is stored as video") && err.contains("--features video"), "{err}");
     // Leaving the camera out reads the rest.
-    let only = LeRobotOptions { features: Some(vec!["observation.state".into(), "action".into()]) };
+    let only = LeRobotOptions { features: Some(vec!["observation.state".into(), "action".into()]), ..Default::default() };
     assert_eq!(read_lerobot(&root, &only)?.num_episodes(), 3);
     Ok(())
 }
@@ -446,6 +447,20 @@ fn video_cameras_decode_as_lerobot_decodes_them() -> TestResult {
             assert!(max <= 3, "episode {e} frame {k}: max |maq - LeRobot| = {max}");
         }
         offset += frames;
+    }
+    // As a sampler reads them from a dataset whose decoded videos do not fit in the cache (none does here):
+    // each frame alone, decoded from its own time in the file.
+    let lazy = LeRobotDataset::open(&root.join("video"), &LeRobotOptions { cache_bytes: Some(0), ..Default::default() })?;
+    let cam = lazy.features().iter().position(|f| f.name == "observation.images.cam").expect("camera");
+    let mut offset = 0;
+    for e in 0..lazy.num_episodes() {
+        for k in 0..lazy.episode_frames(e)? {
+            let FrameValues::U8(got) = lazy.feature_frames(e, cam, k..k + 1)? else { panic!("u8 frames") };
+            let b = &want[(offset + k) * frame..(offset + k + 1) * frame];
+            let max = got.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0);
+            assert!(got.len() == frame && max <= 3, "episode {e} frame {k} alone: max |maq - LeRobot| = {max}");
+        }
+        offset += lazy.episode_frames(e)?;
     }
     Ok(())
 }

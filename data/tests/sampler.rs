@@ -1,9 +1,12 @@
-//! Chunk sampling (padding, determinism), statistics and dataset validation.
+//! Chunk sampling (padding, determinism, datasets read on demand), statistics and dataset validation.
 
 use std::sync::Arc;
 
 use maq::{Feature, FeatureKind};
-use maq_data::{compute_stats, ChunkSampler, Episode, FeatureStats, FrameValues, InMemoryDataset};
+use maq_data::{
+    compute_stats, open_mcap, read_lerobot, write_mcap, ChunkSampler, Episode, EpisodeDataset, FeatureStats, FrameValues, InMemoryDataset,
+    LeRobotDataset, LeRobotOptions, ReadOptions,
+};
 
 fn features() -> Vec<Feature> {
     vec![
@@ -146,4 +149,81 @@ fn inconsistent_episodes_are_rejected() {
     missing.values.pop();
     assert!(InMemoryDataset::new(features(), 50.0, vec![missing]).unwrap_err().to_string().contains("lacks feature 'action'"));
     assert!(InMemoryDataset::new(features()[..2].to_vec(), 50.0, vec![]).is_err(), "no action feature");
+}
+
+/// Every tensor and instruction of the batches two samplers give for the same steps.
+fn assert_same_batches(a: &ChunkSampler, b: &ChunkSampler, what: &str) -> Result<(), Box<dyn std::error::Error>> {
+    for step in 0..6 {
+        let (x, y) = (a.sample(step)?, b.sample(step)?);
+        assert_eq!(x.instructions, y.instructions, "{what}, step {step}");
+        let mut names: Vec<&String> = x.tensors.keys().collect();
+        names.sort();
+        let mut other: Vec<&String> = y.tensors.keys().collect();
+        other.sort();
+        assert_eq!(names, other, "{what}");
+        for name in names {
+            let values = |b: &maq::Batch| b.tensors[name].to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>();
+            assert_eq!(values(&x)?, values(&y)?, "{what}, step {step}, {name}");
+        }
+    }
+    Ok(())
+}
+
+/// The datasets read on demand (LeRobot's directory, an MCAP file) give a sampler the batches of their
+/// in-memory reads: the frames a sample takes, its chunk's actions past the episode's end padded, its task.
+#[test]
+fn datasets_read_on_demand_give_the_batches_of_their_in_memory_reads() -> Result<(), Box<dyn std::error::Error>> {
+    let fixture = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../fixtures/lerobot_v3/dataset");
+    let in_memory = Arc::new(read_lerobot(&fixture, &LeRobotOptions::default())?);
+    let dir = tempfile::tempdir()?;
+    let mcap = dir.path().join("fixture.mcap");
+    write_mcap(&mcap, in_memory.as_ref())?;
+    // Chunks of 8 run past the fixture's episodes (5, 8 and 6 frames), so padding is exercised.
+    let reference = ChunkSampler::new(in_memory, 8, 5, 11)?;
+    let lerobot = Arc::new(LeRobotDataset::open(&fixture, &LeRobotOptions::default())?);
+    assert_same_batches(&reference, &ChunkSampler::new(lerobot, 8, 5, 11)?, "LeRobot")?;
+    // A cache that keeps one episode: each read of another reads it again.
+    let uncached = Arc::new(LeRobotDataset::open(&fixture, &LeRobotOptions { cache_bytes: Some(0), ..Default::default() })?);
+    assert_same_batches(&reference, &ChunkSampler::new(uncached, 8, 5, 11)?, "LeRobot, one episode cached")?;
+    let on_demand = open_mcap(&mcap, &ReadOptions { fps: None, features: None })?;
+    assert_same_batches(&reference, &ChunkSampler::new(on_demand, 8, 5, 11)?, "MCAP")?;
+    Ok(())
+}
+
+/// A dataset that only answers what a sampler may ask: lengths, tasks and frames, never whole episodes.
+struct FramesOnly(InMemoryDataset);
+
+impl EpisodeDataset for FramesOnly {
+    fn features(&self) -> &[Feature] {
+        self.0.features()
+    }
+    fn fps(&self) -> f64 {
+        self.0.fps()
+    }
+    fn num_episodes(&self) -> usize {
+        self.0.num_episodes()
+    }
+    fn episode(&self, index: usize) -> maq_data::Result<Arc<Episode>> {
+        panic!("the sampler decoded all of episode {index}")
+    }
+    fn episode_frames(&self, index: usize) -> maq_data::Result<usize> {
+        self.0.episode_frames(index)
+    }
+    fn episode_task(&self, index: usize) -> maq_data::Result<Option<String>> {
+        self.0.episode_task(index)
+    }
+    fn feature_frames(&self, index: usize, feature: usize, frames: std::ops::Range<usize>) -> maq_data::Result<FrameValues> {
+        self.0.feature_frames(index, feature, frames)
+    }
+}
+
+#[test]
+fn the_sampler_reads_frames_not_episodes() -> Result<(), Box<dyn std::error::Error>> {
+    let episodes = || vec![episode(0, 3), episode(1, 7)];
+    let reference = ChunkSampler::new(Arc::new(InMemoryDataset::new(features(), 50.0, episodes())?), 4, 6, 2)?;
+    let frames_only = Arc::new(FramesOnly(InMemoryDataset::new(features(), 50.0, episodes())?));
+    let sampler = ChunkSampler::new(frames_only, 4, 6, 2)?;
+    assert_same_batches(&reference, &sampler, "frames only")?;
+    assert_eq!(sampler.every_chunk(3)?.len(), reference.every_chunk(3)?.len());
+    Ok(())
 }

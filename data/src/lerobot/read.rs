@@ -3,6 +3,7 @@
 
 use std::collections::{HashMap, VecDeque};
 use std::fs::File;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
@@ -13,13 +14,15 @@ use parquet::record::{Field, Row};
 use parquet::schema::types::Type;
 
 use super::{fill_template, invalid, lerobot_kind, Info, InfoFeature, FRAME_COLUMNS, INFO, TASKS};
-use crate::{Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
+use crate::{feature_at, frames_error, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
 
 /// What a LeRobot dataset is read for.
 #[derive(Debug, Clone, Default)]
 pub struct LeRobotOptions {
     /// The features to read, by name (e.g. to leave out video cameras); `None` reads every feature maq maps.
     pub features: Option<Vec<String>>,
+    /// The most memory read episodes are kept in (bytes); `None` keeps 1 GiB.
+    pub cache_bytes: Option<usize>,
 }
 
 /// How a feature's values sit in the data files.
@@ -42,8 +45,9 @@ struct EpisodeMeta {
     videos: HashMap<String, (PathBuf, f64)>,
 }
 
-/// A LeRobot v3.0 dataset directory, read episode by episode on demand (a few recent episodes are cached),
-/// so datasets larger than memory can be trained on.
+/// A LeRobot v3.0 dataset directory, read on demand, so datasets larger than memory can be trained on: an
+/// episode's rows are read when it is first asked for (recent ones are kept, 1 GiB by default) and a camera
+/// frame is decoded when it is taken, so a training batch decodes its samples' frames, not their episodes.
 pub struct LeRobotDataset {
     root: PathBuf,
     features: Vec<Feature>,
@@ -52,11 +56,51 @@ pub struct LeRobotDataset {
     /// Task strings by `task_index`.
     tasks: HashMap<i64, String>,
     episodes: Vec<EpisodeMeta>,
-    cache: Mutex<VecDeque<(usize, Arc<Episode>)>>,
+    /// The cache's budget in bytes ([`LeRobotOptions::cache_bytes`]).
+    cache_bytes: usize,
+    /// Whether every episode's video frames, decoded, fit in the cache together: then an
+    /// episode's videos are decoded whole when it is read, once for the run; otherwise frame by frame as
+    /// they are taken (an ffmpeg process each, ≈ 0.1 s).
+    decode_whole_videos: bool,
+    /// Recently read episodes, the most recent last.
+    cache: Mutex<VecDeque<(usize, Arc<Rows>)>>,
 }
 
-/// Episodes kept decoded: enough for a sampler's batch to hit the cache often, few enough for big cameras.
-const CACHE_EPISODES: usize = 8;
+/// How much memory read episodes (vectors, encoded images, small datasets' decoded videos) are kept in by
+/// default: with video cameras every episode; with images in the rows as many episodes as fit.
+const CACHE_BYTES: usize = 1 << 30;
+
+/// An episode as its data file holds it: the vectors decoded, the images still encoded; videos stay in
+/// their files unless the dataset's are small enough to keep decoded.
+struct Rows {
+    frames: usize,
+    task: Option<String>,
+    /// Per feature, in feature order.
+    columns: Vec<RowColumn>,
+}
+
+enum RowColumn {
+    /// `frames × prod(shape)` values.
+    Vector(Vec<f32>),
+    /// Each frame's png/jpeg.
+    Image(Vec<Vec<u8>>),
+    /// A video's frames, decoded (CHW u8, one after another).
+    DecodedVideo(Vec<u8>),
+    /// A video left in its file.
+    Video,
+}
+
+impl Rows {
+    fn bytes(&self) -> usize {
+        let column = |c: &RowColumn| match c {
+            RowColumn::Vector(v) => 4 * v.len(),
+            RowColumn::Image(frames) => frames.iter().map(|f| f.len()).sum(),
+            RowColumn::DecodedVideo(v) => v.len(),
+            RowColumn::Video => 0,
+        };
+        self.columns.iter().map(column).sum()
+    }
+}
 
 fn open_parquet(path: &Path) -> Result<SerializedFileReader<File>> {
     let file = File::open(path).map_err(|e| invalid(format!("{}: cannot open: {e}", path.display())))?;
@@ -128,9 +172,9 @@ fn push_vector(f: &Field, out: &mut Vec<f32>) -> Option<usize> {
     }
 }
 
-/// Decodes an image struct `{bytes, path}` into CHW u8 of the feature's shape; `path` alone (no bytes) names
-/// a file relative to the dataset root.
-fn decode_image(root: &Path, f: &Field, shape: &[usize], at: &dyn Fn() -> String) -> Result<Vec<u8>> {
+/// The encoded image (png/jpeg) of an image struct `{bytes, path}`; `path` alone (no bytes) names a file
+/// relative to the dataset root.
+fn image_bytes(root: &Path, f: &Field, at: &dyn Fn() -> String) -> Result<Vec<u8>> {
     let Field::Group(row) = f else {
         return Err(invalid(format!("{}: expected an image struct {{bytes, path}}, found {f}", at())));
     };
@@ -143,12 +187,16 @@ fn decode_image(root: &Path, f: &Field, shape: &[usize], at: &dyn Fn() -> String
             _ => {}
         }
     }
-    let data = match (bytes, path) {
-        (Some(b), _) => b,
-        (None, Some(p)) => std::fs::read(root.join(&p)).map_err(|e| invalid(format!("{}: cannot read image file {p}: {e}", at())))?,
-        (None, None) => return Err(invalid(format!("{}: image has neither bytes nor a path", at()))),
-    };
-    let img = image::load_from_memory(&data).map_err(|e| invalid(format!("{}: cannot decode the image: {e}", at())))?.to_rgb8();
+    match (bytes, path) {
+        (Some(b), _) => Ok(b),
+        (None, Some(p)) => std::fs::read(root.join(&p)).map_err(|e| invalid(format!("{}: cannot read image file {p}: {e}", at()))),
+        (None, None) => Err(invalid(format!("{}: image has neither bytes nor a path", at()))),
+    }
+}
+
+/// Decodes an encoded image into CHW u8 of the feature's shape.
+fn decode_image(data: &[u8], shape: &[usize], at: &dyn Fn() -> String) -> Result<Vec<u8>> {
+    let img = image::load_from_memory(data).map_err(|e| invalid(format!("{}: cannot decode the image: {e}", at())))?.to_rgb8();
     let (c, h, w) = (shape[0], shape[1], shape[2]);
     if c != 3 || img.height() as usize != h || img.width() as usize != w {
         return Err(invalid(format!("{}: image is 3×{}×{}, info.json says {c}×{h}×{w}", at(), img.height(), img.width())));
@@ -240,11 +288,29 @@ impl LeRobotDataset {
         let video_keys: Vec<String> =
             features.iter().zip(&storage).filter(|(_, s)| matches!(s, Storage::Video)).map(|(f, _)| f.name.clone()).collect();
         let episodes = read_episodes(root, &info, &video_keys)?;
-        Ok(Self { root: root.to_path_buf(), features, storage, fps: info.fps, tasks, episodes, cache: Mutex::new(VecDeque::new()) })
+        let video_frame_bytes: usize = features
+            .iter()
+            .zip(&storage)
+            .filter(|(_, s)| matches!(s, Storage::Video))
+            .map(|(f, _)| f.shape.iter().product::<usize>())
+            .sum();
+        let decoded_videos = episodes.iter().map(|m| m.length).sum::<usize>().saturating_mul(video_frame_bytes);
+        let cache_bytes = options.cache_bytes.unwrap_or(CACHE_BYTES);
+        Ok(Self {
+            root: root.to_path_buf(),
+            features,
+            storage,
+            fps: info.fps,
+            tasks,
+            episodes,
+            cache_bytes,
+            decode_whole_videos: decoded_videos <= cache_bytes,
+            cache: Mutex::new(VecDeque::new()),
+        })
     }
 
-    /// Reads the frames of episode `e` from its data file (and videos).
-    fn load(&self, e: usize) -> Result<Episode> {
+    /// Reads the rows of episode `e` from its data file.
+    fn load_rows(&self, e: usize) -> Result<Rows> {
         let meta = &self.episodes[e];
         let path = &meta.data_file;
         let reader = open_parquet(path)?;
@@ -254,7 +320,7 @@ impl LeRobotDataset {
         let schema = projection(path, &reader, &names)?;
         let ep_col = reader.metadata().file_metadata().schema_descr().columns().iter().position(|c| c.path().string() == "episode_index");
         let mut values: Vec<Vec<f32>> = vec![Vec::new(); self.features.len()];
-        let mut images: Vec<Vec<u8>> = vec![Vec::new(); self.features.len()];
+        let mut images: Vec<Vec<Vec<u8>>> = vec![Vec::new(); self.features.len()];
         let mut task_index = None;
         let mut frames = 0usize;
         for g in 0..reader.num_row_groups() {
@@ -297,7 +363,7 @@ impl LeRobotDataset {
                                 return Err(invalid(format!("{}: {n} values, info.json shape {:?} says {want}", at(&f.name), f.shape)));
                             }
                         }
-                        Storage::Image => images[i].extend(decode_image(&self.root, field, &f.shape, &|| at(&f.name))?),
+                        Storage::Image => images[i].push(image_bytes(&self.root, field, &|| at(&f.name))?),
                         Storage::Video => unreachable!("video features are not among the parquet columns"),
                     }
                 }
@@ -307,15 +373,18 @@ impl LeRobotDataset {
         if frames != meta.length {
             return Err(invalid(format!("{}: episode {e} has {frames} frames, meta/episodes says {}", path.display(), meta.length)));
         }
-        let mut out = Vec::new();
-        for (i, f) in self.features.iter().enumerate() {
-            let v = match self.storage[i] {
-                Storage::Vector => FrameValues::F32(std::mem::take(&mut values[i])),
-                Storage::Image => FrameValues::U8(std::mem::take(&mut images[i])),
-                Storage::Video => FrameValues::U8(self.load_video(e, f)?),
-            };
-            out.push((f.name.clone(), v));
-        }
+        let columns = (0..self.features.len())
+            .map(|i| {
+                Ok(match self.storage[i] {
+                    Storage::Vector => RowColumn::Vector(std::mem::take(&mut values[i])),
+                    Storage::Image => RowColumn::Image(std::mem::take(&mut images[i])),
+                    Storage::Video if self.decode_whole_videos => {
+                        RowColumn::DecodedVideo(self.load_video(e, &self.features[i], 0..frames)?)
+                    }
+                    Storage::Video => RowColumn::Video,
+                })
+            })
+            .collect::<Result<_>>()?;
         let task_index = task_index.expect("an episode with frames has a first frame");
         let task = self
             .tasks
@@ -323,18 +392,63 @@ impl LeRobotDataset {
             .ok_or_else(|| invalid(format!("{}: episode {e}: task_index {task_index} is not in {TASKS}", path.display())))?;
         // maq writes episodes without a task under the empty task string.
         let task = (!task.is_empty()).then(|| task.clone());
-        Ok(Episode { frames, task, stages: None, values: out })
+        Ok(Rows { frames, task, columns })
+    }
+
+    /// Episode `e`'s rows, from the cache or read (and cached).
+    fn rows(&self, e: usize) -> Result<Arc<Rows>> {
+        if e >= self.episodes.len() {
+            return Err(invalid(format!("no episode {e} (have {})", self.episodes.len())));
+        }
+        let mut cache = self.cache.lock().expect("cache lock");
+        if let Some(at) = cache.iter().position(|(i, _)| *i == e) {
+            let hit = cache.remove(at).expect("found");
+            cache.push_back(hit.clone());
+            return Ok(hit.1);
+        }
+        drop(cache);
+        // Read outside the lock: the sampler's worker and the trainer may ask at once.
+        let rows = Arc::new(self.load_rows(e)?);
+        let mut cache = self.cache.lock().expect("cache lock");
+        cache.push_back((e, rows.clone()));
+        while cache.len() > 1 && cache.iter().map(|(_, r)| r.bytes()).sum::<usize>() > self.cache_bytes {
+            cache.pop_front();
+        }
+        Ok(rows)
+    }
+
+    /// Frames `frames` of feature `i` of episode `e`, decoded.
+    fn frames_of(&self, e: usize, i: usize, rows: &Rows, frames: Range<usize>) -> Result<FrameValues> {
+        let f = &self.features[i];
+        if frames.start > frames.end || frames.end > rows.frames {
+            return Err(frames_error(e, f, &frames, rows.frames));
+        }
+        let per_frame: usize = f.shape.iter().product();
+        Ok(match &rows.columns[i] {
+            RowColumn::Vector(v) => FrameValues::F32(v[frames.start * per_frame..frames.end * per_frame].to_vec()),
+            RowColumn::Image(encoded) => {
+                let mut out = Vec::with_capacity(frames.len() * per_frame);
+                for k in frames {
+                    let at = || format!("{}: episode {e}, frame {k}, column '{}'", self.episodes[e].data_file.display(), f.name);
+                    out.extend(decode_image(&encoded[k], &f.shape, &at)?);
+                }
+                FrameValues::U8(out)
+            }
+            RowColumn::DecodedVideo(v) => FrameValues::U8(v[frames.start * per_frame..frames.end * per_frame].to_vec()),
+            RowColumn::Video => FrameValues::U8(self.load_video(e, f, frames)?),
+        })
     }
 
     #[cfg(feature = "video")]
-    fn load_video(&self, e: usize, f: &Feature) -> Result<Vec<u8>> {
+    fn load_video(&self, e: usize, f: &Feature, frames: Range<usize>) -> Result<Vec<u8>> {
         let (path, from) = &self.episodes[e].videos[&f.name];
-        crate::video::decode(path, *from, self.episodes[e].length, self.fps, f.shape[1], f.shape[2])
+        let from = from + frames.start as f64 / self.fps;
+        crate::video::decode(path, from, frames.len(), self.fps, f.shape[1], f.shape[2])
             .map_err(|m| invalid(format!("episode {e}, feature '{}': {m}", f.name)))
     }
 
     #[cfg(not(feature = "video"))]
-    fn load_video(&self, _e: usize, f: &Feature) -> Result<Vec<u8>> {
+    fn load_video(&self, _e: usize, f: &Feature, _frames: Range<usize>) -> Result<Vec<u8>> {
         // `open` refuses video features without the feature; kept as an error rather than a panic.
         Err(invalid(format!("feature '{}' is a video: build with `--features video`", f.name)))
     }
@@ -441,23 +555,23 @@ impl EpisodeDataset for LeRobotDataset {
         self.episodes.len()
     }
     fn episode(&self, index: usize) -> Result<Arc<Episode>> {
-        if index >= self.episodes.len() {
-            return Err(invalid(format!("no episode {index} (have {})", self.episodes.len())));
-        }
-        if let Some((_, ep)) = self.cache.lock().expect("cache lock").iter().find(|(i, _)| *i == index) {
-            return Ok(ep.clone());
-        }
-        let ep = Arc::new(self.load(index)?);
-        let mut cache = self.cache.lock().expect("cache lock");
-        if cache.len() == CACHE_EPISODES {
-            cache.pop_front();
-        }
-        cache.push_back((index, ep.clone()));
-        Ok(ep)
+        let rows = self.rows(index)?;
+        let values = (0..self.features.len())
+            .map(|i| Ok((self.features[i].name.clone(), self.frames_of(index, i, &rows, 0..rows.frames)?)))
+            .collect::<Result<_>>()?;
+        Ok(Arc::new(Episode { frames: rows.frames, task: rows.task.clone(), stages: None, values }))
     }
     fn episode_frames(&self, index: usize) -> Result<usize> {
-        // meta/episodes' length, which loading the episode checks its rows against.
+        // meta/episodes' length, which reading the episode checks its rows against.
         self.episodes.get(index).map(|m| m.length).ok_or_else(|| invalid(format!("no episode {index} (have {})", self.episodes.len())))
+    }
+    fn episode_task(&self, index: usize) -> Result<Option<String>> {
+        Ok(self.rows(index)?.task.clone())
+    }
+    fn feature_frames(&self, index: usize, feature: usize, frames: Range<usize>) -> Result<FrameValues> {
+        feature_at(&self.features, feature)?;
+        let rows = self.rows(index)?;
+        self.frames_of(index, feature, &rows, frames)
     }
 }
 

@@ -222,10 +222,9 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
     let mut tasks: IndexMap<String, i64> = IndexMap::new();
     let mut lengths = Vec::new();
     for e in 0..dataset.num_episodes() {
-        let ep = dataset.episode(e)?;
         let next = tasks.len() as i64;
-        tasks.entry(ep.task.clone().unwrap_or_default()).or_insert(next);
-        lengths.push(ep.frames);
+        tasks.entry(dataset.episode_task(e)?.unwrap_or_default()).or_insert(next);
+        lengths.push(dataset.episode_frames(e)?);
     }
     if lengths.is_empty() {
         return Err(invalid("the dataset has no episodes"));
@@ -242,12 +241,7 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
         let n = ep.frames;
         let mut columns = Vec::new();
         for f in &features {
-            let values = &ep
-                .values
-                .iter()
-                .find(|(name, _)| *name == f.name)
-                .ok_or_else(|| invalid(format!("episode {e} lacks feature '{}'", f.name)))?
-                .1;
+            let values = ep.values_of(&f.name).map_err(|m| invalid(format!("episode {e}: {m}")))?;
             columns.push(if f.kind == FeatureKind::Visual {
                 Column::Image((0..n).map(|k| frame_png(values, k, &f.shape)).collect::<Result<_>>()?)
             } else {
@@ -278,9 +272,8 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
     let mut from = 0i64;
     let (mut index, mut ep_tasks, mut length, mut from_index, mut to_index) = (vec![], vec![], vec![], vec![], vec![]);
     for (e, n) in lengths.iter().enumerate() {
-        let ep = dataset.episode(e)?;
         index.push(e as i64);
-        ep_tasks.push(vec![ep.task.clone().unwrap_or_default()]);
+        ep_tasks.push(vec![dataset.episode_task(e)?.unwrap_or_default()]);
         length.push(*n as i64);
         from_index.push(from);
         from += *n as i64;

@@ -19,7 +19,7 @@ use std::path::Path;
 
 use maq::Feature;
 
-pub use read::{open_mcap, read_mcap, read_mcap_bytes, ReadOptions};
+pub use read::{open_mcap, read_mcap, read_mcap_bytes, McapDataset, ReadOptions};
 pub use write::write_mcap;
 
 use crate::Error;

@@ -1,4 +1,4 @@
-//! Reading MCAP episode files into memory.
+//! Reading MCAP episode files: on demand ([`McapDataset`]) or into memory ([`read_mcap`]).
 //!
 //! Nothing in a file is trusted before it is checked against what the file holds: record lengths against
 //! the file ([`super::records`]), the stored CRCs (chunks, data section, summary; a CRC of 0 means "not
@@ -7,14 +7,15 @@
 //! metadata cannot stretch an episode past its data by repeating the last message.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use maq::{Feature, FeatureKind};
 
 use super::{file_error, records, TopicMap, COMPRESSED_IMAGE, IMAGE, JOINT_STATE};
 use crate::cdr::{self, CompressedImage, JointState};
-use crate::{Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
+use crate::{feature_at, frames_error, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
 
 /// What a reader needs to know about files without `maq.dataset` metadata.
 pub struct ReadOptions {
@@ -215,27 +216,21 @@ fn boundaries(path: &Path, contents: &Contents, topics: &TopicMap, period: f64) 
     Ok(episodes)
 }
 
-/// One episode's values of feature `f`, each frame its latest message at or before the frame's time.
-fn feature_values(
-    path: &Path,
-    f: &Feature,
-    topic: &str,
-    track: &Track,
-    (t0, frames): (u64, usize),
-    period: f64,
-    episode: usize,
-) -> Result<FrameValues> {
-    let mut out = if f.kind == FeatureKind::Visual { FrameValues::U8(Vec::new()) } else { FrameValues::F32(Vec::new()) };
+/// The message each frame of an episode takes from `track`: its latest at or before the frame's time, and
+/// at most [`max_message_age`] old.
+fn frame_messages(path: &Path, topic: &str, track: &Track, (t0, frames): (u64, usize), period: f64, episode: usize) -> Result<Vec<usize>> {
     let max_age = max_message_age(period);
-    let mut cursor = 0;
+    let mut cursor = track.messages.partition_point(|(t, _)| *t <= t0).saturating_sub(1);
+    // Not sized by `frames`: the metadata's count is what this checks.
+    let mut out = Vec::new();
     for k in 0..frames {
         let t =
             frame_time(t0, k, period).ok_or_else(|| file_error(path, format!("episode {episode}: frame {k} lies past the end of time")))?;
         while cursor + 1 < track.messages.len() && track.messages[cursor + 1].0 <= t {
             cursor += 1;
         }
-        let (at, data) = &track.messages[cursor];
-        if *at > t {
+        let at = track.messages[cursor].0;
+        if at > t {
             return Err(file_error(path, format!("topic {topic}: no message at or before frame {k} of episode {episode}")));
         }
         if t - at > max_age {
@@ -248,7 +243,7 @@ fn feature_values(
                 ),
             ));
         }
-        decode_frame(path, f, topic, &track.schema, data, &mut out)?;
+        out.push(cursor);
     }
     Ok(out)
 }
@@ -323,7 +318,7 @@ fn stage_labels(
     topic: &str,
     episode: usize,
 ) -> Result<Option<Vec<String>>> {
-    let mut labels = Vec::with_capacity(frames);
+    let mut labels = Vec::new();
     let mut current: Option<String> = None;
     let mut cursor = track.messages.partition_point(|(t, _)| *t < t0);
     if track.messages.get(cursor).is_none_or(|(t, _)| *t != t0) {
@@ -342,8 +337,9 @@ fn stage_labels(
     Ok(Some(labels))
 }
 
-/// Episode `i` spanning `(t0, frames)`: every feature, the task and the stage labels.
-fn read_episode(
+/// What opening found of episode `i` spanning `(t0, frames)`: its task, its stage labels and, per
+/// feature, the message of each frame.
+fn index_episode(
     path: &Path,
     contents: &Contents,
     features: &[Feature],
@@ -351,13 +347,15 @@ fn read_episode(
     span: (u64, usize),
     period: f64,
     i: usize,
-) -> Result<Episode> {
+) -> Result<EpisodeIndex> {
     let (t0, frames) = span;
-    let mut values = Vec::with_capacity(features.len());
-    for f in features {
-        let topic = &topics.topics[&f.name];
-        values.push((f.name.clone(), feature_values(path, f, topic, &contents.tracks[topic], span, period, i)?));
-    }
+    let messages = features
+        .iter()
+        .map(|f| {
+            let topic = &topics.topics[&f.name];
+            frame_messages(path, topic, &contents.tracks[topic], span, period, i)
+        })
+        .collect::<Result<_>>()?;
     let end = t0.saturating_add((frames as f64 * period) as u64);
     let task = contents
         .tracks
@@ -370,10 +368,105 @@ fn read_episode(
         Some(track) => stage_labels(path, track, span, period, &topics.stage, i)?,
         None => None,
     };
-    Ok(Episode { frames, task, stages, values })
+    Ok(EpisodeIndex { frames, task, stages, messages })
 }
 
-/// Reads an MCAP episode file into memory.
+struct EpisodeIndex {
+    frames: usize,
+    task: Option<String>,
+    stages: Option<Vec<String>>,
+    /// Per feature, per frame: the index of the message in the feature's track.
+    messages: Vec<Vec<usize>>,
+}
+
+/// An MCAP episode file, its messages held as recorded (compressed images stay compressed) and decoded when
+/// asked for, so a recording whose decoded frames exceed memory can be trained on, a batch decoding only its
+/// samples' frames. Opening checks the records, the layout and, for every frame, that each feature has a
+/// recent enough message; a message itself (an image, a `JointState`) is decoded when its frame is read.
+pub struct McapDataset {
+    path: PathBuf,
+    features: Vec<Feature>,
+    fps: f64,
+    /// Per feature: its topic.
+    topics: Vec<String>,
+    /// The features' tracks by topic (the task's and the stages' are read when opening).
+    tracks: HashMap<String, Track>,
+    episodes: Vec<EpisodeIndex>,
+}
+
+impl McapDataset {
+    /// Opens the MCAP file at `path`.
+    pub fn open(path: &Path, options: &ReadOptions) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| file_error(path, format!("cannot read: {e}")))?;
+        Self::from_bytes(path, &bytes, options)
+    }
+
+    /// [`McapDataset::open`] over a file's bytes already in memory; `path` only names the file in errors.
+    pub fn from_bytes(path: &Path, bytes: &[u8], options: &ReadOptions) -> Result<Self> {
+        let mut contents = read_contents(path, bytes)?;
+        let (fps, features) = layout(path, options, contents.meta.as_ref())?;
+        let topics = TopicMap::defaults(&features);
+        check_topics(path, &contents, &topics)?;
+        let period = 1e9 / fps;
+        let spans = boundaries(path, &contents, &topics, period)?;
+        let episodes = spans
+            .into_iter()
+            .enumerate()
+            .map(|(i, span)| index_episode(path, &contents, &features, &topics, span, period, i))
+            .collect::<Result<Vec<_>>>()?;
+        let feature_topics: Vec<String> = features.iter().map(|f| topics.topics[&f.name].clone()).collect();
+        contents.tracks.retain(|topic, _| feature_topics.contains(topic));
+        Ok(Self { path: path.to_path_buf(), features, fps, topics: feature_topics, tracks: contents.tracks, episodes })
+    }
+
+    fn index(&self, e: usize) -> Result<&EpisodeIndex> {
+        self.episodes.get(e).ok_or_else(|| file_error(&self.path, format!("no episode {e} (have {})", self.episodes.len())))
+    }
+
+    /// Frames `frames` of feature `i` of episode `e`, decoded.
+    fn frames_of(&self, e: usize, i: usize, frames: Range<usize>) -> Result<FrameValues> {
+        let f = feature_at(&self.features, i)?;
+        let episode = self.index(e)?;
+        let messages = episode.messages[i].get(frames.clone()).ok_or_else(|| frames_error(e, f, &frames, episode.frames))?;
+        let topic = &self.topics[i];
+        let track = &self.tracks[topic];
+        let mut out = if f.kind == FeatureKind::Visual { FrameValues::U8(Vec::new()) } else { FrameValues::F32(Vec::new()) };
+        for &m in messages {
+            decode_frame(&self.path, f, topic, &track.schema, &track.messages[m].1, &mut out)?;
+        }
+        Ok(out)
+    }
+}
+
+impl EpisodeDataset for McapDataset {
+    fn features(&self) -> &[Feature] {
+        &self.features
+    }
+    fn fps(&self) -> f64 {
+        self.fps
+    }
+    fn num_episodes(&self) -> usize {
+        self.episodes.len()
+    }
+    fn episode(&self, index: usize) -> Result<Arc<Episode>> {
+        let episode = self.index(index)?;
+        let values = (0..self.features.len())
+            .map(|i| Ok((self.features[i].name.clone(), self.frames_of(index, i, 0..episode.frames)?)))
+            .collect::<Result<_>>()?;
+        Ok(Arc::new(Episode { frames: episode.frames, task: episode.task.clone(), stages: episode.stages.clone(), values }))
+    }
+    fn episode_frames(&self, index: usize) -> Result<usize> {
+        Ok(self.index(index)?.frames)
+    }
+    fn episode_task(&self, index: usize) -> Result<Option<String>> {
+        Ok(self.index(index)?.task.clone())
+    }
+    fn feature_frames(&self, index: usize, feature: usize, frames: Range<usize>) -> Result<FrameValues> {
+        self.frames_of(index, feature, frames)
+    }
+}
+
+/// Reads an MCAP episode file into memory, every frame decoded.
 pub fn read_mcap(path: &Path, options: &ReadOptions) -> Result<InMemoryDataset> {
     let bytes = std::fs::read(path).map_err(|e| file_error(path, format!("cannot read: {e}")))?;
     read_mcap_bytes(path, &bytes, options)
@@ -381,21 +474,12 @@ pub fn read_mcap(path: &Path, options: &ReadOptions) -> Result<InMemoryDataset> 
 
 /// [`read_mcap`] over a file's bytes already in memory; `path` only names the file in errors.
 pub fn read_mcap_bytes(path: &Path, bytes: &[u8], options: &ReadOptions) -> Result<InMemoryDataset> {
-    let contents = read_contents(path, bytes)?;
-    let (fps, features) = layout(path, options, contents.meta.as_ref())?;
-    let topics = TopicMap::defaults(&features);
-    check_topics(path, &contents, &topics)?;
-    let period = 1e9 / fps;
-    let spans = boundaries(path, &contents, &topics, period)?;
-    let episodes = spans
-        .into_iter()
-        .enumerate()
-        .map(|(i, span)| read_episode(path, &contents, &features, &topics, span, period, i))
-        .collect::<Result<Vec<_>>>()?;
-    InMemoryDataset::new(features, fps, episodes).map_err(|e| file_error(path, e))
+    let ds = McapDataset::from_bytes(path, bytes, options)?;
+    let episodes = (0..ds.num_episodes()).map(|e| ds.episode(e).map(|ep| (*ep).clone())).collect::<Result<Vec<_>>>()?;
+    InMemoryDataset::new(ds.features, ds.fps, episodes).map_err(|e| file_error(path, e))
 }
 
-/// An MCAP file as an [`EpisodeDataset`].
+/// An MCAP file as an [`EpisodeDataset`], read on demand ([`McapDataset`]).
 pub fn open_mcap(path: &Path, options: &ReadOptions) -> Result<Arc<dyn EpisodeDataset>> {
-    Ok(Arc::new(read_mcap(path, options)?))
+    Ok(Arc::new(McapDataset::open(path, options)?))
 }

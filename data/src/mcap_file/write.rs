@@ -19,10 +19,9 @@ fn checked_values<'a>(path: &Path, index: usize, ep: &'a Episode, features: &[Fe
     }
     let mut out = Vec::with_capacity(features.len());
     for f in features {
-        let values = ep.values.iter().find(|(n, _)| *n == f.name).map(|(_, v)| v);
         let per_frame: usize = f.shape.iter().product();
-        match values {
-            Some(v) if v.len() == ep.frames * per_frame => out.push(v),
+        match ep.values_of(&f.name) {
+            Ok(v) if v.len() == ep.frames * per_frame => out.push(v),
             _ => return Err(file_error(path, format!("episode {index}: feature '{}' lacks values for its {} frames", f.name, ep.frames))),
         }
     }
