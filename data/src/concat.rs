@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use maq::Feature;
 
-use crate::{Episode, EpisodeDataset, Error, FrameValues, Result};
+use crate::{no_episode, Episode, EpisodeDataset, Error, FrameValues, Result};
 
 pub struct ConcatDataset {
     parts: Vec<Arc<dyn EpisodeDataset>>,
@@ -45,7 +45,7 @@ impl ConcatDataset {
     /// The part holding episode `index`, and the episode's index there.
     fn locate(&self, index: usize) -> Result<(&dyn EpisodeDataset, usize)> {
         if index >= self.num_episodes() {
-            return Err(Error::Invalid(format!("no episode {index} (have {})", self.num_episodes())));
+            return Err(no_episode(index, self.num_episodes()));
         }
         let part = self.offsets.partition_point(|&o| o <= index) - 1;
         Ok((self.parts[part].as_ref(), index - self.offsets[part]))

@@ -130,6 +130,11 @@ pub trait EpisodeDataset: Send + Sync {
     }
 }
 
+/// The error for an episode index past the dataset's `have` episodes.
+pub(crate) fn no_episode(index: usize, have: usize) -> Error {
+    Error::Invalid(format!("no episode {index} (have {have})"))
+}
+
 /// Feature `index` of `features`, or an error naming the index.
 pub(crate) fn feature_at(features: &[Feature], index: usize) -> Result<&Feature> {
     features.get(index).ok_or_else(|| Error::Invalid(format!("no feature {index} (have {})", features.len())))
@@ -207,6 +212,6 @@ impl EpisodeDataset for InMemoryDataset {
         self.episodes.len()
     }
     fn episode(&self, index: usize) -> Result<Arc<Episode>> {
-        self.episodes.get(index).cloned().ok_or_else(|| Error::Invalid(format!("no episode {index} (have {})", self.episodes.len())))
+        self.episodes.get(index).cloned().ok_or_else(|| no_episode(index, self.episodes.len()))
     }
 }

@@ -1,6 +1,5 @@
 //! Training batches: a uniformly random frame, its observation and the next `chunk` actions.
 
-use std::ops::Range;
 use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
@@ -38,10 +37,12 @@ impl ChunkSampler {
         if chunk_size == 0 || batch_size == 0 {
             return Err(Error::Invalid(format!("chunk size ({chunk_size}) and batch size ({batch_size}) must be at least 1")));
         }
-        let mut offsets = vec![0];
+        let mut offsets: Vec<usize> = vec![0];
         for i in 0..dataset.num_episodes() {
             let n = dataset.episode_frames(i)?;
-            offsets.push(offsets[i] + n);
+            let end =
+                offsets[i].checked_add(n).ok_or_else(|| Error::Invalid(format!("episode {i}'s {n} frames overflow the frame count")))?;
+            offsets.push(end);
         }
         let total = offsets[offsets.len() - 1];
         if total == 0 {
@@ -118,46 +119,69 @@ impl SamplerCore {
     /// demand decodes only those frames.
     fn batch_of(&self, picks: &[(usize, usize)]) -> Result<Batch> {
         let batch_size = picks.len();
+        let features = self.dataset.features();
         let lengths: Vec<usize> = picks.iter().map(|&(e, _)| self.offsets[e + 1] - self.offsets[e]).collect();
+        // The frames of feature `i` a pick takes: its observation frame, or its chunk's actions up to the
+        // episode's end.
+        let window = |k: usize, i: usize| {
+            let frames = if features[i].kind == FeatureKind::Action { self.chunk_size } else { 1 };
+            picks[k].1..(picks[k].1 + frames).min(lengths[k])
+        };
+        // A pick's features one after another, so that a dataset reading episodes on demand reads its episode
+        // once for them all.
+        let read_pick = |k: usize| -> Result<(Vec<FrameValues>, Option<String>)> {
+            let e = picks[k].0;
+            let values = (0..features.len()).map(|i| self.dataset.feature_frames(e, i, window(k, i))).collect::<Result<_>>()?;
+            Ok((values, self.dataset.episode_task(e)?))
+        };
+        let reads: Vec<Result<(Vec<FrameValues>, Option<String>)>> = if features.iter().any(|f| f.kind == FeatureKind::Visual) {
+            // A camera frame is decoded when read (png, jpeg, or an ffmpeg process for video): the picks are
+            // read side by side, a share of them per core.
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            let share = batch_size.div_ceil(cores).max(1);
+            std::thread::scope(|s| {
+                let workers: Vec<_> = (0..batch_size)
+                    .step_by(share)
+                    .map(|from| s.spawn(move || (from..(from + share).min(batch_size)).map(read_pick).collect::<Vec<_>>()))
+                    .collect();
+                workers
+                    .into_iter()
+                    .flat_map(|w| w.join().unwrap_or_else(|_| vec![Err(Error::Invalid("a frame-reading thread panicked".into()))]))
+                    .collect()
+            })
+        } else {
+            (0..batch_size).map(read_pick).collect()
+        };
+        let mut values = Vec::with_capacity(batch_size);
+        let mut tasks = Vec::with_capacity(batch_size);
+        for read in reads {
+            let (v, task) = read?;
+            values.push(v);
+            tasks.push(task.unwrap_or_default());
+        }
+        if values.len() != batch_size {
+            return Err(Error::Invalid(format!("{} of {batch_size} samples were read", values.len())));
+        }
         let mut batch = Batch::new();
-        for (i, f) in self.dataset.features().iter().enumerate() {
+        for (i, f) in features.iter().enumerate() {
             let per_frame: usize = f.shape.iter().product();
             let frames = if f.kind == FeatureKind::Action { self.chunk_size } else { 1 };
-            let windows: Vec<Range<usize>> = picks.iter().zip(&lengths).map(|(&(_, t), &length)| t..(t + frames).min(length)).collect();
-            let read = |k: usize| self.dataset.feature_frames(picks[k].0, i, windows[k].clone());
-            let all_values: Vec<Result<FrameValues>> = if f.kind == FeatureKind::Visual {
-                // A camera frame is decoded when read (png, jpeg, or an ffmpeg process for video): the samples'
-                // frames are decoded side by side, a share of them per core.
-                let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-                let share = batch_size.div_ceil(cores).max(1);
-                std::thread::scope(|s| {
-                    let workers: Vec<_> = (0..batch_size)
-                        .step_by(share)
-                        .map(|from| s.spawn(move || (from..(from + share).min(batch_size)).map(read).collect::<Vec<_>>()))
-                        .collect();
-                    workers
-                        .into_iter()
-                        .flat_map(|w| w.join().unwrap_or_else(|_| vec![Err(Error::Invalid("a frame-reading thread panicked".into()))]))
-                        .collect()
-                })
-            } else {
-                (0..batch_size).map(read).collect()
-            };
             let mut data = Vec::with_capacity(batch_size * frames * per_frame);
-            for ((&(e, _), window), values) in picks.iter().zip(windows).zip(all_values) {
-                let values = values?;
+            for (k, sample) in values.iter().enumerate() {
+                let (window, got) = (window(k, i), &sample[i]);
                 // Datasets come from any implementation, so what one returns is checked, not assumed.
-                if window.is_empty() || values.len() != window.len() * per_frame {
+                if window.is_empty() || got.len() != window.len() * per_frame {
                     return Err(Error::Invalid(format!(
-                        "episode {e}: frames {window:?} of '{}' came as {} values, not {} × {per_frame}",
+                        "episode {}: frames {window:?} of '{}' came as {} values, not {} × {per_frame}",
+                        picks[k].0,
                         f.name,
-                        values.len(),
+                        got.len(),
                         window.len()
                     )));
                 }
                 let start = data.len();
-                match values {
-                    FrameValues::F32(v) => data.extend_from_slice(&v),
+                match got {
+                    FrameValues::F32(v) => data.extend_from_slice(v),
                     FrameValues::U8(v) => data.extend(v.iter().map(|x| *x as f32 / 255.0)),
                 }
                 // Past the episode end the last frame repeats (and is marked as padding for actions).
@@ -181,8 +205,7 @@ impl SamplerCore {
                 batch = batch.with("action_is_pad", Tensor::from_vec(pad, (batch_size, self.chunk_size), &self.device)?);
             }
         }
-        batch.instructions =
-            picks.iter().map(|(e, _)| self.dataset.episode_task(*e).map(Option::unwrap_or_default)).collect::<Result<_>>()?;
+        batch.instructions = tasks;
         Ok(batch)
     }
 }

@@ -8,6 +8,7 @@
 //! One pass over the episodes, each decoded once. 8-bit cameras are counted per level (256 counts a
 //! channel), which gives the same exact statistics as their values would in constant memory: a camera's
 //! values do not fit in memory (ALOHA's 20,000 frames of 480×640 are 18 GB of bytes, 74 GB as floats).
+//! Float cameras (only in-memory datasets have them) keep every value, as vectors do.
 
 use std::collections::HashMap;
 

@@ -315,6 +315,16 @@ fn wrong_image_size_is_named() -> TestResult {
     Ok(())
 }
 
+/// Cameras are RGB: another channel count is refused when the dataset opens (a video decodes to RGB only).
+#[test]
+fn cameras_that_are_not_rgb_are_refused() -> TestResult {
+    let (_dir, root) = copy_fixture()?;
+    edit_info(&root, |i| i["features"]["observation.images.cam"]["shape"] = serde_json::json!([8, 10, 4]))?;
+    let err = LeRobotDataset::open(&root, &no_options()).err().expect("4 channels").to_string();
+    assert!(err.contains("camera 'observation.images.cam' has 4 channels"), "{err}");
+    Ok(())
+}
+
 #[test]
 fn missing_column_is_named() -> TestResult {
     let (_dir, root) = copy_fixture()?;

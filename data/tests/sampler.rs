@@ -190,8 +190,15 @@ fn datasets_read_on_demand_give_the_batches_of_their_in_memory_reads() -> Result
     Ok(())
 }
 
-/// A dataset that only answers what a sampler may ask: lengths, tasks and frames, never whole episodes.
-struct FramesOnly(InMemoryDataset);
+/// A dataset that only answers what a sampler may ask: lengths, tasks and frames, never whole episodes; it
+/// records which thread asked about which episode.
+struct FramesOnly(InMemoryDataset, std::sync::Mutex<Vec<(std::thread::ThreadId, usize)>>);
+
+impl FramesOnly {
+    fn asked(&self, index: usize) {
+        self.1.lock().unwrap().push((std::thread::current().id(), index));
+    }
+}
 
 impl EpisodeDataset for FramesOnly {
     fn features(&self) -> &[Feature] {
@@ -210,9 +217,11 @@ impl EpisodeDataset for FramesOnly {
         self.0.episode_frames(index)
     }
     fn episode_task(&self, index: usize) -> maq_data::Result<Option<String>> {
+        self.asked(index);
         self.0.episode_task(index)
     }
     fn feature_frames(&self, index: usize, feature: usize, frames: std::ops::Range<usize>) -> maq_data::Result<FrameValues> {
+        self.asked(index);
         self.0.feature_frames(index, feature, frames)
     }
 }
@@ -221,9 +230,24 @@ impl EpisodeDataset for FramesOnly {
 fn the_sampler_reads_frames_not_episodes() -> Result<(), Box<dyn std::error::Error>> {
     let episodes = || vec![episode(0, 3), episode(1, 7)];
     let reference = ChunkSampler::new(Arc::new(InMemoryDataset::new(features(), 50.0, episodes())?), 4, 6, 2)?;
-    let frames_only = Arc::new(FramesOnly(InMemoryDataset::new(features(), 50.0, episodes())?));
-    let sampler = ChunkSampler::new(frames_only, 4, 6, 2)?;
+    let frames_only = Arc::new(FramesOnly(InMemoryDataset::new(features(), 50.0, episodes())?, Default::default()));
+    let sampler = ChunkSampler::new(frames_only.clone(), 4, 6, 2)?;
     assert_same_batches(&reference, &sampler, "frames only")?;
     assert_eq!(sampler.every_chunk(3)?.len(), reference.every_chunk(3)?.len());
+    // A sample's features and task are asked for one after another, so that a dataset caching few episodes
+    // reads each sample's episode once: per thread, the episode asked about changes at most once a sample.
+    frames_only.1.lock().unwrap().clear();
+    sampler.sample(0)?;
+    let asked = frames_only.1.lock().unwrap().clone();
+    assert_eq!(asked.len(), 6 * (features().len() + 1), "every feature and the task of 6 samples");
+    let threads: std::collections::HashSet<_> = asked.iter().map(|(t, _)| *t).collect();
+    let runs: usize = threads
+        .iter()
+        .map(|t| {
+            let episodes: Vec<usize> = asked.iter().filter(|(u, _)| u == t).map(|(_, e)| *e).collect();
+            1 + episodes.windows(2).filter(|w| w[0] != w[1]).count()
+        })
+        .sum();
+    assert!(runs <= 6, "{runs} runs of the same episode for 6 samples: {asked:?}");
     Ok(())
 }

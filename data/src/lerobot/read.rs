@@ -14,14 +14,15 @@ use parquet::record::{Field, Row};
 use parquet::schema::types::Type;
 
 use super::{fill_template, invalid, lerobot_kind, Info, InfoFeature, FRAME_COLUMNS, INFO, TASKS};
-use crate::{feature_at, frames_error, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
+use crate::{feature_at, frames_error, no_episode, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
 
 /// What a LeRobot dataset is read for.
 #[derive(Debug, Clone, Default)]
 pub struct LeRobotOptions {
     /// The features to read, by name (e.g. to leave out video cameras); `None` reads every feature maq maps.
     pub features: Option<Vec<String>>,
-    /// The most memory read episodes are kept in (bytes); `None` keeps 1 GiB.
+    /// The most memory read episodes are kept in (bytes; the last one read is kept even when larger); `None`
+    /// keeps 1 GiB.
     pub cache_bytes: Option<usize>,
 }
 
@@ -58,7 +59,7 @@ pub struct LeRobotDataset {
     episodes: Vec<EpisodeMeta>,
     /// The cache's budget in bytes ([`LeRobotOptions::cache_bytes`]).
     cache_bytes: usize,
-    /// Whether every episode's video frames, decoded, fit in the cache together: then an
+    /// Whether every episode's rows with its video frames decoded fit in the cache together: then an
     /// episode's videos are decoded whole when it is read, once for the run; otherwise frame by frame as
     /// they are taken (an ffmpeg process each, ≈ 0.1 s).
     decode_whole_videos: bool,
@@ -67,7 +68,7 @@ pub struct LeRobotDataset {
 }
 
 /// How much memory read episodes (vectors, encoded images, small datasets' decoded videos) are kept in by
-/// default: with video cameras every episode; with images in the rows as many episodes as fit.
+/// default: as many recent episodes as fit, at least the last one read.
 const CACHE_BYTES: usize = 1 << 30;
 
 /// An episode as its data file holds it: the vectors decoded, the images still encoded; videos stay in
@@ -262,8 +263,16 @@ impl LeRobotDataset {
             }
             let Some(kind) = lerobot_kind(name, &f.dtype) else { continue };
             let (shape, store) = match f.dtype.as_str() {
-                "image" => (chw_shape(name, f)?, Storage::Image),
-                "video" => (chw_shape(name, f)?, Storage::Video),
+                "image" | "video" => {
+                    let shape = chw_shape(name, f)?;
+                    if shape[0] != 3 {
+                        return Err(invalid(format!(
+                            "{INFO}: camera '{name}' has {} channels (shape {:?}); maq reads RGB cameras",
+                            shape[0], f.shape
+                        )));
+                    }
+                    (shape, if f.dtype == "image" { Storage::Image } else { Storage::Video })
+                }
                 "string" => return Err(invalid(format!("{INFO}: feature '{name}' is a string; maq reads numbers and images"))),
                 _ if kind == FeatureKind::Visual => {
                     return Err(invalid(format!("{INFO}: camera '{name}' has dtype {}, expected image or video", f.dtype)))
@@ -288,13 +297,15 @@ impl LeRobotDataset {
         let video_keys: Vec<String> =
             features.iter().zip(&storage).filter(|(_, s)| matches!(s, Storage::Video)).map(|(f, _)| f.name.clone()).collect();
         let episodes = read_episodes(root, &info, &video_keys)?;
-        let video_frame_bytes: usize = features
-            .iter()
-            .zip(&storage)
-            .filter(|(_, s)| matches!(s, Storage::Video))
-            .map(|(f, _)| f.shape.iter().product::<usize>())
-            .sum();
-        let decoded_videos = episodes.iter().map(|m| m.length).sum::<usize>().saturating_mul(video_frame_bytes);
+        // Every episode's rows with its videos decoded (bytes a frame: u8 video pixels, f32 vectors); encoded
+        // images have no size known before reading, so with them videos are read frame by frame.
+        let frame_bytes = |f: &Feature, s: &Storage| match s {
+            Storage::Video => f.shape.iter().product::<usize>(),
+            Storage::Vector => 4 * f.shape.iter().product::<usize>(),
+            Storage::Image => usize::MAX,
+        };
+        let per_frame = features.iter().zip(&storage).fold(0usize, |n, (f, s)| n.saturating_add(frame_bytes(f, s)));
+        let all_frames = episodes.iter().fold(0usize, |n, m| n.saturating_add(m.length));
         let cache_bytes = options.cache_bytes.unwrap_or(CACHE_BYTES);
         Ok(Self {
             root: root.to_path_buf(),
@@ -304,7 +315,7 @@ impl LeRobotDataset {
             tasks,
             episodes,
             cache_bytes,
-            decode_whole_videos: decoded_videos <= cache_bytes,
+            decode_whole_videos: all_frames.saturating_mul(per_frame) <= cache_bytes,
             cache: Mutex::new(VecDeque::new()),
         })
     }
@@ -398,7 +409,7 @@ impl LeRobotDataset {
     /// Episode `e`'s rows, from the cache or read (and cached).
     fn rows(&self, e: usize) -> Result<Arc<Rows>> {
         if e >= self.episodes.len() {
-            return Err(invalid(format!("no episode {e} (have {})", self.episodes.len())));
+            return Err(no_episode(e, self.episodes.len()));
         }
         let mut cache = self.cache.lock().expect("cache lock");
         if let Some(at) = cache.iter().position(|(i, _)| *i == e) {
@@ -410,6 +421,10 @@ impl LeRobotDataset {
         // Read outside the lock: the sampler's worker and the trainer may ask at once.
         let rows = Arc::new(self.load_rows(e)?);
         let mut cache = self.cache.lock().expect("cache lock");
+        if let Some((_, other)) = cache.iter().find(|(i, _)| *i == e) {
+            // Another thread read it meanwhile: one copy is kept.
+            return Ok(other.clone());
+        }
         cache.push_back((e, rows.clone()));
         while cache.len() > 1 && cache.iter().map(|(_, r)| r.bytes()).sum::<usize>() > self.cache_bytes {
             cache.pop_front();
@@ -563,7 +578,7 @@ impl EpisodeDataset for LeRobotDataset {
     }
     fn episode_frames(&self, index: usize) -> Result<usize> {
         // meta/episodes' length, which reading the episode checks its rows against.
-        self.episodes.get(index).map(|m| m.length).ok_or_else(|| invalid(format!("no episode {index} (have {})", self.episodes.len())))
+        self.episodes.get(index).map(|m| m.length).ok_or_else(|| no_episode(index, self.episodes.len()))
     }
     fn episode_task(&self, index: usize) -> Result<Option<String>> {
         Ok(self.rows(index)?.task.clone())

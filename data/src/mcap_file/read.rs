@@ -15,7 +15,7 @@ use maq::{Feature, FeatureKind};
 
 use super::{file_error, records, TopicMap, COMPRESSED_IMAGE, IMAGE, JOINT_STATE};
 use crate::cdr::{self, CompressedImage, JointState};
-use crate::{feature_at, frames_error, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
+use crate::{feature_at, frames_error, no_episode, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
 
 /// What a reader needs to know about files without `maq.dataset` metadata.
 pub struct ReadOptions {
@@ -283,8 +283,17 @@ fn compressed_rgb(data: &[u8], err: &dyn Fn(String) -> crate::Error, f: &Feature
     Ok(decoded.into_raw())
 }
 
-fn decode_frame(path: &Path, f: &Feature, topic: &str, schema: &str, data: &[u8], out: &mut FrameValues) -> Result<()> {
-    let err = |m: String| file_error(path, format!("topic {topic}: {m}"));
+/// Decodes message `data` of `topic` into `out`; `at` names the frame in errors ("episode 2, frame 17").
+fn decode_frame(
+    path: &Path,
+    at: &dyn Fn() -> String,
+    f: &Feature,
+    topic: &str,
+    schema: &str,
+    data: &[u8],
+    out: &mut FrameValues,
+) -> Result<()> {
+    let err = |m: String| file_error(path, format!("{}, topic {topic}: {m}", at()));
     let per_frame: usize = f.shape.iter().product();
     match (schema, out) {
         (JOINT_STATE, FrameValues::F32(v)) => {
@@ -382,7 +391,8 @@ struct EpisodeIndex {
 /// An MCAP episode file, its messages held as recorded (compressed images stay compressed) and decoded when
 /// asked for, so a recording whose decoded frames exceed memory can be trained on, a batch decoding only its
 /// samples' frames. Opening checks the records, the layout and, for every frame, that each feature has a
-/// recent enough message; a message itself (an image, a `JointState`) is decoded when its frame is read.
+/// recent enough message; a message itself (an image, a `JointState`) is decoded when its frame is read, so a
+/// message that does not decode is an error of that read (naming the episode, frame and topic), not of opening.
 pub struct McapDataset {
     path: PathBuf,
     features: Vec<Feature>,
@@ -420,7 +430,7 @@ impl McapDataset {
     }
 
     fn index(&self, e: usize) -> Result<&EpisodeIndex> {
-        self.episodes.get(e).ok_or_else(|| file_error(&self.path, format!("no episode {e} (have {})", self.episodes.len())))
+        self.episodes.get(e).ok_or_else(|| no_episode(e, self.episodes.len()))
     }
 
     /// Frames `frames` of feature `i` of episode `e`, decoded.
@@ -431,8 +441,9 @@ impl McapDataset {
         let topic = &self.topics[i];
         let track = &self.tracks[topic];
         let mut out = if f.kind == FeatureKind::Visual { FrameValues::U8(Vec::new()) } else { FrameValues::F32(Vec::new()) };
-        for &m in messages {
-            decode_frame(&self.path, f, topic, &track.schema, &track.messages[m].1, &mut out)?;
+        for (k, &m) in frames.zip(messages) {
+            let at = || format!("episode {e}, frame {k}");
+            decode_frame(&self.path, &at, f, topic, &track.schema, &track.messages[m].1, &mut out)?;
         }
         Ok(out)
     }
@@ -475,11 +486,14 @@ pub fn read_mcap(path: &Path, options: &ReadOptions) -> Result<InMemoryDataset> 
 /// [`read_mcap`] over a file's bytes already in memory; `path` only names the file in errors.
 pub fn read_mcap_bytes(path: &Path, bytes: &[u8], options: &ReadOptions) -> Result<InMemoryDataset> {
     let ds = McapDataset::from_bytes(path, bytes, options)?;
-    let episodes = (0..ds.num_episodes()).map(|e| ds.episode(e).map(|ep| (*ep).clone())).collect::<Result<Vec<_>>>()?;
+    let episodes = (0..ds.num_episodes())
+        .map(|e| ds.episode(e).map(|ep| Arc::try_unwrap(ep).unwrap_or_else(|shared| (*shared).clone())))
+        .collect::<Result<Vec<_>>>()?;
     InMemoryDataset::new(ds.features, ds.fps, episodes).map_err(|e| file_error(path, e))
 }
 
-/// An MCAP file as an [`EpisodeDataset`], read on demand ([`McapDataset`]).
+/// An MCAP file as an [`EpisodeDataset`], read on demand ([`McapDataset`]: messages that do not decode are
+/// errors of the reads that take them).
 pub fn open_mcap(path: &Path, options: &ReadOptions) -> Result<Arc<dyn EpisodeDataset>> {
     Ok(Arc::new(McapDataset::open(path, options)?))
 }
