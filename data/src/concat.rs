@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use maq::Feature;
 
-use crate::{no_episode, Episode, EpisodeDataset, Error, FrameValues, Result};
+use crate::{no_episode, Episode, EpisodeDataset, Error, FrameValues, Result, SampleRead, SampleValues};
 
 pub struct ConcatDataset {
     parts: Vec<Arc<dyn EpisodeDataset>>,
@@ -44,11 +44,16 @@ impl ConcatDataset {
 impl ConcatDataset {
     /// The part holding episode `index`, and the episode's index there.
     fn locate(&self, index: usize) -> Result<(&dyn EpisodeDataset, usize)> {
+        let part = self.part_of(index)?;
+        Ok((self.parts[part].as_ref(), index - self.offsets[part]))
+    }
+
+    /// The index of the part holding episode `index`.
+    fn part_of(&self, index: usize) -> Result<usize> {
         if index >= self.num_episodes() {
             return Err(no_episode(index, self.num_episodes()));
         }
-        let part = self.offsets.partition_point(|&o| o <= index) - 1;
-        Ok((self.parts[part].as_ref(), index - self.offsets[part]))
+        Ok(self.offsets.partition_point(|&o| o <= index) - 1)
     }
 }
 
@@ -89,6 +94,30 @@ impl EpisodeDataset for ConcatDataset {
         let (part, index) = self.locate(index)?;
         part.feature_frames(index, feature, frames)
     }
+
+    fn read_samples(&self, samples: &[SampleRead]) -> Result<Vec<SampleValues>> {
+        // Each part reads its samples together (a video part decodes them with one process).
+        let parts = samples.iter().map(|s| self.part_of(s.episode)).collect::<Result<Vec<usize>>>()?;
+        let mut read: Vec<Option<SampleValues>> = vec![None; samples.len()];
+        for (p, part) in self.parts.iter().enumerate() {
+            let mine: Vec<usize> = (0..samples.len()).filter(|&k| parts[k] == p).collect();
+            if mine.is_empty() {
+                continue;
+            }
+            let local: Vec<SampleRead> = mine
+                .iter()
+                .map(|&k| SampleRead { episode: samples[k].episode - self.offsets[p], frames: samples[k].frames.clone() })
+                .collect();
+            let values = part.read_samples(&local)?;
+            if values.len() != mine.len() {
+                return Err(Error::Invalid(format!("part {p} of the datasets read {} samples of {}", values.len(), mine.len())));
+            }
+            for (k, v) in mine.into_iter().zip(values) {
+                read[k] = Some(v);
+            }
+        }
+        Ok(read.into_iter().map(|v| v.expect("every sample is in a part")).collect())
+    }
 }
 
 #[cfg(test)]
@@ -127,5 +156,22 @@ mod tests {
         assert!(e.contains("b.mcap") && e.contains("[4]"), "{e}");
         let e = ConcatDataset::new(vec![("a".into(), dataset(1, 3, 50.0)), ("b".into(), dataset(1, 3, 30.0))]).err().unwrap().to_string();
         assert!(e.contains("30 fps"), "{e}");
+    }
+
+    #[test]
+    fn samples_read_together_come_back_in_order_from_their_parts() {
+        let joint = ConcatDataset::new(vec![("a".into(), dataset(2, 3, 50.0)), ("b".into(), dataset(3, 3, 50.0))]).unwrap();
+        // The helper datasets' one feature, at one frame.
+        let at = |episode: usize, frame: usize| SampleRead { episode, frames: std::iter::once(frame..frame + 1).collect() };
+        let reads: Vec<SampleRead> = [4, 0, 2, 1, 4].iter().map(|&e| at(e, 1)).collect();
+        let got = joint.read_samples(&reads).unwrap();
+        let tasks: Vec<Option<String>> = got.iter().map(|s| s.task.clone()).collect();
+        let want = ["task 2", "task 0", "task 0", "task 1", "task 2"].map(|t| Some(t.to_string()));
+        assert_eq!(tasks, want);
+        for (read, sample) in reads.iter().zip(&got) {
+            assert_eq!(sample.values, [joint.feature_frames(read.episode, 0, 1..2).unwrap()]);
+        }
+        let past = joint.read_samples(&[at(5, 0)]).unwrap_err().to_string();
+        assert!(past.contains("no episode 5"), "{past}");
     }
 }

@@ -5,7 +5,7 @@
 //! the episode end with the last action and marking it in `action_is_pad` (as LeRobot does).
 //! Episode files: MCAP with ROS 2 message schemas ([`write_mcap`], [`McapDataset`], [`read_mcap`]) and LeRobot
 //! v3.0 dataset directories ([`LeRobotDataset`], [`read_lerobot`], [`write_lerobot`]); both are read on demand,
-//! a sampled batch decoding only its samples' frames ([`EpisodeDataset::feature_frames`]).
+//! a sampled batch decoding only its samples' frames ([`EpisodeDataset::read_samples`]).
 
 pub mod cdr;
 mod concat;
@@ -128,6 +128,33 @@ pub trait EpisodeDataset: Send + Sync {
         let values = ep.values_of(&f.name).map_err(|m| Error::Invalid(format!("episode {index}: {m}")))?;
         values.frames(f.shape.iter().product(), frames.clone()).ok_or_else(|| frames_error(index, f, &frames, ep.frames))
     }
+    /// What each of `samples` reads: its features' values at their frames and its episode's task. The
+    /// default reads a sample's features one after another ([`feature_frames`](Self::feature_frames)), then
+    /// its task, so that a dataset keeping few episodes reads each sample's episode once; a dataset that
+    /// decodes several samples' frames at less cost together (video: one decoder process) reads them together.
+    fn read_samples(&self, samples: &[SampleRead]) -> Result<Vec<SampleValues>> {
+        samples
+            .iter()
+            .map(|s| {
+                let values = s.frames.iter().enumerate().map(|(i, frames)| self.feature_frames(s.episode, i, frames.clone()));
+                Ok(SampleValues { values: values.collect::<Result<_>>()?, task: self.episode_task(s.episode)? })
+            })
+            .collect()
+    }
+}
+
+/// What a training sample reads of its episode: per feature (in the dataset's feature order) a frame range.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleRead {
+    pub episode: usize,
+    pub frames: Vec<Range<usize>>,
+}
+
+/// What a [`SampleRead`] read: per feature the values of its frames, and the episode's task.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleValues {
+    pub values: Vec<FrameValues>,
+    pub task: Option<String>,
 }
 
 /// The error for an episode index past the dataset's `have` episodes.

@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 use maq::{Batch, BatchSource, FeatureKind};
 use rand::{Rng, SeedableRng};
 
-use crate::{EpisodeDataset, Error, FrameValues, Result};
+use crate::{EpisodeDataset, Error, FrameValues, Result, SampleRead, SampleValues};
 
 /// The most values one batch tensor may hold (1 GiB of f32).
 pub const MAX_BATCH_VALUES: usize = 1 << 28;
@@ -115,7 +115,7 @@ impl SamplerCore {
     }
 
     /// The batch of the chunks starting at `picks` (episode, frame): per pick the observation at its frame
-    /// and the actions of the chunk, read with [`EpisodeDataset::feature_frames`] so that a dataset read on
+    /// and the actions of the chunk, read with [`EpisodeDataset::read_samples`] so that a dataset read on
     /// demand decodes only those frames.
     fn batch_of(&self, picks: &[(usize, usize)]) -> Result<Batch> {
         let batch_size = picks.len();
@@ -127,49 +127,48 @@ impl SamplerCore {
             let frames = if features[i].kind == FeatureKind::Action { self.chunk_size } else { 1 };
             picks[k].1..(picks[k].1 + frames).min(lengths[k])
         };
-        // A pick's features one after another, so that a dataset reading episodes on demand reads its episode
-        // once for them all.
-        let read_pick = |k: usize| -> Result<(Vec<FrameValues>, Option<String>)> {
-            let e = picks[k].0;
-            let values = (0..features.len()).map(|i| self.dataset.feature_frames(e, i, window(k, i))).collect::<Result<_>>()?;
-            Ok((values, self.dataset.episode_task(e)?))
+        let reads: Vec<SampleRead> = picks
+            .iter()
+            .enumerate()
+            .map(|(k, &(e, _))| SampleRead { episode: e, frames: (0..features.len()).map(|i| window(k, i)).collect() })
+            .collect();
+        // Datasets come from any implementation, so what one returns is checked, not assumed.
+        let read = |part: &[SampleRead]| -> Result<Vec<SampleValues>> {
+            let samples = self.dataset.read_samples(part)?;
+            if samples.len() != part.len() {
+                return Err(Error::Invalid(format!("the dataset read {} samples of {}", samples.len(), part.len())));
+            }
+            Ok(samples)
         };
-        let reads: Vec<Result<(Vec<FrameValues>, Option<String>)>> = if features.iter().any(|f| f.kind == FeatureKind::Visual) {
-            // A camera frame is decoded when read (png, jpeg, or an ffmpeg process for video): the picks are
-            // read side by side, a share of them per core.
+        let samples: Vec<SampleValues> = if features.iter().any(|f| f.kind == FeatureKind::Visual) {
+            // A camera frame is decoded when read (png, jpeg, or ffmpeg for video): the samples are read side by
+            // side, a share of them per core.
             let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
             let share = batch_size.div_ceil(cores).max(1);
             std::thread::scope(|s| {
-                let workers: Vec<_> = (0..batch_size)
-                    .step_by(share)
-                    .map(|from| s.spawn(move || (from..(from + share).min(batch_size)).map(read_pick).collect::<Vec<_>>()))
-                    .collect();
-                workers
-                    .into_iter()
-                    .flat_map(|w| w.join().unwrap_or_else(|_| vec![Err(Error::Invalid("a frame-reading thread panicked".into()))]))
-                    .collect()
-            })
+                let workers: Vec<_> = reads.chunks(share).map(|part| s.spawn(move || read(part))).collect();
+                let parts =
+                    workers.into_iter().map(|w| w.join().unwrap_or_else(|_| Err(Error::Invalid("a frame-reading thread panicked".into()))));
+                parts.collect::<Result<Vec<_>>>().map(|parts| parts.into_iter().flatten().collect())
+            })?
         } else {
-            (0..batch_size).map(read_pick).collect()
+            read(&reads)?
         };
-        let mut values = Vec::with_capacity(batch_size);
-        let mut tasks = Vec::with_capacity(batch_size);
-        for read in reads {
-            let (v, task) = read?;
-            values.push(v);
-            tasks.push(task.unwrap_or_default());
-        }
-        if values.len() != batch_size {
-            return Err(Error::Invalid(format!("{} of {batch_size} samples were read", values.len())));
+        if let Some((k, s)) = samples.iter().enumerate().find(|(_, s)| s.values.len() != features.len()) {
+            return Err(Error::Invalid(format!(
+                "episode {}: a sample came with {} features' values, not {}",
+                picks[k].0,
+                s.values.len(),
+                features.len()
+            )));
         }
         let mut batch = Batch::new();
         for (i, f) in features.iter().enumerate() {
             let per_frame: usize = f.shape.iter().product();
             let frames = if f.kind == FeatureKind::Action { self.chunk_size } else { 1 };
             let mut data = Vec::with_capacity(batch_size * frames * per_frame);
-            for (k, sample) in values.iter().enumerate() {
-                let (window, got) = (window(k, i), &sample[i]);
-                // Datasets come from any implementation, so what one returns is checked, not assumed.
+            for (k, sample) in samples.iter().enumerate() {
+                let (window, got) = (window(k, i), &sample.values[i]);
                 if window.is_empty() || got.len() != window.len() * per_frame {
                     return Err(Error::Invalid(format!(
                         "episode {}: frames {window:?} of '{}' came as {} values, not {} × {per_frame}",
@@ -205,7 +204,7 @@ impl SamplerCore {
                 batch = batch.with("action_is_pad", Tensor::from_vec(pad, (batch_size, self.chunk_size), &self.device)?);
             }
         }
-        batch.instructions = tasks;
+        batch.instructions = samples.into_iter().map(|s| s.task.unwrap_or_default()).collect();
         Ok(batch)
     }
 }

@@ -472,5 +472,23 @@ fn video_cameras_decode_as_lerobot_decodes_them() -> TestResult {
         }
         offset += lazy.episode_frames(e)?;
     }
+    // As the sampler reads a batch: several samples' frames, out of order, decoded by one process.
+    let first = [0, 4]; // each episode's first frame in the file
+    let cam_frames = |e: usize, range: std::ops::Range<usize>| {
+        let mut frames = vec![0..1; lazy.features().len()];
+        frames[cam] = range;
+        maq_data::SampleRead { episode: e, frames }
+    };
+    let reads = [cam_frames(1, 3..5), cam_frames(0, 0..1), cam_frames(1, 0..1), cam_frames(0, 2..4)];
+    let samples = lazy.read_samples(&reads)?;
+    assert_eq!(samples.len(), reads.len());
+    for (read, sample) in reads.iter().zip(&samples) {
+        let FrameValues::U8(got) = &sample.values[cam] else { panic!("u8 frames") };
+        let range = &read.frames[cam];
+        let b = &want[(first[read.episode] + range.start) * frame..(first[read.episode] + range.end) * frame];
+        let max = got.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0);
+        assert!(got.len() == b.len() && max <= 3, "episode {} frames {range:?} in a batch: max |maq - LeRobot| = {max}", read.episode);
+        assert_eq!(sample.task, lazy.episode_task(read.episode)?);
+    }
     Ok(())
 }

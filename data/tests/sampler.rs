@@ -5,7 +5,7 @@ use std::sync::Arc;
 use maq::{Feature, FeatureKind};
 use maq_data::{
     compute_stats, open_mcap, read_lerobot, write_mcap, ChunkSampler, Episode, EpisodeDataset, FeatureStats, FrameValues, InMemoryDataset,
-    LeRobotDataset, LeRobotOptions, ReadOptions,
+    LeRobotDataset, LeRobotOptions, ReadOptions, SampleRead, SampleValues,
 };
 
 fn features() -> Vec<Feature> {
@@ -249,5 +249,42 @@ fn the_sampler_reads_frames_not_episodes() -> Result<(), Box<dyn std::error::Err
         })
         .sum();
     assert!(runs <= 6, "{runs} runs of the same episode for 6 samples: {asked:?}");
+    Ok(())
+}
+
+/// A dataset whose `read_samples` leaves out the last sample, or the last feature of every sample.
+struct Misreading(InMemoryDataset, bool);
+
+impl EpisodeDataset for Misreading {
+    fn features(&self) -> &[Feature] {
+        self.0.features()
+    }
+    fn fps(&self) -> f64 {
+        self.0.fps()
+    }
+    fn num_episodes(&self) -> usize {
+        self.0.num_episodes()
+    }
+    fn episode(&self, index: usize) -> maq_data::Result<Arc<Episode>> {
+        self.0.episode(index)
+    }
+    fn read_samples(&self, samples: &[SampleRead]) -> maq_data::Result<Vec<SampleValues>> {
+        let mut read = self.0.read_samples(samples)?;
+        if self.1 {
+            read.pop();
+        } else {
+            read.iter_mut().for_each(|s| drop(s.values.pop()));
+        }
+        Ok(read)
+    }
+}
+
+#[test]
+fn samples_a_dataset_misreads_are_errors_not_panics() -> Result<(), Box<dyn std::error::Error>> {
+    for (drops_a_sample, want) in [(true, "samples of"), (false, "features' values")] {
+        let dataset = Misreading(InMemoryDataset::new(features(), 50.0, vec![episode(0, 3), episode(1, 7)])?, drops_a_sample);
+        let Err(err) = ChunkSampler::new(Arc::new(dataset), 4, 6, 2)?.sample(0) else { panic!("a misread batch was sampled") };
+        assert!(err.to_string().contains(want), "{err}");
+    }
     Ok(())
 }

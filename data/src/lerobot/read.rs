@@ -14,7 +14,9 @@ use parquet::record::{Field, Row};
 use parquet::schema::types::Type;
 
 use super::{fill_template, invalid, lerobot_kind, Info, InfoFeature, FRAME_COLUMNS, INFO, TASKS};
-use crate::{feature_at, frames_error, no_episode, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result};
+use crate::{
+    feature_at, frames_error, no_episode, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result, SampleRead, SampleValues,
+};
 
 /// What a LeRobot dataset is read for.
 #[derive(Debug, Clone, Default)]
@@ -61,7 +63,7 @@ pub struct LeRobotDataset {
     cache_bytes: usize,
     /// Whether every episode's rows with its video frames decoded fit in the cache together: then an
     /// episode's videos are decoded whole when it is read, once for the run; otherwise frame by frame as
-    /// they are taken (an ffmpeg process each, ≈ 0.1 s).
+    /// they are taken ([`EpisodeDataset::read_samples`]: one ffmpeg process for a read's frames).
     decode_whole_videos: bool,
     /// Recently read episodes, the most recent last.
     cache: Mutex<VecDeque<(usize, Arc<Rows>)>>,
@@ -389,9 +391,7 @@ impl LeRobotDataset {
                 Ok(match self.storage[i] {
                     Storage::Vector => RowColumn::Vector(std::mem::take(&mut values[i])),
                     Storage::Image => RowColumn::Image(std::mem::take(&mut images[i])),
-                    Storage::Video if self.decode_whole_videos => {
-                        RowColumn::DecodedVideo(self.load_video(e, &self.features[i], 0..frames)?)
-                    }
+                    Storage::Video if self.decode_whole_videos => RowColumn::DecodedVideo(self.load_video(e, i, 0..frames)?),
                     Storage::Video => RowColumn::Video,
                 })
             })
@@ -450,22 +450,38 @@ impl LeRobotDataset {
                 FrameValues::U8(out)
             }
             RowColumn::DecodedVideo(v) => FrameValues::U8(v[frames.start * per_frame..frames.end * per_frame].to_vec()),
-            RowColumn::Video => FrameValues::U8(self.load_video(e, f, frames)?),
+            RowColumn::Video => FrameValues::U8(self.load_video(e, i, frames)?),
         })
     }
 
+    /// Frames `frames` of episode `e`'s video feature `i`.
+    fn load_video(&self, e: usize, i: usize, frames: Range<usize>) -> Result<Vec<u8>> {
+        let mut decoded = self.load_videos(&[(e, i, frames)])?;
+        Ok(decoded.pop().expect("one clip"))
+    }
+
+    /// The frames of each clip (episode, video feature, frames), all of one frame size, decoded by one ffmpeg
+    /// process.
     #[cfg(feature = "video")]
-    fn load_video(&self, e: usize, f: &Feature, frames: Range<usize>) -> Result<Vec<u8>> {
-        let (path, from) = &self.episodes[e].videos[&f.name];
-        let from = from + frames.start as f64 / self.fps;
-        crate::video::decode(path, from, frames.len(), self.fps, f.shape[1], f.shape[2])
-            .map_err(|m| invalid(format!("episode {e}, feature '{}': {m}", f.name)))
+    fn load_videos(&self, clips: &[(usize, usize, Range<usize>)]) -> Result<Vec<Vec<u8>>> {
+        let Some(&(_, first, _)) = clips.first() else { return Ok(Vec::new()) };
+        let clips: Vec<crate::video::Clip> = clips
+            .iter()
+            .map(|(e, i, frames)| {
+                let camera = &self.features[*i].name;
+                let (path, from) = &self.episodes[*e].videos[camera];
+                crate::video::Clip { episode: *e, camera, path, from: from + frames.start as f64 / self.fps, frames: frames.len() }
+            })
+            .collect();
+        let shape = &self.features[first].shape;
+        crate::video::decode(&clips, self.fps, shape[1], shape[2]).map_err(invalid)
     }
 
     #[cfg(not(feature = "video"))]
-    fn load_video(&self, _e: usize, f: &Feature, _frames: Range<usize>) -> Result<Vec<u8>> {
+    fn load_videos(&self, clips: &[(usize, usize, Range<usize>)]) -> Result<Vec<Vec<u8>>> {
         // `open` refuses video features without the feature; kept as an error rather than a panic.
-        Err(invalid(format!("feature '{}' is a video: build with `--features video`", f.name)))
+        let name = clips.first().map_or("", |&(_, i, _)| self.features[i].name.as_str());
+        Err(invalid(format!("feature '{name}' is a video: build with `--features video`")))
     }
 }
 
@@ -587,6 +603,38 @@ impl EpisodeDataset for LeRobotDataset {
         feature_at(&self.features, feature)?;
         let rows = self.rows(index)?;
         self.frames_of(index, feature, &rows, frames)
+    }
+    fn read_samples(&self, samples: &[SampleRead]) -> Result<Vec<SampleValues>> {
+        // A sample's rows once for all its features. The frames of cameras decoded frame by frame are set aside
+        // and decoded together: starting an ffmpeg process costs more than decoding a frame.
+        let mut read = Vec::with_capacity(samples.len());
+        let mut deferred: Vec<(usize, usize)> = Vec::new(); // (sample, feature)
+        for (k, s) in samples.iter().enumerate() {
+            if s.frames.len() != self.features.len() {
+                return Err(invalid(format!("a sample read asks for {} features' frames, not {}", s.frames.len(), self.features.len())));
+            }
+            let rows = self.rows(s.episode)?;
+            let mut values = Vec::with_capacity(s.frames.len());
+            for (i, frames) in s.frames.iter().enumerate() {
+                if matches!(rows.columns[i], RowColumn::Video) && frames.start <= frames.end && frames.end <= rows.frames {
+                    deferred.push((k, i));
+                    values.push(FrameValues::U8(Vec::new()));
+                } else {
+                    values.push(self.frames_of(s.episode, i, &rows, frames.clone())?);
+                }
+            }
+            read.push(SampleValues { values, task: rows.task.clone() });
+        }
+        // One process for all set-aside frames of a size (cameras of one size share it).
+        deferred.sort_by_key(|&(_, i)| self.features[i].shape.clone());
+        for group in deferred.chunk_by(|a, b| self.features[a.1].shape == self.features[b.1].shape) {
+            let clips: Vec<(usize, usize, Range<usize>)> =
+                group.iter().map(|&(k, i)| (samples[k].episode, i, samples[k].frames[i].clone())).collect();
+            for (&(k, i), frames) in group.iter().zip(self.load_videos(&clips)?) {
+                read[k].values[i] = FrameValues::U8(frames);
+            }
+        }
+        Ok(read)
     }
 }
 
