@@ -13,11 +13,15 @@ writes fixtures/act/<name>/:
 - io.safetensors: a normalized observation batch, the eval-mode chunk `actions`, and for training the
   target chunk, its padding, the VAE noise, LeRobot's (mu, log_sigma_x2), its l1/kld/total loss.
 
+and temporal_ensemble.safetensors: LeRobot's ACTTemporalEnsembler over random chunks (ENSEMBLE_CASES).
+
 Run from the repository root:
-    .venv-ref/bin/python scripts/gen_act_fixtures.py
+    .venv-ref/bin/python scripts/gen_act_fixtures.py                   # everything
+    .venv-ref/bin/python scripts/gen_act_fixtures.py --ensemble-only   # temporal_ensemble.safetensors only
 """
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -171,18 +175,36 @@ def end_to_end(policy, cfg, spec, out_dir, b):
     save_file(dict(raw, action=chunk.contiguous()), out_dir / "e2e.safetensors")
 
 
-def ensembler_fixture(steps=12, chunk=5, action_dim=2, coeff=0.3):
-    """LeRobot's online ACTTemporalEnsembler fed one new chunk per step: fixtures/act/temporal_ensemble.safetensors."""
+# LeRobot's ACTTemporalEnsembler cases: (name, coefficient m, step after which the policy is reset or None).
+# m > 0 weighs older predictions more (ACT's 0.01), m < 0 newer ones, m = 0 averages; a reset starts a new episode.
+ENSEMBLE_CASES = [("older", 0.3, None), ("newer", -0.2, None), ("uniform", 0.0, None), ("reset", 0.3, 6)]
+
+
+def ensembler_fixture(steps=12, chunk=5, action_dim=2):
+    """LeRobot's online ACTTemporalEnsembler fed one new chunk per step, for each of ENSEMBLE_CASES:
+    fixtures/act/temporal_ensemble.safetensors with `<case>.chunks`, `<case>.actions`, `<case>.coeff` and
+    `<case>.reset_after` (-1: never)."""
     torch.manual_seed(7)
-    chunks = torch.randn(steps, 1, chunk, action_dim)
-    ens = ACTTemporalEnsembler(coeff, chunk)
-    out = torch.stack([ens.update(c.clone())[0] for c in chunks])
-    save_file({"chunks": chunks[:, 0].contiguous(), "actions": out.contiguous(), "coeff": torch.tensor([coeff])},
-              OUT / "temporal_ensemble.safetensors")
-    print("temporal ensemble:", tuple(out.shape))
+    tensors = {}
+    for name, coeff, reset_after in ENSEMBLE_CASES:
+        chunks = torch.randn(steps, 1, chunk, action_dim)
+        ens = ACTTemporalEnsembler(coeff, chunk)
+        out = []
+        for step, c in enumerate(chunks):
+            out.append(ens.update(c.clone())[0])
+            if step == reset_after:
+                ens.reset()  # what ACTPolicy.reset() does between episodes
+        tensors[f"{name}.chunks"] = chunks[:, 0].contiguous()
+        tensors[f"{name}.actions"] = torch.stack(out).contiguous()
+        tensors[f"{name}.coeff"] = torch.tensor([coeff])
+        tensors[f"{name}.reset_after"] = torch.tensor([-1 if reset_after is None else reset_after])
+    save_file(tensors, OUT / "temporal_ensemble.safetensors")
+    print("temporal ensemble:", [name for name, _, _ in ENSEMBLE_CASES])
 
 
 if __name__ == "__main__":
-    for name, spec in CONFIGS.items():
-        make(name, spec)
+    # --ensemble-only: rewrite only temporal_ensemble.safetensors.
+    if sys.argv[1:] != ["--ensemble-only"]:
+        for name, spec in CONFIGS.items():
+            make(name, spec)
     ensembler_fixture()
