@@ -69,10 +69,14 @@ pub fn launch(world_size: usize, device: &str) -> anyhow::Result<()> {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0);
     let rendezvous = std::env::temp_dir().join(format!("maq-rendezvous-{}-{nanos}", std::process::id()));
     std::fs::create_dir_all(&rendezvous).with_context(|| format!("creating {}", rendezvous.display()))?;
-    let threads = (!is_cuda(device) && std::env::var_os("RAYON_NUM_THREADS").is_none()).then(|| {
-        let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-        (cores / world_size).max(1)
-    });
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = (!is_cuda(device) && std::env::var_os("RAYON_NUM_THREADS").is_none()).then(|| (cores / world_size).max(1));
+    if !is_cuda(device) && world_size > cores {
+        eprintln!(
+            "warning: {world_size} CPU ranks share {cores} cores, each holding its own model: one process with \
+             {world_size}× the --grad-accum trains the same steps in less memory"
+        );
+    }
     eprintln!(
         "data parallel: {world_size} ranks on {}{}; rank 0 reports and writes the run",
         if is_cuda(device) {
@@ -80,7 +84,7 @@ pub fn launch(world_size: usize, device: &str) -> anyhow::Result<()> {
         } else {
             "the CPU".into()
         },
-        threads.map(|t| format!(", {t} threads each")).unwrap_or_default()
+        threads.map(|t| format!(", {t} thread{} each", if t == 1 { "" } else { "s" })).unwrap_or_default()
     );
     let mut children = Vec::new();
     for rank in 0..world_size {
