@@ -13,9 +13,9 @@
 use std::collections::HashMap;
 
 use candle_core::{Device, Tensor};
-use maq::FeatureKind;
+use maq::{Feature, FeatureKind};
 
-use crate::{EpisodeDataset, Error, FrameValues, Result};
+use crate::{Episode, EpisodeDataset, Error, FrameValues, Result};
 
 /// Statistics of one feature, each of the per-channel shape.
 #[derive(Debug, Clone)]
@@ -121,7 +121,7 @@ fn quantile(n: usize, q: f64, at_rank: impl Fn(usize) -> f32) -> f32 {
 }
 
 /// Computes statistics over every frame of every episode, calling `on_episode` after each episode (for a
-/// progress bar). Vector features are reduced per dimension, image features (3 dims) per channel.
+/// progress bar). The next episode is read on another thread while one is counted, so two are held at most. Vector features are reduced per dimension, image features (3 dims) per channel.
 pub fn compute_stats(dataset: &dyn EpisodeDataset, on_episode: &mut dyn FnMut()) -> Result<HashMap<String, FeatureStats>> {
     let features = dataset.features();
     let channels_of = |is_image: bool, shape: &[usize]| if is_image { shape[0] } else { shape.iter().product() };
@@ -135,35 +135,27 @@ pub fn compute_stats(dataset: &dyn EpisodeDataset, on_episode: &mut dyn FnMut())
         })
         .collect();
     let mut frames = 0;
-    for e in 0..dataset.num_episodes() {
-        let ep = dataset.episode(e)?;
-        for (f, feature_channels) in features.iter().zip(&mut channels) {
-            let values = ep.values_of(&f.name).map_err(|m| Error::Invalid(format!("episode {e}: {m}")))?;
-            let per_frame: usize = f.shape.iter().product();
-            if values.len() != ep.frames * per_frame {
-                return Err(Error::Invalid(format!(
-                    "episode {e}: feature '{}' has {} values, not {} frames × {per_frame}",
-                    f.name,
-                    values.len(),
-                    ep.frames
-                )));
-            }
-            // The values of channel `c` in frame `frame`: an image's channels are planes, a vector's are its
-            // dimensions.
-            let run = per_frame / feature_channels.len().max(1);
-            for frame in 0..ep.frames {
-                for (c, channel) in feature_channels.iter_mut().enumerate() {
-                    let at = frame * per_frame + c * run;
-                    match values {
-                        FrameValues::F32(v) => channel.push_f32(&v[at..at + run]),
-                        FrameValues::U8(v) => channel.push_u8(&v[at..at + run]),
-                    }
+    std::thread::scope(|scope| -> Result<()> {
+        // The next episode is read (decoded: png, video) while this one is counted; at most two are held.
+        let (episodes, received) = std::sync::mpsc::sync_channel(0);
+        scope.spawn(move || {
+            for e in 0..dataset.num_episodes() {
+                let ep = dataset.episode(e);
+                let failed = ep.is_err();
+                // A send fails once the counting has stopped at an error.
+                if episodes.send((e, ep)).is_err() || failed {
+                    break;
                 }
             }
+        });
+        for (e, ep) in received {
+            let ep = ep?;
+            count_episode(e, &ep, features, &mut channels)?;
+            frames += ep.frames;
+            on_episode();
         }
-        frames += ep.frames;
-        on_episode();
-    }
+        Ok(())
+    })?;
     let mut out = HashMap::new();
     for (f, feature_channels) in features.iter().zip(channels) {
         let is_image = f.kind == FeatureKind::Visual;
@@ -196,6 +188,35 @@ pub fn compute_stats(dataset: &dyn EpisodeDataset, on_episode: &mut dyn FnMut())
 /// backbones were trained with.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// Adds episode `e`'s values to each feature's channels.
+fn count_episode(e: usize, ep: &Episode, features: &[Feature], channels: &mut [Vec<Channel>]) -> Result<()> {
+    for (f, feature_channels) in features.iter().zip(channels) {
+        let values = ep.values_of(&f.name).map_err(|m| Error::Invalid(format!("episode {e}: {m}")))?;
+        let per_frame: usize = f.shape.iter().product();
+        if values.len() != ep.frames * per_frame {
+            return Err(Error::Invalid(format!(
+                "episode {e}: feature '{}' has {} values, not {} frames × {per_frame}",
+                f.name,
+                values.len(),
+                ep.frames
+            )));
+        }
+        // The values of channel `c` in frame `frame`: an image's channels are planes, a vector's are its
+        // dimensions.
+        let run = per_frame / feature_channels.len().max(1);
+        for frame in 0..ep.frames {
+            for (c, channel) in feature_channels.iter_mut().enumerate() {
+                let at = frame * per_frame + c * run;
+                match values {
+                    FrameValues::F32(v) => channel.push_f32(&v[at..at + run]),
+                    FrameValues::U8(v) => channel.push_u8(&v[at..at + run]),
+                }
+            }
+        }
+    }
+    Ok(())
+}
 
 impl FeatureStats {
     /// Puts ImageNet's mean and std in place of a 3-channel image's own, keeping its min, max and quantiles
@@ -301,8 +322,8 @@ mod tests {
         assert_eq!((s.q01[0], s.q99[0]), (0.01, 0.99));
     }
 
-    /// Counts the episodes decoded.
-    struct Counting(InMemoryDataset, AtomicUsize);
+    /// Counts the episodes decoded; the episode `.2` names fails to decode.
+    struct Counting(InMemoryDataset, AtomicUsize, Option<usize>);
 
     impl EpisodeDataset for Counting {
         fn features(&self) -> &[Feature] {
@@ -316,17 +337,31 @@ mod tests {
         }
         fn episode(&self, index: usize) -> Result<Arc<Episode>> {
             self.1.fetch_add(1, Ordering::Relaxed);
+            if self.2 == Some(index) {
+                return Err(Error::Invalid(format!("episode {index} is corrupt")));
+            }
             self.0.episode(index)
         }
     }
 
     #[test]
     fn each_episode_is_decoded_once() {
-        let ds = Counting(dataset(&CAMERA, pixels(&[2, 3]).into_iter().map(FrameValues::U8).collect()), AtomicUsize::new(0));
+        let ds = Counting(dataset(&CAMERA, pixels(&[2, 3]).into_iter().map(FrameValues::U8).collect()), AtomicUsize::new(0), None);
         let mut reported = 0;
         let stats = compute_stats(&ds, &mut || reported += 1).unwrap();
         assert_eq!((ds.1.load(Ordering::Relaxed), reported), (2, 2));
         // Action dimension 0 holds 0, 2 | 0, 2, 4; dimension 1 holds 1, 3 | 1, 3, 5.
         assert_eq!((stats["action"].min.clone(), stats["action"].max.clone()), (vec![0.0, 1.0], vec![4.0, 5.0]));
+    }
+
+    #[test]
+    fn an_episode_that_does_not_decode_stops_the_pass_with_its_error() {
+        let episodes = pixels(&[2, 3, 2, 4, 2]).into_iter().map(FrameValues::U8).collect();
+        let ds = Counting(dataset(&CAMERA, episodes), AtomicUsize::new(0), Some(2));
+        let mut reported = 0;
+        let err = compute_stats(&ds, &mut || reported += 1).unwrap_err().to_string();
+        assert!(err.contains("episode 2 is corrupt"), "{err}");
+        // The episodes before it were counted; none after it was read.
+        assert_eq!((reported, ds.1.load(Ordering::Relaxed)), (2, 3));
     }
 }
