@@ -121,7 +121,8 @@ fn quantile(n: usize, q: f64, at_rank: impl Fn(usize) -> f32) -> f32 {
 }
 
 /// Computes statistics over every frame of every episode, calling `on_episode` after each episode (for a
-/// progress bar). The next episode is read on another thread while one is counted, so two are held at most. Vector features are reduced per dimension, image features (3 dims) per channel.
+/// progress bar). Vector features are reduced per dimension, image features (3 dims) per channel. The next
+/// episode is read on another thread while one is counted, so two are held at most.
 pub fn compute_stats(dataset: &dyn EpisodeDataset, on_episode: &mut dyn FnMut()) -> Result<HashMap<String, FeatureStats>> {
     let features = dataset.features();
     let channels_of = |is_image: bool, shape: &[usize]| if is_image { shape[0] } else { shape.iter().product() };
