@@ -14,6 +14,7 @@
 //! accumulator and adds into it, which for the im2col matrix (k² times the input) was two extra passes
 //! over the largest buffer of the step. Here the column gradient goes straight into col2im.
 
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
@@ -55,40 +56,87 @@ impl Im2Col {
         (iy < h && ix < w).then_some((iy, ix))
     }
 
-    /// The `(b·ho·wo, k²·c)` im2col matrix of the contiguous `(b, h, w, c)` map `x`.
+    /// The `(b·ho·wo, k²·c)` im2col matrix of the contiguous `(b, h, w, c)` map `x`, one output row
+    /// `(b, oy)` per task. Maps of few channels (the stem's camera image) take the `k` input rows under
+    /// each output row as channel-major planes ([`Self::plane_row`]), others gather each entry from its
+    /// input pixel ([`Self::gathered_row`]): the same matrix either way. Per value (`callgrind`, one
+    /// forward): the stem's columns at 96×128 and 480×640 took 51M and 163M fewer instructions from
+    /// planes (0.86× and 0.78× the whole forward's), a stride-2 3×3 convolution of 64 channels 16M more.
     fn columns(&self, x: &[f32], (b, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
+        /// Up to this many channels, columns are built from planes.
+        const PLANES_MAX_CHANNELS: usize = 4;
         let (ho, wo) = self.out_size(h, w);
-        let kk = self.k * self.k;
-        let row = kk * c;
-        let total = b * ho * wo * row;
-        // Every entry is written exactly once below (zero outside the map), so the buffer is not zero-filled
-        // first: that fill was a pass as large as the whole im2col.
+        let total = b * ho * wo * self.k * self.k * c;
+        // Every entry is written exactly once below, so the buffer is not zero-filled first: that fill was a
+        // pass as large as the whole im2col.
         let mut out: Vec<f32> = Vec::with_capacity(total);
-        let zeros = vec![0f32; c];
-        out.spare_capacity_mut()[..total].par_chunks_mut(wo * row).enumerate().for_each(|(by, dst)| {
+        out.spare_capacity_mut()[..total].par_chunks_mut(wo * self.k * self.k * c).enumerate().for_each(|(by, dst)| {
             let (bi, oy) = (by / ho, by % ho);
-            let mut sources: Vec<&[f32]> = vec![&zeros; kk];
-            for (ox, out_row) in dst.chunks_exact_mut(row).enumerate() {
-                for ky in 0..self.k {
-                    for kx in 0..self.k {
-                        sources[ky * self.k + kx] = match self.source(oy, ox, ky, kx, h, w) {
-                            Some((iy, ix)) => &x[((bi * h + iy) * w + ix) * c..][..c],
-                            None => &zeros,
-                        };
-                    }
+            let image = &x[bi * h * w * c..][..h * w * c];
+            if c <= PLANES_MAX_CHANNELS {
+                self.plane_row(image, (h, w, c), oy, dst)
+            } else {
+                self.gathered_row(image, (h, w, c), oy, dst)
+            }
+        });
+        // SAFETY: the chunks above cover `out[..total]` (b·ho rows of wo·k²·c entries each), and each row
+        // function writes each entry of its chunk once.
+        unsafe { out.set_len(total) };
+        out
+    }
+
+    /// Output row `oy` of the columns of one `(h, w, c)` image, entry by entry: for each output pixel, the
+    /// `k²` input pixels under the kernel (zero outside the map) are looked up once and read side by side.
+    fn gathered_row(&self, image: &[f32], (h, w, c): (usize, usize, usize), oy: usize, dst: &mut [MaybeUninit<f32>]) {
+        let kk = self.k * self.k;
+        let zeros = vec![0f32; c];
+        let mut sources: Vec<&[f32]> = vec![&zeros; kk];
+        for (ox, out_row) in dst.chunks_exact_mut(kk * c).enumerate() {
+            for ky in 0..self.k {
+                for kx in 0..self.k {
+                    sources[ky * self.k + kx] = match self.source(oy, ox, ky, kx, h, w) {
+                        Some((iy, ix)) => &image[(iy * w + ix) * c..][..c],
+                        None => &zeros,
+                    };
                 }
-                // Entry `ci·k² + offset`: written in order, reading the k² source pixels side by side.
-                for (ci, entries) in out_row.chunks_exact_mut(kk).enumerate() {
-                    for (entry, src) in entries.iter_mut().zip(&sources) {
-                        entry.write(src[ci]);
+            }
+            // Entry `ci·k² + offset`: written in order, reading the k² source pixels side by side.
+            for (ci, entries) in out_row.chunks_exact_mut(kk).enumerate() {
+                for (entry, src) in entries.iter_mut().zip(&sources) {
+                    entry.write(src[ci]);
+                }
+            }
+        }
+    }
+
+    /// Output row `oy` of the columns of one `(h, w, c)` image, from the `k` input rows under it copied
+    /// channel-major and zero-padded (`planes[ky][ci][p + ix]`): each run of `k` entries (one `ci` and `ky`,
+    /// every `kx`) is then `k` adjacent plane values, with no bounds to check per kernel offset.
+    fn plane_row(&self, image: &[f32], (h, w, c): (usize, usize, usize), oy: usize, dst: &mut [MaybeUninit<f32>]) {
+        let (k, stride, padding) = (self.k, self.stride, self.padding);
+        // Output column `ox` reads padded columns `ox·s .. ox·s + k`, all below `w + 2p`.
+        let plane_len = w + 2 * padding;
+        // Zero where the kernel overhangs the map: the padding columns, and whole rows above or below it.
+        let mut planes = vec![0f32; k * c * plane_len];
+        for (ky, rows) in planes.chunks_exact_mut(c * plane_len).enumerate() {
+            let Some(iy) = (oy * stride + ky).checked_sub(padding).filter(|&iy| iy < h) else { continue };
+            for (ix, pixel) in image[iy * w * c..][..w * c].chunks_exact(c).enumerate() {
+                for (ci, &v) in pixel.iter().enumerate() {
+                    rows[ci * plane_len + padding + ix] = v;
+                }
+            }
+        }
+        for (ox, out_row) in dst.chunks_exact_mut(k * k * c).enumerate() {
+            // Entry `ci·k² + ky·k + kx` is `planes[ky][ci][ox·s + kx]`.
+            for (ci, entries) in out_row.chunks_exact_mut(k * k).enumerate() {
+                for (ky, run) in entries.chunks_exact_mut(k).enumerate() {
+                    let src = &planes[(ky * c + ci) * plane_len + ox * stride..][..k];
+                    for (entry, &v) in run.iter_mut().zip(src) {
+                        entry.write(v);
                     }
                 }
             }
-        });
-        // SAFETY: the chunks above cover `out[..total]` (b·ho rows of wo·row entries each), and each entry
-        // of each chunk is written once.
-        unsafe { out.set_len(total) };
-        out
+        }
     }
 
     /// The adjoint of [`Self::columns`]: each entry of the `(b·ho·wo, k²·c)` column gradient `g` summed back
@@ -323,6 +371,38 @@ impl Conv2dNhwc {
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    /// Both ways of building a row of columns give the same matrix (the convolution tests reach only one of
+    /// them, by their channel count), at kernel sizes, strides and paddings that overhang every border,
+    /// maps narrower than the kernel among them.
+    #[test]
+    fn planes_and_gathering_build_the_same_columns() {
+        for (k, stride, padding) in [(7, 2, 3), (3, 1, 1), (3, 2, 1), (1, 2, 0), (1, 1, 0), (5, 3, 1)] {
+            let geometry = Im2Col { k, stride, padding };
+            for (h, w, c) in [(11, 9, 3), (4, 3, 1), (6, 13, 5)] {
+                if h + 2 * padding < k || w + 2 * padding < k {
+                    continue;
+                }
+                let image: Vec<f32> = (0..h * w * c).map(|i| (i as f32 * 0.37).sin()).collect();
+                let (ho, wo) = geometry.out_size(h, w);
+                let row_len = wo * k * k * c;
+                for oy in 0..ho {
+                    let build = |planes: bool| -> Vec<f32> {
+                        let mut row = vec![MaybeUninit::new(f32::NAN); row_len];
+                        match planes {
+                            true => geometry.plane_row(&image, (h, w, c), oy, &mut row),
+                            false => geometry.gathered_row(&image, (h, w, c), oy, &mut row),
+                        }
+                        // SAFETY: every entry was initialised (NaN) before the row functions wrote it.
+                        row.into_iter().map(|v| unsafe { v.assume_init() }).collect()
+                    };
+                    let (from_planes, gathered) = (build(true), build(false));
+                    assert!(gathered.iter().all(|v| v.is_finite()), "k{k} s{stride} p{padding} {h}×{w}×{c}: an entry left unwritten");
+                    assert_eq!(from_planes, gathered, "k{k} s{stride} p{padding} {h}×{w}×{c}, output row {oy}");
+                }
+            }
+        }
+    }
 
     /// Taking the batch in chunks of images (as large maps do) gives the whole-batch result, forward and
     /// both gradients, also with an uneven last chunk.
