@@ -59,11 +59,12 @@ impl Im2Col {
     /// The `(b·ho·wo, k²·c)` im2col matrix of the contiguous `(b, h, w, c)` map `x`, one output row
     /// `(b, oy)` per task. Maps of few channels (the stem's camera image) take the `k` input rows under
     /// each output row as channel-major planes ([`Self::plane_row`]), others gather each entry from its
-    /// input pixel ([`Self::gathered_row`]): the same matrix either way. Per value (`callgrind`, one
-    /// forward): the stem's columns at 96×128 and 480×640 took 51M and 163M fewer instructions from
-    /// planes (0.86× and 0.78× the whole forward's), a stride-2 3×3 convolution of 64 channels 16M more.
+    /// input pixel ([`Self::gathered_row`]): the same matrix either way. `callgrind`, one forward of the
+    /// 7×7 stem: its rows took 59.5M → 10.3M instructions from planes at batch 8 × 96×128, 187.8M → 32.2M
+    /// at 1 × 480×640; planes for a stride-2 3×3 convolution of 64 channels cost 16M more than gathering.
     fn columns(&self, x: &[f32], (b, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
-        /// Up to this many channels, columns are built from planes.
+        /// Up to this many channels, columns are built from planes: measured at 3 (an RGB image) and 64
+        /// (ResNet's narrowest layers); ResNet has no map in between.
         const PLANES_MAX_CHANNELS: usize = 4;
         let (ho, wo) = self.out_size(h, w);
         let total = b * ho * wo * self.k * self.k * c;
