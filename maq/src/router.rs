@@ -5,7 +5,9 @@
 //! - [`TokenPreservingRouter`] (CLIP-RT+): flatten the few context tokens → linear (or MLP) → N.
 //! - [`MeanPoolingRouter`] (OpenVLA-OFT): mean within configured pools of groups, concat → linear → N.
 
-use candle_core::{Module, Tensor};
+use std::sync::Mutex;
+
+use candle_core::{DType, Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -144,6 +146,10 @@ pub struct LatentPoolingRouter {
     head: LogitHead,
     num_latents: usize,
     proj_dim: usize,
+    /// The latents after their self-attention `(1, L, D)`, kept for inference passes with the parameter
+    /// epoch and dtype they were computed at: they do not depend on the input, and recomputing them was
+    /// about a third of the router's ops per chunk. Training passes compute them (they need the gradient).
+    attended_latents: Mutex<Option<(u64, DType, Tensor)>>,
 }
 
 impl LatentPoolingRouter {
@@ -173,7 +179,31 @@ impl LatentPoolingRouter {
             head: LogitHead::new(num_latents * proj_dim, Some(hidden_dim), n, vb.pp("head"))?,
             num_latents,
             proj_dim,
+            attended_latents: Mutex::new(None),
         })
+    }
+
+    /// `R' = R + SelfAttn(LN(R))` for the latents `R`, `(1, L, D)` in `dtype`.
+    fn attend_latents(&self, dtype: DType) -> Result<Tensor> {
+        let r = self.latents.unsqueeze(0)?.to_dtype(dtype)?;
+        let rn = self.self_norm.forward(&r)?;
+        // Router attention has no dropout.
+        Ok((&r + self.self_attn.forward(&rn, &rn, &rn, None, None)?)?)
+    }
+
+    /// [`Self::attend_latents`] for an inference pass: kept while no parameter has changed in place
+    /// ([`crate::params::parameter_epoch`]).
+    fn attended_latents_for_inference(&self, dtype: DType) -> Result<Tensor> {
+        let epoch = crate::params::parameter_epoch();
+        let mut kept = self.attended_latents.lock().expect("latent router cache poisoned");
+        if let Some((at, kept_dtype, r)) = kept.as_ref() {
+            if (*at, *kept_dtype) == (epoch, dtype) {
+                return Ok(r.clone());
+            }
+        }
+        let r = self.attend_latents(dtype)?.detach();
+        *kept = Some((epoch, dtype, r.clone()));
+        Ok(r)
     }
 }
 
@@ -181,11 +211,12 @@ impl Router for LatentPoolingRouter {
     fn forward(&self, ctx: &QueryContext) -> Result<Tensor> {
         let x = ctx.all_tokens()?; // (B, T, D)
         let (b, _, _) = x.dims3()?;
-        // The latents do not depend on the input: their self-attention runs once, then broadcasts.
-        let r = self.latents.unsqueeze(0)?.to_dtype(x.dtype())?; // (1, L, D)
-        let rn = self.self_norm.forward(&r)?;
-        // Router attention has no dropout.
-        let r = (&r + self.self_attn.forward(&rn, &rn, &rn, None, None)?)?;
+        // The latents do not depend on the input: their self-attention runs once per pass (once while the
+        // parameters stay the same, in inference), then broadcasts.
+        let r = match ctx.is_training() {
+            true => self.attend_latents(x.dtype())?,
+            false => self.attended_latents_for_inference(x.dtype())?,
+        }; // (1, L, D)
         let r = crate::nn::repeat_batch(&r.squeeze(0)?, b)?; // (B, L, D)
         let xn = self.context_norm.forward(&x)?;
         let q = self.query_norm.forward(&r)?;

@@ -74,6 +74,27 @@ fn one_hot_gates_select_a_query_and_gates_sum_to_one() -> Result<()> {
     Ok(())
 }
 
+/// The latent router keeps its attended latents between inference passes: its logits equal a training
+/// pass's, and follow a parameter written in place (through `maq::params::set_var`) on the next pass.
+#[test]
+fn inference_passes_of_the_latent_router_follow_parameter_changes() -> Result<()> {
+    let varmap = VarMap::new();
+    let maq = mixture(routers()[0].clone(), &varmap, 3)?;
+    let tokens = seeded_normal(4, &[2, 3, D])?;
+    let logits = |train: Option<usize>| -> Result<Vec<f32>> {
+        Ok(maq.forward(&context(&tokens, train)?)?.routing.expect("MAQ routes").logits.flatten_all()?.to_vec1()?)
+    };
+    let before = logits(None)?;
+    assert_eq!(before, logits(Some(0))?, "inference and training logits differ");
+    assert_eq!(before, logits(None)?, "a second inference pass differs");
+    let latents = varmap.data().lock().unwrap()["maq.router.latents"].clone();
+    maq::params::set_var(&latents, &(latents.as_tensor() * 3.0)?)?;
+    let after = logits(None)?;
+    assert_ne!(after, before, "the inference pass kept latents from before the change");
+    assert_eq!(after, logits(Some(0))?, "after the change, inference and training logits differ");
+    Ok(())
+}
+
 #[test]
 fn low_temperature_approaches_argmax() -> Result<()> {
     let varmap = VarMap::new();
