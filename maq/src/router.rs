@@ -147,8 +147,9 @@ pub struct LatentPoolingRouter {
     num_latents: usize,
     proj_dim: usize,
     /// The latents after their self-attention `(1, L, D)`, kept for inference passes with the parameter
-    /// epoch and dtype they were computed at: they do not depend on the input, and recomputing them was
-    /// about a third of the router's ops per chunk. Training passes compute them (they need the gradient).
+    /// epoch and dtype they were computed at: they do not depend on the input, and recomputing them took
+    /// the router's inference time from 0.10 to 0.16–0.19 ms at ACT's small geometry (`bench_act small infer both
+    /// 200 1`). Training passes compute them (they need the gradient).
     attended_latents: Mutex<Option<(u64, DType, Tensor)>>,
 }
 

@@ -61,7 +61,7 @@ impl Im2Col {
     /// each output row as channel-major planes ([`Self::plane_row`]), others gather each entry from its
     /// input pixel ([`Self::gathered_row`]): the same matrix either way. `callgrind`, one forward of the
     /// 7×7 stem: its rows took 59.5M → 10.3M instructions from planes at batch 8 × 96×128, 187.8M → 32.2M
-    /// at 1 × 480×640; planes for a stride-2 3×3 convolution of 64 channels cost 16M more than gathering.
+    /// at 1 × 480×640; planes made one forward of a stride-2 3×3 convolution of 64 channels 16M more.
     fn columns(&self, x: &[f32], (b, h, w, c): (usize, usize, usize, usize)) -> Vec<f32> {
         /// Up to this many channels, columns are built from planes: measured at 3 (an RGB image) and 64
         /// (ResNet's narrowest layers); ResNet has no map in between.
