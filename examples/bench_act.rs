@@ -75,52 +75,53 @@ impl Subject {
 
     /// One timed iteration: chunk inference, or a training step (forward with the CVAE, backward, clip,
     /// AdamW; with the time of each phase).
-    fn iteration(
-        &mut self,
-        inputs: &ActInputs,
-        actions: &Tensor,
-        train: bool,
-        i: usize,
-    ) -> Result<(f64, Option<Phases>), Box<dyn std::error::Error>> {
+    fn iteration(&mut self, inputs: &ActInputs, actions: &Tensor, train: bool, i: usize) -> maq::Result<(f64, Option<Phases>)> {
         let t0 = Instant::now();
         let mut phases = None;
-        if train {
-            let out = self.act.forward(inputs, Some(&maq::nn::TrainRng::for_step(0, i)), i)?;
-            let (mu, logvar) = out.latent.expect("VAE");
-            let mut loss =
-                (masked_l1_loss(&out.actions, actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
-            if let Some(aux) = out.query.aux_loss {
-                loss = (loss + aux)?;
+        // On rayon's pool, as the `maq` binary's passes run (`maq::nn::cpu::on_pool`).
+        maq::nn::cpu::on_pool(actions.device(), || -> maq::Result<()> {
+            if train {
+                let out = self.act.forward(inputs, Some(&maq::nn::TrainRng::for_step(0, i)), i)?;
+                let (mu, logvar) = out.latent.expect("VAE");
+                let mut loss =
+                    (masked_l1_loss(&out.actions, actions, None, L1Reduction::MeanOverAll)? + (kl_divergence(&mu, &logvar)? * 10.0)?)?;
+                if let Some(aux) = out.query.aux_loss {
+                    loss = (loss + aux)?;
+                }
+                // On a GPU the phases are only as apart as the launches (no synchronization in between, which
+                // would slow the step); on the CPU each op has finished when it returns.
+                let forward = t0.elapsed();
+                let mut grads = loss.backward()?;
+                let backward = t0.elapsed();
+                maq::train::clip_grad_norm(&mut grads, &self.opt.vars(), 10.0)?;
+                let clip = t0.elapsed();
+                self.opt.step(&grads, 1.0)?;
+                actions.device().synchronize()?;
+                let end = t0.elapsed();
+                let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+                phases = Some([ms(forward), ms(backward - forward), ms(clip - backward), ms(end - clip)]);
+            } else {
+                let out = self.act.forward(inputs, None, 0)?;
+                out.actions.to_vec3::<f32>()?;
             }
-            // On a GPU the phases are only as apart as the launches (no synchronization in between, which
-            // would slow the step); on the CPU each op has finished when it returns.
-            let forward = t0.elapsed();
-            let mut grads = loss.backward()?;
-            let backward = t0.elapsed();
-            maq::train::clip_grad_norm(&mut grads, &self.opt.vars(), 10.0)?;
-            let clip = t0.elapsed();
-            self.opt.step(&grads, 1.0)?;
-            actions.device().synchronize()?;
-            let end = t0.elapsed();
-            let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
-            phases = Some([ms(forward), ms(backward - forward), ms(clip - backward), ms(end - clip)]);
-        } else {
-            let out = self.act.forward(inputs, None, 0)?;
-            out.actions.to_vec3::<f32>()?;
-        }
+            Ok(())
+        })?;
         Ok((t0.elapsed().as_secs_f64() * 1e3, phases))
     }
 
     /// The query provider alone on an encoder memory of ACT's shape `(B, S, D)`: forward, and in training
     /// backward from the queries' sum too. A fixed query is a lookup; MAQ-ACT's is the router and mixture.
-    fn provider_iteration(&self, memory: &Tensor, train: bool, i: usize) -> Result<f64, Box<dyn std::error::Error>> {
+    fn provider_iteration(&self, memory: &Tensor, train: bool, i: usize) -> maq::Result<f64> {
         let t0 = Instant::now();
-        let ctx = if train { QueryContext::training(i) } else { QueryContext::inference() };
-        let out = self.act.query_provider().forward(&ctx.with_group("encoder", memory.clone())?)?;
-        if train {
-            out.queries.sum_all()?.backward()?;
-        }
-        out.queries.sum(D::Minus1)?.to_vec2::<f32>()?;
+        maq::nn::cpu::on_pool(memory.device(), || -> maq::Result<()> {
+            let ctx = if train { QueryContext::training(i) } else { QueryContext::inference() };
+            let out = self.act.query_provider().forward(&ctx.with_group("encoder", memory.clone())?)?;
+            if train {
+                out.queries.sum_all()?.backward()?;
+            }
+            out.queries.sum(D::Minus1)?.to_vec2::<f32>()?;
+            Ok(())
+        })?;
         Ok(t0.elapsed().as_secs_f64() * 1e3)
     }
 }

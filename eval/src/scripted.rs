@@ -34,6 +34,11 @@ impl<F: Fn(&Batch) -> ScriptOutput + Send + Sync> Policy for FnPolicy<F> {
         &self.queries
     }
 
+    /// A script runs where its batch is, the host.
+    fn device(&self) -> &Device {
+        &Device::Cpu
+    }
+
     fn forward(&self, batch: &Batch, _mode: Mode) -> maq::Result<PolicyOutput> {
         let (actions, gates) = (self.script)(batch)?;
         let routing = gates.map(|g| Routing { logits: g.clone(), gates: g, temperature: 1.0 });

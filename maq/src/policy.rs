@@ -340,6 +340,9 @@ pub trait Policy: Send + Sync {
     /// The provider that builds this policy's chunk query.
     fn query_provider(&self) -> &dyn QueryProvider;
 
+    /// The device its weights are on, where its passes run.
+    fn device(&self) -> &Device;
+
     /// Predicts the normalized chunk; when the batch carries targets, also the loss terms.
     fn forward(&self, batch: &Batch, mode: Mode) -> Result<PolicyOutput>;
 
@@ -349,7 +352,7 @@ pub trait Policy: Send + Sync {
     /// The un-normalized chunk and its routing for raw observations (what eval, serve and infer call); a
     /// non-finite action is an error, never an output.
     fn predict(&self, batch: &Batch) -> Result<Prediction> {
-        let out = self.forward(batch, Mode::Eval)?;
+        let out = crate::nn::cpu::on_pool(self.device(), || self.forward(batch, Mode::Eval))?;
         let actions = self.unnormalize_actions(&out.actions)?;
         check_finite(&actions, "the predicted action chunk").map_err(|_| {
             Error::Input(

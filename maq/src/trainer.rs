@@ -22,6 +22,7 @@ use candle_core::backprop::GradStore;
 use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
+use crate::nn::cpu::on_pool;
 use crate::parallel::{broadcast_vars, mean_scalars, sum_gradients, ProcessGroup};
 use crate::policy::{Batch, BatchSource, Mode, Policy};
 use crate::schedule::LrSchedule;
@@ -107,7 +108,7 @@ impl Validation {
         let (mut sum, mut count) = (0f64, 0usize);
         for batch in &self.batches {
             let batch = policy.spec().select(batch.clone());
-            let out = policy.forward(&batch, Mode::Eval)?;
+            let out = on_pool(policy.device(), || policy.forward(&batch, Mode::Eval))?;
             let l1 = out.losses.iter().find(|(n, _)| n == "l1").ok_or_else(|| {
                 let names: Vec<&str> = out.losses.iter().map(|(n, _)| n.as_str()).collect();
                 Error::Config(format!("validation needs an 'l1' loss term, but this policy's inference pass gives {names:?} (does the validation set carry actions?)"))
@@ -302,10 +303,13 @@ impl Trainer {
             let batch = policy.spec().select(data.batch(step * accum * world + slot)?);
             // Micro-batches after the first draw their dropout from a seed of their own.
             let seed = self.cfg.seed.wrapping_add((slot as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-            let out = policy.forward(&batch, Mode::Train { step, seed })?;
-            let total = out.total_loss()?;
-            let scaled = if share == 1.0 { total.clone() } else { (&total / share)? };
-            let g = scaled.backward()?;
+            let (out, total, g) = on_pool(policy.device(), || -> Result<_> {
+                let out = policy.forward(&batch, Mode::Train { step, seed })?;
+                let total = out.total_loss()?;
+                let scaled = if share == 1.0 { total.clone() } else { (&total / share)? };
+                let g = scaled.backward()?;
+                Ok((out, total, g))
+            })?;
             grads = Some(match grads {
                 None => g,
                 Some(mut acc) => {
@@ -339,8 +343,12 @@ impl Trainer {
             loss = mean[0];
             terms.iter_mut().zip(&mean[1..]).for_each(|((_, v), m)| *v = *m);
         }
-        let grad_norm = clip_grad_norm(&mut grads, vars, self.cfg.grad_clip_norm.unwrap_or(f64::INFINITY))?;
-        opt.step(&grads, self.cfg.lr_schedule.factor(step))?;
+        let (max_norm, lr_factor) = (self.cfg.grad_clip_norm.unwrap_or(f64::INFINITY), self.cfg.lr_schedule.factor(step));
+        let grad_norm = on_pool(policy.device(), || -> Result<_> {
+            let grad_norm = clip_grad_norm(&mut grads, vars, max_norm)?;
+            opt.step(&grads, lr_factor)?;
+            Ok(grad_norm)
+        })?;
         if !loss.is_finite() {
             return Err(Error::Config(format!("step {step}: the loss is {loss}; lower the learning rate or check the data")));
         }

@@ -200,6 +200,10 @@ impl Policy for ActPolicy {
         self.act.query_provider()
     }
 
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
         Ok(self.forward_inner(batch, mode)?)
     }

@@ -514,6 +514,10 @@ impl Policy for ClipRtPolicy {
         self.model.query_provider()
     }
 
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
         Ok(self.forward_inner(batch, mode)?)
     }

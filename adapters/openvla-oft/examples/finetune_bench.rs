@@ -161,16 +161,19 @@ fn child(name: &str, batch_size: usize, steps: usize) {
             cpu_start = cpu_seconds();
         }
         let t = Instant::now();
-        let out = policy.forward(&b, Mode::Train { step, seed: 0 }).unwrap();
-        let mut grads = out.total_loss().unwrap().backward().unwrap();
-        // What backward left in the GradStore: candle computes a gradient for every input of a tracked op,
-        // frozen weights included, so this is far more than the trainable gradients.
-        let ids: Vec<_> = grads.get_ids().copied().collect();
-        held_grad_mib = ids.iter().filter_map(|id| grads.get_id(*id)).map(|g| g.elem_count() * g.dtype().size_in_bytes()).sum::<usize>()
-            as f64
-            / (1 << 20) as f64;
-        maq::train::clip_grad_norm(&mut grads, &vars, 1.0).unwrap();
-        opt.step(&grads, 1.0).unwrap();
+        // On rayon's pool, as `maq finetune` runs its steps.
+        maq::nn::cpu::on_pool(&dev, || {
+            let out = policy.forward(&b, Mode::Train { step, seed: 0 }).unwrap();
+            let mut grads = out.total_loss().unwrap().backward().unwrap();
+            // What backward left in the GradStore: candle computes a gradient for every input of a tracked op,
+            // frozen weights included, so this is far more than the trainable gradients.
+            let ids: Vec<_> = grads.get_ids().copied().collect();
+            held_grad_mib = ids.iter().filter_map(|id| grads.get_id(*id)).map(|g| g.elem_count() * g.dtype().size_in_bytes()).sum::<usize>()
+                as f64
+                / (1 << 20) as f64;
+            maq::train::clip_grad_norm(&mut grads, &vars, 1.0).unwrap();
+            opt.step(&grads, 1.0).unwrap();
+        });
         if step > 0 {
             times.push(t.elapsed().as_secs_f64()); // step 0 is warm-up
         }

@@ -102,10 +102,14 @@ impl DeviceBench {
         let (mut steps, mut losses) = (Vec::with_capacity(self.repeats), Vec::with_capacity(self.repeats));
         for step in 0..=self.repeats {
             let t = Instant::now();
-            let out = policy.forward(&batch, Mode::Train { step, seed: 0 })?;
-            let mut grads = out.total_loss()?.backward()?;
-            maq::train::clip_grad_norm(&mut grads, &vars, 1.0)?;
-            opt.step(&grads, 1.0)?;
+            // On rayon's pool where the device is the CPU, as `maq finetune` runs its steps.
+            let out = maq::nn::cpu::on_pool(device, || -> Result<_> {
+                let out = policy.forward(&batch, Mode::Train { step, seed: 0 })?;
+                let mut grads = out.total_loss()?.backward()?;
+                maq::train::clip_grad_norm(&mut grads, &vars, 1.0)?;
+                opt.step(&grads, 1.0)?;
+                Ok(out)
+            })?;
             device.synchronize()?;
             if step > 0 {
                 steps.push(t.elapsed().as_secs_f64());

@@ -416,6 +416,10 @@ impl Policy for OftPolicy {
         self.model.query_provider()
     }
 
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
         Ok(self.forward_inner(batch, mode)?)
     }

@@ -137,6 +137,10 @@ impl Policy for TinyMlpPolicy {
         self.queries.as_ref()
     }
 
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
     fn forward(&self, batch: &Batch, mode: Mode) -> maq::Result<PolicyOutput> {
         self.spec.check_batch(batch)?;
         let inputs = self

@@ -7,9 +7,10 @@ use std::mem::MaybeUninit;
 use candle_core::{CpuStorage, Layout, Result, Storage};
 use rayon::prelude::*;
 
-/// Below this many values a kernel runs on the calling thread: handing work to rayon's pool from outside it
-/// costs a thread wake-up (tens of µs), more than a small pass takes, and a small model makes hundreds of
-/// such passes per step.
+/// Below this many values a kernel runs on the calling thread: handing work to another thread can cost a
+/// wake-up (tens of µs), more than a small pass takes, and a small model makes hundreds of such passes per
+/// step. With the passes on the pool ([`on_pool`]), 1 << 13 was no faster for ACT's small training step or
+/// inference (six alternated pairs each, within ±7 %).
 pub const PARALLEL_MIN: usize = 1 << 15;
 
 /// About this many values per parallel task in an element-wise pass (a chunk for [`vec_by_chunks`] /
@@ -19,6 +20,23 @@ pub const VALUES_PER_TASK: usize = 1 << 14;
 /// Whether a pass over `len` values is worth rayon's pool.
 pub fn worth_parallel(len: usize) -> bool {
     len >= PARALLEL_MIN && rayon::current_num_threads() > 1
+}
+
+/// `f()` run on a worker thread of rayon's global pool when `device` is the CPU; directly where it is
+/// not, where this thread is a worker already, or where the pool has one thread.
+///
+/// For whole passes (a training step's forward and backward, an inference pass), not single kernels. A
+/// parallel kernel called from a thread outside the pool hands its job over and sleeps until the pool
+/// has done it, two context switches per kernel, and a training step of ACT runs thousands of kernels.
+/// Called on a worker, a kernel's first half runs on that worker while the others, spinning between
+/// jobs, take the rest. `bench_act small train fixed 30 8` at 2 threads: 60k context switches → 8k.
+/// While `f` waits in a kernel its worker may run other jobs queued in the pool; `f` must not block on
+/// a thread that waits for the pool.
+pub fn on_pool<R: Send>(device: &candle_core::Device, f: impl FnOnce() -> R + Send) -> R {
+    if !device.is_cpu() || rayon::current_thread_index().is_some() || rayon::current_num_threads() < 2 {
+        return f();
+    }
+    rayon::scope(|_| f())
 }
 
 /// `f(i, chunk)` for the `chunk_len`-sized chunks of `out` in order of `i` (the last may be shorter), in
@@ -429,6 +447,17 @@ pub fn matmul_weight_t(dst: &mut Vec<f32>, lhs: &[f32], rhs: &[f32], m: usize, n
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A pass moves to a worker of the global pool where the pool has two threads or more (and a nested
+    /// call stays on that worker), and stays on the calling thread where it has one.
+    #[test]
+    fn on_pool_runs_a_pass_on_one_worker() {
+        let cpu = candle_core::Device::Cpu;
+        assert_eq!(rayon::current_thread_index(), None, "the test itself runs outside the pool");
+        let (outer, inner) = on_pool(&cpu, || (rayon::current_thread_index(), on_pool(&cpu, rayon::current_thread_index)));
+        assert_eq!(outer.is_some(), rayon::current_num_threads() > 1);
+        assert_eq!(outer, inner);
+    }
 
     /// Every chunk reaches `f` zeroed, with its index, the last one shorter: on the calling thread for a
     /// small buffer and in a pool of two threads for a large one.
