@@ -29,7 +29,7 @@ pub fn worth_parallel(len: usize) -> bool {
 /// parallel kernel called from a thread outside the pool hands its job over and sleeps until the pool
 /// has done it, two context switches per kernel, and a training step of ACT runs thousands of kernels.
 /// Called on a worker, a kernel's first half runs on that worker while the others, spinning between
-/// jobs, take the rest. `bench_act small train fixed 30 8` at 2 threads: 60k context switches → 8k.
+/// jobs, take the rest. `bench_act small train fixed 30 8` at 2 threads: 56–61k context switches → 7k.
 /// While `f` waits in a kernel its worker may run other jobs queued in the pool; `f` must not block on
 /// a thread that waits for the pool.
 pub fn on_pool<R: Send>(device: &candle_core::Device, f: impl FnOnce() -> R + Send) -> R {
