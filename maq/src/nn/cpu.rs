@@ -1,6 +1,7 @@
 //! Access to the values of contiguous f32 CPU storage, chunked parallel passes and new buffers, and matrix
 //! products into slices (maq's AVX-512 kernel, `avx512`, or gemm's), for the custom ops (candle's
-//! `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters.
+//! `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters; and [`on_pool`], which runs the
+//! passes that call those kernels on rayon's pool.
 
 use std::mem::MaybeUninit;
 
