@@ -32,7 +32,7 @@ struct SamplerCore {
 
 impl ChunkSampler {
     /// Checks the sizes against the dataset first: a batch of at most as many samples as the dataset has
-    /// frames (more would only repeat them), and no batch tensor over [`MAX_BATCH_VALUES`] values.
+    /// frames (more would only repeat them), and no batch tensor over `MAX_BATCH_VALUES` (2²⁸) values.
     pub fn new(dataset: Arc<dyn EpisodeDataset>, chunk_size: usize, batch_size: usize, seed: u64) -> Result<Self> {
         if chunk_size == 0 || batch_size == 0 {
             return Err(Error::Invalid(format!("chunk size ({chunk_size}) and batch size ({batch_size}) must be at least 1")));

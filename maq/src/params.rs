@@ -12,16 +12,16 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::Result;
 
-/// A count of in-place parameter updates in this process, so that values derived from a `Var`'s contents
-/// (e.g. a convolution kernel in Winograd form) can be cached and known to be stale: a `Var` keeps its
-/// identity when updated in place, and candle keeps no version of it. So every in-place update of
+/// The count behind [`parameter_epoch`].
+static PARAMETER_EPOCH: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// The parameter epoch: a count of in-place parameter updates in this process, so that values derived
+/// from a `Var`'s contents (e.g. a convolution kernel in Winograd form) can be cached and known to be
+/// stale: a `Var` keeps its identity when updated in place, and candle keeps no version of it. A value
+/// cached from a `Var` at epoch `e` is valid while this still returns `e`. So every in-place update of
 /// parameter values goes through one API that bumps it: [`set_var`] (and [`crate::train::AdamW::step`],
 /// which updates in place and calls [`parameters_changing`]). Code that writes a `Var` by any other path
 /// (`Var::set`, an in-place op) must call [`parameters_changing`] first.
-static PARAMETER_EPOCH: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-
-/// The current parameter epoch (see [`PARAMETER_EPOCH`]): a value cached from a `Var` at epoch `e` is valid
-/// while this still returns `e`.
 pub fn parameter_epoch() -> u64 {
     PARAMETER_EPOCH.load(std::sync::atomic::Ordering::Acquire)
 }

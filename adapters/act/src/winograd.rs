@@ -34,7 +34,7 @@ pub struct Winograd {
 }
 
 /// F(4×4, 3×3) with interpolation points 0, ±1, ±2, ∞ (Lavin & Gray's matrices; `Bᵀ` and `Aᵀ` are in the
-/// tests, which check [`F4`]'s formulas against them). Its rounding error on f32 maps is a few 1e-6 relative
+/// tests, which check `F4`'s formulas against them). Its rounding error on f32 maps is a few 1e-6 relative
 /// to the largest output, far below the 1e-4 parity tolerance (tested against im2col below).
 pub const F4X4_3X3: Winograd = Winograd {
     name: "F(4x4, 3x3)",

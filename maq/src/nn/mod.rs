@@ -148,7 +148,7 @@ pub fn scaled_dot_product_attention(q: &Tensor, k: &Tensor, v: &Tensor, scale: f
 /// Statistics are computed in f32 even for half-precision inputs, as PyTorch does; the normalized values
 /// are cast back before the (input-dtype) affine.
 ///
-/// On the CPU in f32 it is one op ([`LayerNormOp`]) whose backward recomputes the row statistics from the
+/// On the CPU in f32 it is one op (`LayerNormOp`) whose backward recomputes the row statistics from the
 /// input, so that the graph keeps only the output, not the centered, normalized and scaled maps as well.
 pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: Option<&Tensor>, eps: f64) -> Result<Tensor> {
     let cpu_f32 = |t: &Tensor| t.device().is_cpu() && t.dtype() == DType::F32;

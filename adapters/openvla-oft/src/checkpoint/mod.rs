@@ -15,8 +15,8 @@
 //! - `lora_adapter/` (PEFT): the adapter relative to the *unmerged* base (`openvla/openvla-7b`). Since the
 //!   shards already contain it, it is read and applied only on request (for shards that are the base);
 //! - `vision_backbone--*_checkpoint.pt` (FiLM, the OFT+ ALOHA release): the whole FiLM-wrapped vision
-//!   backbone, see [`read_film_backbone`](film::read_film_backbone). Its presence turns FiLM on, and its tensors replace the shards'
-//!   vision backbone.
+//!   backbone, read by `film::read_film_backbone`. Its presence turns FiLM on, and its tensors replace the
+//!   shards' vision backbone.
 //!
 //! What `config.json` does not store comes from the tensors' shapes (widths, depths, patches, registers, the
 //! vocabulary, key/value heads, the head's sizes, the proprio width) and, for the rest (ViT head counts, the
