@@ -1,13 +1,15 @@
-//! maq's AVX-512 product against gemm's kernels (AVX2 / FMA on x86), one thread, on ACT's product shapes and
-//! a sweep over the row count: the figures behind `maq::nn::cpu::avx512::MIN_ROWS`. The two alternate
-//! seven times per shape; the table has each one's median. On a CPU without AVX-512F only gemm's column is
-//! filled: what its kernels reach on that CPU.
+//! maq's AVX-512 product and its dot products (`maq::nn::cpu::dot`, for few rows against a weight read
+//! transposed) against gemm's kernels (AVX2 / FMA on x86), one thread, on ACT's product shapes and a sweep
+//! over the row count: the figures behind `maq::nn::cpu::avx512::MIN_ROWS` and `dot::MAX_ROWS`. They
+//! alternate seven times per shape; the table has each one's median. On a CPU without AVX-512F the AVX-512
+//! column is empty, and the dot products run 8 wide. Each shape repeats one product, so a weight that fits
+//! the caches stays there, which in a model it does not.
 //!
 //! `cargo run --release -p maq --example product_bench`
 
 #[cfg(target_arch = "x86_64")]
 fn main() {
-    use maq::nn::cpu::{avx512, StridedMat};
+    use maq::nn::cpu::{avx512, dot, StridedMat};
     use std::time::Instant;
     let with_avx512 = avx512::available();
     if !with_avx512 {
@@ -24,8 +26,15 @@ fn main() {
     for m in [8, 24, 48, 96, 384] {
         shapes.push(("rows sweep", m, 512, 128, true));
     }
-    println!("| product | m × n × k | gemm GFLOP/s | maq AVX-512 GFLOP/s | time, maq / gemm |");
-    println!("| --- | --- | --- | --- | --- |");
+    shapes.extend([
+        ("im2col layer4 3x3, small config, batch 1", 12, 512, 4608, true),
+        ("Winograd point, default config layer4, batch 1", 20, 512, 512, true),
+        ("Winograd point, small config layer3, batch 1", 12, 256, 256, true),
+        ("linear, small config encoder, batch 1", 15, 3200, 128, true),
+        ("linear, small config encoder, batch 1", 15, 128, 3200, true),
+    ]);
+    println!("| product | m × n × k | gemm GFLOP/s | maq AVX-512 GFLOP/s | time, AVX-512 / gemm | maq dot GFLOP/s | time, dot / gemm |");
+    println!("| --- | --- | --- | --- | --- | --- | --- |");
     for (what, m, n, k, rhs_t) in shapes {
         let lhs_t = what.contains("lhs transposed");
         let values = |len: usize| (0..len).map(|i| ((i * 7919) % 1000) as f32 / 500.0 - 1.0).collect::<Vec<f32>>();
@@ -41,7 +50,7 @@ fn main() {
             }
             start.elapsed().as_secs_f64() / reps as f64
         };
-        let (mut with_gemm, mut with_maq) = (Vec::new(), Vec::new());
+        let (mut with_gemm, mut with_maq, mut with_dot) = (Vec::new(), Vec::new(), Vec::new());
         for _ in 0..7 {
             // SAFETY: both read `a` (m × k) and `b` (k × n) through strides that stay inside them and write
             // the m × n values of `out`.
@@ -75,6 +84,9 @@ fn main() {
             if with_avx512 {
                 with_maq.push(time(&mut || unsafe { avx512::gemm((m, n, k), out.as_mut_ptr(), n, false, lhs, rhs, false) }));
             }
+            if dot::applies((m, n, k), lhs, rhs) {
+                with_dot.push(time(&mut || unsafe { dot::gemm((m, n, k), out.as_mut_ptr(), n, false, lhs, rhs, false) }));
+            }
         }
         let median = |mut v: Vec<f64>| {
             v.sort_by(f64::total_cmp);
@@ -82,12 +94,14 @@ fn main() {
         };
         let gflops = |t: f64| 2.0 * (m * n * k) as f64 / t / 1e9;
         let g = median(with_gemm);
-        if with_avx512 {
-            let q = median(with_maq);
-            println!("| {what} | {m} × {n} × {k} | {:.1} | {:.1} | {:.2} |", gflops(g), gflops(q), q / g);
-        } else {
-            println!("| {what} | {m} × {n} × {k} | {:.1} | – | – |", gflops(g));
-        }
+        let against_gemm = |times: Vec<f64>| match times.is_empty() {
+            true => "– | –".to_string(),
+            false => {
+                let t = median(times);
+                format!("{:.1} | {:.2}", gflops(t), t / g)
+            }
+        };
+        println!("| {what} | {m} × {n} × {k} | {:.1} | {} | {} |", gflops(g), against_gemm(with_maq), against_gemm(with_dot));
     }
 }
 

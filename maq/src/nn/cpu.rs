@@ -1,7 +1,7 @@
 //! Access to the values of contiguous f32 CPU storage, chunked parallel passes and new buffers, and matrix
-//! products into slices (maq's AVX-512 kernel, `avx512`, or gemm's), for the custom ops (candle's
-//! `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters; and [`on_pool`], which runs the
-//! passes that call those kernels on rayon's pool.
+//! products into slices (maq's AVX-512 kernel, `avx512`, its dot products for few rows, `dot`, or gemm's),
+//! for the custom ops (candle's `CustomOp*` / `InplaceOp*` CPU kernels) of `maq` and its adapters; and
+//! [`on_pool`], which runs the passes that call those kernels on rayon's pool.
 
 use std::mem::MaybeUninit;
 
@@ -155,6 +155,8 @@ impl MatRef<'_> {
 
 #[cfg(target_arch = "x86_64")]
 pub mod avx512;
+#[cfg(target_arch = "x86_64")]
+pub mod dot;
 
 /// Whether maq's AVX-512 code runs (the products' kernel, [`axpy`]'s 16-wide loop): where the CPU has
 /// AVX-512F, unless `MAQ_AVX512=off` (to compare with gemm's AVX2 kernels and the narrower loops in one
@@ -327,9 +329,10 @@ unsafe fn run_avx2(kernel: &mut impl LaneKernel) {
 
 /// The `(m, n)` product `lhs (m, k) · rhs (k, n)` written to, or (`accumulate`) added to, `dst`, whose rows
 /// are `dst_row_stride` values apart and whose columns are adjacent; on rayon's pool when `parallel` (and
-/// the product is large enough to gain from it). maq's AVX-512 kernel where [`avx512_enabled`] and the
-/// product has enough rows to repay packing `rhs`, else gemm's (AVX2 / FMA or baseline, chosen by gemm at
-/// run time).
+/// the product is large enough to gain from it). maq's dot products ([`dot`]) where the product has few
+/// rows and both operands are contiguous along the depth (a weight read transposed); else maq's AVX-512
+/// kernel where [`avx512_enabled`] and the product has enough rows to repay packing `rhs`; else gemm's
+/// (AVX2 / FMA or baseline, chosen by gemm at run time).
 ///
 /// # Safety
 /// `lhs` and `rhs` must be readable at every `(row, col)` of their shapes through their strides, and `dst`
@@ -343,6 +346,11 @@ pub unsafe fn gemm_strided(
     rhs: StridedMat,
     parallel: bool,
 ) {
+    #[cfg(target_arch = "x86_64")]
+    if dot::applies((m, n, k), lhs, rhs) {
+        // SAFETY: the caller's contract, and `applies` holds.
+        return unsafe { dot::gemm((m, n, k), dst, dst_row_stride, accumulate, lhs, rhs, parallel) };
+    }
     #[cfg(target_arch = "x86_64")]
     if m >= avx512::MIN_ROWS && avx512_enabled() {
         // SAFETY: the caller's contract, and AVX-512F is present.
