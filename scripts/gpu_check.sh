@@ -131,7 +131,7 @@ run() {
   local server=$!
   sleep 15
   if command -v python3 > /dev/null; then
-    check 60 python3 scripts/serve_smoke.py 8731 state=8 environment_state=8
+    check 60 python3 scripts/serve_smoke.py 8731 state=8 environment_state=8 images.top=64x80x3
   else
     step "no python3 here: serve started, request not sent"
   fi
