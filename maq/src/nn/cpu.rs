@@ -147,6 +147,21 @@ pub struct StridedMat {
     pub col_stride: isize,
 }
 
+/// The raw pointers of one product that its parallel tasks share (maq's kernels, `avx512` and `dot`): the
+/// tasks only read `lhs` and `rhs`, and each writes its own part of `dst`.
+#[cfg(target_arch = "x86_64")]
+#[derive(Clone, Copy)]
+struct Shared {
+    dst: *mut f32,
+    lhs: StridedMat,
+    rhs: StridedMat,
+}
+// SAFETY: the kernels' contracts: `lhs` and `rhs` are only read, and the tasks write disjoint parts of `dst`.
+#[cfg(target_arch = "x86_64")]
+unsafe impl Send for Shared {}
+#[cfg(target_arch = "x86_64")]
+unsafe impl Sync for Shared {}
+
 impl MatRef<'_> {
     fn strided(&self) -> StridedMat {
         StridedMat { ptr: self.data.as_ptr(), row_stride: self.row_stride as isize, col_stride: self.col_stride as isize }

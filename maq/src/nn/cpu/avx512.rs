@@ -12,7 +12,7 @@ use rayon::prelude::*;
 use std::arch::x86_64::*;
 use std::mem::MaybeUninit;
 
-use super::StridedMat;
+use super::{Shared, StridedMat};
 
 /// Rows of the result per microkernel call, one broadcast of `lhs` each per step.
 const MR: usize = 12;
@@ -147,17 +147,6 @@ pub unsafe fn gemm(
         }
     }
 }
-
-/// The raw pointers the blocks share: each writes its own block of `dst` only.
-#[derive(Clone, Copy)]
-struct Shared {
-    dst: *mut f32,
-    lhs: StridedMat,
-    rhs: StridedMat,
-}
-// SAFETY: the tasks only read `lhs` and `rhs`, and write disjoint blocks of `dst` (`gemm`'s contract).
-unsafe impl Send for Shared {}
-unsafe impl Sync for Shared {}
 
 /// Columns `col..col + cols` of rows `depth..depth + kc` of `rhs` as one panel: `kc` rows of `NR`
 /// contiguous values, the columns past `cols` zero.

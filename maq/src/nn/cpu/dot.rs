@@ -14,7 +14,7 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
-use super::StridedMat;
+use super::{Shared, StridedMat};
 
 /// Products with fewer rows than this take the dot products (where [`applies`] holds): packing is what
 /// gemm's products of few rows spend most on.
@@ -101,17 +101,6 @@ unsafe fn gemm_with(
         columns(0..n);
     }
 }
-
-/// The raw pointers the tasks share: each writes its own columns of `dst` only.
-#[derive(Clone, Copy)]
-struct Shared {
-    dst: *mut f32,
-    lhs: StridedMat,
-    rhs: StridedMat,
-}
-// SAFETY: the tasks only read `lhs` and `rhs`, and write disjoint columns of `dst` (`gemm`'s contract).
-unsafe impl Send for Shared {}
-unsafe impl Sync for Shared {}
 
 /// Columns `cols` of the result, every row.
 struct Task {
