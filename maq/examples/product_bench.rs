@@ -94,12 +94,12 @@ fn main() {
         };
         let gflops = |t: f64| 2.0 * (m * n * k) as f64 / t / 1e9;
         let g = median(with_gemm);
-        let against_gemm = |times: Vec<f64>| match times.is_empty() {
-            true => "– | –".to_string(),
-            false => {
-                let t = median(times);
-                format!("{:.1} | {:.2}", gflops(t), t / g)
+        let against_gemm = |times: Vec<f64>| {
+            if times.is_empty() {
+                return "– | –".to_string();
             }
+            let t = median(times);
+            format!("{:.1} | {:.2}", gflops(t), t / g)
         };
         println!("| {what} | {m} × {n} × {k} | {:.1} | {} | {} |", gflops(g), against_gemm(with_maq), against_gemm(with_dot));
     }
