@@ -21,12 +21,13 @@ const NR: usize = 32;
 /// Depth of a packed panel of `rhs`: `KC × NR` values (32 KiB) stay in L1 beside the `MR` rows of `lhs`.
 const KC: usize = 256;
 /// Products with fewer rows go to the dot products ([`super::dot`], for a weight read transposed) or to
-/// gemm: `rhs` is packed whole for every product, which a few rows do not repay. One thread on the AVX-512 Xeon of the README, against gemm's AVX2 kernels (`cargo run --release
-/// -p maq --example product_bench`): 1.3–1.6× gemm's speed at ACT's shapes, 1.2× at 48 rows, level at 24,
-/// slower below. On the Zen 5 EPYC the sweep is faster than gemm down to 8 rows, but its `rhs` is 256 KiB,
-/// packed again and again from cache; with 8 here (before `dot` existed), small inference at batch 1, whose
-/// layer4 products have 12 rows and pack a 9 MiB weight each, took 1.31× the time (median of 8 alternated pairs, `bench_act small
-/// infer fixed 120 1`).
+/// gemm: `rhs` is packed whole for every product, which a few rows do not repay. One thread on the AVX-512
+/// Xeon of the README, against gemm's AVX2 kernels (`cargo run --release -p maq --example product_bench`):
+/// 1.3–1.6× gemm's speed at ACT's shapes, 1.2× at 48 rows, level at 24, slower below. On the Zen 5 EPYC the
+/// sweep is faster than gemm down to 8 rows, but its `rhs` is 256 KiB, packed again and again from cache;
+/// with 8 here (before `dot` existed), small inference at batch 1, whose layer4 products have 12 rows and
+/// pack a 9 MiB weight each, took 1.31× the time (median of 8 alternated pairs, `bench_act small infer fixed
+/// 120 1`).
 pub const MIN_ROWS: usize = 48;
 /// Products with fewer multiply-adds than this (per round, below) run on the calling thread.
 const PARALLEL_MIN_FMAS: usize = 1 << 20;
