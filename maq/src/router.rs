@@ -11,7 +11,7 @@ use candle_core::{DType, Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{linear, LayerNorm, Linear, MultiheadAttention};
+use crate::nn::{linear, FixedQueryAttention, LayerNorm, Linear, MultiheadAttention};
 use crate::query::QueryContext;
 use crate::{Error, Result};
 
@@ -146,11 +146,14 @@ pub struct LatentPoolingRouter {
     head: LogitHead,
     num_latents: usize,
     proj_dim: usize,
-    /// The latents after their self-attention `(1, L, D)`, kept for inference passes with the parameter
-    /// epoch and dtype they were computed at: they do not depend on the input, and recomputing them took
-    /// the router's inference time from 0.10 to 0.16–0.19 ms at ACT's small geometry (`bench_act small infer both
-    /// 200 1`). Training passes compute them (they need the gradient).
-    attended_latents: Mutex<Option<(u64, DType, Tensor)>>,
+    /// The router's inference pass folded from the parameters, with the parameter epoch and dtype it was
+    /// made at. For fixed parameters all but the context's norm, the cross-attention's scores and pooling,
+    /// and the logit head is constant (the latents and their self-attention, the queries, the value, output
+    /// and `proj` maps), so an inference pass makes three products with the context, then the head. At
+    /// ACT's small geometry that took the query provider from 0.17 to 0.12 ms (medians of six runs of
+    /// `bench_act small infer both 300 1` alternated with keeping only the attended latents, which had
+    /// saved 0.06 ms). Training passes compute it all (they need the gradient).
+    inference_fold: Mutex<Option<(u64, DType, FixedQueryAttention)>>,
 }
 
 impl LatentPoolingRouter {
@@ -180,7 +183,7 @@ impl LatentPoolingRouter {
             head: LogitHead::new(num_latents * proj_dim, Some(hidden_dim), n, vb.pp("head"))?,
             num_latents,
             proj_dim,
-            attended_latents: Mutex::new(None),
+            inference_fold: Mutex::new(None),
         })
     }
 
@@ -192,19 +195,22 @@ impl LatentPoolingRouter {
         Ok((&r + self.self_attn.forward(&rn, &rn, &rn, None, None)?)?)
     }
 
-    /// [`Self::attend_latents`] for an inference pass: kept while no parameter has changed in place
-    /// ([`crate::params::parameter_epoch`]).
-    fn attended_latents_for_inference(&self, dtype: DType) -> Result<Tensor> {
+    /// The cross-attention and `proj` for an inference pass, `xn ↦ proj(R' + CrossAttn(LN(R'), xn, xn))`
+    /// folded: kept while no parameter has changed in place ([`crate::params::parameter_epoch`]).
+    fn inference_fold(&self, dtype: DType) -> Result<FixedQueryAttention> {
         let epoch = crate::params::parameter_epoch();
-        let mut kept = self.attended_latents.lock().expect("latent router cache poisoned");
-        if let Some((at, kept_dtype, r)) = kept.as_ref() {
+        let mut kept = self.inference_fold.lock().expect("latent router cache poisoned");
+        if let Some((at, kept_dtype, fold)) = kept.as_ref() {
             if (*at, *kept_dtype) == (epoch, dtype) {
-                return Ok(r.clone());
+                return Ok(fold.clone());
             }
         }
-        let r = self.attend_latents(dtype)?.detach();
-        *kept = Some((epoch, dtype, r.clone()));
-        Ok(r)
+        let r = self.attend_latents(dtype)?.squeeze(0)?; // (L, D)
+        let q = self.query_norm.forward(&r)?;
+        // proj(R' + a) = proj(a) + R' W_pᵀ: the residual's image is one more constant.
+        let fold = self.cross_attn.fold_fixed_queries(&q, Some(&self.proj))?.offset(&r.matmul(&self.proj.weight().t()?)?)?;
+        *kept = Some((epoch, dtype, fold.clone()));
+        Ok(fold)
     }
 }
 
@@ -212,18 +218,16 @@ impl Router for LatentPoolingRouter {
     fn forward(&self, ctx: &QueryContext) -> Result<Tensor> {
         let x = ctx.all_tokens()?; // (B, T, D)
         let (b, _, _) = x.dims3()?;
-        // The latents do not depend on the input: their self-attention runs once per pass (once while the
-        // parameters stay the same, in inference), then broadcasts.
-        let r = match ctx.is_training() {
-            true => self.attend_latents(x.dtype())?,
-            false => self.attended_latents_for_inference(x.dtype())?,
-        }; // (1, L, D)
-        let r = crate::nn::repeat_batch(&r.squeeze(0)?, b)?; // (B, L, D)
         let xn = self.context_norm.forward(&x)?;
-        let q = self.query_norm.forward(&r)?;
-        let u = (&r + self.cross_attn.forward(&q, &xn, &xn, None, None)?)?; // (B, L, D)
-        let z = self.proj.forward(&u)?.reshape((b, self.num_latents * self.proj_dim))?; // (B, L·D')
-        self.head.forward(&z) // (B, N)
+        let u = if ctx.is_training() {
+            // The latents do not depend on the input: their self-attention runs once per pass, then broadcasts.
+            let r = crate::nn::repeat_batch(&self.attend_latents(x.dtype())?.squeeze(0)?, b)?; // (B, L, D)
+            let q = self.query_norm.forward(&r)?;
+            self.proj.forward(&(&r + self.cross_attn.forward(&q, &xn, &xn, None, None)?)?)?
+        } else {
+            self.inference_fold(x.dtype())?.forward(&xn)?
+        }; // (B, L, D')
+        self.head.forward(&u.reshape((b, self.num_latents * self.proj_dim))?) // (B, N)
     }
 }
 

@@ -74,24 +74,32 @@ fn one_hot_gates_select_a_query_and_gates_sum_to_one() -> Result<()> {
     Ok(())
 }
 
-/// The latent router keeps its attended latents between inference passes: its logits equal a training
-/// pass's, and follow a parameter written in place (through `maq::params::set_var`) on the next pass.
+/// The latent router folds its input-independent part once for inference passes: its logits equal a
+/// training pass's (with non-zero biases everywhere), and follow parameters written in place (through
+/// `maq::params::set_var`) on the next pass.
 #[test]
 fn inference_passes_of_the_latent_router_follow_parameter_changes() -> Result<()> {
     let varmap = VarMap::new();
     let maq = mixture(routers()[0].clone(), &varmap, 3)?;
+    let var = |name: &str| varmap.data().lock().unwrap()[name].clone();
+    for name in ["maq.router.cross_attn.in_proj_bias", "maq.router.cross_attn.out_proj.bias", "maq.router.self_attn.in_proj_bias"] {
+        maq::params::set_var(&var(name), &seeded_normal(5, var(name).dims())?)?;
+    }
     let tokens = seeded_normal(4, &[2, 3, D])?;
     let logits = |train: Option<usize>| -> Result<Vec<f32>> {
         Ok(maq.forward(&context(&tokens, train)?)?.routing.expect("MAQ routes").logits.flatten_all()?.to_vec1()?)
     };
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(a, b)| (a - b).abs() <= 1e-5 * (1.0 + b.abs()));
     let before = logits(None)?;
-    assert_eq!(before, logits(Some(0))?, "inference and training logits differ");
+    assert!(close(&before, &logits(Some(0))?), "inference and training logits differ");
     assert_eq!(before, logits(None)?, "a second inference pass differs");
-    let latents = varmap.data().lock().unwrap()["maq.router.latents"].clone();
-    maq::params::set_var(&latents, &(latents.as_tensor() * 3.0)?)?;
-    let after = logits(None)?;
-    assert_ne!(after, before, "the inference pass kept latents from before the change");
-    assert_eq!(after, logits(Some(0))?, "after the change, inference and training logits differ");
+    for (name, scale) in [("maq.router.latents", 3.0), ("maq.router.proj.weight", -1.0), ("maq.router.cross_attn.in_proj_weight", 0.5)] {
+        let before = logits(None)?;
+        maq::params::set_var(&var(name), &(var(name).as_tensor() * scale)?)?;
+        let after = logits(None)?;
+        assert!(!close(&after, &before), "the inference pass kept {name} from before the change");
+        assert!(close(&after, &logits(Some(0))?), "after changing {name}, inference and training logits differ");
+    }
     Ok(())
 }
 

@@ -174,6 +174,41 @@ impl MultiheadAttention {
         out.reshape((h, b, t, hd))?.permute((1, 2, 0, 3))?.reshape((b, t, d)) // (B, T, D)
     }
 
+    /// This attention, for queries `(T, D)` that do not depend on the input, over keys that are also the
+    /// values, folded into [`FixedQueryAttention`], followed by `then` (a linear map of the output) when
+    /// given. An inference pass then makes three products with the input instead of a dozen ops.
+    pub fn fold_fixed_queries(&self, query: &Tensor, then: Option<&Linear>) -> Result<FixedQueryAttention> {
+        let Some(out_proj) = &self.out_proj else {
+            candle_core::bail!("attention built with input_projection_only has no output projection to fold")
+        };
+        let (t, d) = query.dims2()?;
+        let (h, hd) = (self.num_heads, self.head_dim);
+        // Scores: (q_h W_k,h) · x_j / √hd. The key bias adds q_h · b_k,h to every score of a row, which the
+        // softmax ignores. Rows ordered (t, h), so that the pooled rows of one query are adjacent.
+        let q = self.q_proj.forward(query)?.reshape((t, h, hd))?.transpose(0, 1)?.contiguous()?; // (H, T, hd)
+        let scores = (q.matmul(&self.k_proj.weight().reshape((h, hd, d))?)? * (1.0 / (hd as f64).sqrt()))?; // (H, T, D)
+        let scores = scores.transpose(0, 1)?.reshape((t * h, d))?;
+        // What follows the pooling is linear: per head W_v,h, then the output projection (and `then`),
+        // one (D, E) map per head, stacked to (H·D, E).
+        let after = match then {
+            Some(l) => out_proj.weight().t()?.matmul(&l.weight().t()?)?,
+            None => out_proj.weight().t()?.contiguous()?,
+        }; // (D, E)
+        let e = after.dim(1)?;
+        let values = self.v_proj.weight().reshape((h, hd, d))?.transpose(1, 2)?.matmul(&after.reshape((h, hd, e))?)?.reshape((h * d, e))?;
+        // The weights of a row sum to one (inference has no dropout), so the value bias passes through whole.
+        let value_bias = match self.v_proj.bias() {
+            Some(b) => b.unsqueeze(0)?,
+            None => Tensor::zeros((1, d), query.dtype(), query.device())?,
+        };
+        let mut bias = out_proj.forward(&value_bias)?;
+        if let Some(l) = then {
+            bias = l.forward(&bias)?;
+        }
+        let bias = bias.broadcast_as((t, e))?.contiguous()?;
+        Ok(FixedQueryAttention { scores: scores.detach(), values: values.detach(), bias: bias.detach() })
+    }
+
     /// Attention weights from scores `(B, H, T, S)`: the additive mask added, padded keys masked out, softmax,
     /// dropout in training.
     fn weights(&self, scores: Tensor, masks: &Masks, rng: Option<&TrainRng>) -> Result<Tensor> {
@@ -191,6 +226,40 @@ impl MultiheadAttention {
             scores = ignore.where_cond(&neg_inf, &scores)?;
         }
         dropout(&softmax(&scores, D::Minus1)?, self.dropout, rng)
+    }
+}
+
+/// [`MultiheadAttention::fold_fixed_queries`]: `x ↦ then(attention(q, x, x)) + offset` for fixed queries
+/// `q`, without masks or dropout (an inference pass). Products of the parameters, detached (no gradient)
+/// and stale once the parameters change.
+#[derive(Debug, Clone)]
+pub struct FixedQueryAttention {
+    /// `(T·H, D)`: row `t·H + h` scores query t's head h against a key.
+    scores: Tensor,
+    /// `(H·D, E)`: block h maps head h's weighted sum of the keys to the output.
+    values: Tensor,
+    /// `(T, E)`: the output's part that does not depend on the keys.
+    bias: Tensor,
+}
+
+impl FixedQueryAttention {
+    /// Adds `offset (T, E)` to every output, e.g. a residual's image under the same `then`.
+    pub fn offset(mut self, offset: &Tensor) -> Result<Self> {
+        self.bias = (&self.bias + offset)?.detach();
+        Ok(self)
+    }
+
+    /// The attention of the fixed queries over `x (B, S, D)`: `(B, T, E)`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, _, d) = x.dims3()?;
+        let (t, e) = self.bias.dims2()?;
+        if self.scores.dim(1)? != d {
+            candle_core::bail!("fixed-query attention: keys {:?} do not have the folded width {}", x.dims(), self.scores.dim(1)?)
+        }
+        let scores = self.scores.broadcast_left(b)?.matmul(&x.t()?)?; // (B, T·H, S)
+        let weights = softmax(&scores, D::Minus1)?;
+        let pooled = weights.matmul(x)?.reshape((b * t, self.values.dim(0)?))?; // (B·T, H·D)
+        pooled.matmul(&self.values)?.reshape((b, t, e))?.broadcast_add(&self.bias)
     }
 }
 
@@ -261,6 +330,34 @@ mod tests {
                 assert!(d <= 1e-4 * scale, "{name}: gradients differ by {d}");
             }
         }
+        Ok(())
+    }
+
+    /// Fixed queries folded into three products are the attention (and a linear map after it), with
+    /// non-zero biases, over a batch of two; a width the fold was not made for is an error.
+    #[test]
+    fn folded_fixed_queries_equal_the_attention() -> Result<()> {
+        let dev = Device::Cpu;
+        let varmap = VarMap::new();
+        let vb = crate::params::seeded_var_builder(&varmap, 7, DType::F32, &dev);
+        let attn = MultiheadAttention::new(32, 4, 0.0, vb.pp("attn"))?;
+        let then = crate::nn::linear(32, 6, vb.pp("then"))?;
+        for var in varmap.all_vars() {
+            if var.dims().len() == 1 {
+                var.set(&Tensor::randn(0f32, 0.5, var.dims(), &dev)?)?;
+            }
+        }
+        let q = Tensor::randn(0f32, 1.0, (3, 32), &dev)?;
+        let x = Tensor::randn(0f32, 1.0, (2, 11, 32), &dev)?;
+        let offset = Tensor::randn(0f32, 1.0, (3, 6), &dev)?;
+        let plain = attn.forward(&q.unsqueeze(0)?.repeat((2, 1, 1))?, &x, &x, None, None)?; // (2, 3, 32)
+        let folded = attn.fold_fixed_queries(&q, None)?.forward(&x)?;
+        assert!((folded - &plain)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-5);
+        let then_plain = then.forward(&plain)?.broadcast_add(&offset)?;
+        let then_folded = attn.fold_fixed_queries(&q, Some(&then))?.offset(&offset)?.forward(&x)?;
+        assert_eq!(then_folded.dims(), [2, 3, 6]);
+        assert!((then_folded - then_plain)?.abs()?.max_all()?.to_scalar::<f32>()? < 1e-5);
+        assert!(attn.fold_fixed_queries(&q, None)?.forward(&Tensor::zeros((1, 4, 16), DType::F32, &dev)?).is_err());
         Ok(())
     }
 

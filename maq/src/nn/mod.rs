@@ -11,7 +11,7 @@ mod linear;
 mod mlp_resnet;
 mod position;
 
-pub use attention::{causal_mask, MultiheadAttention};
+pub use attention::{causal_mask, FixedQueryAttention, MultiheadAttention};
 pub use linear::{add_rows, linear, linear_no_bias, mul_rows, repeat_batch, Linear};
 pub use mlp_resnet::MlpResNet;
 pub use position::{sine_position_embedding_2d, sinusoid_table_1d};
