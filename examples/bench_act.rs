@@ -5,7 +5,8 @@
 //! prints the comparison table; `scripts/gpu_check.sh` runs it on a GPU.
 //!
 //! `cargo run --release --example bench_act -- <default|small> <infer|train> <fixed|maq|both> <iters> <batch> [cpu|cuda] [f32|bf16]`
-//! (`both`: ACT and MAQ-ACT alternately in one process, one line each; `bf16`: the ResNet18 in bf16, GPU only).
+//! (`both`: ACT and MAQ-ACT alternately in one process, one line each; `bf16`: the ResNet18 in bf16, GPU only;
+//! on a GPU the line names the convolutions: cuDNN in a build with `--features cudnn`).
 
 use std::time::Instant;
 
@@ -188,6 +189,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             Some((r, q1, q3)) if k == 1 => format!(", \"paired_ratio\": {r:.4}, \"paired_ratio_quartiles\": [{q1:.4}, {q3:.4}]"),
             _ => String::new(),
         };
+        if dev.is_cuda() {
+            // How candle convolves there: a build with `--features cudnn` uses cuDNN.
+            extra += if cfg!(feature = "cudnn") { ", \"convolution\": \"cudnn\"" } else { ", \"convolution\": \"im2col + cuBLAS\"" };
+        }
         if !subject.provider_times.is_empty() {
             extra += &format!(", \"provider_ms\": {:.3}", median(subject.provider_times));
         }

@@ -11,6 +11,7 @@
 #   1. GPU-vs-CPU agreement: ACT and MAQ-ACT loss and every gradient on cuda vs the CPU path; bf16 ResNet18.
 #   2. ACT / MAQ-ACT at LeRobot's default geometry (480×640, width 512, chunk 100): chunk latency (batch 1)
 #      and a training step at batch 8, in f32 and with a bf16 ResNet18; the same machine's CPU beside it.
+#      Then step 1 and these again with cuDNN's convolutions, where the machine has cuDNN 9.
 #   3. The command on the GPU: scripted demos with a 64×80 camera → `maq train --device cuda --dtype bf16`
 #      (LeRobot's image config) → `maq eval --device cuda` → `maq serve --device cuda` and one request.
 #   4. OpenVLA-OFT: the tiny, mid and 7B LIBERO geometries, chunk inference and a LoRA step in bf16.
@@ -44,6 +45,24 @@ link_libraries() {
   export LIBRARY_PATH="$dir${LIBRARY_PATH:+:$LIBRARY_PATH}"
 }
 
+# cuDNN 9 from PyPI (a 475 MiB wheel), to link the cudnn builds against; they run only where the GPU machine
+# has cuDNN 9 of its own: its libraries (libcudnn_graph alone is 142 MiB) cannot be carried.
+link_cudnn() {
+  local lib="$CUDA_ROOT/../cudnn/lib"
+  if [ ! -e "$lib/libcudnn.so.9" ]; then
+    .venv-cuda/bin/pip install -q --no-deps "nvidia-cudnn-cu13==9.29.*"
+  fi
+  ln -sf "$(realpath "$lib/libcudnn.so.9")" "$CUDA_ROOT/link/libcudnn.so"
+}
+
+# The executables a cargo command built (`--message-format=json` on its standard input), as `name path` lines.
+executables() {
+  python3 -c 'import json, sys
+for j in map(json.loads, sys.stdin):
+    if j.get("executable"):
+        print(j["target"]["name"], j["executable"])'
+}
+
 build() {
   # shellcheck source=scripts/cuda_env.sh
   source scripts/cuda_env.sh
@@ -55,10 +74,7 @@ build() {
   built=$({
     cargo build --release "${packages[@]}" --bin maq --example bench_act --example finetune_bench --message-format=json
     cargo test --release --no-run "${packages[@]}" --test gradients --message-format=json
-  } | python3 -c 'import json, sys
-for j in map(json.loads, sys.stdin):
-    if j.get("executable"):
-        print(j["target"]["name"], j["executable"])')
+  } | executables)
   echo "$built"
   exe() { echo "$built" | awk -v n="$1" '$1 == n { print $2 }' | tail -1; }
   local stage
@@ -68,6 +84,16 @@ for j in map(json.loads, sys.stdin):
   strip -o "$stage/finetune_bench" "$(exe finetune_bench)"
   strip -o "$stage/act_gradients" "$(exe gradients)"
   cp "$CUDA_ROOT/lib/libcudart.so.13" "$stage/" # 0.7 MB; cuBLAS (0.6 GB with cuBLASLt) and cuRAND must be there
+  # The bench and the agreement test again with cuDNN's convolutions (`--features cudnn`; the feature change
+  # rebuilds candle and everything above it).
+  link_cudnn
+  built=$({
+    cargo build --release "${packages[@]}" --features cudnn --example bench_act --message-format=json
+    cargo test --release --no-run "${packages[@]}" --features cudnn --test gradients --message-format=json
+  } | executables)
+  echo "$built"
+  strip -o "$stage/bench_act_cudnn" "$(exe bench_act)"
+  strip -o "$stage/act_gradients_cudnn" "$(exe gradients)"
   mkdir -p runs/gpu
   tar -cJf "$bundle" -C "$stage" .
   rm -rf "$stage"
@@ -98,7 +124,8 @@ run() {
   # CUDA 13's libraries where toolkits and PyPI wheels put them.
   local dirs
   dirs=$(ls -d /usr/local/cuda*/lib64 /usr/local/cuda*/targets/x86_64-linux/lib /usr/local/lib/python3*/*-packages/nvidia/cu13/lib \
-    /usr/lib/python3*/*-packages/nvidia/cu13/lib 2> /dev/null | tr '\n' ':' || true)
+    /usr/lib/python3*/*-packages/nvidia/cu13/lib /usr/local/lib/python3*/*-packages/nvidia/cudnn/lib \
+    /usr/lib/python3*/*-packages/nvidia/cudnn/lib 2> /dev/null | tr '\n' ':' || true)
   export LD_LIBRARY_PATH="$bin:${dirs}${LD_LIBRARY_PATH:-}"
   if ldd "$bin/maq" | grep -q "not found"; then
     step "the cuda binaries cannot load here (built for CUDA 13.0; the driver must support CUDA 13):"
@@ -118,6 +145,18 @@ run() {
     check 180 "$bin/bench_act" default train both 10 8 cuda "$dtype"
   done
   RAYON_NUM_THREADS=$(nproc) check 120 "$bin/bench_act" default infer both 5 1 cpu f32
+
+  step "2b. the same with cuDNN's convolutions (where this machine has cuDNN 9)"
+  if ldd "$bin/bench_act_cudnn" | grep -q "not found"; then
+    ldd "$bin/bench_act_cudnn" | grep "not found" | tee -a "$log"
+    step "skipped: no cuDNN 9 here"
+  else
+    check 180 "$bin/act_gradients_cudnn" the_gpu_path_matches_the_cpu_path --nocapture --test-threads 1
+    for dtype in f32 bf16; do
+      check 120 "$bin/bench_act_cudnn" default infer both 20 1 cuda "$dtype"
+      check 180 "$bin/bench_act_cudnn" default train both 10 8 cuda "$dtype"
+    done
+  fi
   grep -h '^{' "$log" >> "$rows" || true
 
   step "3. maq train / eval / serve on the GPU"
