@@ -180,13 +180,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let paired = (subjects.len() == 2 && iters >= 2).then(|| {
         let pair_sums = |t: &[f64]| t.chunks_exact(2).map(|p| p[0] + p[1]).collect::<Vec<f64>>();
         let ratios: Vec<f64> = pair_sums(&subjects[1].times).iter().zip(pair_sums(&subjects[0].times)).map(|(m, f)| m / f).collect();
-        (median(ratios.clone()), quantile(ratios.clone(), 0.25), quantile(ratios, 0.75))
+        (median(ratios.clone()), quantile(ratios.clone(), 0.25), quantile(ratios.clone(), 0.75), ratios)
     });
     let peak_rss = maq::io::process_memory_mib("VmHWM").unwrap_or(f64::NAN);
     let n_models = subjects.len();
     for (k, subject) in subjects.into_iter().enumerate() {
-        let mut extra = match paired {
-            Some((r, q1, q3)) if k == 1 => format!(", \"paired_ratio\": {r:.4}, \"paired_ratio_quartiles\": [{q1:.4}, {q3:.4}]"),
+        let mut extra = match &paired {
+            Some((r, q1, q3, ratios)) if k == 1 => {
+                // Every pair's ratio too, which `scripts/bench_act.sh` pools over its rounds.
+                let all = ratios.iter().map(|r| format!("{r:.4}")).collect::<Vec<_>>().join(", ");
+                format!(", \"paired_ratio\": {r:.4}, \"paired_ratio_quartiles\": [{q1:.4}, {q3:.4}], \"pair_ratios\": [{all}]")
+            }
             _ => String::new(),
         };
         if dev.is_cuda() {

@@ -6,10 +6,11 @@
 # EPYC) moves far less than a ratio of medians taken from different rounds. Needs the reference venv
 # (.venv-ref with lerobot, see README).
 #   scripts/bench_act.sh [rounds] [iteration scale]
-# Each run times N iterations after 2 warm-up ones: N = 10 (default inference), 3 (default training step at
+# Each run times N iterations after 2 warm-up ones: N = 10 (default inference), 4 (default training step at
 # batch 8, the paper's), 40 (small inference), 16 (small training step), times the scale. (The MAQ overhead
-# is the median of pair ratios within a run; with 4 pairs, a burst of load on the host once read +21 % for
-# a small training step that 8 pairs put at -0.1 to +3 %.) Then one ACT
+# is the median of the pair ratios of all rounds pooled: with 4 pairs, a burst of load on the host once read
+# +21 % for a small training step that 8 pairs put at -0.1 to +3 %, and the median of three rounds' single
+# pairs of default training steps read +6.0 % where 10 pairs right after gave +0.4 %.) Then one ACT
 # training run per implementation at the default geometry, batch 8, alone in its process, for the peak RSS.
 # Prints the CPU, its vector features and both sides' thread counts beside the tables, and the training
 # steps' phases (forward, backward, clipping, AdamW) side by side.
@@ -26,7 +27,7 @@ rows=()
 # Each result line with the round it ran in prepended.
 run() { while read -r line; do rows+=("{\"round\": $round, ${line#\{}"); done < <("$@" 2>/dev/null | grep '^{'); }
 for round in $(seq "$rounds"); do
-  for spec in "default infer 1 10" "default train 8 3" "small infer 1 40" "small train 8 16"; do
+  for spec in "default infer 1 10" "default train 8 4" "small infer 1 40" "small train 8 16"; do
     set -- $spec
     iters=$(( $4 * scale ))
     run $py scripts/bench_act_torch.py "$1" "$2" "$iters" "$3"
@@ -70,18 +71,19 @@ def per_round(k, value=lambda r: r["median_ms"]):
     ratios = [one(k, "maq", "fixed", n, value) / one(k, "pytorch", "fixed", n, value) for n in rounds]
     return statistics.median(ratios), min(ratios), max(ratios)
 ratio = lambda m, lo, hi: f"{m:.2f}x ({lo:.2f}-{hi:.2f})"
-print("| config | mode | batch | PyTorch ms | maq ACT ms | maq / PyTorch, per round: median (range) | maq MAQ-ACT ms | MAQ overhead | of which the query provider |")
+print("| config | mode | batch | PyTorch ms | maq ACT ms | maq / PyTorch, per round: median (range) | maq MAQ-ACT ms | MAQ overhead (pairs) | of which the query provider |")
 print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
 for k in dict.fromkeys(key(r) for r in rows):
     med = lambda impl, q: statistics.median(one(k, impl, q, n) for n in rounds)
     pt, fx, mq = med("pytorch", "fixed"), med("maq", "fixed"), med("maq", "maq")
-    # MAQ overhead: the median over rounds of the median per-iteration ratio of each run (MAQ-ACT and ACT
-    # alternate in one process, so each ratio compares neighbouring iterations).
-    paired = statistics.median(r["paired_ratio"] for r in rows if key(r) == k and "paired_ratio" in r)
+    # MAQ overhead: the median of every round'"'"'s pair ratios pooled (MAQ-ACT and ACT alternate in one
+    # process, so each ratio compares neighbouring iterations, one in each order).
+    pairs = [p for r in rows if key(r) == k for p in r.get("pair_ratios", [])]
+    paired = statistics.median(pairs)
     # The router and mixture timed alone (forward, and backward in training) on the encoder memory, as a
     # share of ACT'"'"'s time: the part of the overhead the mixture itself costs.
     provider = statistics.median(r["provider_ms"] for r in rows if key(r) == k and "provider_ms" in r)
-    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {ratio(*per_round(k))} | {mq:.1f} | {100 * (paired - 1):+.1f}% | {100 * provider / fx:.1f}% |")
+    print(f"| {k[0]} | {k[1]} | {k[2]} | {pt:.1f} | {fx:.1f} | {ratio(*per_round(k))} | {mq:.1f} | {100 * (paired - 1):+.1f}% ({len(pairs)}) | {100 * provider / fx:.1f}% |")
 # Where a training step'"'"'s time goes: each phase'"'"'s median over rounds (ACT, the fixed query, on both sides).
 print()
 print("| config | training step phase | PyTorch ms | maq ACT ms | maq / PyTorch, per round: median (range) |")
