@@ -156,8 +156,10 @@ struct Avx2(__m256);
 
 impl Simd for Avx2 {
     const LANES: usize = 8;
-    // 12 of the 16 registers accumulate, 4 hold the weight; `lhs` is read as the multiply-adds' memory operand.
-    const MAX_BLOCK_ROWS: usize = 3;
+    // 8 of the 16 registers accumulate, 4 hold the weight, 1 a row of `lhs`. With 3 rows (12 accumulators)
+    // that is 17: the compiler kept one accumulator on the stack, and its store and reload each step of the
+    // depth made this loop half as fast.
+    const MAX_BLOCK_ROWS: usize = 2;
     #[inline(always)]
     unsafe fn zero() -> Self {
         Self(_mm256_setzero_ps())
