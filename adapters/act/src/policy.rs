@@ -135,7 +135,7 @@ impl ActPolicy {
                 let action = self.normalizer.normalize(self.action_name(), &batch.input(&feature, device)?)?;
                 let b = action.dim(0)?;
                 let is_pad = match batch.tensors.get(ACTION_IS_PAD_KEY) {
-                    Some(p) if p.dims() == [b, k] => p.to_dtype(DType::U8)?,
+                    Some(p) if p.dims() == [b, k] => p.to_device(device)?.to_dtype(DType::U8)?,
                     Some(p) => return Err(Error::Input(format!("'action_is_pad' has shape {:?}, expected ({b}, {k})", p.dims()))),
                     None => Tensor::zeros((b, k), DType::U8, action.device())?,
                 };

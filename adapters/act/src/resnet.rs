@@ -14,12 +14,21 @@ use crate::pool::{pooled_size, MaxPool3x3S2};
 use crate::winograd::Winograd;
 
 /// torchvision's `FrozenBatchNorm2d`: `x · w/√(var + eps) + (b − mean · w/√(var + eps))` with all four
-/// tensors as buffers (never trained). The affine map is folded once at construction and applied over the
-/// channel (last) axis of channels-last maps: on the CPU as the epilogue of the convolution before it, with
-/// the ReLU (and residual add) that follows ([`Conv::forward_bn`], [`crate::channel_ops`]), tensor ops
-/// elsewhere.
+/// tensors as buffers (never trained). The affine map is folded from them and applied over the channel
+/// (last) axis of channels-last maps: on the CPU as the epilogue of the convolution before it, with the ReLU
+/// (and residual add) that follows ([`Conv::forward_bn`], [`crate::channel_ops`]), tensor ops elsewhere.
 #[derive(Debug, Clone)]
 struct FrozenBatchNorm2d {
+    /// weight, bias, running_mean, running_var, as the variable store holds them: fine-tuning from a
+    /// checkpoint writes its values into them after the model is built.
+    buffers: [Tensor; 4],
+    /// The fold, with the parameter epoch it was made at: refolded after any in-place write.
+    folded: Arc<Mutex<Option<(u64, FoldedBatchNorm)>>>,
+}
+
+/// A frozen batch norm's affine map.
+#[derive(Debug, Clone)]
+struct FoldedBatchNorm {
     scale: Tensor,
     shift: Tensor,
     /// The same map as host vectors, for the fused CPU ops (f32 only).
@@ -29,10 +38,23 @@ struct FrozenBatchNorm2d {
 impl FrozenBatchNorm2d {
     fn new(c: usize, vb: VarBuilder, frozen: &mut Vec<String>) -> Result<Self> {
         let get = |name: &str, init: f64| vb.get_with_hints(c, name, Init::Const(init));
-        let (w, b, mean, var) = (get("weight", 1.0)?, get("bias", 0.0)?, get("running_mean", 0.0)?, get("running_var", 1.0)?);
+        let buffers = [get("weight", 1.0)?, get("bias", 0.0)?, get("running_mean", 0.0)?, get("running_var", 1.0)?];
         for name in ["weight", "bias", "running_mean", "running_var"] {
             frozen.push(format!("{}.{name}", vb.prefix()));
         }
+        Ok(Self { buffers, folded: Arc::default() })
+    }
+
+    /// The affine map of the buffers' current values.
+    fn folded(&self) -> Result<FoldedBatchNorm> {
+        let epoch = maq::params::parameter_epoch();
+        let mut kept = self.folded.lock().expect("batch norm fold poisoned");
+        if let Some((at, fold)) = kept.as_ref() {
+            if *at == epoch {
+                return Ok(fold.clone());
+            }
+        }
+        let [w, b, mean, var] = &self.buffers;
         let scale = (w / (var + 1e-5)?.sqrt()?)?.detach();
         let shift = (b - (mean * &scale)?)?.detach();
         let cpu = if scale.device().is_cpu() && scale.dtype() == DType::F32 {
@@ -40,9 +62,13 @@ impl FrozenBatchNorm2d {
         } else {
             None
         };
-        Ok(Self { scale, shift, cpu })
+        let fold = FoldedBatchNorm { scale, shift, cpu };
+        *kept = Some((epoch, fold.clone()));
+        Ok(fold)
     }
+}
 
+impl FoldedBatchNorm {
     /// `relu?(bn(x))` with tensor ops.
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
         let y = x.broadcast_mul(&self.scale.to_dtype(x.dtype())?)?.broadcast_add(&self.shift.to_dtype(x.dtype())?)?;
@@ -141,7 +167,7 @@ impl Conv {
     }
 
     /// `relu?(bn(conv(x)))`: on the CPU one op, the batch norm the convolution's epilogue.
-    fn forward_bn(&self, x: &Tensor, bn: &FrozenBatchNorm2d, relu: bool, train: bool) -> Result<Tensor> {
+    fn forward_bn(&self, x: &Tensor, bn: &FoldedBatchNorm, relu: bool, train: bool) -> Result<Tensor> {
         match (self.cpu_op(x, train)?, &bn.cpu) {
             (Some(conv), Some(affine)) => {
                 x.contiguous()?.apply_op2(&self.weight.contiguous()?, ConvBatchNorm { conv, affine: affine.clone(), relu })
@@ -151,7 +177,7 @@ impl Conv {
     }
 
     /// `relu(bn(conv(x)) + skip)`: on the CPU one op.
-    fn forward_bn_add_relu(&self, x: &Tensor, bn: &FrozenBatchNorm2d, skip: &Tensor, train: bool) -> Result<Tensor> {
+    fn forward_bn_add_relu(&self, x: &Tensor, bn: &FoldedBatchNorm, skip: &Tensor, train: bool) -> Result<Tensor> {
         match (self.cpu_op(x, train)?, &bn.cpu) {
             (Some(conv), Some(affine)) => x.contiguous()?.apply_op3(
                 &self.weight.contiguous()?,
@@ -250,12 +276,12 @@ impl BasicBlock {
 
 impl BasicBlock {
     fn forward(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
-        let y = self.conv1.forward_bn(xs, &self.bn1, true, train)?;
+        let y = self.conv1.forward_bn(xs, &self.bn1.folded()?, true, train)?;
         let skip = match &self.downsample {
-            Some((c, bn)) => c.forward_bn(xs, bn, false, train)?,
+            Some((c, bn)) => c.forward_bn(xs, &bn.folded()?, false, train)?,
             None => xs.clone(),
         };
-        self.conv2.forward_bn_add_relu(&y, &self.bn2, &skip, train)
+        self.conv2.forward_bn_add_relu(&y, &self.bn2.folded()?, &skip, train)
     }
 }
 
@@ -317,7 +343,7 @@ impl ResNet18 {
 impl ResNet18 {
     /// The layer4 map of channels-last images; `train` for a training pass.
     pub fn forward(&self, xs: &Tensor, train: bool) -> Result<Tensor> {
-        let mut x = self.conv1.forward_bn(xs, &self.bn1, true, train)?;
+        let mut x = self.conv1.forward_bn(xs, &self.bn1.folded()?, true, train)?;
         x = max_pool_3x3_s2(&x)?;
         for layer in &self.layers {
             for block in layer {
@@ -354,9 +380,9 @@ mod tests {
             ("running_mean".to_string(), Tensor::randn(0f32, 0.3, c, &dev)?),
             ("running_var".to_string(), (Tensor::randn(0f32, 0.3, c, &dev)?.abs()? + 0.5)?),
         ]);
-        let fused = FrozenBatchNorm2d::new(c, VarBuilder::from_tensors(stats, DType::F32, &dev), &mut Vec::new())?;
+        let fused = FrozenBatchNorm2d::new(c, VarBuilder::from_tensors(stats, DType::F32, &dev), &mut Vec::new())?.folded()?;
         assert!(fused.cpu.is_some());
-        let plain = FrozenBatchNorm2d { cpu: None, ..fused.clone() };
+        let plain = FoldedBatchNorm { cpu: None, ..fused.clone() };
         let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
         // (kernel, stride, padding, input side): im2col at stride 2, pointwise, and 3×3 stride 1 on a map
         // large enough that a training pass takes Winograd; larger than one thread's share, so the parallel
@@ -509,6 +535,41 @@ mod tests {
         let g = grads.get(conv1).expect("the stem's f32 weight gets a gradient through the f16 pass");
         assert_eq!(g.dtype(), DType::F32);
         assert!(g.abs()?.sum_all()?.to_scalar::<f32>()? > 0.0);
+        Ok(())
+    }
+
+    /// Fine-tuning writes a checkpoint's batch-norm buffers into a model already built (`set_var`): the
+    /// passes after it use them, as a model built from those values does.
+    #[test]
+    fn batch_norm_follows_buffers_written_after_construction() -> Result<()> {
+        let dev = Device::Cpu;
+        let varmap = candle_nn::VarMap::new();
+        let mut frozen = Vec::new();
+        let net = ResNet18::new(VarBuilder::from_varmap(&varmap, DType::F32, &dev), &mut frozen)?;
+        let x = Tensor::randn(0f32, 1.0, (1, 40, 40, 3), &dev)?;
+        let before = net.forward(&x, false)?;
+        let mut values = std::collections::HashMap::new();
+        for (name, var) in varmap.data().lock().expect("varmap").iter() {
+            let noise = Tensor::randn(0f32, 0.1, var.dims(), &dev)?;
+            let value = match name.rsplit('.').next() {
+                _ if !frozen.contains(name) => var.as_tensor().copy()?,
+                Some("weight") => (noise + 1.0)?,
+                Some("running_var") => (noise.abs()? + 0.5)?,
+                _ => noise,
+            };
+            if frozen.contains(name) {
+                maq::params::set_var(var, &value).map_err(candle_core::Error::wrap)?;
+            }
+            values.insert(name.clone(), value);
+        }
+        let after = net.forward(&x, false)?;
+        let rebuilt = ResNet18::new(VarBuilder::from_tensors(values, DType::F32, &dev), &mut Vec::new())?.forward(&x, false)?;
+        let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
+        let scale = rebuilt.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(max_diff(&after, &rebuilt)? <= 1e-4 * scale, "a pass after the write used the batch norm from before it");
+        assert!(max_diff(&before, &after)? > 1e-2 * scale, "the new buffers changed nothing");
+        // Training passes too.
+        assert!(max_diff(&net.forward(&x, true)?, &rebuilt)? <= 1e-4 * scale);
         Ok(())
     }
 
