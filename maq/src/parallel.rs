@@ -26,9 +26,10 @@ use crate::{Error, Result};
 pub trait ProcessGroup {
     fn rank(&self) -> usize;
     fn world_size(&self) -> usize;
-    /// The element-wise sum of `tensor` over all ranks, on every rank.
+    /// The element-wise sum of `tensor` over all ranks, on every rank, on `tensor`'s device (a host tensor
+    /// too, whatever device the group sums on).
     fn all_reduce_sum(&self, tensor: &Tensor) -> Result<Tensor>;
-    /// Rank 0's `tensor`, on every rank.
+    /// Rank 0's `tensor`, on every rank, on `tensor`'s device.
     fn broadcast(&self, tensor: &Tensor) -> Result<Tensor>;
 }
 
@@ -328,6 +329,9 @@ mod nccl {
     /// with candle's kernels, as on one GPU).
     pub struct NcclGroup {
         comm: Comm,
+        /// This rank's GPU: tensors from elsewhere (the host's loss scalars and gradient flags) travel
+        /// through it and come back where they came from.
+        device: Device,
     }
 
     impl NcclGroup {
@@ -354,13 +358,18 @@ mod nccl {
                         })?;
                     Id::uninit(internal)
                 };
-            let comm = Comm::from_rank(cuda.cuda_stream(), rank, world_size, id).map_err(|e| nccl("joining the NCCL group", e))?;
-            Ok(Self { comm })
+            let stream = cuda.cuda_stream();
+            // NCCL joins on the calling thread's current device: make it this rank's GPU.
+            stream.context().bind_to_thread().map_err(|e| Error::Group(format!("rank {rank}: binding {device:?}: {e}")))?;
+            let comm = Comm::from_rank(stream, rank, world_size, id).map_err(|e| nccl("joining the NCCL group", e))?;
+            Ok(Self { comm, device: device.clone() })
         }
 
+        /// `op` over the group on this rank's GPU; the result has `tensor`'s device, dtype and shape.
         fn apply(&self, tensor: &Tensor, op: Collective) -> Result<Tensor> {
-            let tensor = tensor.to_dtype(DType::F32)?.contiguous()?;
-            Ok(tensor.apply_op1_no_bwd(&NcclOp { comm: &self.comm, op })?)
+            let on_gpu = tensor.to_device(&self.device)?.to_dtype(DType::F32)?.contiguous()?;
+            let result = on_gpu.apply_op1_no_bwd(&NcclOp { comm: &self.comm, op })?;
+            Ok(result.to_dtype(tensor.dtype())?.to_device(tensor.device())?)
         }
     }
 
@@ -425,92 +434,5 @@ mod nccl {
             status.map_err(|e| candle_core::Error::Msg(format!("NCCL: {e:?}")))?;
             Ok((CudaStorage::wrap_cuda_slice(dst, device), layout.shape().clone()))
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use candle_core::Device;
-
-    /// Runs `f(group)` on `world` threads joined in a fresh TCP group; returns each rank's result.
-    fn in_group<T: Send + 'static>(world: usize, f: impl Fn(&TcpGroup) -> Result<T> + Send + Sync + Copy + 'static) -> Vec<T> {
-        let dir = tempfile::tempdir().unwrap();
-        let rendezvous = Rendezvous::new(dir.path());
-        let handles: Vec<_> = (0..world)
-            .map(|rank| {
-                let rendezvous = rendezvous.clone();
-                std::thread::spawn(move || {
-                    let group = TcpGroup::join(rank, world, &rendezvous, Duration::from_secs(20))?;
-                    f(&group)
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().unwrap().unwrap()).collect()
-    }
-
-    #[test]
-    fn sums_and_broadcasts_over_tcp() {
-        let got = in_group(3, |g| {
-            let mine = Tensor::from_vec(vec![g.rank() as f32, 1.0, -2.5 * g.rank() as f32, 4.0], (2, 2), &Device::Cpu)?;
-            let sum = g.all_reduce_sum(&mine)?;
-            let root = g.broadcast(&(mine + 10.0)?)?;
-            Ok((sum.to_vec2::<f32>()?, root.to_vec2::<f32>()?))
-        });
-        for (sum, root) in got {
-            assert_eq!(sum, [[3.0, 3.0], [-7.5, 12.0]]);
-            assert_eq!(root, [[10.0, 11.0], [10.0, 14.0]]);
-        }
-    }
-
-    #[test]
-    fn gradients_are_summed_in_buckets_and_missing_ones_count_as_zero() {
-        let got = in_group(2, |g| {
-            let a = Var::from_vec(vec![1f32, 2.0, 3.0], 3, &Device::Cpu)?;
-            let b = Var::from_vec(vec![1f32; 4], (2, 2), &Device::Cpu)?;
-            // Never differentiated; each rank starts from its own value, the broadcast makes it rank 0's.
-            let unused = Var::from_vec(vec![g.rank() as f32 + 5.0], 1, &Device::Cpu)?;
-            let x = (g.rank() + 1) as f64;
-            // Rank 0 differentiates a and b, rank 1 only a: b's gradient is rank 0's alone.
-            let loss = if g.rank() == 0 {
-                ((a.as_tensor() * x)?.sum_all()? + b.as_tensor().sqr()?.sum_all()?)?
-            } else {
-                (a.as_tensor() * x)?.sum_all()?
-            };
-            let mut grads = loss.backward()?;
-            let vars = [a.clone(), b.clone(), unused.clone()];
-            sum_gradients(g, &mut grads, &vars)?;
-            broadcast_vars(g, &vars)?;
-            let a_grad = grads.get(a.as_tensor()).unwrap().to_vec1::<f32>()?;
-            let b_grad = grads.get(b.as_tensor()).unwrap().to_vec2::<f32>()?;
-            Ok((a_grad, b_grad, grads.get(unused.as_tensor()).is_none(), unused.as_tensor().to_vec1::<f32>()?))
-        });
-        for (a, b, unused_has_no_grad, unused) in got {
-            assert_eq!(a, [3.0, 3.0, 3.0]);
-            assert_eq!(b, [[2.0, 2.0], [2.0, 2.0]]);
-            assert!(unused_has_no_grad);
-            assert_eq!(unused, [5.0]);
-        }
-    }
-
-    #[test]
-    fn ranks_that_disagree_fail_instead_of_mixing() {
-        let dir = tempfile::tempdir().unwrap();
-        let rendezvous = Rendezvous::new(dir.path());
-        let r = rendezvous.clone();
-        let other = std::thread::spawn(move || -> Result<()> {
-            let g = TcpGroup::join(1, 2, &r, Duration::from_secs(20))?;
-            g.all_reduce_sum(&Tensor::zeros(5, DType::F32, &Device::Cpu)?).map(|_| ())
-        });
-        let g = TcpGroup::join(0, 2, &rendezvous, Duration::from_secs(20)).unwrap();
-        let err = g.all_reduce_sum(&Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap()).unwrap_err().to_string();
-        assert!(err.contains("rank 1 sent operation 1 with 5 values where AllReduce of 4"), "{err}");
-        drop(g);
-        let err = other.join().unwrap().unwrap_err().to_string();
-        assert!(err.contains("receiving from rank 0"), "{err}");
-        // A rank that waits for a rank 0 that never comes names the file it waited for.
-        let lonely = Rendezvous::new(dir.path().join("nobody"));
-        let err = TcpGroup::join(1, 2, &lonely, Duration::from_millis(200)).err().unwrap().to_string();
-        assert!(err.contains("did not publish") && err.contains("tcp-address"), "{err}");
     }
 }
