@@ -7,14 +7,18 @@
 #   scripts/gpu_check.sh run     # on the GPU machine (carry runs/gpu): writes $OUT (or runs/gpu/out):
 #                                # gpu_check.log, rows.jsonl (bench_act / finetune_bench lines), nvidia-smi.txt
 #
-# What `run` does, each step under its own timeout so one hang cannot eat the budget:
+# What `run` does, most important first, each step under its own timeout and all of them inside one deadline
+# (GPU_CHECK_SECONDS, default 540: the device tool stops a command at 600), so that one hang cannot eat the
+# budget and the log always ends with what was skipped:
 #   1. GPU-vs-CPU agreement: ACT and MAQ-ACT loss and every gradient on cuda vs the CPU path; bf16 ResNet18.
 #   2. ACT / MAQ-ACT at LeRobot's default geometry (480×640, width 512, chunk 100): chunk latency (batch 1)
 #      and a training step at batch 8, in f32 and with a bf16 ResNet18; the same machine's CPU beside it.
-#      Then step 1 and these again with cuDNN's convolutions, where the machine has cuDNN 9.
 #   3. The command on the GPU: scripted demos with a 64×80 camera → `maq train --device cuda --dtype bf16`
 #      (LeRobot's image config) → `maq eval --device cuda` → `maq serve --device cuda` and one request.
 #   4. OpenVLA-OFT: the tiny, mid and 7B LIBERO geometries, chunk inference and a LoRA step in bf16.
+#   5. The build with NCCL and cuDNN, where the machine has both (its PyTorch's wheels do): NCCL's sums and
+#      broadcasts in a group of one (two ranks where there are two GPUs), then steps 1 and 2 with cuDNN's
+#      convolutions.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bundle=runs/gpu/bundle.tar.xz
@@ -45,14 +49,31 @@ link_libraries() {
   export LIBRARY_PATH="$dir${LIBRARY_PATH:+:$LIBRARY_PATH}"
 }
 
-# cuDNN 9 from PyPI (a 475 MiB wheel), to link the cudnn builds against; they run only where the GPU machine
-# has cuDNN 9 of its own: its libraries (libcudnn_graph alone is 142 MiB) cannot be carried.
-link_cudnn() {
-  local lib="$CUDA_ROOT/../cudnn/lib"
-  if [ ! -e "$lib/libcudnn.so.9" ]; then
+# cuDNN 9 and NCCL 2 from PyPI (wheels of 475 and 200 MiB), to link the cudnn + nccl build against; it runs
+# only where the GPU machine has both of its own: their libraries (libcudnn_graph alone is 142 MiB) cannot
+# be carried.
+link_cudnn_nccl() {
+  local nvidia="$CUDA_ROOT/.."
+  if [ ! -e "$nvidia/cudnn/lib/libcudnn.so.9" ]; then
     .venv-cuda/bin/pip install -q --no-deps "nvidia-cudnn-cu13==9.29.*"
   fi
-  ln -sf "$(realpath "$lib/libcudnn.so.9")" "$CUDA_ROOT/link/libcudnn.so"
+  if [ ! -e "$nvidia/nccl/lib/libnccl.so.2" ]; then
+    .venv-cuda/bin/pip install -q --no-deps "nvidia-nccl-cu13==2.28.*"
+  fi
+  ln -sf "$(realpath "$nvidia/cudnn/lib/libcudnn.so.9")" "$CUDA_ROOT/link/libcudnn.so"
+  ln -sf "$(realpath "$nvidia/nccl/lib/libnccl.so.2")" "$CUDA_ROOT/link/libnccl.so"
+}
+
+# The folders that hold CUDA 13's libraries on this machine, colon-separated: a toolkit's, and PyPI's wheels
+# (`nvidia/<name>/lib`) in whatever Python environments are here; the GPU image's PyTorch keeps cuBLAS,
+# cuDNN and NCCL as wheels in its own virtual environment, which the python3 on the PATH names.
+library_dirs() {
+  local wheels=(/usr/local/lib/python3*/*-packages/nvidia /usr/lib/python3*/*-packages/nvidia /opt/*/.venv/lib/python3*/site-packages/nvidia)
+  local root
+  for root in $(python3 -c 'import nvidia; print(" ".join(nvidia.__path__))' 2> /dev/null) "${wheels[@]}"; do
+    ls -d "$root"/*/lib 2> /dev/null || true
+  done | cat <(ls -d /usr/local/cuda*/lib64 /usr/local/cuda*/targets/x86_64-linux/lib 2> /dev/null) - |
+    awk '!seen[$0]++' | tr '\n' ':'
 }
 
 # The executables a cargo command built (`--message-format=json` on its standard input), as `name path` lines.
@@ -84,16 +105,17 @@ build() {
   strip -o "$stage/finetune_bench" "$(exe finetune_bench)"
   strip -o "$stage/act_gradients" "$(exe gradients)"
   cp "$CUDA_ROOT/lib/libcudart.so.13" "$stage/" # 0.7 MB; cuBLAS (0.6 GB with cuBLASLt) and cuRAND must be there
-  # The bench and the agreement test again with cuDNN's convolutions (`--features cudnn`; the feature change
-  # rebuilds candle and everything above it).
-  link_cudnn
+  # The NCCL collectives' test, and the bench and the agreement test with cuDNN's convolutions: one build with
+  # both (`--features cudnn,nccl`; the feature change rebuilds candle and everything above it).
+  link_cudnn_nccl
   built=$({
-    cargo build --release "${packages[@]}" --features cudnn --example bench_act --message-format=json
-    cargo test --release --no-run "${packages[@]}" --features cudnn --test gradients --message-format=json
+    cargo build --release "${packages[@]}" --features cudnn,nccl --example bench_act --message-format=json
+    cargo test --release --no-run "${packages[@]}" --features cudnn,nccl --test gradients --test parallel --message-format=json
   } | executables)
   echo "$built"
   strip -o "$stage/bench_act_cudnn" "$(exe bench_act)"
   strip -o "$stage/act_gradients_cudnn" "$(exe gradients)"
+  strip -o "$stage/process_groups_nccl" "$(exe parallel)"
   mkdir -p runs/gpu
   tar -cJf "$bundle" -C "$stage" .
   rm -rf "$stage"
@@ -114,18 +136,21 @@ run() {
   local log="$out/gpu_check.log" rows="$out/rows.jsonl"
   : > "$rows"
   step() { echo "== $(date +%T) $*" | tee -a "$log"; }
-  # Runs a command under a timeout, its output to the log; a failure is logged, and the check goes on.
+  local deadline=$((SECONDS + ${GPU_CHECK_SECONDS:-540}))
+  # Runs a command under a timeout (cut to what is left before the deadline), its output to the log; a
+  # failure is logged, and the check goes on.
   check() {
-    local limit=$1
+    local limit=$1 left=$((deadline - SECONDS))
     shift
-    timeout "$limit" "$@" 2>&1 | tee -a "$log" || echo "FAILED ($?): $*" | tee -a "$log"
+    if [ "$left" -lt 20 ]; then
+      echo "SKIPPED (out of time): $*" | tee -a "$log"
+      return
+    fi
+    timeout "$((limit < left ? limit : left))" "$@" 2>&1 | tee -a "$log" || echo "FAILED ($?): $*" | tee -a "$log"
   }
   nvidia-smi > "$out/nvidia-smi.txt" 2>&1 || true
-  # CUDA 13's libraries where toolkits and PyPI wheels put them.
   local dirs
-  dirs=$(ls -d /usr/local/cuda*/lib64 /usr/local/cuda*/targets/x86_64-linux/lib /usr/local/lib/python3*/*-packages/nvidia/cu13/lib \
-    /usr/lib/python3*/*-packages/nvidia/cu13/lib /usr/local/lib/python3*/*-packages/nvidia/cudnn/lib \
-    /usr/lib/python3*/*-packages/nvidia/cudnn/lib 2> /dev/null | tr '\n' ':' || true)
+  dirs=$(library_dirs)
   export LD_LIBRARY_PATH="$bin:${dirs}${LD_LIBRARY_PATH:-}"
   if ldd "$bin/maq" | grep -q "not found"; then
     step "the cuda binaries cannot load here (built for CUDA 13.0; the driver must support CUDA 13):"
@@ -146,19 +171,6 @@ run() {
   done
   RAYON_NUM_THREADS=$(nproc) check 120 "$bin/bench_act" default infer both 5 1 cpu f32
 
-  step "2b. the same with cuDNN's convolutions (where this machine has cuDNN 9)"
-  if ldd "$bin/bench_act_cudnn" | grep -q "not found"; then
-    ldd "$bin/bench_act_cudnn" | grep "not found" | tee -a "$log"
-    step "skipped: no cuDNN 9 here"
-  else
-    check 180 "$bin/act_gradients_cudnn" the_gpu_path_matches_the_cpu_path --nocapture --test-threads 1
-    for dtype in f32 bf16; do
-      check 120 "$bin/bench_act_cudnn" default infer both 20 1 cuda "$dtype"
-      check 180 "$bin/bench_act_cudnn" default train both 10 8 cuda "$dtype"
-    done
-  fi
-  grep -h '^{' "$log" >> "$rows" || true
-
   step "3. maq train / eval / serve on the GPU"
   local work
   work=$(mktemp -d)
@@ -166,22 +178,39 @@ run() {
   check 240 "$bin/maq" train --backbone act --config configs/act_aloha_images.json --dataset "$work/demos.mcap" \
     --steps 300 --batch-size 8 --checkpoint-every 300 --device cuda --dtype bf16 --out "$work/act"
   check 180 "$bin/maq" eval --checkpoint "$work/act" --episodes 4 --device cuda --dtype bf16 --out "$work/eval"
-  "$bin/maq" serve --checkpoint "$work/act" --port 8731 --device cuda >> "$log" 2>&1 &
-  local server=$!
-  sleep 15
-  if command -v python3 > /dev/null; then
-    check 60 python3 scripts/serve_smoke.py 8731 state=8 environment_state=8 images.top=64x80x3
+  if [ ! -d "$work/act/checkpoints" ] || [ $((deadline - SECONDS)) -lt 60 ]; then
+    echo "SKIPPED (no checkpoint, or out of time): maq serve" | tee -a "$log"
   else
-    step "no python3 here: serve started, request not sent"
+    "$bin/maq" serve --checkpoint "$work/act" --port 8731 --device cuda >> "$log" 2>&1 &
+    local server=$!
+    sleep 15
+    if command -v python3 > /dev/null; then
+      check 60 python3 scripts/serve_smoke.py 8731 state=8 environment_state=8 images.top=64x80x3
+    else
+      step "no python3 here: serve started, request not sent"
+    fi
+    kill "$server" 2> /dev/null || true
+    wait "$server" 2> /dev/null || true
   fi
-  kill "$server" 2> /dev/null || true
-  wait "$server" 2> /dev/null || true
 
   step "4. OpenVLA-OFT: tiny, mid and the 7B LIBERO geometry, bf16"
   for preset in tiny mid libero; do
     check 150 "$bin/finetune_bench" --device cuda --dtype bf16 --preset "$preset" --batch 1 --steps 3
   done
-  grep -h '^{' "$log" | grep -v -F -x -f "$rows" >> "$rows" || true
+
+  step "5. NCCL, and steps 1 and 2 with cuDNN's convolutions (where this machine has NCCL 2 and cuDNN 9)"
+  if ldd "$bin/process_groups_nccl" "$bin/bench_act_cudnn" | grep -q "not found"; then
+    ldd "$bin/process_groups_nccl" "$bin/bench_act_cudnn" | grep "not found" | sort -u | tee -a "$log"
+    step "skipped: no NCCL 2 or cuDNN 9 here"
+  else
+    check 90 "$bin/process_groups_nccl" --nocapture --test-threads 1
+    check 180 "$bin/act_gradients_cudnn" the_gpu_path_matches_the_cpu_path --nocapture --test-threads 1
+    for dtype in f32 bf16; do
+      check 120 "$bin/bench_act_cudnn" default infer both 20 1 cuda "$dtype"
+      check 180 "$bin/bench_act_cudnn" default train both 10 8 cuda "$dtype"
+    done
+  fi
+  grep -h '^{' "$log" > "$rows" || true
   step "done"
 }
 
