@@ -132,7 +132,9 @@ run() {
   mkdir -p "$out"
   local bin
   bin=$(mktemp -d)
-  tar -xJf "$bundle" -C "$bin"
+  # tar needs the xz program for the bundle; Python's lzma unpacks it where that is missing.
+  tar -xJf "$bundle" -C "$bin" 2> /dev/null ||
+    python3 -c 'import sys, tarfile; tarfile.open(sys.argv[1]).extractall(sys.argv[2], filter="data")' "$bundle" "$bin"
   local log="$out/gpu_check.log" rows="$out/rows.jsonl"
   : > "$rows"
   step() { echo "== $(date +%T) $*" | tee -a "$log"; }
