@@ -16,9 +16,9 @@ use crate::Result;
 static PARAMETER_EPOCH: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// The parameter epoch: a count of in-place parameter updates in this process, so that values derived
-/// from a `Var`'s contents (e.g. a convolution kernel in Winograd form) can be cached and known to be
-/// stale: a `Var` keeps its identity when updated in place, and candle keeps no version of it. A value
-/// cached from a `Var` at epoch `e` is valid while this still returns `e`. So every in-place update of
+/// from a `Var`'s contents (e.g. a convolution kernel in Winograd form) can be cached ([`EpochCache`]) and
+/// known to be stale: a `Var` keeps its identity when updated in place, and candle keeps no version of it.
+/// A value cached from a `Var` at epoch `e` is valid while this still returns `e`. So every in-place update of
 /// parameter values goes through one API that bumps it: [`set_var`] (and [`crate::train::AdamW::step`],
 /// which updates in place and calls [`parameters_changing`]). Code that writes a `Var` by any other path
 /// (`Var::set`, an in-place op) must call [`parameters_changing`] first.
@@ -29,6 +29,53 @@ pub fn parameter_epoch() -> u64 {
 /// Marks every parameter-derived cache stale; call before parameters are updated in place.
 pub fn parameters_changing() {
     PARAMETER_EPOCH.fetch_add(1, std::sync::atomic::Ordering::AcqRel);
+}
+
+/// Values derived from parameters (a kernel in Winograd form, a folded batch norm or attention), one per
+/// key (a dtype, a tile size, `()`), kept while the [`parameter_epoch`] they were made at is current. Clones
+/// share the values, as clones of a model share its parameters.
+#[derive(Debug)]
+pub struct EpochCache<K, V> {
+    kept: Arc<Mutex<EpochValues<K, V>>>,
+}
+
+/// The values of an [`EpochCache`], by key, and the epoch they were made at.
+#[derive(Debug)]
+struct EpochValues<K, V> {
+    epoch: u64,
+    values: Vec<(K, V)>,
+}
+
+impl<K, V> Clone for EpochCache<K, V> {
+    fn clone(&self) -> Self {
+        Self { kept: self.kept.clone() }
+    }
+}
+
+impl<K, V> Default for EpochCache<K, V> {
+    fn default() -> Self {
+        Self { kept: Arc::new(Mutex::new(EpochValues { epoch: 0, values: Vec::new() })) }
+    }
+}
+
+impl<K: PartialEq, V: Clone> EpochCache<K, V> {
+    /// The value for `key` made at the current epoch, made by `make` if there is none. The epoch is read
+    /// before `make` runs, so a value made while parameters change is kept under the older epoch, and so
+    /// remade at its next use.
+    pub fn get_or_insert_with<E>(&self, key: K, make: impl FnOnce() -> std::result::Result<V, E>) -> std::result::Result<V, E> {
+        let epoch = parameter_epoch();
+        let mut kept = self.kept.lock().expect("parameter-derived cache poisoned");
+        if kept.epoch != epoch {
+            kept.epoch = epoch;
+            kept.values.clear();
+        }
+        if let Some((_, value)) = kept.values.iter().find(|(k, _)| *k == key) {
+            return Ok(value.clone());
+        }
+        let value = make()?;
+        kept.values.push((key, value.clone()));
+        Ok(value)
+    }
 }
 
 /// Writes `value` into `var` in place, marking parameter-derived caches stale: the way to change a
@@ -403,6 +450,34 @@ impl SimpleBackend for SeededInit {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn epoch_cache_keeps_a_value_per_key_until_parameters_change() {
+        let made = std::cell::Cell::new(0);
+        let make = |key: u32| {
+            made.set(made.get() + 1);
+            Ok::<_, std::convert::Infallible>((key, made.get()))
+        };
+        // Other tests bump the epoch from their threads; retry until one round ran within one epoch.
+        let kept_round = (0..1000).find_map(|_| {
+            let cache = EpochCache::default();
+            let shared = cache.clone();
+            made.set(0);
+            let epoch = parameter_epoch();
+            let first = cache.get_or_insert_with(1, || make(1)).unwrap();
+            let again = shared.get_or_insert_with(1, || make(1)).unwrap();
+            let other = cache.get_or_insert_with(2, || make(2)).unwrap();
+            (parameter_epoch() == epoch).then_some((cache, first, again, other))
+        });
+        let (cache, first, again, other) = kept_round.expect("the parameter epoch changed in every round");
+        assert_eq!(first, again, "a clone shares the value made for the key");
+        assert_eq!((first, other), ((1, 1), (2, 2)), "each key is made once, from its own key");
+        parameters_changing();
+        assert_eq!(cache.get_or_insert_with(1, || make(1)).unwrap(), (1, 3), "a new epoch remakes the value");
+        let failing = EpochCache::<u32, u32>::default();
+        assert_eq!(failing.get_or_insert_with(1, || Err("no value")), Err("no value"), "make's error is passed on");
+        assert_eq!(failing.get_or_insert_with(1, || Ok::<_, &str>(7)), Ok(7), "and nothing was kept for the key");
+    }
 
     #[test]
     fn recorder_counts_without_allocating() -> Result<()> {

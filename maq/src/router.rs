@@ -5,13 +5,12 @@
 //! - [`TokenPreservingRouter`] (CLIP-RT+): flatten the few context tokens → linear (or MLP) → N.
 //! - [`MeanPoolingRouter`] (OpenVLA-OFT): mean within configured pools of groups, concat → linear → N.
 
-use std::sync::Mutex;
-
 use candle_core::{DType, Module, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{linear, FixedQueryAttention, LayerNorm, Linear, MultiheadAttention};
+use crate::params::EpochCache;
 use crate::query::QueryContext;
 use crate::{Error, Result};
 
@@ -146,14 +145,14 @@ pub struct LatentPoolingRouter {
     head: LogitHead,
     num_latents: usize,
     proj_dim: usize,
-    /// The router's inference pass folded from the parameters, with the parameter epoch and dtype it was
-    /// made at. For fixed parameters all but the context's norm, the cross-attention's scores and pooling,
+    /// The router's inference pass folded from the parameters, by dtype, kept while no parameter has changed
+    /// in place. For fixed parameters all but the context's norm, the cross-attention's scores and pooling,
     /// and the logit head is constant (the latents and their self-attention, the queries, the value, output
     /// and `proj` maps), so an inference pass makes three products with the context, then the head. At
     /// ACT's small geometry that took the query provider from 0.17 to 0.12 ms (medians of six runs of
     /// `bench_act small infer both 300 1` alternated with keeping only the attended latents, which had
     /// saved 0.06 ms). Training passes compute it all (they need the gradient).
-    inference_fold: Mutex<Option<(u64, DType, FixedQueryAttention)>>,
+    inference_fold: EpochCache<DType, FixedQueryAttention>,
 }
 
 impl LatentPoolingRouter {
@@ -183,7 +182,7 @@ impl LatentPoolingRouter {
             head: LogitHead::new(num_latents * proj_dim, Some(hidden_dim), n, vb.pp("head"))?,
             num_latents,
             proj_dim,
-            inference_fold: Mutex::new(None),
+            inference_fold: EpochCache::default(),
         })
     }
 
@@ -196,21 +195,14 @@ impl LatentPoolingRouter {
     }
 
     /// The cross-attention and `proj` for an inference pass, `xn ↦ proj(R' + CrossAttn(LN(R'), xn, xn))`
-    /// folded: kept while no parameter has changed in place ([`crate::params::parameter_epoch`]).
+    /// folded: kept while no parameter has changed in place.
     fn inference_fold(&self, dtype: DType) -> Result<FixedQueryAttention> {
-        let epoch = crate::params::parameter_epoch();
-        let mut kept = self.inference_fold.lock().expect("latent router cache poisoned");
-        if let Some((at, kept_dtype, fold)) = kept.as_ref() {
-            if (*at, *kept_dtype) == (epoch, dtype) {
-                return Ok(fold.clone());
-            }
-        }
-        let r = self.attend_latents(dtype)?.squeeze(0)?; // (L, D)
-        let q = self.query_norm.forward(&r)?;
-        // proj(R' + a) = proj(a) + R' W_pᵀ: the residual's image is one more constant.
-        let fold = self.cross_attn.fold_fixed_queries(&q, Some(&self.proj))?.offset(&r.matmul(&self.proj.weight().t()?)?)?;
-        *kept = Some((epoch, dtype, fold.clone()));
-        Ok(fold)
+        self.inference_fold.get_or_insert_with(dtype, || -> Result<_> {
+            let r = self.attend_latents(dtype)?.squeeze(0)?; // (L, D)
+            let q = self.query_norm.forward(&r)?;
+            // proj(R' + a) = proj(a) + R' W_pᵀ: the residual's image is one more constant.
+            Ok(self.cross_attn.fold_fixed_queries(&q, Some(&self.proj))?.offset(&r.matmul(&self.proj.weight().t()?)?)?)
+        })
     }
 }
 

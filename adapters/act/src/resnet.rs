@@ -3,10 +3,11 @@
 //! no `fc`), as ACT uses it. Written here because candle-transformers' ResNet pools globally and its stem
 //! max-pool has no backward.
 
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 use candle_core::{DType, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
+use maq::params::EpochCache;
 
 use crate::channel_ops::{ChannelAffine, ConvBatchNorm, ConvBatchNormAddRelu};
 use crate::im2col::{Conv2dNhwc, ConvAlgorithm, Im2Col};
@@ -22,8 +23,8 @@ struct FrozenBatchNorm2d {
     /// weight, bias, running_mean, running_var, as the variable store holds them: fine-tuning from a
     /// checkpoint writes its values into them after the model is built.
     buffers: [Tensor; 4],
-    /// The fold, with the parameter epoch it was made at: refolded after any in-place write.
-    folded: Arc<Mutex<Option<(u64, FoldedBatchNorm)>>>,
+    /// The fold, remade after any in-place write.
+    folded: EpochCache<(), FoldedBatchNorm>,
 }
 
 /// A frozen batch norm's affine map.
@@ -42,29 +43,22 @@ impl FrozenBatchNorm2d {
         for name in ["weight", "bias", "running_mean", "running_var"] {
             frozen.push(format!("{}.{name}", vb.prefix()));
         }
-        Ok(Self { buffers, folded: Arc::default() })
+        Ok(Self { buffers, folded: EpochCache::default() })
     }
 
     /// The affine map of the buffers' current values.
     fn folded(&self) -> Result<FoldedBatchNorm> {
-        let epoch = maq::params::parameter_epoch();
-        let mut kept = self.folded.lock().expect("batch norm fold poisoned");
-        if let Some((at, fold)) = kept.as_ref() {
-            if *at == epoch {
-                return Ok(fold.clone());
-            }
-        }
-        let [w, b, mean, var] = &self.buffers;
-        let scale = (w / (var + 1e-5)?.sqrt()?)?.detach();
-        let shift = (b - (mean * &scale)?)?.detach();
-        let cpu = if scale.device().is_cpu() && scale.dtype() == DType::F32 {
-            Some(ChannelAffine { scale: Arc::new(scale.to_vec1()?), shift: Arc::new(shift.to_vec1()?) })
-        } else {
-            None
-        };
-        let fold = FoldedBatchNorm { scale, shift, cpu };
-        *kept = Some((epoch, fold.clone()));
-        Ok(fold)
+        self.folded.get_or_insert_with((), || {
+            let [w, b, mean, var] = &self.buffers;
+            let scale = (w / (var + 1e-5)?.sqrt()?)?.detach();
+            let shift = (b - (mean * &scale)?)?.detach();
+            let cpu = if scale.device().is_cpu() && scale.dtype() == DType::F32 {
+                Some(ChannelAffine { scale: Arc::new(scale.to_vec1()?), shift: Arc::new(shift.to_vec1()?) })
+            } else {
+                None
+            };
+            Ok(FoldedBatchNorm { scale, shift, cpu })
+        })
     }
 }
 
@@ -136,17 +130,10 @@ struct Conv {
     k: usize,
     stride: usize,
     padding: usize,
-    /// The weight in Winograd form for inference passes, per tile size, with the parameter epoch it was made
-    /// at (valid while no optimizer step has run since): transforming the kernels costs as much as the
-    /// convolution of a small map. Training passes transform the weight they are given each time.
-    winograd_weights: Arc<Mutex<Vec<WinogradWeight>>>,
-}
-
-#[derive(Debug)]
-struct WinogradWeight {
-    tile: usize,
-    epoch: u64,
-    values: Arc<Vec<f32>>,
+    /// The weight in Winograd form for inference passes, by tile size, kept while no parameter has changed
+    /// in place: transforming the kernels costs as much as the convolution of a small map. Training passes
+    /// transform the weight they are given each time.
+    winograd_weights: EpochCache<usize, Arc<Vec<f32>>>,
 }
 
 impl Conv {
@@ -154,7 +141,7 @@ impl Conv {
         // torchvision: kaiming_normal_(mode="fan_out", nonlinearity="relu").
         let std = (2.0 / (cout * k * k) as f64).sqrt();
         let weight = vb.get_with_hints((cout, cin, k, k), "weight", Init::Randn { mean: 0.0, stdev: std })?;
-        Ok(Self { weight, k, stride, padding, winograd_weights: Arc::default() })
+        Ok(Self { weight, k, stride, padding, winograd_weights: EpochCache::default() })
     }
 
     /// The convolution of a channels-last map; `train` for a training pass (whose weight may have changed
@@ -214,16 +201,10 @@ impl Conv {
     }
 
     fn winograd_weight(&self, winograd: &'static Winograd, weight: &Tensor) -> Result<Arc<Vec<f32>>> {
-        let epoch = maq::params::parameter_epoch();
-        let mut cache = self.winograd_weights.lock().expect("winograd weight cache poisoned");
-        cache.retain(|c| c.epoch == epoch);
-        if let Some(c) = cache.iter().find(|c| c.tile == winograd.tile()) {
-            return Ok(c.values.clone());
-        }
-        let (cout, cin, _, _) = weight.dims4()?;
-        let values = Arc::new(winograd.transform_weight(&weight.flatten_all()?.to_vec1::<f32>()?, cout, cin, false));
-        cache.push(WinogradWeight { tile: winograd.tile(), epoch, values: values.clone() });
-        Ok(values)
+        self.winograd_weights.get_or_insert_with(winograd.tile(), || {
+            let (cout, cin, _, _) = weight.dims4()?;
+            Ok(Arc::new(winograd.transform_weight(&weight.flatten_all()?.to_vec1::<f32>()?, cout, cin, false)))
+        })
     }
 }
 
@@ -454,7 +435,7 @@ mod tests {
         for (k, stride, padding, h, w) in [(7, 2, 3, 17, 22), (3, 1, 1, 9, 8), (3, 2, 1, 9, 10), (1, 2, 0, 9, 7), (1, 1, 0, 4, 4)] {
             let x = Var::randn(0f32, 1.0, (2, 5, h, w), &dev)?;
             let weight = Var::randn(0f32, 0.3, (6, 5, k, k), &dev)?;
-            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding, winograd_weights: Arc::default() };
+            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding, winograd_weights: EpochCache::default() };
             let ours = nchw(&conv.forward(&nhwc(x.as_tensor())?, true)?)?;
             let cfg = candle_nn::Conv2dConfig { padding, stride, dilation: 1, groups: 1, cudnn_fwd_algo: None };
             let reference = candle_nn::Conv2d::new(weight.as_tensor().clone(), None, cfg).forward(x.as_tensor())?;
@@ -496,7 +477,7 @@ mod tests {
             let case = format!("k{k} s{stride} p{padding} {h}×{w}");
             let x = Var::randn(0f32, 1.0, (2, h, w, 5), &dev)?;
             let weight = Var::randn(0f32, 0.3, (6, 5, k, k), &dev)?;
-            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding, winograd_weights: Arc::default() };
+            let conv = Conv { weight: weight.as_tensor().clone(), k, stride, padding, winograd_weights: EpochCache::default() };
             let cpu_op = conv.forward(x.as_tensor(), true)?;
             let device_path = nhwc(&conv2d_channels_first(&nchw(x.as_tensor())?, weight.as_tensor(), stride, padding)?)?;
             assert_eq!(cpu_op.dims(), device_path.dims(), "{case}");
@@ -580,7 +561,7 @@ mod tests {
         let dev = Device::Cpu;
         for (h, w) in [(12, 12), (40, 40)] {
             let weight = Var::randn(0f32, 0.3, (6, 5, 3, 3), &dev)?;
-            let conv = Conv { weight: weight.as_tensor().clone(), k: 3, stride: 1, padding: 1, winograd_weights: Arc::default() };
+            let conv = Conv { weight: weight.as_tensor().clone(), k: 3, stride: 1, padding: 1, winograd_weights: EpochCache::default() };
             let geometry = Im2Col { k: 3, stride: 1, padding: 1 };
             assert!(matches!(ConvAlgorithm::choose(geometry, (5, 6), (1, h, w), false), ConvAlgorithm::Winograd(_)), "{h}×{w}");
             let x = Tensor::randn(0f32, 1.0, (1, h, w, 5), &dev)?;
