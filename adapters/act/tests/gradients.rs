@@ -97,31 +97,52 @@ fn every_trainable_variable_gets_a_gradient() -> Result<()> {
     for maq in [false, true] {
         let varmap = VarMap::new();
         let act = ActModel::new(&tiny_config(maq), seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu))?;
-        let frozen: std::collections::HashSet<&String> = act.frozen_tensors().iter().collect();
-        assert_eq!(frozen.len(), 4 * 20, "ResNet18 has 20 frozen batch norms");
-        let vars = varmap.data().lock().unwrap().clone();
+        assert_eq!(act.frozen_tensors().len(), 4 * 20, "ResNet18 has 20 frozen batch norms");
+        assert!(varmap.data().lock().unwrap().contains_key("decoder_pos_embed.weight") != maq);
+        assert!(varmap.data().lock().unwrap().contains_key("maq.queries") == maq);
+        every_trainable_variable_trains(&act, &varmap, &data(2)?, &format!("maq={maq}"))?;
+    }
+    Ok(())
+}
+
+/// The GPU path's ResNet18 (candle's convolutions with the size fix, the tensor-op max-pool and batch norm,
+/// half-precision activations over f32 master weights: none of the CPU custom ops) run on the CPU, where CI
+/// sees it: its loss stays near the f32 path's, and every trainable variable still gets an f32 gradient. In
+/// f16, which takes the same code as bf16 (`--dtype bf16` on a GPU): candle's CPU has no bf16 matmul.
+#[test]
+fn the_half_precision_backbone_path_trains_on_the_cpu() -> Result<()> {
+    for maq in [false, true] {
+        let varmap = VarMap::new();
+        let mut act = ActModel::new(&tiny_config(maq), seeded_var_builder(&varmap, 0, DType::F32, &Device::Cpu))?;
         let d = data(2)?;
-        // At initialization the decoder input is zero and every bias is zero, so the first decoder layer's
-        // self-attention values are exactly zero and its out_proj weight gets no gradient (as in LeRobot).
-        // One optimizer step moves the biases; from then on every variable must receive a gradient.
-        let trainable: Vec<_> = vars.iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
-        let mut opt =
-            AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-3, weight_decay: 0.0, vars: trainable }], AdamWConfig::default())?;
-        opt.step(&loss(&act, &d, 0)?.backward()?, 1.0)?;
-        let grads = loss(&act, &d, 1)?.backward()?;
-        let mut trained = 0;
-        for (name, var) in &vars {
-            if frozen.contains(name) {
-                continue;
-            }
-            trained += 1;
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("maq={maq}: {name} gets no gradient"));
-            let norm = g.abs()?.sum_all()?.to_scalar::<f32>()?;
-            assert!(norm > 0.0, "maq={maq}: {name} has a zero gradient");
-        }
-        assert!(vars.contains_key("decoder_pos_embed.weight") != maq);
-        assert!(vars.contains_key("maq.queries") == maq);
-        assert!(trained > 60, "only {trained} trainable variables");
+        let f32_loss = loss(&act, &d, 1)?.to_scalar::<f32>()?;
+        act.set_backbone_dtype(DType::F16);
+        let f16_loss = loss(&act, &d, 1)?.to_scalar::<f32>()?;
+        assert!((f32_loss - f16_loss).abs() <= 0.01 * f32_loss.abs(), "maq={maq}: loss {f32_loss} in f32, {f16_loss} in f16");
+        every_trainable_variable_trains(&act, &varmap, &d, &format!("maq={maq}, f16 backbone"))?;
+    }
+    Ok(())
+}
+
+/// After one AdamW step on `d`, every variable of `varmap` but the frozen batch norms gets a non-zero f32
+/// gradient.
+fn every_trainable_variable_trains(act: &ActModel, varmap: &VarMap, d: &Data, case: &str) -> Result<()> {
+    let frozen: std::collections::HashSet<&String> = act.frozen_tensors().iter().collect();
+    let vars = varmap.data().lock().unwrap().clone();
+    // At initialization the decoder input is zero and every bias is zero, so the first decoder layer's
+    // self-attention values are exactly zero and its out_proj weight gets no gradient (as in LeRobot).
+    // One optimizer step moves the biases; from then on every variable must receive a gradient.
+    let trainable: Vec<_> = vars.iter().filter(|(k, _)| !frozen.contains(*k)).map(|(k, v)| (k.clone(), v.clone())).collect();
+    assert!(trainable.len() > 60, "{case}: only {} trainable variables", trainable.len());
+    let mut opt =
+        AdamW::new(vec![ParamGroup { name: "all".into(), lr: 1e-3, weight_decay: 0.0, vars: trainable.clone() }], AdamWConfig::default())?;
+    opt.step(&loss(act, d, 0)?.backward()?, 1.0)?;
+    let grads = loss(act, d, 1)?.backward()?;
+    for (name, var) in &trainable {
+        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{case}: {name} gets no gradient"));
+        assert_eq!(g.dtype(), DType::F32, "{case}: {name}'s gradient");
+        let norm = g.abs()?.sum_all()?.to_scalar::<f32>()?;
+        assert!(norm > 0.0, "{case}: {name} has a zero gradient");
     }
     Ok(())
 }
@@ -201,11 +222,7 @@ fn the_gpu_path_matches_the_cpu_path() -> Result<()> {
         let l_bf16 = loss(&on_gpu, &d_gpu, 1)?;
         let c = l_bf16.to_device(&Device::Cpu)?.to_scalar::<f32>()?;
         assert!((a - c).abs() <= 0.05 * a.abs(), "maq={maq}: loss {a} in f32, {c} with a bf16 ResNet18");
-        let g_bf16 = l_bf16.backward()?;
-        let conv1 = &gpu_data["backbone.conv1.weight"];
-        let g = g_bf16.get(conv1).expect("the stem's f32 weight gets a gradient through the bf16 backbone");
-        assert_eq!(g.dtype(), DType::F32);
-        assert!(g.abs()?.sum_all()?.to_device(&Device::Cpu)?.to_scalar::<f32>()? > 0.0, "maq={maq}: zero stem gradient in bf16");
+        every_trainable_variable_trains(&on_gpu, &gpu_vars, &d_gpu, &format!("maq={maq}, bf16 backbone on the GPU"))?;
     }
     Ok(())
 }
