@@ -348,6 +348,11 @@ mod tests {
         x.permute((0, 3, 1, 2))?.contiguous()
     }
 
+    /// The largest absolute difference of two tensors.
+    fn max_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+        (a - b)?.abs()?.max_all()?.to_scalar::<f32>()
+    }
+
     /// The convolutions with their batch norm as the epilogue equal the convolution followed by tensor-op
     /// batch norm, forward and backward (input, weight and skip gradients), for im2col, pointwise and
     /// Winograd convolutions.
@@ -364,7 +369,6 @@ mod tests {
         let fused = FrozenBatchNorm2d::new(c, VarBuilder::from_tensors(stats, DType::F32, &dev), &mut Vec::new())?.folded()?;
         assert!(fused.cpu.is_some());
         let plain = FoldedBatchNorm { cpu: None, ..fused.clone() };
-        let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
         // (kernel, stride, padding, input side): im2col at stride 2, pointwise, and 3×3 stride 1 on a map
         // large enough that a training pass takes Winograd; larger than one thread's share, so the parallel
         // split runs too.
@@ -481,7 +485,6 @@ mod tests {
             let cpu_op = conv.forward(x.as_tensor(), true)?;
             let device_path = nhwc(&conv2d_channels_first(&nchw(x.as_tensor())?, weight.as_tensor(), stride, padding)?)?;
             assert_eq!(cpu_op.dims(), device_path.dims(), "{case}");
-            let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
             assert!(max_diff(&cpu_op, &device_path)? < 1e-4, "{case}: forward");
             let target = Tensor::randn(0f32, 1.0, cpu_op.dims(), &dev)?;
             let a = (&cpu_op * &target)?.sum_all()?.backward()?;
@@ -545,7 +548,6 @@ mod tests {
         }
         let after = net.forward(&x, false)?;
         let rebuilt = ResNet18::new(VarBuilder::from_tensors(values, DType::F32, &dev), &mut Vec::new())?.forward(&x, false)?;
-        let max_diff = |a: &Tensor, b: &Tensor| -> Result<f32> { (a - b)?.abs()?.max_all()?.to_scalar::<f32>() };
         let scale = rebuilt.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(max_diff(&after, &rebuilt)? <= 1e-4 * scale, "a pass after the write used the batch norm from before it");
         assert!(max_diff(&before, &after)? > 1e-2 * scale, "the new buffers changed nothing");
