@@ -36,7 +36,7 @@ pub struct QueryArgs {
     #[arg(long, value_enum)]
     pub queries: Option<QueriesArg>,
     /// Number of mixed queries N, with --queries maq [default: the backbone's (the paper's value)]
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     pub num_queries: Option<usize>,
     /// Router of the mixture, with --queries maq [default: the paper's choice for the backbone]
     #[arg(long, value_enum)]

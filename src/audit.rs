@@ -7,7 +7,7 @@ use anyhow::bail;
 use clap::Args;
 use maq::{Audit, FinetuneMemory, ModelRequest};
 
-use crate::args::QueryArgs;
+use crate::args::{at_least_one, QueryArgs};
 use crate::Invocation;
 
 #[derive(Args)]
@@ -32,7 +32,7 @@ pub struct AuditArgs {
     #[arg(long)]
     memory: bool,
     /// LoRA rank for --memory
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = 32, value_parser = at_least_one)]
     lora_rank: usize,
 }
 

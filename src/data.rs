@@ -67,7 +67,7 @@ enum DataCommand {
         #[arg(long, default_value = "builtin:all")]
         env: String,
         /// Successful episodes per task
-        #[arg(long, default_value_t = 50)]
+        #[arg(long, default_value_t = 50, value_parser = crate::args::at_least_one)]
         episodes: usize,
         /// Output MCAP file
         #[arg(long)]
@@ -148,9 +148,6 @@ pub fn parse_image_size(text: &str) -> Result<ImageSize, String> {
 /// `overwrite`; returns the dataset.
 pub fn generate(cfg: &DemoConfig, out: &Path, overwrite: bool) -> anyhow::Result<Arc<InMemoryDataset>> {
     crate::args::check_output_file(out, "mcap", overwrite)?;
-    if cfg.episodes_per_task == 0 {
-        bail!("--episodes must be at least 1");
-    }
     let bar = crate::progress::Progress::new("demos", (cfg.tasks.len() * cfg.episodes_per_task) as u64, 0, "episodes");
     let (dataset, summary) = generate_demos(cfg, &mut || bar.inc(1))?;
     maq_data::write_mcap(out, &dataset)?;

@@ -34,14 +34,14 @@ pub struct EvalArgs {
     #[arg(long, env = "MAQ_ALOHA_HARNESS", default_value = "eval/aloha/benchmark.py")]
     aloha_harness: PathBuf,
     /// Evaluation episodes per task (each from its own seeded initial state)
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, default_value_t = 50, value_parser = at_least_one)]
     episodes: usize,
     /// Seed of the evaluation initial states (never those of `maq data generate`)
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Evaluate over this many seeds (seed, seed + 1, ...), --episodes each; the report pools them and
     /// lists each seed's success rate
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = at_least_one)]
     seeds: usize,
     /// Temporal ensembling with this coefficient m (weights exp(−m·i), ACT's 0.01); the default. The
     /// checkpoint's own execution settings are not read: LeRobot's defaults (open loop over 100 actions) are
@@ -192,9 +192,6 @@ pub fn run(args: EvalArgs, cli: &Invocation) -> anyhow::Result<()> {
         return run_aloha(&args, task);
     }
     let tasks = Task::parse_env(&args.env).map_err(anyhow::Error::msg)?;
-    if args.episodes == 0 || args.seeds == 0 {
-        anyhow::bail!("--episodes and --seeds must be at least 1");
-    }
     if let Some(dir) = &args.out {
         crate::args::check_output_dir(dir).context("--out (the directory for eval.json and the routing traces)")?;
     }

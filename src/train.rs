@@ -58,7 +58,7 @@ pub struct TrainArgs {
     #[arg(long)]
     out: PathBuf,
     /// Training steps [default: the backbone's reference recipe]
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     steps: Option<usize>,
     /// Samples per micro-batch
     #[arg(long, default_value_t = 8, value_parser = at_least_one)]
@@ -98,7 +98,7 @@ pub struct TrainArgs {
     #[arg(long)]
     lr_decay_every: Option<usize>,
     /// Actions per chunk [default: the config's]
-    #[arg(long)]
+    #[arg(long, value_parser = at_least_one)]
     chunk_size: Option<usize>,
     /// Seed of the weights' initialization, the batches' order and dropout: the same seed, settings and
     /// data give the same run
@@ -117,7 +117,7 @@ pub struct TrainArgs {
     #[arg(long)]
     lora: bool,
     /// LoRA rank r (with --lora)
-    #[arg(long, default_value_t = 32, requires = "lora")]
+    #[arg(long, default_value_t = 32, requires = "lora", value_parser = at_least_one)]
     lora_rank: usize,
     /// LoRA alpha (with --lora; the update is scaled by alpha / r)
     #[arg(long, default_value_t = 16.0, requires = "lora")]
@@ -270,8 +270,10 @@ fn starting_policy(job: &TrainJob, summary: DatasetSummary) -> anyhow::Result<(B
             seed: job.seed,
             runtime: &job.runtime,
         };
-        let policy =
-            job.backbone.build(&request).with_context(|| format!("building a {} policy for {}", job.backbone.name(), job.dataset_name))?;
+        let policy = job
+            .backbone
+            .build(&request)
+            .with_context(|| format!("building the {} policy for {}", job.backbone.name(), job.dataset_name))?;
         return Ok((policy, false));
     }
     let (_, dir) = latest_checkpoint(&job.out)?.with_context(|| format!("--resume: {} holds no checkpoint", job.out.display()))?;
@@ -492,6 +494,14 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
             "--merge: {} cannot fold its LoRA adapters into the base; its checkpoints keep them apart in lora_adapter/ (PEFT's format), which maq loads with the base",
             backbone.name()
         );
+    }
+    // Before the statistics pass (minutes on a large dataset): a preset or query choice the backbone lacks.
+    // A resumed run reads neither from the backbone's defaults but from its checkpoint (`starting_policy`).
+    if !args.resume {
+        args.model.queries.choice().kind_for(backbone.name(), &backbone.queries())?;
+        if let Some(preset) = args.model.preset.as_deref() {
+            maq::preset_name(backbone, Some(preset)).with_context(|| format!("--preset {preset}"))?;
+        }
     }
     crate::args::check_output_dir(&args.out).context("--out (the run's directory)")?;
     let rank = match (args.world_size, args.rank, &args.rendezvous) {

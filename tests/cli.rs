@@ -66,7 +66,8 @@ fn audit_rejects_bad_requests_clearly() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--queries maq"));
     let out = maq(&["audit", "--backbone", "act", "--queries", "maq", "--num-queries", "0"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("num_queries = 0"));
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("--num-queries") && e.contains("at least 1"), "{e}");
     let out = maq(&["audit", "--backbone", "act", "--config", "/nonexistent/config.json"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/config.json"));
@@ -176,10 +177,20 @@ fn bad_values_are_named_before_any_work() {
         ("--weight-decay", "-0.5", "0 or more"),
         ("--grad-clip", "0", "above 0"),
         ("--checkpoint-every", "0", "at least 1"),
+        ("--steps", "0", "at least 1"),
+        ("--chunk-size", "0", "at least 1"),
+        ("--num-queries", "0", "at least 1"),
     ] {
         let e = train(&[flag, value]);
         assert!(e.contains(flag) && e.contains(says), "{flag} {value}: {e}");
     }
+    // Checked before the dataset is opened (here it would fail) and its statistics computed.
+    let e = train(&["--preset", "huge"]);
+    assert!(e.contains("--preset huge") && e.contains("presets: aloha, sim"), "{e}");
+    let e = train(&["--queries", "placeholder"]);
+    assert!(e.contains("act takes --queries fixed or maq"), "{e}");
+    let e = train(&["--backbone", "clip-rt", "--lora", "--lora-rank", "0"]);
+    assert!(e.contains("--lora-rank") && e.contains("at least 1"), "{e}");
     let e =
         fails(&["finetune", "--backbone", "clip-rt", "--lora", "--merge", "--dataset", "/nonexistent/d.mcap", "--out", "/nonexistent/o"]);
     assert!(e.contains("--merge: clip-rt cannot fold"), "refused before training: {e}");
