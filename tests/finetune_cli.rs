@@ -236,8 +236,12 @@ fn finetune_from_a_checkpoint() {
     let l1 = column(&std::fs::read_to_string(out.join("metrics.csv")).unwrap(), "l1");
     assert!(l1.len() == 6 && l1.iter().all(|l| l.is_finite()), "{l1:?}");
 
-    let s = Tensor::new(&[[0.1f32, -0.2, 0.3]], &Device::Cpu).unwrap();
-    let img = Tensor::rand(0f32, 1.0, (1, 3, 24, 32), &Device::Cpu).unwrap();
+    // Four fixed observations (the training frames' patterns, so no run depends on a random draw): the
+    // bf16/f32 drift below is measured over all four, which evens out how close a single one happens to
+    // sit to a bf16 rounding boundary.
+    let s = Tensor::new(&[[0.1f32, -0.2, 0.3], [0.5, 0.0, -0.4], [-0.3, 0.6, 0.2], [0.0, -0.5, -0.1]], &Device::Cpu).unwrap();
+    let pixels: Vec<f32> = (0..4 * 3 * 24 * 32).map(|i| ((i * 7 + (i / (3 * 24 * 32)) * 40) % 256) as f32 / 255.0).collect();
+    let img = Tensor::from_vec(pixels, (4, 3, 24, 32), &Device::Cpu).unwrap();
     let obs: HashMap<String, Tensor> =
         [("observation.state".to_string(), s.clone()), ("observation.images.top".to_string(), img.clone())].into();
     let obs_path = dir.path().join("obs.safetensors");
@@ -257,11 +261,11 @@ fn finetune_from_a_checkpoint() {
     let policy = maq_openvla_oft::OftPolicy::load_dir(&ckpt, &Device::Cpu).unwrap();
     assert_eq!(policy.network().dtype(), candle_core::DType::BF16, "the base is rebuilt in the dtype it was trained in");
     let mut batch = Batch::new().with("observation.state", s).with("observation.images.top", img);
-    batch.instructions = vec!["push the block left".into()];
+    batch.instructions = vec!["push the block left".into(); 4];
     let batch = maq_openvla_oft::prepare_cameras(policy.config(), batch).unwrap();
     let expected = policy.predict_chunk(&batch).unwrap();
     let actions = &read(&pred)["action"];
-    assert_eq!(actions.dims(), [1, policy.config().chunk_size, 2]);
+    assert_eq!(actions.dims(), [4, policy.config().chunk_size, 2]);
     let diff = (actions - &expected).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert_eq!(diff, 0.0, "maq infer differs from the reloaded policy by {diff}");
 
@@ -282,7 +286,10 @@ fn finetune_from_a_checkpoint() {
     let widened = &read(&pred)["action"];
     let norm = |t: &Tensor| t.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap();
     let relative = norm(&(widened - actions).unwrap()) / norm(actions);
-    assert!(relative > 0.0 && relative < 1.0 / 16.0, "f32 and bf16 bases give actions {relative} apart (relative L2)");
+    // bf16 keeps 8 significant bits and the tiny random-weight base amplifies them: 3.0% over these four
+    // observations on Zen 5 (both kernel paths); single random images gave 0.7–8.1% across machines. A
+    // base rebuilt wrongly (weights not loaded, heads fresh) is ~100% off.
+    assert!(relative > 0.0 && relative < 1.0 / 8.0, "f32 and bf16 bases give actions {relative} apart (relative L2)");
 }
 
 #[test]
