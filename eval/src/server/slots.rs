@@ -60,6 +60,7 @@ pub struct Slots {
     max: usize,
     evict_idle_after: Option<Duration>,
     epoch: Instant,
+    /// In admission order.
     taken: Mutex<Vec<Arc<ConnState>>>,
 }
 
@@ -79,10 +80,12 @@ impl Slots {
                 .iter()
                 .enumerate()
                 .filter(|(_, s)| !s.busy.load(Ordering::SeqCst) && s.idle_for() >= min_idle)
-                .max_by_key(|(_, s)| s.idle_for())
+                // The earliest last use; on a tie (the clock counts milliseconds) the first admitted, as
+                // `taken` keeps admission order.
+                .min_by_key(|(_, s)| s.active_ms.load(Ordering::SeqCst))
                 .map(|(i, _)| i);
             let Some(i) = victim else { return Admission::Full };
-            taken.swap_remove(i).evicted.store(true, Ordering::SeqCst);
+            taken.remove(i).evicted.store(true, Ordering::SeqCst);
             evicted = true;
         }
         let state = Arc::new(ConnState::new(self.epoch));
@@ -111,25 +114,34 @@ mod tests {
         }
     }
 
+    /// The eviction threshold is far above the test's own delays (milliseconds), so a stalled, busy
+    /// test machine cannot turn "not idle long enough" into "idle": only sleeps past it count.
     #[test]
     fn the_longest_idle_connection_gives_up_its_slot() {
-        let slots = Slots::new(2, Some(Duration::from_millis(30)));
+        const AFTER: Duration = Duration::from_millis(400);
+        let past_it = || std::thread::sleep(AFTER + Duration::from_millis(100));
+        let slots = Slots::new(2, Some(AFTER));
         let (a, _) = admitted(slots.admit());
-        std::thread::sleep(Duration::from_millis(20));
         let (b, _) = admitted(slots.admit());
         assert!(matches!(slots.admit(), Admission::Full), "nobody idle long enough yet");
-        std::thread::sleep(Duration::from_millis(40));
-        b.set_busy(true);
+        // Both idle past the threshold: a, admitted first (most likely in the same millisecond as b), goes.
+        past_it();
         let (c, evicted) = admitted(slots.admit());
-        assert!(evicted && a.evicted() && !b.evicted(), "a, idle longest, goes; b is busy");
+        assert!(evicted && a.evicted() && !b.evicted(), "a, idle longest, goes");
         assert_eq!(slots.in_use(), 2);
         slots.leave(&a);
         assert_eq!(slots.in_use(), 2, "an evicted connection's slot is already someone else's");
-        slots.leave(&c);
+        // b is idle longest now, but busy: c goes instead.
+        b.set_busy(true);
+        past_it();
+        let (d, evicted) = admitted(slots.admit());
+        assert!(evicted && c.evicted() && !b.evicted(), "b is busy, so c goes");
+        slots.leave(&d);
         assert_eq!(slots.in_use(), 1);
         b.set_busy(false);
+        let before = b.idle_for();
         b.touch();
-        assert!(b.idle_for() < Duration::from_millis(20));
+        assert!(b.idle_for() < before, "touch resets the idle time");
         let none = Slots::new(1, None);
         let _keep = admitted(none.admit());
         assert!(matches!(none.admit(), Admission::Full), "eviction off");
