@@ -287,8 +287,8 @@ fn finetune_from_a_checkpoint() {
     let norm = |t: &Tensor| t.sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap();
     let relative = norm(&(widened - actions).unwrap()) / norm(actions);
     // bf16 keeps 8 significant bits and the tiny random-weight base amplifies them: 3.0% over these four
-    // observations on Zen 5 (both kernel paths); single random images gave 0.7–8.1% across machines. A
-    // base rebuilt wrongly (weights not loaded, heads fresh) is ~100% off.
+    // observations on Zen 5 (both kernel paths); single random images gave 0.7–8.1% across machines. The
+    // bound still tells a base rebuilt wrongly (other weights, fresh heads), whose actions are unrelated.
     assert!(relative > 0.0 && relative < 1.0 / 8.0, "f32 and bf16 bases give actions {relative} apart (relative L2)");
 }
 
