@@ -80,7 +80,7 @@ enum Formulas {
 /// 2-D transform applies one to its columns and then to its rows ([`sandwich`]), each on vectors of
 /// adjacent channels held in registers. As `axpy` passes over a tile buffer (each vector loaded and stored
 /// once per matrix entry) the input and output transforms took 8.1 ms of a 15–27 ms layer1 convolution at
-/// 480×640 on a Zen 1 EPYC, 4.3 ms now (README). Arrays have 6 entries whatever α and m; those past them are
+/// 480×640 on a Zen 1 EPYC, 4.3 ms now (docs/speed-log.md). Arrays have 6 entries whatever α and m; those past them are
 /// unused.
 trait TileFormulas {
     const M: usize;

@@ -2,7 +2,7 @@
 //!
 //! gemm (candle's matmul, which [`super::gemm_strided`] calls otherwise) picks one instruction set per
 //! process and keeps its AVX-512 kernels behind a build feature whose packing made ACT's small products 2.5×
-//! slower (README, issue 16), so on an AVX-512 machine maq's products ran 8-wide. This is a small product
+//! slower (docs/speed-log.md, issue 16), so on an AVX-512 machine maq's products ran 8-wide. This is a small product
 //! of its own, chosen at run time (`available`): `rhs` is packed into panels of `NR` columns (zero-padded); `lhs` is read in
 //! place through its strides, `MR` rows at a time, one broadcast per value (no packing: at ACT's shapes `n`
 //! is often 64, too few columns to repay a copy of `lhs`); each `MR × NR` block of the result stays in 24 of
@@ -22,7 +22,7 @@ const NR: usize = 32;
 const KC: usize = 256;
 /// Products with fewer rows go to the dot products ([`super::dot`], for a weight read transposed) or to
 /// gemm: `rhs` is packed whole for every product, which a few rows do not repay. One thread on the AVX-512
-/// Xeon of the README, against gemm's AVX2 kernels (`cargo run --release -p maq --example product_bench`):
+/// Xeon of docs/speed-log.md, against gemm's AVX2 kernels (`cargo run --release -p maq --example product_bench`):
 /// 1.3–1.6× gemm's speed at ACT's shapes, 1.2× at 48 rows, level at 24, slower below. On the Zen 5 EPYC the
 /// sweep is faster than gemm down to 8 rows, but its `rhs` is 256 KiB, packed again and again from cache;
 /// with 8 here (before `dot` existed), small inference at batch 1, whose layer4 products have 12 rows and
