@@ -110,7 +110,7 @@ pub fn check_output_file(path: &Path, extension: &str, overwrite: bool) -> anyho
     }
     check_no_file_above(path)?;
     if path.exists() && !overwrite {
-        anyhow::bail!("{} exists: pass --overwrite to replace it, or choose another --out", path.display());
+        anyhow::bail!("{} exists: pass --overwrite to replace it, or choose another output", path.display());
     }
     Ok(())
 }
@@ -136,6 +136,24 @@ pub fn at_least_one(text: &str) -> Result<usize, String> {
     match text.parse::<usize>() {
         Ok(n) if n >= 1 => Ok(n),
         _ => Err(format!("'{text}' is not a whole number of at least 1")),
+    }
+}
+
+/// A finite number (a temporal-ensemble coefficient: 0 weighs a step's predictions alike, a negative one
+/// favours the newest).
+pub fn finite_number(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(x) if x.is_finite() => Ok(x),
+        _ => Err(format!("'{text}' is not a finite number")),
+    }
+}
+
+/// Demonstrations per task to generate: 1 to the generator's limit.
+pub fn episodes_per_task(text: &str) -> Result<usize, String> {
+    let max = maq_eval::demos::MAX_EPISODES_PER_TASK;
+    match text.parse::<usize>() {
+        Ok(n) if (1..=max).contains(&n) => Ok(n),
+        _ => Err(format!("'{text}' is not a whole number from 1 to {max}")),
     }
 }
 

@@ -15,8 +15,9 @@ pub struct AuditArgs {
     /// Backbone to audit
     #[arg(long)]
     backbone: String,
-    /// Backbone config file (JSON) or checkpoint directory (openvla-oft: also the Hugging Face layout, with
-    /// --preset for what its files do not store) instead of a preset's geometry
+    /// Backbone config file (JSON) or checkpoint directory (a `maq train` output directory: its newest
+    /// checkpoint; openvla-oft: also the Hugging Face layout, with --preset for what its files do not store)
+    /// instead of a preset's geometry
     #[arg(long, visible_alias = "checkpoint")]
     config: Option<PathBuf>,
     /// Named geometry of the backbone [default: its first] (the command lists each backbone's in --help)
@@ -39,8 +40,13 @@ pub struct AuditArgs {
 pub fn run(args: AuditArgs, cli: &Invocation) -> anyhow::Result<()> {
     let backbone = cli.registry.get(&args.backbone)?;
     cli.registry.check_options(backbone, &cli.options)?;
+    // A `maq train` output directory is audited as its newest checkpoint, as eval, infer and serve read it.
+    let config = args.config.as_deref().map(crate::registry::policy_dir).transpose()?;
+    if let Some(dir) = config.as_deref().filter(|c| c.is_dir()) {
+        cli.registry.check_checkpoint_of(backbone, dir, "--config")?;
+    }
     let request = ModelRequest {
-        config: args.config.as_deref(),
+        config: config.as_deref(),
         preset: args.preset.as_deref(),
         queries: args.queries.choice(),
         chunk_size: None,

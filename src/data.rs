@@ -67,11 +67,13 @@ enum DataCommand {
         #[arg(long, default_value = "builtin:all")]
         env: String,
         /// Successful episodes per task
-        #[arg(long, default_value_t = 50, value_parser = crate::args::at_least_one)]
+        #[arg(long, default_value_t = 50, value_parser = crate::args::episodes_per_task)]
         episodes: usize,
         /// Output MCAP file
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the initial states: a held-out set (`maq train --val-dataset`) needs another one than the
+        /// training set's, or it holds the same episodes
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Top camera size HxW (e.g. 64x80; 8 to 2048 per side), or `none` for state-only episodes
@@ -118,13 +120,70 @@ pub fn open_datasets(paths: &[PathBuf], fps: Option<f64>) -> anyhow::Result<Arc<
     match paths {
         [one] => open_dataset(one, fps, &[]),
         several => {
-            let same_file = |a: &PathBuf, b: &PathBuf| a == b || a.canonicalize().is_ok_and(|a| b.canonicalize().is_ok_and(|b| a == b));
-            if let Some((i, p)) = several.iter().enumerate().find(|(i, p)| several[..*i].iter().any(|q| same_file(p, q))) {
-                bail!("{}: given twice (dataset {} of {}); its episodes would count double", p.display(), i + 1, several.len());
+            for (i, p) in several.iter().enumerate() {
+                if let Some((q, same)) = several[..i].iter().find_map(|q| Some((q, same_data(p, q)?))) {
+                    match same {
+                        SameData::Path => {
+                            bail!("{}: given twice (dataset {} of {}); its episodes would count double", p.display(), i + 1, several.len())
+                        }
+                        SameData::Bytes => bail!(
+                            "{}: the same bytes as {} (dataset {} of {}); its episodes would count double",
+                            p.display(),
+                            q.display(),
+                            i + 1,
+                            several.len()
+                        ),
+                    }
+                }
             }
             let parts =
                 several.iter().map(|p| Ok((p.display().to_string(), open_dataset(p, fps, &[])?))).collect::<anyhow::Result<Vec<_>>>()?;
             Ok(Arc::new(maq_data::ConcatDataset::new(parts)?))
+        }
+    }
+}
+
+/// How two dataset paths hold the same data.
+pub enum SameData {
+    /// One file or directory, named twice.
+    Path,
+    /// Two files with the same bytes: a copy, or `maq data generate` run twice with one seed.
+    Bytes,
+}
+
+/// Whether `a` and `b` hold the same data, and how (`None`: they differ, or cannot be read to tell).
+pub fn same_data(a: &Path, b: &Path) -> Option<SameData> {
+    let (Ok(ca), Ok(cb)) = (a.canonicalize(), b.canonicalize()) else { return (a == b).then_some(SameData::Path) };
+    if ca == cb {
+        return Some(SameData::Path);
+    }
+    let (ma, mb) = (std::fs::metadata(&ca).ok()?, std::fs::metadata(&cb).ok()?);
+    // Files of one size only are read (then in step, and up to the first difference).
+    (ma.is_file() && mb.is_file() && ma.len() == mb.len() && same_bytes(&ca, &cb).unwrap_or(false)).then_some(SameData::Bytes)
+}
+
+fn same_bytes(a: &Path, b: &Path) -> std::io::Result<bool> {
+    use std::io::Read;
+    // Fills `buf` as far as the file goes: one `read` may return less.
+    fn fill(file: &mut std::fs::File, buf: &mut [u8]) -> std::io::Result<usize> {
+        let mut n = 0;
+        while n < buf.len() {
+            match file.read(&mut buf[n..])? {
+                0 => break,
+                k => n += k,
+            }
+        }
+        Ok(n)
+    }
+    let (mut fa, mut fb) = (std::fs::File::open(a)?, std::fs::File::open(b)?);
+    let (mut ba, mut bb) = (vec![0u8; 1 << 20], vec![0u8; 1 << 20]);
+    loop {
+        let (n, m) = (fill(&mut fa, &mut ba)?, fill(&mut fb, &mut bb)?);
+        if ba[..n] != bb[..m] {
+            return Ok(false);
+        }
+        if n == 0 {
+            return Ok(true);
         }
     }
 }

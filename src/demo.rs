@@ -30,6 +30,7 @@ pub struct DemoArgs {
     #[arg(long)]
     preset: Option<String>,
     /// Output directory: demos.mcap, one directory per policy (checkpoints, metrics, eval), plots/, report.md
+    /// (a rerun replaces what an earlier demo wrote there)
     #[arg(long, default_value = "runs/demo")]
     out: PathBuf,
     /// A short version (fewer demos, steps and evaluation episodes) to try the pipeline out; its success
@@ -40,7 +41,7 @@ pub struct DemoArgs {
     #[arg(long, default_value = "builtin:all")]
     env: String,
     /// Expert demonstrations per task [default: 200, --quick 20]
-    #[arg(long, value_parser = at_least_one)]
+    #[arg(long, value_parser = crate::args::episodes_per_task)]
     episodes: Option<usize>,
     /// Training steps of each policy [default: 6000, --quick 400]
     #[arg(long, value_parser = at_least_one)]
@@ -164,8 +165,13 @@ pub fn run(args: DemoArgs, cli: &Invocation) -> anyhow::Result<()> {
     let maq = &runs[1];
     // The labelled expert episodes show the gates against the expert's stages; the rollouts show the
     // policy routing on its own.
-    let mut plots = maq_eval::plot_routing(&maq.report.stage_trace, None, &args.out.join("plots").join("expert-episodes"), 1)?;
-    plots.extend(maq_eval::plot_routing(&maq.report.rollout_trace, None, &args.out.join("plots").join("rollouts"), 1)?);
+    let plots_dir = args.out.join("plots");
+    if plots_dir.is_dir() {
+        // An earlier demo's plots (of other tasks, say) would otherwise stay beside this one's.
+        std::fs::remove_dir_all(&plots_dir).with_context(|| format!("cannot replace the earlier demo's plots {}", plots_dir.display()))?;
+    }
+    let mut plots = maq_eval::plot_routing(&maq.report.stage_trace, None, &plots_dir.join("expert-episodes"), 1)?;
+    plots.extend(maq_eval::plot_routing(&maq.report.rollout_trace, None, &plots_dir.join("rollouts"), 1)?);
     let machine =
         Machine { cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1), load: [load_at_start, load_average()] };
     let setup = Setup { backbone: backbone.name(), preset: &preset, tasks: &tasks, episodes, frames, demo_seconds };
@@ -227,7 +233,7 @@ fn render_report(args: &DemoArgs, setup: &Setup, runs: &[PolicyRun], plots: &[Pa
         total_seconds
     );
     let _ = writeln!(r, "## Success\n\n{}", summary_table(runs));
-    let _ = writeln!(r, "Success = reward 4 reached during the episode; 95% Wilson intervals over the evaluation episodes. Stage NMI / purity: how well the MAQ policy's dominant query tracks the expert's stage on held-out expert episodes (0 = unrelated, 1 = one query per stage).\n");
+    let _ = writeln!(r, "Success = reward 4 reached during the episode; 95% Wilson intervals over the evaluation episodes. Stage NMI / purity: how well the MAQ policy's dominant query tracks the expert's stage on held-out expert episodes (0 = unrelated, 1 = one query per stage). The router reads the observation, which changes with the stage, so an untrained router already scores well above 0 (`maq demo --steps 1`): compare policies and training lengths, not against 0.\n");
     for run in runs {
         let _ = writeln!(r, "### {}\n\n{}", run.name, table(&run.report));
         if let Some(a) = run.report.stage_agreement_all_tasks {

@@ -27,10 +27,11 @@ pub struct EvalArgs {
     /// Python harness eval/aloha/benchmark.py against this policy served by `maq serve`
     #[arg(long, default_value = "builtin:all")]
     env: String,
-    /// Python of the gym-aloha harness venv (see the README's gym-aloha section)
+    /// Python of the gym-aloha harness venv (see the README's gym-aloha section; the default is relative to
+    /// the directory maq runs in, the repository's root)
     #[arg(long, env = "MAQ_ALOHA_PYTHON", default_value = ".venv-sim/bin/python")]
     aloha_python: PathBuf,
-    /// The gym-aloha harness script
+    /// The gym-aloha harness script (the default is relative to the repository's root)
     #[arg(long, env = "MAQ_ALOHA_HARNESS", default_value = "eval/aloha/benchmark.py")]
     aloha_harness: PathBuf,
     /// Evaluation episodes per task (each from its own seeded initial state)
@@ -46,7 +47,7 @@ pub struct EvalArgs {
     /// Temporal ensembling with this coefficient m (weights exp(−m·i), ACT's 0.01); the default. The
     /// checkpoint's own execution settings are not read: LeRobot's defaults (open loop over 100 actions) are
     /// --n-action-steps 100
-    #[arg(long, conflicts_with = "n_action_steps")]
+    #[arg(long, conflicts_with = "n_action_steps", value_parser = crate::args::finite_number)]
     temporal_ensemble: Option<f64>,
     /// Execute the first K actions of each chunk open loop instead of ensembling (1 ≤ K ≤ the chunk size)
     #[arg(long, value_parser = at_least_one)]
@@ -239,6 +240,12 @@ pub fn run(args: EvalArgs, cli: &Invocation) -> anyhow::Result<()> {
 /// reports success and rewards; with `--out` it also writes `DIR/eval.json`.
 fn run_aloha(args: &EvalArgs, task: &str) -> anyhow::Result<()> {
     const TASKS: [&str; 2] = ["transfer-cube", "insertion"];
+    if task.contains(',') {
+        anyhow::bail!(
+            "--env {}: gym-aloha runs one task per evaluation (aloha:transfer-cube or aloha:insertion), and takes no list",
+            args.env
+        );
+    }
     if !TASKS.contains(&task) {
         anyhow::bail!("unknown gym-aloha task '{task}': use aloha:transfer-cube or aloha:insertion");
     }

@@ -95,15 +95,17 @@ fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
     if args.flat_tolerance.is_nan() || args.flat_tolerance < 0.0 {
         anyhow::bail!("--flat-tolerance must be a non-negative fraction, got {}", args.flat_tolerance);
     }
+    crate::args::check_output_dir(&args.out).context("--out")?;
     let mut curves = Vec::new();
     for (i, path) in args.metrics.iter().enumerate() {
         let csv = if path.is_dir() { path.join("metrics.csv") } else { path.clone() };
-        let run_dir = csv.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let default_label = run_dir
-            .canonicalize()
-            .ok()
-            .and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
-            .unwrap_or_else(|| csv.display().to_string());
+        // A run's metrics.csv is labelled by its run directory; a file of another name, by its own stem.
+        let labelled = match csv.file_name().is_some_and(|n| n == "metrics.csv") {
+            true => csv.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).canonicalize().ok(),
+            false => Some(csv.with_extension("")),
+        };
+        let default_label =
+            labelled.and_then(|p| p.file_name().map(|n| n.to_string_lossy().into_owned())).unwrap_or_else(|| csv.display().to_string());
         let label = args.label.get(i).cloned().unwrap_or(default_label);
         curves.push(maq_eval::TrainingCurve::read_csv(&csv, &label)?);
     }
@@ -123,12 +125,20 @@ fn metrics(args: MetricsArgs) -> anyhow::Result<()> {
             }
             _ => "; no validation L1 (train with --val-dataset)".to_string(),
         };
-        eprintln!("{}: {} steps, training {} {:.4} (mean of the last {window}){val}", c.label, s.steps, c.train_column, s.final_train);
+        eprintln!(
+            "{}: {} steps, training {} {:.4} (mean of the last {}){val}",
+            c.label,
+            s.steps,
+            c.train_column,
+            s.final_train,
+            window.min(c.train.len())
+        );
     }
     Ok(())
 }
 
 fn routing(args: RoutingArgs) -> anyhow::Result<()> {
+    crate::args::check_output_dir(&args.out).context("--out")?;
     let trace = read_trace(&args.trace)?;
     let names = args.names.as_deref().map(read_names).transpose()?;
     let paths = maq_eval::plot_routing(&trace, names.as_deref(), &args.out, args.episodes)

@@ -182,7 +182,7 @@ pub fn run(backbones: &[&dyn Backbone], args: impl IntoIterator<Item = impl Into
 /// on the subcommands that build or load policies.
 fn command(registry: &Registry) -> anyhow::Result<clap::Command> {
     let names = registry.names();
-    let listing: Vec<String> = registry.iter().map(|b| format!("  {:<14} {}", b.name(), b.description())).collect();
+    let listing: Vec<String> = registry.iter().map(|b| listing_entry(b.name(), b.description())).collect();
     let mut cmd = negative_numbers_as_values(Cli::command()).after_help(format!(
         "Backbones:\n{}\n\nStart with `maq audit --backbone {} --queries maq` to see what MAQ adds to a backbone.",
         listing.join("\n"),
@@ -212,18 +212,48 @@ fn command(registry: &Registry) -> anyhow::Result<clap::Command> {
     Ok(cmd)
 }
 
+/// One backbone of `maq --help`'s listing: its name, then its description wrapped to 80 columns under
+/// itself (clap would wrap the long line with no indent).
+fn listing_entry(name: &str, description: &str) -> String {
+    const INDENT: usize = 17;
+    let mut lines = vec![format!("  {name:<14}")];
+    for word in description.split_whitespace() {
+        let line = lines.last_mut().expect("one line at least");
+        if line.chars().count() > INDENT && line.chars().count() + 1 + word.chars().count() > 80 {
+            lines.push(" ".repeat(INDENT - 1));
+        }
+        let line = lines.last_mut().expect("one line at least");
+        line.push(' ');
+        line.push_str(word);
+    }
+    lines.join("\n")
+}
+
 /// Help texts of subcommand `sub` whose defaults are the registered backbones' own, so that `--help` says
 /// what each does.
 fn registry_helps(registry: &Registry, sub: &str) -> Vec<(&'static str, String)> {
     let per_backbone = |f: &dyn Fn(&dyn Backbone) -> String| -> String {
         registry.iter().map(|b| format!("{}: {}", b.name(), f(b))).collect::<Vec<_>>().join("; ")
     };
+    // Where the model comes from a checkpoint (train's --checkpoint and --resume, a checkpoint as --config),
+    // it keeps the checkpoint's queries when no query option is given.
+    let from_checkpoint = match sub {
+        "train" | "finetune" | "audit" => "with the model from a checkpoint and no query option, the checkpoint's; else ",
+        _ => "",
+    };
+    let num_queries = match sub {
+        "demo" => "Number of mixed queries N of the MAQ policy",
+        _ => "Number of mixed queries N, with --queries maq",
+    };
     vec![
-        ("queries", format!("Action queries [default: the backbone's own ({})]", per_backbone(&|b| b.queries().default.to_string()))),
         (
-            "num_queries",
-            format!("Number of mixed queries N, with --queries maq [default: {}]", per_backbone(&|b| b.queries().num_queries.to_string())),
+            "queries",
+            format!(
+                "Action queries [default: {from_checkpoint}the backbone's own ({})]",
+                per_backbone(&|b| b.queries().default.to_string())
+            ),
         ),
+        ("num_queries", format!("{num_queries} [default: {}]", per_backbone(&|b| b.queries().num_queries.to_string()))),
         ("router", format!("Router of the mixture, with --queries maq [default: {}]", per_backbone(&|b| b.queries().router.to_string()))),
         (
             "preset",

@@ -112,6 +112,27 @@ impl<'a> Registry<'a> {
         }
     }
 
+    /// The backbone whose checkpoint `path` is, when one reads it (`None` if none or several do: then the
+    /// backbone asked for says what is wrong when it reads the files).
+    pub fn checkpoint_backbone(&self, path: &Path) -> Option<&'a dyn Backbone> {
+        self.backbone_of(path).ok().map(|(b, _)| b)
+    }
+
+    /// Refuses a checkpoint given as `flag` that another backbone reads: `backbone`'s reader would fail
+    /// on it with an error about its own files (a missing tensor, a directory read as a file).
+    pub fn check_checkpoint_of(&self, backbone: &dyn Backbone, path: &Path, flag: &str) -> anyhow::Result<()> {
+        match self.checkpoint_backbone(path) {
+            Some(owner) if owner.name() != backbone.name() => bail!(
+                "{flag} {}: a checkpoint of {}, not of {}: pass --backbone {} (or leave --backbone out)",
+                path.display(),
+                owner.name(),
+                backbone.name(),
+                owner.name()
+            ),
+            _ => Ok(()),
+        }
+    }
+
     /// Loads the policy at `path` (a directory, a training run, or with `--features hf-hub` a Hub
     /// repository id) on `runtime`; returns it with its directory.
     pub fn load(&self, path: &Path, runtime: &Runtime, options: &BackboneOptions) -> anyhow::Result<(Box<dyn Policy>, PathBuf)> {

@@ -45,7 +45,7 @@ pub struct ServeArgs {
     port: u16,
     /// Server-side temporal ensembling with coefficient m (ACT's 0.01): one request per control step,
     /// one action per reply
-    #[arg(long, conflicts_with = "n_action_steps")]
+    #[arg(long, conflicts_with = "n_action_steps", value_parser = crate::args::finite_number)]
     temporal_ensemble: Option<f64>,
     /// Reply with the first K actions of each chunk (open loop) instead of the whole chunk
     #[arg(long, value_parser = at_least_one)]

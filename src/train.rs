@@ -20,8 +20,8 @@ use crate::Invocation;
 
 #[derive(Args)]
 pub struct TrainArgs {
-    /// Backbone to train (see `maq --help`) [default for `maq train`: the first registered, act; `maq
-    /// finetune` needs it named]
+    /// Backbone to train (see `maq --help`) [default: the --checkpoint's; else for `maq train` the first
+    /// registered, act, while `maq finetune` needs it named]
     #[arg(long)]
     backbone: Option<String>,
     #[command(flatten)]
@@ -475,13 +475,19 @@ fn run_backbone<'a>(cli: &Invocation<'a>, out: &Path, given: Option<&str>) -> an
 
 /// `maq train` (`lora_required`: `maq finetune`).
 pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow::Result<()> {
-    let backbone = match (args.resume, &args.backbone, lora_required) {
-        // A resumed run is of the backbone its checkpoints are.
-        (true, given, _) => run_backbone(cli, &args.out, given.as_deref())?,
-        (false, Some(name), _) => cli.registry.get(name)?,
-        (false, None, false) => cli.registry.first(),
-        (false, None, true) => bail!("pass --backbone NAME: `maq finetune` fine-tunes a backbone that declares LoRA targets"),
+    // A resumed run is of the backbone its checkpoints are; a run started from a checkpoint, of the
+    // checkpoint's backbone.
+    let init_backbone = args.checkpoint.as_deref().and_then(|c| cli.registry.checkpoint_backbone(c));
+    let backbone = match (args.resume, &args.backbone, init_backbone, lora_required) {
+        (true, given, _, _) => run_backbone(cli, &args.out, given.as_deref())?,
+        (false, Some(name), _, _) => cli.registry.get(name)?,
+        (false, None, Some(backbone), _) => backbone,
+        (false, None, None, false) => cli.registry.first(),
+        (false, None, None, true) => bail!("pass --backbone NAME: `maq finetune` fine-tunes a backbone that declares LoRA targets"),
     };
+    if let (false, Some(checkpoint)) = (args.resume, &args.checkpoint) {
+        cli.registry.check_checkpoint_of(backbone, checkpoint, "--checkpoint")?;
+    }
     cli.registry.check_options(backbone, &cli.options)?;
     if lora_required && !args.lora {
         bail!("pass --lora: `maq finetune` trains LoRA adapters on a frozen base (use `maq train` to train every weight)");
@@ -527,6 +533,17 @@ pub fn run(mut args: TrainArgs, cli: &Invocation, lora_required: bool) -> anyhow
     }
     // A `maq train` output directory starts from its newest checkpoint, as eval, infer and serve read it.
     let init = args.checkpoint.as_deref().map(crate::registry::policy_dir).transpose()?;
+    // Validation on training episodes would measure memorization and be read as generalization.
+    for val in &args.val_dataset {
+        if let Some(train) = args.dataset.iter().find(|d| crate::data::same_data(val, d).is_some()) {
+            bail!(
+                "--val-dataset {} holds the same data as the training --dataset {}: validate on held-out episodes \
+                 (for built-in demonstrations, `maq data generate` with another --seed)",
+                val.display(),
+                train.display()
+            );
+        }
+    }
     let dataset = crate::data::open_datasets(&args.dataset, args.fps)?;
     let validation = match args.val_dataset.as_slice() {
         [] => None,

@@ -207,6 +207,12 @@ fn bad_values_are_named_before_any_work() {
     assert!(!out.join("demos.mcap").exists(), "no demonstrations generated");
     let e = fails(&["data", "generate", "--env", "builtin:nothing", "--out", dir.path().join("x.mcap").to_str().unwrap()]);
     assert!(e.contains("unknown built-in task 'nothing'"), "{e}");
+    let e = fails(&["data", "generate", "--episodes", "100000000", "--out", dir.path().join("x.mcap").to_str().unwrap()]);
+    assert!(e.contains("--episodes") && e.contains("from 1 to 100000") && !e.contains("0/"), "no progress started: {e}");
+    for sub in ["eval", "serve"] {
+        let e = fails(&[sub, "--checkpoint", "/nonexistent", "--temporal-ensemble", "nan"]);
+        assert!(e.contains("--temporal-ensemble") && e.contains("not a finite number"), "{sub}: {e}");
+    }
 }
 
 #[test]

@@ -237,7 +237,11 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
         "--weight-decay",
         "0",
     ];
-    ok(train(&run2, &tiny));
+    let res = train(&run2, &tiny);
+    let stderr = String::from_utf8_lossy(&res.stderr).into_owned();
+    ok(res);
+    // ACT's own query embedding has no place in MAQ-ACT: said, with the mixture's fresh tensors.
+    assert!(stderr.contains("1 query tensor(s) (decoder_pos_embed.weight) are not used") && stderr.contains("start fresh"), "{stderr}");
     let load = |d: &std::path::Path| candle_core::safetensors::load(d.join("model.safetensors"), &candle_core::Device::Cpu).unwrap();
     let (before, after) = (load(&ckpt), load(&run2.join("checkpoints/step_00000003")));
     let mut shared = 0;
@@ -254,6 +258,20 @@ fn runs_are_kept_and_fine_tuning_starts_from_a_checkpoint() {
     assert!(shared > 20 && after.len() > shared, "{shared} shared of {}", after.len());
     let e = err(train(&run2, &["--resume", "--steps", "4", "--router", "token"]));
     assert!(e.contains("maq queries (N = 3, router latent)"), "{e}");
+    // And back: fixed-query ACT from MAQ-ACT drops the mixture and starts its own query, saying so.
+    let res = train(&dir.path().join("run5"), &["--checkpoint", run2.to_str().unwrap(), "--queries", "fixed", "--steps", "1"]);
+    let stderr = String::from_utf8_lossy(&res.stderr).into_owned();
+    ok(res);
+    assert!(stderr.contains("maq.") && stderr.contains("this model's 1 (decoder_pos_embed.weight) start fresh"), "{stderr}");
+    // A checkpoint of another backbone is named as such, before its files are read as this one's.
+    let e = err(train(&dir.path().join("run6"), &["--backbone", "clip-rt", "--checkpoint", run2.to_str().unwrap()]));
+    assert!(e.contains("a checkpoint of act, not of clip-rt: pass --backbone act"), "{e}");
+    // `maq audit` reads a run's directory as its newest checkpoint, and names another backbone's too.
+    let res = maq(&["audit", "--backbone", "act", "--config", run2.to_str().unwrap()]);
+    assert!(res.status.success(), "{}", String::from_utf8_lossy(&res.stderr));
+    assert!(String::from_utf8_lossy(&res.stdout).contains("maq queries"), "{}", String::from_utf8_lossy(&res.stdout));
+    let e = err(maq(&["audit", "--backbone", "openvla-oft", "--config", run2.to_str().unwrap()]));
+    assert!(e.contains("--config") && e.contains("a checkpoint of act, not of openvla-oft"), "{e}");
 
     // The model and the starting weights are the checkpoint's: a resume that names others is told so.
     let res = train(&run1, &["--resume", "--steps", "4", "--preset", "sim", "--checkpoint", run2.to_str().unwrap()]);
@@ -401,6 +419,19 @@ fn validation_l1_is_measured_resumed_alike_and_plotted() {
     let e = String::from_utf8_lossy(&maq(&["train", "--dataset", train_a.to_str().unwrap(), "--out", "x", "--val-every", "5"]).stderr)
         .into_owned();
     assert!(e.contains("--val-dataset"), "--val-every needs --val-dataset: {e}");
+    // Held-out episodes that are the training ones: the path itself, or a copy of its bytes.
+    let copy = dir.path().join("copy.mcap");
+    std::fs::copy(&train_a, &copy).unwrap();
+    for val in [&train_a, &copy] {
+        let args = ["train", "--dataset", train_a.to_str().unwrap(), "--out", "x", "--val-dataset", val.to_str().unwrap()];
+        let e = String::from_utf8_lossy(&maq(&args).stderr).into_owned();
+        assert!(e.contains("holds the same data as the training --dataset") && e.contains("another --seed"), "{e}");
+    }
+    let e = String::from_utf8_lossy(
+        &maq(&["train", "--dataset", train_a.to_str().unwrap(), "--dataset", copy.to_str().unwrap(), "--out", "x"]).stderr,
+    )
+    .into_owned();
+    assert!(e.contains("the same bytes as") && e.contains("count double"), "{e}");
 
     // The curves: one PNG, and per run the validation summary.
     let plots = dir.path().join("plots");

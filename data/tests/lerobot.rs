@@ -272,6 +272,33 @@ fn open_err(root: &Path) -> String {
     }
 }
 
+/// A value outside the range meta/stats.json records is refused, naming where it is: parquet files carry no
+/// checksum of their values, so a damaged float that still decodes (`maq data info` read 4.5e23 in an
+/// action after 8 bytes of a data file were flipped) would otherwise be trained on.
+#[test]
+fn values_outside_the_recorded_range_are_refused() -> TestResult {
+    let (_dir, root) = copy_fixture()?;
+    read_lerobot(&root, &no_options())?;
+    let path = root.join("meta/stats.json");
+    let mut stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&path)?)?;
+    // The recorded maximum of the action's first dimension, lowered below the data's (its minimum, say).
+    let lowest = stats["action"]["min"][0].clone();
+    stats["action"]["max"][0] = lowest;
+    std::fs::write(&path, serde_json::to_string(&stats)?)?;
+    let err = open_err(&root);
+    assert!(
+        err.contains("file-000.parquet")
+            && err.contains("column 'action' [0]")
+            && err.contains("outside the range")
+            && err.contains("meta/stats.json"),
+        "{err}"
+    );
+    // Without a stats.json there is nothing to check against, and the data read as before.
+    std::fs::remove_file(&path)?;
+    read_lerobot(&root, &no_options())?;
+    Ok(())
+}
+
 #[test]
 fn corrupt_info_json_is_named() -> TestResult {
     let (_dir, root) = copy_fixture()?;

@@ -76,6 +76,9 @@ impl TrainingCurve {
             TrainingCurve { label: label.to_string(), train_column: train_column.to_string(), train: Vec::new(), val: Vec::new() };
         for (i, line) in lines.enumerate().filter(|(_, l)| !l.trim().is_empty()) {
             let fields: Vec<&str> = line.split(',').collect();
+            if fields.len() != header.len() {
+                return Err(bad(format!("line {}: {} fields, the header has {} (a row cut off?)", i + 2, fields.len(), header.len())));
+            }
             let number = |at: usize| -> Result<f64, CurveError> {
                 let field = fields.get(at).copied().unwrap_or("");
                 field.trim().parse::<f64>().map_err(|_| bad(format!("line {}: column {} is '{field}', not a number", i + 2, header[at])))
@@ -194,10 +197,14 @@ pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path
         }
         let y = 70 + curves.len().min(16) as i32 * 20 + 16;
         legend.draw(&PathElement::new(vec![(8, y), (24, y)], BLACK.mix(0.55).stroke_width(1)))?;
-        legend.draw(&Text::new(fit(&legend, &format!("{train_label}, mean of {window}"), &font, 165)?, (30, y), font.clone()))?;
-        legend.draw(&PathElement::new(vec![(8, y + 20), (24, y + 20)], BLACK.stroke_width(3)))?;
-        legend.draw(&Circle::new((16, y + 20), 3, BLACK.filled()))?;
-        legend.draw(&Text::new("validation L1", (30, y + 20), font.clone()))?;
+        let longest = curves.iter().map(|c| c.train.len()).max().unwrap_or(1);
+        let mean_of = window.clamp(1, longest);
+        legend.draw(&Text::new(fit(&legend, &format!("{train_label}, mean of {mean_of}"), &font, 165)?, (30, y), font.clone()))?;
+        if curves.iter().any(|c| !c.val.is_empty()) {
+            legend.draw(&PathElement::new(vec![(8, y + 20), (24, y + 20)], BLACK.stroke_width(3)))?;
+            legend.draw(&Circle::new((16, y + 20), 3, BLACK.filled()))?;
+            legend.draw(&Text::new("validation L1", (30, y + 20), font.clone()))?;
+        }
         Ok(())
     })?;
     Ok(())
@@ -252,6 +259,9 @@ mod tests {
         assert!(e.contains("starting with 'step'"), "{e}");
         let e = TrainingCurve::read_csv(&write(dir.path(), "step,loss\n"), "x").unwrap_err().to_string();
         assert!(e.contains("no rows"), "{e}");
+        // A file cut off inside its last row (a copy or a crash mid-write) is refused, not read short.
+        let e = TrainingCurve::read_csv(&write(dir.path(), "step,loss,l1\n0,1,0.5\n1,0.9"), "x").unwrap_err().to_string();
+        assert!(e.contains("line 3: 2 fields, the header has 3"), "{e}");
         assert!(matches!(plot_training_curves(&[], 10, &dir.path().join("x.png")), Err(CurveError::NoCurves)));
     }
 

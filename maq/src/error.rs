@@ -12,6 +12,10 @@ pub enum Error {
     #[error("invalid config: {0}")]
     Config(String),
 
+    /// Training stopped because its loss became NaN or infinite.
+    #[error("training diverged: {0}")]
+    Diverged(String),
+
     /// A tensor handed to a module has the wrong shape.
     #[error("shape mismatch for {what}: expected {expected}, got {got:?}")]
     Shape { what: String, expected: String, got: Vec<usize> },

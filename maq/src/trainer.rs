@@ -350,7 +350,7 @@ impl Trainer {
             Ok(grad_norm)
         })?;
         if !loss.is_finite() {
-            return Err(Error::Config(format!("step {step}: the loss is {loss}; lower the learning rate or check the data")));
+            return Err(Error::Diverged(format!("step {step}: the loss is {loss}; lower the learning rate or check the data")));
         }
         Ok((loss, terms, grad_norm))
     }

@@ -167,7 +167,16 @@ impl Backbone for Act {
     }
 
     fn audit(&self, request: &ModelRequest) -> maq::Result<maq::Audit> {
-        Ok(crate::audit::audit(&Act::config(request)?)?)
+        let cfg = base_config(request)?;
+        // A training config (configs/*.json) leaves the features to the dataset: there is no model to count.
+        if let (Some(path), true) = (request.config, cfg.input_features.is_empty()) {
+            return Err(maq::Error::Config(format!(
+                "{}: names no input features (a training config: training takes them from the dataset); audit a \
+                 checkpoint or a `maq train` output directory, or a --preset",
+                path.display()
+            )));
+        }
+        Ok(crate::audit::audit(&with_queries(cfg, request)?)?)
     }
 
     fn build(&self, request: &TrainRequest) -> maq::Result<Box<dyn Policy>> {
@@ -213,15 +222,17 @@ fn backbone_dtype(runtime: &Runtime) -> DType {
 }
 
 /// Fine-tuning: every tensor of `policy` takes the value the checkpoint at `dir` holds under its name,
-/// except the action queries when the checkpoint has none of this kind (e.g. MAQ-ACT from an ACT
-/// checkpoint: the mixture starts fresh). Any other missing or mis-shaped tensor is an error.
+/// except the action queries when the checkpoint's are of another kind (MAQ-ACT from an ACT checkpoint, or
+/// back): this model's start fresh and the checkpoint's are not used, which a note on stderr says. Any
+/// other missing, extra or mis-shaped tensor is an error, as is a NaN or infinite one.
 fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
     let dir = checkpoint::resolve_dir(dir);
     let weights = checkpoint::read_weights(&dir, &candle_core::Device::Cpu)?;
     let file = dir.join(checkpoint::MODEL_FILE);
+    maq::weights::check_finite(&file, &weights)?;
     let query_prefix = crate::model::query_prefix(policy.config());
     let data = policy.varmap().data().lock().expect("varmap lock");
-    let mut missing: Vec<&String> = Vec::new();
+    let (mut missing, mut fresh): (Vec<&String>, Vec<&String>) = (Vec::new(), Vec::new());
     for (name, var) in data.iter() {
         match weights.get(&format!("model.{name}")) {
             Some(t) if t.dims() == var.dims() => maq::params::set_var(var, &t.to_dtype(DType::F32)?.to_device(var.device())?)?,
@@ -231,7 +242,7 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
                     message: format!("'{name}' has shape {:?}, this model's is {:?}", t.dims(), var.dims()),
                 })
             }
-            None if maq::params::is_under(name, query_prefix) => {}
+            None if maq::params::is_under(name, query_prefix) => fresh.push(name),
             None => missing.push(name),
         }
     }
@@ -246,7 +257,47 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
             message: format!("lacks {} of this model's tensors, e.g. '{first}', to start from ({why})", missing.len()),
         });
     }
+    // The checkpoint's tensors this model has no place for: its own queries (said), or another architecture.
+    let mut unused: Vec<&str> = weights
+        .keys()
+        .filter(|k| !checkpoint::is_auxiliary_key(k))
+        .map(|k| k.strip_prefix("model.").unwrap_or(k))
+        .filter(|name| !data.contains_key(*name))
+        .collect();
+    unused.sort_unstable();
+    let (dropped, extra): (Vec<&str>, Vec<&str>) = unused.into_iter().partition(|name| crate::model::is_query_tensor(name));
+    if let Some(first) = extra.first() {
+        let why = match extra.iter().any(|n| n.starts_with("backbone.")) {
+            true => "the cameras' ResNet18: the checkpoint's policy reads a camera this dataset does not have",
+            false => "another architecture?",
+        };
+        return Err(Error::Checkpoint {
+            path: file,
+            message: format!("holds {} tensors this model has no place for, e.g. 'model.{first}' ({why})", extra.len()),
+        });
+    }
+    if !dropped.is_empty() || !fresh.is_empty() {
+        fresh.sort_unstable();
+        eprintln!(
+            "note: {}: the checkpoint's action queries are of another kind than this run's --queries, so its {} \
+             query tensor(s) ({}) are not used and this model's {} ({}) start fresh",
+            file.display(),
+            dropped.len(),
+            summarize(&dropped),
+            fresh.len(),
+            summarize(&fresh.iter().map(|n| n.as_str()).collect::<Vec<_>>()),
+        );
+    }
     Ok(())
+}
+
+/// The first few of `names`, then how many more.
+fn summarize(names: &[&str]) -> String {
+    match names.len() {
+        0 => "none".into(),
+        n if n <= 3 => names.join(", "),
+        n => format!("{}, ... {} more", names[..2].join(", "), n - 2),
+    }
 }
 
 #[cfg(test)]

@@ -281,9 +281,19 @@ pub struct ActModel {
 /// Where the injected query provider's weights live: ACT's own `decoder_pos_embed`, or `maq.*` for a mixture.
 pub fn query_prefix(cfg: &ActConfig) -> &'static str {
     match cfg.queries {
-        maq::QueryConfig::Mixture(_) => "maq",
-        _ => "decoder_pos_embed",
+        maq::QueryConfig::Mixture(_) => MAQ_PREFIX,
+        _ => FIXED_QUERY_PREFIX,
     }
+}
+
+/// Where the mixture of action queries keeps its parameters.
+const MAQ_PREFIX: &str = "maq";
+/// ACT's own learned query embedding (LeRobot's name).
+const FIXED_QUERY_PREFIX: &str = "decoder_pos_embed";
+
+/// Whether `name` (without `model.`) belongs to a query provider of either kind.
+pub fn is_query_tensor(name: &str) -> bool {
+    [MAQ_PREFIX, FIXED_QUERY_PREFIX].iter().any(|p| maq::params::is_under(name, p))
 }
 
 impl ActModel {

@@ -299,7 +299,8 @@ impl ClipRtPolicy {
         extra.sort();
         if !extra.is_empty() {
             return Err(Error::Input(format!(
-                "unexpected keys {extra:?}; CLIP-RT+ reads one '{CAMERA_PREFIX}<cam>' image, '{ACTION_KEY}' and '{ACTION_IS_PAD_KEY}'"
+                "unexpected keys {extra:?}; CLIP-RT+ reads one '{CAMERA_PREFIX}<cam>' image, '{ACTION_KEY}' and '{ACTION_IS_PAD_KEY}' \
+                 (and accepts {UNREAD_KEYS:?}, which datasets carry, without reading them)"
             )));
         }
         Ok(())

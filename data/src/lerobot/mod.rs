@@ -27,6 +27,7 @@ use crate::{Error, Result};
 
 const INFO: &str = "meta/info.json";
 const TASKS: &str = "meta/tasks.parquet";
+const STATS: &str = "meta/stats.json";
 const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 /// Columns every LeRobot frame carries besides the features.
 const FRAME_COLUMNS: [&str; 5] = ["timestamp", "frame_index", "episode_index", "index", "task_index"];

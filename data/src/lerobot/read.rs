@@ -13,7 +13,7 @@ use parquet::file::statistics::Statistics;
 use parquet::record::{Field, Row};
 use parquet::schema::types::Type;
 
-use super::{fill_template, invalid, lerobot_kind, Info, InfoFeature, FRAME_COLUMNS, INFO, TASKS};
+use super::{fill_template, invalid, lerobot_kind, Info, InfoFeature, FRAME_COLUMNS, INFO, STATS, TASKS};
 use crate::{
     feature_at, frames_error, no_episode, Episode, EpisodeDataset, FrameValues, InMemoryDataset, Result, SampleRead, SampleValues,
 };
@@ -59,6 +59,8 @@ pub struct LeRobotDataset {
     /// Task strings by `task_index`.
     tasks: HashMap<i64, String>,
     episodes: Vec<EpisodeMeta>,
+    /// Per feature, the range of its values `meta/stats.json` records (vectors it has min and max for).
+    recorded: Vec<Option<RecordedRange>>,
     /// The cache's budget in bytes ([`LeRobotOptions::cache_bytes`]).
     cache_bytes: usize,
     /// Whether every episode's rows with its video frames decoded fit in the cache together: then an
@@ -67,6 +69,50 @@ pub struct LeRobotDataset {
     decode_whole_videos: bool,
     /// Recently read episodes, the most recent last.
     cache: Mutex<VecDeque<(usize, Arc<Rows>)>>,
+}
+
+/// The per-dimension range of a vector feature's values that the dataset's `meta/stats.json` records. No
+/// LeRobot data file carries a checksum of its values, so a damaged value that still decodes (a flipped bit
+/// in a float) would be read as it is; one outside this range is caught.
+#[derive(Debug, Clone)]
+struct RecordedRange {
+    min: Vec<f64>,
+    max: Vec<f64>,
+}
+
+impl RecordedRange {
+    /// The range `stats.json` records for `feature` of `len` values: `None` when it has no min and max of
+    /// that length (LeRobot writes them for every feature; other writers may not).
+    fn of(stats: &serde_json::Value, feature: &str, len: usize) -> Option<Self> {
+        let values = |key: &str| -> Option<Vec<f64>> {
+            let mut out = Vec::new();
+            flatten_numbers(stats.get(feature)?.get(key)?, &mut out)?;
+            (out.len() == len).then_some(out)
+        };
+        Some(Self { min: values("min")?, max: values("max")? })
+    }
+
+    /// The first of `values` (frames × `len`, as an episode's column holds them) outside the range: its
+    /// frame, dimension and value. The slack covers f32 rounding of integer columns.
+    fn first_outside(&self, values: &[f32]) -> Option<(usize, usize, f32)> {
+        let len = self.min.len();
+        values.iter().enumerate().find_map(|(i, &v)| {
+            let (lo, hi) = (self.min[i % len], self.max[i % len]);
+            let slack = 1e-6 * lo.abs().max(hi.abs()).max(1.0);
+            let inside = f64::from(v) >= lo - slack && f64::from(v) <= hi + slack;
+            (!inside).then_some((i / len, i % len, v))
+        })
+    }
+}
+
+/// Appends the numbers of a (nested) JSON array to `out`; `None` if anything else is in it.
+fn flatten_numbers(v: &serde_json::Value, out: &mut Vec<f64>) -> Option<()> {
+    match v {
+        serde_json::Value::Number(n) => out.push(n.as_f64()?),
+        serde_json::Value::Array(items) => items.iter().try_for_each(|item| flatten_numbers(item, out))?,
+        _ => return None,
+    }
+    Some(())
 }
 
 /// How much memory read episodes (vectors, encoded images, small datasets' decoded videos) are kept in by
@@ -283,7 +329,7 @@ impl LeRobotDataset {
             };
             if matches!(store, Storage::Video) && !cfg!(feature = "video") {
                 return Err(invalid(format!(
-                    "{}: feature '{name}' is stored as video; build maq with `--features video` (decodes with the ffmpeg command) or read only the other features",
+                    "{}: feature '{name}' is stored as video; build maq with `--features video` (decodes with the ffmpeg command), or leave it out: `maq data convert --feature NAME` copies the named features only",
                     root.display()
                 )));
             }
@@ -299,6 +345,7 @@ impl LeRobotDataset {
         let video_keys: Vec<String> =
             features.iter().zip(&storage).filter(|(_, s)| matches!(s, Storage::Video)).map(|(f, _)| f.name.clone()).collect();
         let episodes = read_episodes(root, &info, &video_keys)?;
+        let recorded = recorded_ranges(root, &features, &storage)?;
         // Every episode's rows with its videos decoded (bytes a frame: u8 video pixels, f32 vectors); encoded
         // images have no size known before reading, so with them videos are read frame by frame.
         let frame_bytes = |f: &Feature, s: &Storage| match s {
@@ -316,6 +363,7 @@ impl LeRobotDataset {
             fps: info.fps,
             tasks,
             episodes,
+            recorded,
             cache_bytes,
             decode_whole_videos: all_frames.saturating_mul(per_frame) <= cache_bytes,
             cache: Mutex::new(VecDeque::new()),
@@ -385,6 +433,19 @@ impl LeRobotDataset {
         }
         if frames != meta.length {
             return Err(invalid(format!("{}: episode {e} has {frames} frames, meta/episodes says {}", path.display(), meta.length)));
+        }
+        for (i, range) in self.recorded.iter().enumerate() {
+            let Some((frame, dim, value)) = range.as_ref().and_then(|r| r.first_outside(&values[i])) else { continue };
+            let r = range.as_ref().expect("a value outside a range has one");
+            return Err(invalid(format!(
+                "{}: episode {e}, frame {frame}, column '{}' [{dim}] is {value}, outside the range [{}, {}] {} records for it \
+                 (a damaged data file, or a stats.json written for other data)",
+                path.display(),
+                self.features[i].name,
+                r.min[dim],
+                r.max[dim],
+                self.root.join(STATS).display()
+            )));
         }
         let columns = (0..self.features.len())
             .map(|i| {
@@ -487,6 +548,22 @@ impl LeRobotDataset {
 
 /// `task_index` → task. pandas writes the task strings as the frame's index (column `__index_level_0__`,
 /// or `task` when the index was named).
+/// Per feature, the range `meta/stats.json` records for a vector feature's values (none without the file).
+fn recorded_ranges(root: &Path, features: &[Feature], storage: &[Storage]) -> Result<Vec<Option<RecordedRange>>> {
+    let path = root.join(STATS);
+    if !path.is_file() {
+        return Ok(vec![None; features.len()]);
+    }
+    let text = std::fs::read_to_string(&path).map_err(|e| invalid(format!("{}: cannot read: {e}", path.display())))?;
+    let stats: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| invalid(format!("{}: not a LeRobot stats.json: {e}", path.display())))?;
+    Ok(features
+        .iter()
+        .zip(storage)
+        .map(|(f, s)| matches!(s, Storage::Vector).then(|| RecordedRange::of(&stats, &f.name, f.shape.iter().product())).flatten())
+        .collect())
+}
+
 fn read_tasks(path: &Path) -> Result<HashMap<i64, String>> {
     let reader = open_parquet(path)?;
     let root = reader.metadata().file_metadata().schema();

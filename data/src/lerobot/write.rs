@@ -343,7 +343,7 @@ fn write_into(root: &Path, dataset: &dyn EpisodeDataset) -> Result<()> {
                 "q01": shaped(&s.q01), "q99": shaped(&s.q99), "count": [s.count]}),
         );
     }
-    write_json(&root.join("meta/stats.json"), &serde_json::Value::Object(stats_json))?;
+    write_json(&root.join(super::STATS), &serde_json::Value::Object(stats_json))?;
 
     // LeRobot's fps is an integer where it can be.
     let fps_json = if fps.fract() == 0.0 { serde_json::json!(fps as i64) } else { serde_json::json!(fps) };

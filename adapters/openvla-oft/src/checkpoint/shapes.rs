@@ -178,8 +178,9 @@ fn platform_preset(action_dim: usize) -> Result<OftConfig> {
         7 => Ok(OftConfig::libero()),
         14 => Ok(OftConfig::aloha()),
         a => Err(Error::Checkpoint(format!(
-            "the action head predicts {a}-d actions, which is neither LIBERO (7) nor ALOHA (14): pass a preset for the \
-             chunk length, cameras and ViT head counts"
+            "the action head predicts {a}-d actions, which is neither LIBERO (7) nor ALOHA (14): name a preset for the \
+             chunk length, cameras and ViT head counts (--preset for maq train and audit, --oft-preset for infer, eval \
+             and serve)"
         ))),
     }
 }
