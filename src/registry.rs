@@ -99,6 +99,11 @@ impl<'a> Registry<'a> {
         let readers: Vec<&dyn Backbone> = self.backbones.iter().copied().filter(|b| b.recognizes(&dir)).collect();
         match readers.as_slice() {
             [b] => Ok((*b, dir)),
+            // `policy_dir` found no checkpoint in it: a run stopped (or still running) before its first.
+            [] if maq::trainer::holds_run(&dir) => bail!(
+                "{}: a `maq train` run that has saved no checkpoint yet (the first comes after --checkpoint-every steps, and at its last step)",
+                dir.display()
+            ),
             [] => bail!(
                 "{}: not a checkpoint any registered backbone reads (no config.json with a \"type\" of {}, and no layout of theirs)",
                 dir.display(),

@@ -213,6 +213,12 @@ fn bad_values_are_named_before_any_work() {
         let e = fails(&[sub, "--checkpoint", "/nonexistent", "--temporal-ensemble", "nan"]);
         assert!(e.contains("--temporal-ensemble") && e.contains("not a finite number"), "{sub}: {e}");
     }
+    // A run that stopped before its first checkpoint is named as such, not as an unknown layout.
+    let run = dir.path().join("run");
+    std::fs::create_dir(&run).unwrap();
+    std::fs::write(run.join("metrics.csv"), "step,loss\n0,1.5\n").unwrap();
+    let e = fails(&["eval", "--checkpoint", run.to_str().unwrap()]);
+    assert!(e.contains("has saved no checkpoint yet"), "{e}");
 }
 
 #[test]

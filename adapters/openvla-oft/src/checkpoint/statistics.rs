@@ -142,7 +142,12 @@ pub(super) fn read_statistics(
         Some(k) if datasets.contains_key(k) => k.to_string(),
         Some(k) => return Err(file_error(&path, format!("unnorm_key '{k}' is not among the datasets {keys:?}"))),
         None if keys.len() == 1 => keys[0].clone(),
-        None => return Err(file_error(&path, format!("statistics of several datasets: choose one with --unnorm-key from {keys:?}"))),
+        None => {
+            return Err(file_error(
+                &path,
+                format!("statistics of several datasets: choose one with unnorm_key (`--unnorm-key`) from {keys:?}"),
+            ))
+        }
     };
     let entry = &datasets[&key];
     let action = entry.get("action").ok_or_else(|| file_error(&path, format!("'{key}' has no 'action' statistics")))?;
