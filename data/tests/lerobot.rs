@@ -273,8 +273,8 @@ fn open_err(root: &Path) -> String {
 }
 
 /// A value outside the range meta/stats.json records is refused, naming where it is: parquet files carry no
-/// checksum of their values, so a damaged float that still decodes (`maq data info` read 4.5e23 in an
-/// action after 8 bytes of a data file were flipped) would otherwise be trained on.
+/// checksum of its values, so a damaged float that still decodes (an action read as 4555 after 8 bytes of
+/// a data file were flipped, where stats.json records −0.10 to 0.15) would otherwise be trained on.
 #[test]
 fn values_outside_the_recorded_range_are_refused() -> TestResult {
     let (_dir, root) = copy_fixture()?;

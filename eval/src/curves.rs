@@ -197,8 +197,8 @@ pub fn plot_training_curves(curves: &[TrainingCurve], window: usize, path: &Path
         }
         let y = 70 + curves.len().min(16) as i32 * 20 + 16;
         legend.draw(&PathElement::new(vec![(8, y), (24, y)], BLACK.mix(0.55).stroke_width(1)))?;
-        let longest = curves.iter().map(|c| c.train.len()).max().unwrap_or(1);
-        let mean_of = window.clamp(1, longest);
+        let longest = curves.iter().map(|c| c.train.len()).max().unwrap_or(0);
+        let mean_of = window.min(longest).max(1);
         legend.draw(&Text::new(fit(&legend, &format!("{train_label}, mean of {mean_of}"), &font, 165)?, (30, y), font.clone()))?;
         if curves.iter().any(|c| !c.val.is_empty()) {
             legend.draw(&PathElement::new(vec![(8, y + 20), (24, y + 20)], BLACK.stroke_width(3)))?;

@@ -232,7 +232,7 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
     maq::weights::check_finite(&file, &weights)?;
     let query_prefix = crate::model::query_prefix(policy.config());
     let data = policy.varmap().data().lock().expect("varmap lock");
-    let (mut missing, mut fresh): (Vec<&String>, Vec<&String>) = (Vec::new(), Vec::new());
+    let (mut missing, mut fresh): (Vec<&str>, Vec<&str>) = (Vec::new(), Vec::new());
     for (name, var) in data.iter() {
         match weights.get(&format!("model.{name}")) {
             Some(t) if t.dims() == var.dims() => maq::params::set_var(var, &t.to_dtype(DType::F32)?.to_device(var.device())?)?,
@@ -246,16 +246,11 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
             None => missing.push(name),
         }
     }
-    if let Some(first) = missing.iter().min() {
-        // The usual cause: a dataset with a camera on a policy trained without one (no ResNet18).
-        let why = match missing.iter().any(|n| n.starts_with("backbone.")) {
-            true => "the cameras' ResNet18: the checkpoint's policy reads no camera, while this dataset has one",
-            false => "another architecture?",
-        };
-        return Err(Error::Checkpoint {
-            path: file,
-            message: format!("lacks {} of this model's tensors, e.g. '{first}', to start from ({why})", missing.len()),
-        });
+    missing.sort_unstable();
+    if !missing.is_empty() {
+        let why = misfit_cause(&missing, "the checkpoint's policy reads no camera, while this dataset has one");
+        let message = format!("lacks {} of this model's tensors, e.g. '{}', to start from ({why})", missing.len(), missing[0]);
+        return Err(Error::Checkpoint { path: file, message });
     }
     // The checkpoint's tensors this model has no place for: its own queries (said), or another architecture.
     let mut unused: Vec<&str> = weights
@@ -266,29 +261,33 @@ fn start_from(policy: &ActPolicy, dir: &Path) -> Result<()> {
         .collect();
     unused.sort_unstable();
     let (dropped, extra): (Vec<&str>, Vec<&str>) = unused.into_iter().partition(|name| crate::model::is_query_tensor(name));
-    if let Some(first) = extra.first() {
-        let why = match extra.iter().any(|n| n.starts_with("backbone.")) {
-            true => "the cameras' ResNet18: the checkpoint's policy reads a camera this dataset does not have",
-            false => "another architecture?",
-        };
-        return Err(Error::Checkpoint {
-            path: file,
-            message: format!("holds {} tensors this model has no place for, e.g. 'model.{first}' ({why})", extra.len()),
-        });
+    if !extra.is_empty() {
+        let why = misfit_cause(&extra, "the checkpoint's policy reads a camera this dataset does not have");
+        let message = format!("holds {} tensors this model has no place for, e.g. 'model.{}' ({why})", extra.len(), extra[0]);
+        return Err(Error::Checkpoint { path: file, message });
     }
     if !dropped.is_empty() || !fresh.is_empty() {
         fresh.sort_unstable();
         eprintln!(
-            "note: {}: the checkpoint's action queries are of another kind than this run's --queries, so its {} \
-             query tensor(s) ({}) are not used and this model's {} ({}) start fresh",
+            "note: {}: the checkpoint's action queries are of another kind than this run's, so its {} query tensor(s) \
+             ({}) are not used and this model's {} ({}) start fresh",
             file.display(),
             dropped.len(),
             summarize(&dropped),
             fresh.len(),
-            summarize(&fresh.iter().map(|n| n.as_str()).collect::<Vec<_>>()),
+            summarize(&fresh),
         );
     }
     Ok(())
+}
+
+/// Why a checkpoint's tensors and this model's differ by `names`: the cameras' ResNet18 (a camera on one
+/// side only, `camera_cause`) when they are its, else another architecture.
+fn misfit_cause(names: &[&str], camera_cause: &str) -> String {
+    match names.iter().any(|n| n.starts_with("backbone.")) {
+        true => format!("the cameras' ResNet18: {camera_cause}"),
+        false => "another architecture?".into(),
+    }
 }
 
 /// The first few of `names`, then how many more.
